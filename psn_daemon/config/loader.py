@@ -1,0 +1,221 @@
+"""Load and validate a psn YAML config into :class:`~psn_daemon.config.types.PsnConfig`.
+
+The format is documented in README.md ("Config") and in ``config/psn4.yaml``. Every error is a
+:class:`~psn_daemon.errors.ConfigError` naming the file, the key path and what was expected.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from psn_daemon.config.types import (
+    N_STATE,
+    CylinderConfig,
+    FilterConfig,
+    ProcessNoise,
+    PsnConfig,
+    SensorConfig,
+)
+from psn_daemon.config.validate import Fields, Node, load_yaml
+from psn_daemon.errors import ConfigError
+
+CONFIG_SPEC = "psn-config/1"
+CALIBRATION_SPEC = "psn-calibration/1"
+
+#: The paper's tuning (Sec. 3): Q = diag(1, 2, 0.1, 0.5, 0.001) per step and R = I (mV²).
+#: The paper gives Q per filter step but not its step rate; we assume it ran at the 1 kHz the
+#: paper asks of the PSN (Sec. 1), so at 1 kHz this preset reproduces the paper's Q exactly.
+PAPER_Q_PER_STEP: tuple[float, float, float, float, float] = (1.0, 2.0, 0.1, 0.5, 0.001)
+PAPER_STEP_RATE_HZ = 1000.0
+PAPER_R = 1.0
+
+#: Optional top-level sections parsed by other modules: name -> "module:function".
+#: Each function takes the section's :class:`Node` and returns a frozen dataclass.
+SECTION_PARSERS: dict[str, str] = {}
+
+_CORE_KEYS = ("spec", "object", "sensors", "filter", "calibration")
+
+
+def load_config(path: str | Path) -> PsnConfig:
+    """Read, validate and return the config at ``path``."""
+    p = Path(path)
+    raw = load_yaml(p)
+    text = p.read_text(encoding="utf-8")
+    return parse_config(raw, source=str(p), text=text, base_dir=p.parent)
+
+
+def loads_config(text: str, source: str = "<string>", base_dir: Path | None = None) -> PsnConfig:
+    """Validate a config given as YAML text (used by replay, where the config is recorded)."""
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"malformed YAML: {exc}", path=source) from exc
+    return parse_config(raw, source=source, text=text, base_dir=base_dir or Path.cwd())
+
+
+def parse_config(raw: Any, *, source: str, text: str = "", base_dir: Path) -> PsnConfig:
+    root = Node(raw, source)
+    f = root.mapping(required=("object", "sensors", "filter"),
+                     optional=(*_CORE_KEYS, *SECTION_PARSERS))
+    if "spec" in f:
+        spec = f.get("spec").as_str()
+        if spec != CONFIG_SPEC:
+            raise f.get("spec").error(f"expected {CONFIG_SPEC!r}, got {spec!r}")
+    obj = _parse_object(f.get("object"))
+    calib: dict[str, dict[str, float]] = {}
+    if (cal := f.opt("calibration")) is not None:
+        cal_path = Path(cal.as_str())
+        if not cal_path.is_absolute():
+            cal_path = base_dir / cal_path
+        calib = load_calibration(cal_path)
+    sensors = _parse_sensors(f.get("sensors"), calib)
+    filt = _parse_filter(f.get("filter"), n_sensors=len(sensors))
+    sections: dict[str, Any] = {}
+    for name, target in SECTION_PARSERS.items():
+        mod_name, func_name = target.split(":")
+        parser: Callable[[Node], Any] = getattr(importlib.import_module(mod_name), func_name)
+        sections[name] = parser(f.get(name, {}))
+    return PsnConfig(object=obj, sensors=sensors, filter=filt, source=source, text=text,
+                     sections=sections)
+
+
+def _parse_object(node: Node) -> CylinderConfig:
+    f = node.mapping(required=("radius",), optional=("shape", "surface"))
+    if "shape" in f:
+        f.get("shape").as_str(choices=("cylinder",))
+    r = f.get("radius")
+    radius = r.as_float(lo=0.0, lo_open=True, unit="mm")
+    if radius < 1.0 or radius > 500.0:
+        hint = " (it looks like metres; radii are in mm)" if radius < 1.0 else ""
+        raise r.error(f"expected a radius between 1 and 500 mm, got {radius}{hint}")
+    surface = f.get("surface").as_str() if "surface" in f else ""
+    return CylinderConfig(radius=radius, surface=surface)
+
+
+_SENSOR_KEYS = ("name", "x", "y", "alpha_deg", "beta1", "beta2", "beta3", "beta4", "noise_var")
+
+
+def _parse_sensors(node: Node, calib: dict[str, dict[str, float]]) -> tuple[SensorConfig, ...]:
+    items = node.sequence(min_len=1)
+    sensors: list[SensorConfig] = []
+    seen: dict[str, str] = {}
+    for it in items:
+        name_node = it.mapping(optional=_SENSOR_KEYS).get("name")
+        name = name_node.as_str()
+        cal = calib.get(name, {})
+        required = ["name", "x", "y", "alpha_deg"]
+        required += [k for k in ("beta1", "beta2", "beta3", "beta4") if k not in cal]
+        f = it.mapping(required=required, optional=_SENSOR_KEYS)
+        if name in seen:
+            raise name_node.error(f"duplicate sensor name {name!r} (first used at {seen[name]})")
+        seen[name] = name_node.key
+        sensors.append(_parse_sensor(f, name, cal))
+    unused = set(calib) - set(seen)
+    if unused:
+        raise node.error(f"calibration names sensors not in the config: {', '.join(sorted(unused))}")
+    return tuple(sensors)
+
+
+def _parse_sensor(f: Fields, name: str, cal: dict[str, float]) -> SensorConfig:
+    x = f.get("x").as_float(lo=-1000, unit="mm")
+    y = f.get("y").as_float(lo=-1000, unit="mm")
+    for key, v in (("x", x), ("y", y)):
+        if abs(v) > 1000:
+            raise f.get(key).error(f"expected |{key}| <= 1000 mm, got {v}")
+    alpha_deg = f.get("alpha_deg").as_float(lo=-360.0, hi=360.0, unit="degrees")
+
+    def beta(k: str, **kw: Any) -> float:
+        if k in f:
+            return f.get(k).as_float(**kw)
+        return cal[k]
+
+    b1 = beta("beta1", lo=0.0, lo_open=True, unit="mV·mm^beta2")
+    b2 = beta("beta2", lo=0.0, lo_open=True, unit="dimensionless")
+    b3 = beta("beta3", lo=0.0, unit="dimensionless")
+    b4 = beta("beta4", lo=-100.0, unit="mm")
+    if b3 > 1.5:
+        raise f.get("beta3", b3).error(
+            f"expected beta3 <= 1.5 so that cos(beta3*theta) stays positive for |theta| < 60°, got {b3}")
+    noise_var = (f.get("noise_var").as_float(lo=0.0, lo_open=True, unit="mV²")
+                 if "noise_var" in f else cal.get("noise_var", 1.0))
+    return SensorConfig(name=name, x=x, y=y, alpha=math.radians(alpha_deg),
+                        beta=(b1, b2, b3, b4), noise_var=noise_var)
+
+
+_FILTER_KEYS = ("preset", "rate_hz", "Q", "R", "x0", "P0", "gate_mahalanobis2", "max_gap_s")
+
+
+def _parse_filter(node: Node, n_sensors: int) -> FilterConfig:
+    f = node.mapping(required=("rate_hz", "x0", "P0"), optional=_FILTER_KEYS)
+    preset = f.get("preset").as_str(choices=("default", "paper")) if "preset" in f else "default"
+    rate_hz = f.get("rate_hz").as_float(lo=1.0, hi=100_000.0, unit="Hz")
+    if "Q" in f:
+        q = _parse_q(f.get("Q"))
+    elif preset == "paper":
+        q = ProcessNoise(model="per_step", per_step=PAPER_Q_PER_STEP,
+                         step_rate_hz=PAPER_STEP_RATE_HZ)
+    else:
+        raise f.get("Q").error("missing required key (or set preset: paper)")
+    r: tuple[float, ...] | None = None
+    if (rn := f.opt("R")) is not None:
+        if isinstance(rn.value, list):
+            r = rn.as_floats(n_sensors, lo=0.0, lo_open=True, unit="mV²")
+        else:
+            r = (rn.as_float(lo=0.0, lo_open=True, unit="mV²"),) * n_sensors
+    elif preset == "paper":
+        r = (PAPER_R,) * n_sensors
+    x0 = f.get("x0").as_floats(N_STATE)
+    p0 = f.get("P0").as_floats(N_STATE, lo=0.0, lo_open=True)
+    gate = None
+    if (g := f.opt("gate_mahalanobis2")) is not None:
+        gate = g.as_float(lo=0.0, lo_open=True)
+    max_gap = f.get("max_gap_s").as_float(lo=0.0, lo_open=True, unit="s") if "max_gap_s" in f \
+        else 0.5
+    return FilterConfig(rate_hz=rate_hz, process_noise=q, r=r, x0=x0, p0=p0,  # type: ignore[arg-type]
+                        gate_mahalanobis2=gate, max_gap_s=max_gap, preset=preset)
+
+
+def _parse_q(node: Node) -> ProcessNoise:
+    model = node.mapping(required=("model",), optional=(
+        "model", "accel_psd", "lambda_psd", "diag", "step_rate_hz")).get("model").as_str(
+        choices=("cwna", "per_step"))
+    if model == "cwna":
+        f = node.mapping(required=("model", "accel_psd", "lambda_psd"))
+        acc = f.get("accel_psd").as_floats(2, lo=0.0, unit="mm²/s³")
+        lam = f.get("lambda_psd").as_float(lo=0.0, unit="1/s")
+        return ProcessNoise(model="cwna", accel_psd=acc, lambda_psd=lam)  # type: ignore[arg-type]
+    f = node.mapping(required=("model", "diag"), optional=("step_rate_hz",))
+    diag = f.get("diag").as_floats(N_STATE, lo=0.0)
+    rate = (f.get("step_rate_hz").as_float(lo=0.0, lo_open=True, unit="Hz")
+            if "step_rate_hz" in f else PAPER_STEP_RATE_HZ)
+    return ProcessNoise(model="per_step", per_step=diag, step_rate_hz=rate)  # type: ignore[arg-type]
+
+
+def load_calibration(path: str | Path) -> dict[str, dict[str, float]]:
+    """Read a calibration file (``spec: psn-calibration/1``) into {sensor: {beta1..4, noise_var}}.
+
+    Written by ``psn-daemon calibrate``; the config names it under ``calibration:`` and its
+    values override the config's own ``beta1..beta4`` and ``noise_var``.
+    """
+    root = Node(load_yaml(path), str(path))
+    f = root.mapping(required=("spec", "sensors"), optional=("spec", "sensors", "fit"))
+    spec = f.get("spec").as_str()
+    if spec != CALIBRATION_SPEC:
+        raise f.get("spec").error(f"expected {CALIBRATION_SPEC!r}, got {spec!r}")
+    sensors = f.get("sensors")
+    out: dict[str, dict[str, float]] = {}
+    names = sensors.mapping(optional=sensors.value.keys() if isinstance(sensors.value, dict) else ())
+    for name in sensors.value:
+        sf = names.get(name).mapping(required=("beta1", "beta2", "beta3", "beta4"),
+                                     optional=("noise_var", "stderr", "n_points"))
+        vals = {k: sf.get(k).as_float() for k in ("beta1", "beta2", "beta3", "beta4")}
+        if "noise_var" in sf:
+            vals["noise_var"] = sf.get("noise_var").as_float(lo=0.0, lo_open=True, unit="mV²")
+        out[str(name)] = vals
+    return out

@@ -1,0 +1,128 @@
+"""Frozen dataclasses of a loaded psn config. Units: mm, s, rad; signals in mV.
+
+Frames:
+- **G**, the gripper frame: the frame in which the object's state ``q1, q2`` is estimated.
+- **S_i**, sensor *i*'s frame: origin at the centre of the sensor's face, ``w`` axis along the
+  line of sight, ``u`` axis 90° counter-clockwise from it (so ``(u, w)`` play the roles of the
+  paper's ``(q1, q3)`` in eq. (2) and Fig. 1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+#: Names of the state vector ``x = [q1, q1_dot, q2, q2_dot, lambda]`` (paper, eq. (3)).
+STATE_NAMES: tuple[str, ...] = ("q1", "q1_dot", "q2", "q2_dot", "lambda")
+N_STATE = 5
+
+
+@dataclass(frozen=True)
+class CylinderConfig:
+    """The known object geometry: a cylinder seen in the plane as a circle.
+
+    :param radius: in mm. The paper's cylinder is 65.5 mm across, so 32.75 mm.
+    """
+
+    radius: float
+    surface: str = ""
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """One proximity sensor: its mounting pose in G and its eq. (1) calibration.
+
+    :param x, y: centre of the sensor's face in G, mm.
+    :param alpha: direction of the line of sight, rad, counter-clockwise from G's x-axis.
+    :param beta: ``(beta1, beta2, beta3, beta4)`` of eq. (1): gain in mV·mm^beta2, the distance
+        exponent (dimensionless), the angle factor (dimensionless) and the distance offset in mm.
+    :param noise_var: measurement noise variance, mV².
+    """
+
+    name: str
+    x: float
+    y: float
+    alpha: float
+    beta: tuple[float, float, float, float]
+    noise_var: float
+
+    def transform(self) -> np.ndarray:
+        """The paper's ^Si T_G (Sec. 3): 3×3 homogeneous matrix mapping G to S_i.
+
+        ``[u, w, 1]^T = T @ [q1, q2, 1]^T``, where ``w`` is the range along the line of sight
+        and ``u`` the lateral offset (90° counter-clockwise of the line of sight).
+        """
+        c, s = math.cos(self.alpha), math.sin(self.alpha)
+        # Rows are the sensor axes expressed in G: u = (-sin a, cos a), w = (cos a, sin a).
+        rot = np.array([[-s, c], [c, s]])
+        t = -rot @ np.array([self.x, self.y])
+        return np.array([[rot[0, 0], rot[0, 1], t[0]], [rot[1, 0], rot[1, 1], t[1]], [0, 0, 1.0]])
+
+
+@dataclass(frozen=True)
+class ProcessNoise:
+    """How Q is built for a step of length tau (see :mod:`psn_daemon.estimation.tuning`).
+
+    - ``cwna`` (default): continuous white-noise acceleration per axis, spectral densities
+      ``accel_psd`` in mm²/s³, plus a random walk on lambda with ``lambda_psd`` in 1/s.
+    - ``per_step``: the paper's diagonal Q, given per step at ``step_rate_hz`` and converted to
+      a rate (Q_step · step_rate_hz per second), so that ``Q(tau) = Q_step · tau · step_rate_hz``.
+    """
+
+    model: Literal["cwna", "per_step"]
+    accel_psd: tuple[float, float] = (0.0, 0.0)
+    lambda_psd: float = 0.0
+    per_step: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    step_rate_hz: float = 1000.0
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """EKF tuning.
+
+    :param rate_hz: nominal sample rate of the board, Hz.
+    :param process_noise: the Q model.
+    :param r: per-sensor measurement variance in mV², overriding each sensor's ``noise_var``;
+        None means use the sensors' own values.
+    :param x0: initial state ``[q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]``.
+    :param p0: initial covariance diagonal, in the squares of those units.
+    :param gate_mahalanobis2: a measurement whose squared Mahalanobis distance
+        ``nu_i² / S_ii`` exceeds this is gated out of the update; None disables gating.
+    :param max_gap_s: a gap in board time longer than this re-initialises the filter, s.
+    :param preset: the name of the preset the tuning came from (``paper`` or ``default``).
+    """
+
+    rate_hz: float
+    process_noise: ProcessNoise
+    r: tuple[float, ...] | None
+    x0: tuple[float, float, float, float, float]
+    p0: tuple[float, float, float, float, float]
+    gate_mahalanobis2: float | None = None
+    max_gap_s: float = 0.5
+    preset: str = "default"
+
+
+@dataclass(frozen=True)
+class PsnConfig:
+    """A whole validated config. ``sections`` holds the optional daemon sections as parsed
+    by their own modules (board link, stream, recording, rerun), keyed by section name."""
+
+    object: CylinderConfig
+    sensors: tuple[SensorConfig, ...]
+    filter: FilterConfig
+    source: str = "<memory>"
+    text: str = ""
+    sections: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    @property
+    def sensor_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.sensors)
+
+    def r_diag(self) -> np.ndarray:
+        """Measurement variance per sensor, mV² (the diagonal of R)."""
+        if self.filter.r is not None:
+            return np.asarray(self.filter.r, dtype=float)
+        return np.array([s.noise_var for s in self.sensors], dtype=float)

@@ -1,0 +1,71 @@
+"""The sensor model, paper eq. (1), and its analytic partial derivatives.
+
+    h(d, theta, lambda) = lambda * beta1 / (d + beta4)**beta2 * cos(beta3 * theta)      (1)
+
+Units: ``d`` and ``beta4`` in mm, ``theta`` in rad, ``h`` and ``beta1 / mm**beta2`` in mV;
+``lambda``, ``beta2`` and ``beta3`` are dimensionless. All functions broadcast over numpy arrays
+and assume the caller has checked the domain ``d + beta4 > 0`` (see :func:`in_domain`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+class Partials(NamedTuple):
+    """Partial derivatives of eq. (1): ∂h/∂d (mV/mm), ∂h/∂theta (mV/rad), ∂h/∂lambda (mV),
+    and ∂h/∂beta1..4 (used by calibration)."""
+
+    d: FloatArray
+    theta: FloatArray
+    lam: FloatArray
+    beta1: FloatArray
+    beta2: FloatArray
+    beta3: FloatArray
+    beta4: FloatArray
+
+
+def in_domain(d: ArrayLike, beta4: ArrayLike) -> NDArray[np.bool_]:
+    """True where eq. (1) is defined: ``d + beta4 > 0`` (the power of a non-positive base is not)."""
+    return np.asarray(d) + np.asarray(beta4) > 0.0
+
+
+def sensor_response(
+    d: ArrayLike, theta: ArrayLike, lam: ArrayLike,
+    beta1: ArrayLike, beta2: ArrayLike, beta3: ArrayLike, beta4: ArrayLike,
+) -> FloatArray:
+    """Eq. (1): the calibrated sensor signal in mV."""
+    base = np.asarray(d, dtype=float) + beta4
+    return np.asarray(lam) * np.asarray(beta1) * base ** (-np.asarray(beta2)) * np.cos(
+        np.asarray(beta3) * theta)
+
+
+def sensor_response_partials(
+    d: ArrayLike, theta: ArrayLike, lam: ArrayLike,
+    beta1: ArrayLike, beta2: ArrayLike, beta3: ArrayLike, beta4: ArrayLike,
+) -> tuple[FloatArray, Partials]:
+    """Eq. (1) and its analytic partial derivatives with respect to every argument."""
+    d = np.asarray(d, dtype=float)
+    theta = np.asarray(theta, dtype=float)
+    lam = np.asarray(lam, dtype=float)
+    b1, b2, b3, b4 = (np.asarray(b, dtype=float) for b in (beta1, beta2, beta3, beta4))
+    base = d + b4
+    g = b1 * base ** (-b2)            # distance term, mV
+    c = np.cos(b3 * theta)
+    s = np.sin(b3 * theta)
+    h = lam * g * c
+    dh_dd = -b2 * h / base
+    return h, Partials(
+        d=dh_dd,
+        theta=-lam * g * b3 * s,
+        lam=g * c,
+        beta1=lam * base ** (-b2) * c,
+        beta2=-h * np.log(base),
+        beta3=-lam * g * theta * s,
+        beta4=dh_dd,
+    )
