@@ -1,0 +1,65 @@
+"""Messages the daemon's real-time loop hands to its sinks. Frozen; arrays are owned copies.
+
+Times: ``t_board_us`` is the board's clock (unwrapped to 64 bits, µs) and is the only time the
+filter sees; ``t_host_ns`` is the host's receive time (``time.monotonic_ns()``), kept for
+latency measurements and the raw log, never used by the filter.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+class Health(enum.IntEnum):
+    """Overall daemon health, as robot_localization's diagnostics report it."""
+
+    OK = 0
+    WARN = 1
+    ERROR = 2
+    STALE = 3
+
+
+class EstimateFlag(enum.IntFlag):
+    """Per-estimate flags carried to the controller."""
+
+    NONE = 0
+    REINIT = 1          # the filter was (re-)initialised at this sample
+    SEQ_GAP = 2         # frames were lost before this one (multi-step prediction)
+    OUT_OF_MODEL = 4    # at least one sensor was out of the model's domain
+    GATED = 8           # at least one measurement was gated out
+    SATURATED = 16      # at least one channel reported ADC saturation
+    NO_UPDATE = 32      # no sensor was used: prediction only
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    """One EKF estimate, published for every SAMPLES frame the daemon processes.
+
+    :param seq: the frame's board sequence number.
+    :param t_board_us: board timestamp of the frame, µs, unwrapped (monotonic across u32 wraps).
+    :param t_host_ns: host receive time of the frame, ns (``time.monotonic_ns``).
+    :param x: state ``[q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]`` in the gripper frame.
+    :param P: full 5×5 covariance in the squares of those units.
+    :param nis: normalised innovation squared over the used sensors (NaN when none was used).
+    :param n_used: how many sensors entered the update.
+    :param health: overall daemon health at this estimate.
+    :param flags: :class:`EstimateFlag` bits.
+    """
+
+    seq: int
+    t_board_us: int
+    t_host_ns: int
+    x: NDArray[np.float64]
+    P: NDArray[np.float64]
+    nis: float
+    n_used: int
+    health: Health
+    flags: EstimateFlag
+
+    @property
+    def t_board_s(self) -> float:
+        return self.t_board_us * 1e-6

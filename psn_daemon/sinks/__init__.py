@@ -1,0 +1,1 @@
+"""Sinks: where estimates go (controller stream, rerun, recorder). No maths here."""

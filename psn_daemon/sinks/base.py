@@ -1,0 +1,61 @@
+"""The sink interface: everything downstream of the EKF implements :class:`Sink`.
+
+The real-time loop calls these hooks once per frame; implementations must return within a few
+microseconds (enqueue, don't work): a slow sink must never stall the 1 kHz loop. Work happens in
+the sink's own thread. ``close()`` drains everything queued and is safe to call twice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from psn_daemon.messages import Estimate
+
+
+@dataclass(frozen=True, eq=False)
+class StepDetail:
+    """Per-sensor detail of one step, for inspection sinks (rerun). Shapes (m,).
+
+    :param counts: raw ADC counts; :param gain_idx: gain index per channel;
+    :param signal: calibrated signal, mV (NaN where no sample);
+    :param h_pred: predicted measurement h(x) at the prior, mV (NaN where out of model);
+    :param innovation: y - h(x), mV (NaN where not used);
+    :param used, out_of_model, gated: masks from the EKF step;
+    :param loop_us: processing time of this frame in the loop, µs.
+    """
+
+    counts: NDArray[np.int64]
+    gain_idx: NDArray[np.int64]
+    signal: NDArray[np.float64]
+    h_pred: NDArray[np.float64]
+    innovation: NDArray[np.float64]
+    used: NDArray[np.bool_]
+    out_of_model: NDArray[np.bool_]
+    gated: NDArray[np.bool_]
+    loop_us: float
+
+
+class Sink:
+    """Base class; every hook is optional. Hooks are called from the real-time loop thread."""
+
+    name = "sink"
+
+    def on_raw(self, wire: bytes, t_host_ns: int) -> None:
+        """A received frame's wire bytes (COBS-encoded, with delimiter) and its receive time."""
+
+    def on_estimate(self, est: Estimate, detail: StepDetail | None = None) -> None:
+        """One estimate; ``detail`` is given only to sinks that ask (``wants_detail``)."""
+
+    def on_event(self, t_board_us: int | None, level: str, text: str) -> None:
+        """A state change (connect, disconnect, re-init, health change...). level: INFO/WARN/ERROR."""
+
+    def on_truth(self, t_board_us: int, x_true: NDArray[np.float64]) -> None:
+        """Simulator truth ``[q1, q1_dot, q2, q2_dot, lambda]`` at a board time (SIM_TRUTH)."""
+
+    wants_detail = False
+
+    def close(self) -> None:
+        """Flush and release; idempotent."""
