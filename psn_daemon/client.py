@@ -1,0 +1,223 @@
+"""Reader of the controller stream: one UDP datagram per estimate (format in docs/stream.md).
+
+Usage::
+
+    from psn_daemon.client import EstimateClient
+
+    with EstimateClient(port=47600) as c:
+        for est in c.iter(timeout_s=1.0):      # ends quietly after 1 s without a datagram
+            print(est.seq, est.x[0], est.P[0, 0])
+
+        est = c.recv(timeout_s=0.5)            # raises StreamTimeoutError after 0.5 s
+
+A datagram with a wrong magic, a different version or a wrong length raises
+:class:`StreamFormatError` (both from :meth:`EstimateClient.recv` and from
+:meth:`EstimateClient.iter`), so that a controller never acts on a misread state.
+
+This module is also the single definition of the datagram layout: the daemon's sink
+(:mod:`psn_daemon.sinks.udp_stream`) and the recorder encode with :data:`DATAGRAM`.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import struct
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from types import TracebackType
+
+import numpy as np
+from numpy.typing import NDArray
+
+from psn_daemon.config.stream import DEFAULT_STREAM_HOST, DEFAULT_STREAM_PORT
+from psn_daemon.errors import PsnError
+from psn_daemon.messages import EstimateFlag, Health
+
+log = logging.getLogger(__name__)
+
+#: First four bytes of every datagram.
+MAGIC = b"PSNE"
+#: Format version; bumped on any change of the layout. Readers reject other versions.
+VERSION = 1
+
+#: The whole datagram, little-endian, 288 bytes, no padding:
+#:
+#: ====== ==== ======== ========================================================
+#: offset size type     field
+#: ====== ==== ======== ========================================================
+#: 0      4    char[4]  magic ``b"PSNE"``
+#: 4      2    u16      version (1)
+#: 6      2    u16      total length in bytes (288)
+#: 8      4    u32      seq: the frame's board sequence number
+#: 12     2    u16      flags: :class:`~psn_daemon.messages.EstimateFlag` bits
+#: 14     1    u8       health: :class:`~psn_daemon.messages.Health` (0 OK .. 3 STALE)
+#: 15     1    u8       n_used: sensors used in the update
+#: 16     8    u64      t_board_us: board time of the frame, µs (unwrapped)
+#: 24     8    u64      t_host_ns: host receive time of the frame, ns, CLOCK_MONOTONIC
+#: 32     8    u64      t_send_ns: host time the datagram was sent, ns, CLOCK_MONOTONIC
+#: 40     40   f64[5]   x = [q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]
+#: 80     200  f64[25]  P, the 5×5 covariance, row-major
+#: 280    8    f64      nis (NaN when no sensor was used)
+#: ====== ==== ======== ========================================================
+DATAGRAM = struct.Struct("<4sHHIHBBQQQ5d25dd")
+HEADER = struct.Struct("<4sHHIHBBQQQ")
+#: Byte offset of ``x``; ``x``, ``P`` and ``nis`` are 31 contiguous little-endian f64.
+FLOATS_OFFSET = HEADER.size
+N_FLOATS = 31
+assert DATAGRAM.size == 288 and FLOATS_OFFSET == 40
+
+
+class StreamFormatError(PsnError, ValueError):
+    """A datagram is not a psn estimate of this format version (wrong magic, version, length)."""
+
+
+class StreamTimeoutError(PsnError, TimeoutError):
+    """No datagram arrived within the timeout."""
+
+
+@dataclass(frozen=True, eq=False)
+class StreamEstimate:
+    """One decoded datagram. Arrays are read-only.
+
+    :param seq: board sequence number of the frame (u32).
+    :param t_board_us: board time of the frame, µs.
+    :param t_host_ns: daemon's receive time of the frame, ns, ``time.monotonic_ns()`` clock.
+    :param t_send_ns: daemon's send time of this datagram, ns, same clock.
+    :param t_recv_ns: this client's receive time, ns, same clock (0 if not known).
+    :param x: state ``[q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]``, shape (5,).
+    :param P: covariance, shape (5, 5), in the squares of those units.
+    :param nis: normalised innovation squared (NaN when no sensor was used).
+    :param n_used: sensors used in the update.
+    :param health: daemon health.
+    :param flags: :class:`EstimateFlag` bits.
+    :param version: format version of the datagram.
+    """
+
+    seq: int
+    t_board_us: int
+    t_host_ns: int
+    t_send_ns: int
+    t_recv_ns: int
+    x: NDArray[np.float64]
+    P: NDArray[np.float64]
+    nis: float
+    n_used: int
+    health: Health
+    flags: EstimateFlag
+    version: int = VERSION
+
+    @property
+    def t_board_s(self) -> float:
+        """Board time, s."""
+        return self.t_board_us * 1e-6
+
+
+def decode(data: bytes | bytearray | memoryview, t_recv_ns: int = 0) -> StreamEstimate:
+    """Decode one datagram; raises :class:`StreamFormatError` if it is not version 1 psn."""
+    if len(data) < 8:
+        raise StreamFormatError(f"datagram of {len(data)} bytes is too short for a psn header")
+    magic, version, length = struct.unpack_from("<4sHH", data, 0)
+    if magic != MAGIC:
+        raise StreamFormatError(f"bad magic {bytes(magic)!r}, expected {MAGIC!r}: not a psn stream")
+    if version != VERSION:
+        raise StreamFormatError(
+            f"stream format version {version}, this client reads version {VERSION}: "
+            "update psn_daemon on one side")
+    if length != DATAGRAM.size or len(data) != DATAGRAM.size:
+        raise StreamFormatError(
+            f"datagram of {len(data)} bytes (header says {length}), expected {DATAGRAM.size}")
+    _, _, _, seq, flags, health, n_used, t_board, t_host, t_send = HEADER.unpack_from(data, 0)
+    floats = np.frombuffer(data, dtype="<f8", count=N_FLOATS, offset=FLOATS_OFFSET).astype(np.float64)
+    floats.flags.writeable = False
+    try:
+        h = Health(health)
+    except ValueError:
+        raise StreamFormatError(f"unknown health value {health}") from None
+    return StreamEstimate(seq=seq, t_board_us=t_board, t_host_ns=t_host, t_send_ns=t_send,
+                          t_recv_ns=t_recv_ns, x=floats[0:5], P=floats[5:30].reshape(5, 5),
+                          nis=float(floats[30]), n_used=n_used, health=h,
+                          flags=EstimateFlag(flags), version=version)
+
+
+class EstimateClient:
+    """Receive the daemon's estimates on a UDP port.
+
+    :param port: UDP port to listen on (the daemon's ``stream.destinations`` entry).
+    :param host: local address to bind, default loopback. ``"0.0.0.0"`` or ``"::"`` for all.
+    :param rcvbuf_bytes: receive buffer to ask the kernel for (it may grant less); a large one
+        absorbs bursts while the controller is busy. 0 keeps the system default.
+    """
+
+    def __init__(self, port: int = DEFAULT_STREAM_PORT, host: str = DEFAULT_STREAM_HOST,
+                 *, rcvbuf_bytes: int = 4 * 1024 * 1024) -> None:
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            if rcvbuf_bytes:
+                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
+            self._sock.bind((host, port))
+        except OSError:
+            self._sock.close()
+            raise
+        self._sock.setblocking(False)
+        self._buf = bytearray(65536)
+        self.port: int = self._sock.getsockname()[1]
+        self.n_received = 0
+
+    # -- receiving ----------------------------------------------------------------------------
+
+    def recv(self, timeout_s: float | None = 1.0) -> StreamEstimate:
+        """The next estimate. Waits at most ``timeout_s`` (None: forever).
+
+        :raises StreamTimeoutError: nothing arrived in time.
+        :raises StreamFormatError: the datagram is not a psn estimate of this version.
+        """
+        n = self._recv_into(timeout_s)
+        if n is None:
+            raise StreamTimeoutError(f"no estimate on UDP port {self.port} within {timeout_s} s")
+        t = time.monotonic_ns()
+        self.n_received += 1
+        return decode(memoryview(self._buf)[:n], t_recv_ns=t)
+
+    def iter(self, timeout_s: float | None = 1.0) -> Iterator[StreamEstimate]:
+        """Yield estimates as they arrive; **ends** (no exception) after ``timeout_s`` s of silence.
+
+        :raises StreamFormatError: as :meth:`recv`.
+        """
+        while True:
+            try:
+                yield self.recv(timeout_s)
+            except StreamTimeoutError:
+                return
+
+    def _recv_into(self, timeout_s: float | None) -> int | None:
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            try:
+                return self._sock.recv_into(self._buf)
+            except BlockingIOError:
+                pass
+            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+            ready, _, _ = select.select([self._sock], [], [], wait)
+            if not ready and deadline is not None and time.monotonic() >= deadline:
+                return None
+
+    # -- lifecycle ----------------------------------------------------------------------------
+
+    def fileno(self) -> int:
+        """The socket's descriptor, for callers that ``select`` on several sources."""
+        return self._sock.fileno()
+
+    def close(self) -> None:
+        """Close the socket; idempotent."""
+        self._sock.close()
+
+    def __enter__(self) -> EstimateClient:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()

@@ -1,0 +1,172 @@
+"""Controller stream: every estimate goes out as one UDP datagram to each destination.
+
+The datagram layout (288 bytes, little-endian, versioned) is defined once in
+:mod:`psn_daemon.client` and documented in docs/stream.md.
+
+The send happens inline in the real-time loop, because handing the estimate to a thread would
+cost more latency than the send itself: the datagram is packed into a preallocated buffer
+(a struct header plus one numpy copy of x, P and nis, ~2 µs) and sent with one non-blocking
+``sendto`` per destination on a socket bound once at start-up (~5 µs on loopback). A failed send
+(ECONNREFUSED, ENOBUFS, EAGAIN when the socket buffer is full, a network down...) is counted
+per destination and logged once per destination and errno; it never raises into the loop.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import socket
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from psn_daemon.client import DATAGRAM, FLOATS_OFFSET, HEADER, MAGIC, N_FLOATS, VERSION
+from psn_daemon.config.stream import Destination, StreamConfig
+from psn_daemon.errors import ConfigError
+from psn_daemon.messages import Estimate
+from psn_daemon.sinks.base import Sink
+
+log = logging.getLogger(__name__)
+
+_U32 = 0xFFFFFFFF
+_U64 = 0xFFFFFFFFFFFFFFFF
+
+
+class DatagramPacker:
+    """Packs estimates into one reusable 288-byte buffer (not thread-safe; one per sender)."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray(DATAGRAM.size)
+        self._floats = np.frombuffer(self.buf, dtype="<f8", count=N_FLOATS, offset=FLOATS_OFFSET)
+
+    def pack(self, est: Estimate, t_send_ns: int) -> bytearray:
+        """Fill the buffer from ``est``; returns the buffer itself (valid until the next call)."""
+        HEADER.pack_into(self.buf, 0, MAGIC, VERSION, DATAGRAM.size, est.seq & _U32,
+                         int(est.flags) & 0xFFFF, int(est.health) & 0xFF, min(est.n_used, 255),
+                         est.t_board_us & _U64, est.t_host_ns & _U64, t_send_ns & _U64)
+        f = self._floats
+        f[0:5] = est.x
+        f[5:30] = est.P.reshape(25)
+        f[30] = est.nis
+        return self.buf
+
+
+def encode(est: Estimate, t_send_ns: int = 0) -> bytes:
+    """One estimate as a datagram (a fresh ``bytes``); used by the recorder and tests."""
+    return bytes(DatagramPacker().pack(est, t_send_ns))
+
+
+@dataclass
+class DestinationStats:
+    """Counters of one destination."""
+
+    dest: Destination
+    address: tuple[Any, ...]
+    sent: int = 0
+    errors: int = 0
+    errors_by_errno: dict[int, int] = field(default_factory=dict)
+
+
+class UdpStreamSink(Sink):
+    """Sends each estimate to every destination; see the module docstring.
+
+    :param destinations: where to send; names are resolved here, once.
+    :param sndbuf_bytes: socket send buffer to ask for (absorbs a slow receiver's bursts).
+    :raises ConfigError: a destination does not resolve.
+    """
+
+    name = "stream"
+
+    def __init__(self, destinations: tuple[Destination, ...], *,
+                 sndbuf_bytes: int = 1024 * 1024) -> None:
+        self._packer = DatagramPacker()
+        self._socks: dict[int, socket.socket] = {}
+        self.stats: list[DestinationStats] = []
+        self._logged: set[tuple[int, int]] = set()
+        self._targets: list[tuple[socket.socket, tuple[Any, ...], DestinationStats]] = []
+        self._closed = False
+        try:
+            for d in destinations:
+                family, addr = _resolve(d)
+                sock = self._socks.get(family)
+                if sock is None:
+                    sock = socket.socket(family, socket.SOCK_DGRAM)
+                    self._socks[family] = sock
+                    if sndbuf_bytes:
+                        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, sndbuf_bytes)
+                    sock.bind(("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0))
+                    sock.setblocking(False)
+                st = DestinationStats(d, addr)
+                self.stats.append(st)
+                self._targets.append((sock, addr, st))
+        except BaseException:
+            self.close()
+            raise
+        log.info("controller stream to %s", ", ".join(str(d) for d in destinations))
+
+    @property
+    def n_sent(self) -> int:
+        """Datagrams sent, summed over destinations."""
+        return sum(s.sent for s in self.stats)
+
+    @property
+    def n_errors(self) -> int:
+        """Failed sends, summed over destinations."""
+        return sum(s.errors for s in self.stats)
+
+    def on_estimate(self, est: Estimate, detail: object = None) -> None:
+        if self._closed:
+            return
+        buf = self._packer.pack(est, time.monotonic_ns())
+        for i, (sock, addr, st) in enumerate(self._targets):
+            try:
+                sock.sendto(buf, addr)
+                st.sent += 1
+            except OSError as exc:
+                self._count_error(i, st, exc)
+
+    def _count_error(self, i: int, st: DestinationStats, exc: OSError) -> None:
+        code = exc.errno if exc.errno is not None else -1
+        st.errors += 1
+        st.errors_by_errno[code] = st.errors_by_errno.get(code, 0) + 1
+        if (i, code) not in self._logged:
+            self._logged.add((i, code))
+            name = errno.errorcode.get(code, str(code))
+            log.warning("stream to %s: send failed (%s: %s); counting further %s errors silently",
+                        st.dest, name, exc.strerror or exc, name)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for sock in self._socks.values():
+            sock.close()
+        if self.stats:
+            log.info("controller stream closed: %s", "; ".join(
+                f"{s.dest}: {s.sent} sent, {s.errors} failed" for s in self.stats))
+
+
+def _resolve(d: Destination) -> tuple[int, tuple[Any, ...]]:
+    try:
+        infos = socket.getaddrinfo(d.host, d.port, type=socket.SOCK_DGRAM)
+    except socket.gaierror as exc:
+        raise ConfigError(f"stream destination {d} does not resolve ({exc.strerror})",
+                          key="stream.destinations") from exc
+    # Prefer IPv4 when a name has both, so that 'localhost' meets a client bound to 127.0.0.1.
+    infos.sort(key=lambda i: 0 if i[0] == socket.AF_INET else 1)
+    family, _, _, _, addr = infos[0]
+    return int(family), tuple(addr)
+
+
+def create(cfg: Any, args: Any = None) -> UdpStreamSink | None:
+    """Registry factory: the stream sink from ``cfg.sections['stream']``, or None if disabled.
+
+    ``args.no_stream`` (if the CLI defines it) turns the stream off.
+    """
+    sc: StreamConfig = cfg.sections.get("stream") or StreamConfig()
+    if not sc.enabled or getattr(args, "no_stream", False):
+        log.info("controller stream disabled")
+        return None
+    return UdpStreamSink(sc.destinations)
