@@ -38,6 +38,7 @@ PAPER_R = 1.0
 #: Optional top-level sections parsed by other modules: name -> "module:function".
 #: Each function takes the section's :class:`Node` and returns a frozen dataclass.
 SECTION_PARSERS: dict[str, str] = {
+    "board": "psn_daemon.config.board:parse_board",
     "stream": "psn_daemon.config.stream:parse_stream",
     "record": "psn_daemon.config.record:parse_record",
 }

@@ -1,0 +1,139 @@
+"""Raw SAMPLES to calibrated signals: ADC count, gain index and the board's INFO to mV.
+
+``signal_mV = count * full_scale_mv / 2**adc_bits / gains[gain_idx]`` (PROTOCOL.md, INFO), the
+signal referred to the demodulator output at unity gain, which is what eq. (1)'s beta1 is
+calibrated against. A channel flagged SATURATED or AMBIENT_OVERLOAD, or with a gain index the
+board's table does not have, or absent from the sweep, yields NaN: the EKF counts it as missing
+rather than fusing a clipped value. No I/O.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from firmware_protocol.messages import ChannelFlag, Info, Samples
+from psn_daemon.config.board import BoardConfig
+from psn_daemon.config.types import PsnConfig
+from psn_daemon.errors import ConfigError, HandshakeError
+
+log = logging.getLogger(__name__)
+
+_BAD_FLAGS = int(ChannelFlag.SATURATED | ChannelFlag.AMBIENT_OVERLOAD)
+
+
+def sensor_channels(cfg: PsnConfig, board: BoardConfig) -> tuple[int, ...]:
+    """The board channel of each configured sensor, in the config's sensor order.
+
+    :raises ConfigError: if ``board.channels`` names an unknown sensor or leaves one out.
+    """
+    names = cfg.sensor_names
+    if board.channels is None:
+        return tuple(range(len(names)))
+    mapping = dict(board.channels)
+    unknown = sorted(set(mapping) - set(names))
+    if unknown:
+        raise ConfigError(f"names sensors not in the config: {', '.join(unknown)}",
+                          path=board.source, key="board.channels")
+    missing = [n for n in names if n not in mapping]
+    if missing:
+        raise ConfigError(f"no channel for sensor(s) {', '.join(missing)}",
+                          path=board.source, key="board.channels")
+    return tuple(mapping[n] for n in names)
+
+
+def check_info(cfg: PsnConfig, board: BoardConfig, info: Info) -> None:
+    """Check the board's INFO against the config; every message names both sides.
+
+    :raises HandshakeError: channel count too small for the mapping, a gains table different
+        from ``board.gains``, a fixed gain index the board lacks, or a rate above its maximum.
+    """
+    chans = sensor_channels(cfg, board)
+    src = board.source
+    if max(chans) >= info.n_channels:
+        raise HandshakeError(
+            f"the config ({src}) has {len(chans)} sensors on channels up to {max(chans)}, "
+            f"but the board (id {info.board_id}) reports {info.n_channels} channels")
+    if board.gains is not None:
+        got = tuple(float(np.float32(g)) for g in info.gains)
+        want = tuple(float(np.float32(g)) for g in board.gains)
+        if got != want:
+            raise HandshakeError(
+                f"the config ({src}, board.gains) expects gains {list(board.gains)}, "
+                f"but the board (id {info.board_id}) reports {list(info.gains)}")
+    if board.gain_mode == "fixed" and board.gain_idx >= len(info.gains):
+        raise HandshakeError(
+            f"the config ({src}, board.gain_idx) asks for gain index {board.gain_idx}, "
+            f"but the board (id {info.board_id}) has {len(info.gains)} gains")
+    rate = board.rate_hz if board.rate_hz is not None else cfg.filter.rate_hz
+    if info.max_rate_hz and rate > info.max_rate_hz:
+        raise HandshakeError(
+            f"the config ({src}) asks for {rate:g} Hz, but the board (id {info.board_id}) "
+            f"allows at most {info.max_rate_hz} Hz")
+
+
+@dataclass(frozen=True, eq=False)
+class Converted:
+    """One sweep in sensor order, shapes (m,): counts, gain indices, signals (mV, NaN where
+    unusable) and whether any sensor's channel was saturated or overloaded."""
+
+    counts: NDArray[np.int64]
+    gain_idx: NDArray[np.int64]
+    signal: NDArray[np.float64]
+    saturated: bool
+
+
+class Converter:
+    """Turns :class:`Samples` into signals in mV, in the config's sensor order.
+
+    :param info: the board's INFO (full scale, ADC bits, gains table).
+    :param channels: board channel of each sensor (see :func:`sensor_channels`).
+    """
+
+    def __init__(self, info: Info, channels: tuple[int, ...]) -> None:
+        self.channels = channels
+        self.m = len(channels)
+        # mV per count at each gain index, plus a NaN entry for gain indices the table lacks
+        # (the wire field has 16 values), so a bad index is one table lookup, not a branch.
+        scale = np.full(16, np.nan)
+        for i, g in enumerate(info.gains):
+            scale[i] = info.full_scale_mv / float(1 << info.adc_bits) / g
+        self.scale = scale
+        self._pos_cache: dict[tuple[int, ...], NDArray[np.int64]] = {}
+        self._chan_arr = np.asarray(channels, dtype=np.int64)
+
+    def _positions(self, frame_channels: tuple[int, ...]) -> NDArray[np.int64]:
+        """Index into the frame's arrays for each sensor, -1 where its channel is absent."""
+        pos = self._pos_cache.get(frame_channels)
+        if pos is None:
+            where = {c: i for i, c in enumerate(frame_channels)}
+            pos = np.array([where.get(c, -1) for c in self.channels], dtype=np.int64)
+            if len(self._pos_cache) < 64:
+                self._pos_cache[frame_channels] = pos
+        return pos
+
+    def convert(self, s: Samples) -> Converted:
+        pos = self._positions(s.channels)
+        counts_all = np.array(s.counts, dtype=np.int64)
+        gains_all = np.array(s.gain_idx, dtype=np.int64)
+        flags_all = np.array(s.flags, dtype=np.int64)
+        if pos.min() < 0:
+            present = pos >= 0
+            p = np.where(present, pos, 0)
+            counts = np.where(present, counts_all[p], 0)
+            gidx = np.where(present, gains_all[p], 0)
+            bad = (flags_all[p] & _BAD_FLAGS) != 0
+            signal = counts * self.scale[gidx]
+            signal[~present] = np.nan
+        else:
+            counts = counts_all[pos]
+            gidx = gains_all[pos]
+            bad = (flags_all[pos] & _BAD_FLAGS) != 0
+            signal = counts * self.scale[gidx]
+        saturated = bool(bad.any())
+        if saturated:
+            signal[bad] = np.nan
+        return Converted(counts=counts, gain_idx=gidx, signal=signal, saturated=saturated)

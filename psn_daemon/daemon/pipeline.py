@@ -1,0 +1,437 @@
+"""Wire bytes to estimates, with no I/O: the one path shared by the live loop and replay.
+
+``Pipeline(cfg).feed(chunk, t_host_ns)`` splits the bytes into delimited wire frames, decodes
+each, and for every SAMPLES frame converts counts to mV (:mod:`psn_daemon.daemon.convert`), steps
+the EKF with tau taken from the **board's** timestamps and hands an
+:class:`~psn_daemon.messages.Estimate` to the sinks. Host receive times are carried along for
+latency measurement only; they never reach the filter (USB serial delivers in bursts), so a
+replay of the recorded wire frames reproduces the live estimates bit for bit, whatever the
+chunking.
+
+Time and re-initialisation rules (board clock ``t_us`` is u32 µs, frame ``seq`` u32):
+
+- tau = the unwrapped difference of consecutive SAMPLES ``t_us``. A sequence gap (frames lost
+  on the line) is simply a longer prediction, flagged ``SEQ_GAP``.
+- The filter re-initialises (flag ``REINIT``, an event, ``counters.reinits``) at the first
+  sample after INFO (each handshake), and when the board evidently rebooted: the sequence number
+  or the timestamp jumps backwards (by more than half the u32 range forward), or the timestamp
+  jumps forward by more than ``filter.max_gap_s``. After a reboot the unwrapped board time
+  restarts from the board's new clock.
+- A non-finite state or covariance (a diverged filter) is re-initialised the same way and
+  counted in ``counters.diverged``.
+
+Sinks receive ``on_raw`` for every delimited wire segment (good or not, so a recording keeps
+everything that arrived), ``on_estimate`` per SAMPLES frame, ``on_truth`` per SIM_TRUTH and
+``on_event`` for state changes.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from firmware_protocol import MAX_WIRE, ProtocolVersionError, StreamDecoder
+from firmware_protocol.messages import Ack, Info, Log, Nack, Samples, SimTruth, Status
+from psn_daemon.config.board import BoardConfig, board_config
+from psn_daemon.config.types import PsnConfig
+from psn_daemon.daemon.convert import Converter, check_info, sensor_channels
+from psn_daemon.daemon.timing import LatencyRing
+from psn_daemon.errors import HandshakeError
+from psn_daemon.estimation.fast_ekf import StepOut, make_ekf
+from psn_daemon.messages import Estimate, EstimateFlag, Health
+from psn_daemon.sinks.base import Sink, StepDetail
+
+log = logging.getLogger(__name__)
+board_log = logging.getLogger("psn_daemon.board")
+
+_U32 = 1 << 32
+_HALF = 1 << 31
+#: longest run of bytes without a 0x00 delimiter held back; a longer run cannot be a frame and
+#: goes to the decoder (which counts it as oversize garbage) and to ``on_raw`` at once.
+MAX_PENDING = MAX_WIRE
+#: EWMA weight of the running NIS average (about the last 200 estimates)
+NIS_ALPHA = 1.0 / 200.0
+
+
+@dataclass
+class PipelineCounters:
+    """Running totals since the pipeline was built (across reconnects). Mutable on purpose:
+    the loop bumps them per frame without allocating.
+
+    ``nis_avg`` and ``dof_avg`` are EWMAs of the NIS and of the number of sensors used; for a
+    consistent filter ``nis_avg ≈ dof_avg`` (the NIS is chi² with n_used degrees of freedom).
+    """
+
+    bytes: int = 0
+    frames: int = 0
+    samples: int = 0
+    estimates: int = 0
+    crc_errors: int = 0
+    garbage_bytes: int = 0
+    frame_errors: int = 0
+    seq_gaps: int = 0
+    lost_frames: int = 0
+    reinits: int = 0
+    reboots: int = 0
+    time_gaps: int = 0
+    diverged: int = 0
+    rejected: int = 0
+    out_of_model: int = 0
+    gated: int = 0
+    saturated: int = 0
+    no_update: int = 0
+    samples_before_info: int = 0
+    nacks: int = 0
+    board_logs: int = 0
+    truth: int = 0
+    nis_avg: float = math.nan
+    dof_avg: float = math.nan
+
+    def as_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def _make_ekf(cfg: PsnConfig) -> Any:
+    """The fast drop-in EKF (scalar path for few sensors, numpy for many)."""
+    return make_ekf(cfg, fast=True)
+
+
+class Pipeline:
+    """Decode → convert → EKF → :class:`Estimate`, for one board (see the module docstring).
+
+    :param cfg: the loaded config (sensors, filter, ``board:`` section).
+    :param info: the board's INFO if already known; otherwise the first INFO frame in the
+        stream configures the pipeline (SAMPLES before it are counted and skipped).
+    :param sinks: receive the hooks of :class:`~psn_daemon.sinks.base.Sink`.
+    :raises HandshakeError: (from the constructor or :meth:`feed`) when an INFO does not match
+        the config, or the board speaks another protocol version.
+    :raises ConfigError: when ``board.channels`` does not match the sensors.
+    """
+
+    def __init__(self, cfg: PsnConfig, info: Info | None = None, *, sinks: Sequence[Sink] = ()) -> None:
+        self.cfg = cfg
+        self.board: BoardConfig = board_config(cfg)
+        self.channels = sensor_channels(cfg, self.board)
+        self.m = len(cfg.sensors)
+        self.ekf = _make_ekf(cfg)
+        #: reused step output of the fast EKF (no per-frame allocation when no sink wants detail)
+        self._out = StepOut(self.m) if hasattr(self.ekf, "step_into") else None
+        self.max_gap_us = cfg.filter.max_gap_s * 1e6
+        self.counters = PipelineCounters()
+        self.latency = LatencyRing()
+        self.sinks: tuple[Sink, ...] = tuple(sinks)
+        self._detail_sinks = tuple(s for s in self.sinks if s.wants_detail)
+        #: health stamped on each estimate; the live loop's monitor sets it
+        self.health = Health.OK
+        self.info: Info | None = None
+        self.converter: Converter | None = None
+        self.last_status: Status | None = None
+        self.last_estimate: Estimate | None = None
+        #: control replies (INFO, ACK, NACK) for the handshake, oldest first
+        self.replies: deque[object] = deque(maxlen=64)
+        self._decoder = StreamDecoder()
+        self._stats_base: dict[str, int] = {}
+        self._pending = bytearray()
+        self._last_seq: int | None = None
+        self._t_raw: int | None = None
+        self._t_us = 0
+        self._reinit = True
+        self._gap = False
+        if info is not None:
+            self.configure(info)
+
+    # -- configuration ------------------------------------------------------------------------
+
+    def configure(self, info: Info) -> None:
+        """Adopt a board's INFO: check it against the config and re-initialise the filter.
+
+        :raises HandshakeError: if it does not match the config.
+        """
+        check_info(self.cfg, self.board, info)
+        if self.info != info:
+            log.info("board %d: %d channels, %d-bit ADC, %g mV full scale, gains %s, fw %s%s",
+                     info.board_id, info.n_channels, info.adc_bits, info.full_scale_mv,
+                     list(info.gains), ".".join(map(str, info.firmware_version)),
+                     " (simulated)" if info.simulated else "")
+        self.info = info
+        self.converter = Converter(info, self.channels)
+        self.request_reinit("board INFO received")
+
+    def request_reinit(self, reason: str) -> None:
+        """Re-initialise the filter at the next sample (and forget the time origin)."""
+        self._reinit = True
+        self._reinit_reason = reason
+
+    def set_filter_config(self, cfg: PsnConfig) -> None:
+        """Swap the filter tuning (SIGHUP) without losing the state: a new EKF built from
+        ``cfg`` continues from the current x, P and time. Sensors and board stay as they are."""
+        old = self.ekf
+        new = _make_ekf(cfg)
+        new.reset(x0=np.array(old.x, dtype=float), P0=np.array(old.P, dtype=float))
+        new.t = old.t
+        for name in ("n_out_of_model", "n_gated", "n_steps", "n_rejected", "n_resets"):
+            if hasattr(old, name):
+                setattr(new, name, getattr(old, name))
+        self.cfg = cfg
+        self.ekf = new
+        self._out = StepOut(self.m) if hasattr(new, "step_into") else None
+        self.max_gap_us = cfg.filter.max_gap_s * 1e6
+
+    def resync(self) -> None:
+        """Forget partial bytes and the sequence/time origin (a new connection): the next frames
+        start a fresh decoder, whose counts are added to the running totals."""
+        self._fold_stats()
+        self._decoder = StreamDecoder()
+        self._pending.clear()
+        self._last_seq = None
+        self._t_raw = None
+        self.request_reinit("reconnected")
+
+    # -- input --------------------------------------------------------------------------------
+
+    def feed(self, chunk: bytes, t_host_ns: int) -> list[Estimate]:
+        """Process received bytes; returns the estimates of the SAMPLES frames completed.
+
+        :param chunk: bytes as read from the port (any split; partial frames are kept).
+        :param t_host_ns: host receive time of ``chunk`` (``time.monotonic_ns()``); stamped on the
+            estimates and raw frames, never used by the filter.
+        """
+        self.counters.bytes += len(chunk)
+        out: list[Estimate] = []
+        pend = self._pending
+        start = 0
+        while True:
+            end = chunk.find(0, start)
+            if end < 0:
+                break
+            if pend:
+                pend += chunk[start:end + 1]
+                wire = bytes(pend)
+                pend.clear()
+            else:
+                wire = chunk[start:end + 1]
+            start = end + 1
+            self._frame(wire, t_host_ns, out)
+        if start < len(chunk):
+            pend += chunk[start:]
+            if len(pend) > MAX_PENDING:
+                wire = bytes(pend)
+                pend.clear()
+                self._frame(wire, t_host_ns, out)
+        return out
+
+    def _frame(self, wire: bytes, t_host_ns: int, out: list[Estimate]) -> None:
+        for s in self.sinks:
+            s.on_raw(wire, t_host_ns)
+        try:
+            frames = self._decoder.feed(wire)
+        except ProtocolVersionError as exc:
+            raise HandshakeError(f"protocol version mismatch: {exc}") from exc
+        for fr in frames:
+            self._message(fr.seq, fr.msg, t_host_ns, out)
+
+    def _message(self, seq: int, msg: object, t_host_ns: int, out: list[Estimate]) -> None:
+        c = self.counters
+        c.frames += 1
+        last = self._last_seq
+        if last is not None:
+            d = (seq - last) % _U32
+            if d >= _HALF:
+                self._reboot(f"sequence number went back from {last} to {seq}")
+            elif d != 1:
+                self._gap = True
+        self._last_seq = seq
+        if type(msg) is Samples:
+            est = self._samples(seq, msg, t_host_ns)
+            if est is not None:
+                out.append(est)
+        elif type(msg) is SimTruth:
+            c.truth += 1
+            if self.sinks:
+                x = np.array((msg.q1, msg.q1_dot, msg.q2, msg.q2_dot, msg.lam))
+                t_us = self._unwrap_other(msg.t_us)
+                for s in self.sinks:
+                    s.on_truth(t_us, x)
+        elif type(msg) is Status:
+            self.last_status = msg
+        elif type(msg) is Info:
+            self.replies.append(msg)
+            self.configure(msg)
+        elif type(msg) is Ack:
+            self.replies.append(msg)
+        elif type(msg) is Nack:
+            c.nacks += 1
+            self.replies.append(msg)
+            self._event("WARN", f"board refused command 0x{msg.cmd_type:02X} (seq {msg.cmd_seq}): "
+                                f"{msg.code.name}, detail {msg.detail}")
+        elif type(msg) is Log:
+            c.board_logs += 1
+            board_log.log(int(msg.level) if msg.level in (10, 20, 30, 40) else logging.INFO,
+                          "board: %s", msg.text)
+
+    def _unwrap_other(self, t_raw: int) -> int:
+        """Unwrapped µs of a non-SAMPLES board time, relative to the last SAMPLES time."""
+        if self._t_raw is None:
+            return t_raw
+        d = (t_raw - self._t_raw) % _U32
+        return self._t_us + (d - _U32 if d >= _HALF else d)
+
+    def _reboot(self, why: str) -> None:
+        self.counters.reboots += 1
+        self._t_raw = None
+        self.request_reinit(f"board reboot detected ({why})")
+
+    def _samples(self, seq: int, s: Samples, t_host_ns: int) -> Estimate | None:
+        t0 = time.perf_counter_ns()
+        c = self.counters
+        c.samples += 1
+        conv = self.converter
+        if conv is None:
+            c.samples_before_info += 1
+            return None
+        flags = EstimateFlag.NONE
+        # Board time: unwrap u32 µs; a backwards step or a gap beyond max_gap_s re-initialises.
+        if self._t_raw is None:
+            self._t_us = s.t_us
+        else:
+            d = (s.t_us - self._t_raw) % _U32
+            if d >= _HALF:
+                c.reboots += 1
+                self.request_reinit(f"board reboot detected (time went back from "
+                                    f"{self._t_raw} to {s.t_us} µs)")
+                self._t_us = s.t_us
+            else:
+                if d > self.max_gap_us and not self._reinit:
+                    c.time_gaps += 1
+                    self.request_reinit(f"gap of {d * 1e-6:.3f} s in board time "
+                                        f"(max_gap_s {self.cfg.filter.max_gap_s:g})")
+                self._t_us += d
+        self._t_raw = s.t_us
+        if self._reinit:
+            self.ekf.reset()
+            c.reinits += 1
+            flags |= EstimateFlag.REINIT
+            self._reinit = False
+            self._gap = False
+            self._event("INFO", f"filter initialised: {self._reinit_reason}", self._t_us)
+        elif self._gap:
+            flags |= EstimateFlag.SEQ_GAP
+            self._gap = False
+        cv = conv.convert(s)
+        if cv.saturated:
+            flags |= EstimateFlag.SATURATED
+            c.saturated += 1
+        t_s = self._t_us * 1e-6
+        res = None
+        o = self._out
+        if o is not None and not self._detail_sinks:
+            self.ekf.step_into(t_s, cv.signal, o)
+            x, P = o.x.copy(), o.P.copy()
+            nis, n_used, n_oom, n_gated = o.nis, o.n_used, o.n_out_of_model, o.n_gated
+            reinit, rejected = o.reinit, o.rejected
+        else:
+            res = self.ekf.step(t_s, cv.signal)
+            x, P, nis = res.x, res.P, res.nis
+            n_used, n_oom, n_gated = int(res.used.sum()), int(res.out_of_model.sum()), \
+                int(res.gated.sum())
+            reinit, rejected = res.reinit, res.rejected
+        if not (np.isfinite(x).all() and np.isfinite(P).all()):
+            # A diverged filter publishes nothing numeric; restart it from the prior.
+            c.diverged += 1
+            self.ekf.reset()
+            self.request_reinit("filter diverged (non-finite state)")
+            self._event("ERROR", "filter diverged: non-finite state or covariance", self._t_us)
+            return None
+        if reinit and not flags & EstimateFlag.REINIT:
+            # The EKF restarted on its own (a gap beyond max_gap_s it saw first).
+            flags |= EstimateFlag.REINIT
+            c.reinits += 1
+        if rejected:
+            c.rejected += 1
+        if n_oom:
+            flags |= EstimateFlag.OUT_OF_MODEL
+            c.out_of_model += n_oom
+        if n_gated:
+            flags |= EstimateFlag.GATED
+            c.gated += n_gated
+        if n_used == 0:
+            flags |= EstimateFlag.NO_UPDATE
+            c.no_update += 1
+        else:
+            if c.nis_avg != c.nis_avg:  # NaN: first update
+                c.nis_avg = nis
+                c.dof_avg = float(n_used)
+            else:
+                c.nis_avg += NIS_ALPHA * (nis - c.nis_avg)
+                c.dof_avg += NIS_ALPHA * (n_used - c.dof_avg)
+        est = Estimate(seq=seq, t_board_us=self._t_us, t_host_ns=t_host_ns, x=x, P=P,
+                       nis=nis, n_used=n_used, health=self.health, flags=flags)
+        c.estimates += 1
+        self.last_estimate = est
+        t1 = time.perf_counter_ns()
+        if res is not None and self._detail_sinks:
+            detail = StepDetail(counts=cv.counts, gain_idx=cv.gain_idx, signal=cv.signal,
+                                h_pred=res.h_pred, innovation=res.innovation, used=res.used,
+                                out_of_model=res.out_of_model, gated=res.gated,
+                                loop_us=(t1 - t0) * 1e-3)
+            for sk in self.sinks:
+                sk.on_estimate(est, detail if sk.wants_detail else None)
+        else:
+            for sk in self.sinks:
+                sk.on_estimate(est)
+        self.latency.add(time.perf_counter_ns() - t0)
+        return est
+
+    # -- events and stats ---------------------------------------------------------------------
+
+    def _event(self, level: str, text: str, t_board_us: int | None = None) -> None:
+        """A state change: one log line and one ``on_event`` per sink."""
+        log.log(logging.ERROR if level == "ERROR" else logging.WARNING if level == "WARN"
+                else logging.INFO, "%s", text)
+        for s in self.sinks:
+            s.on_event(t_board_us, level, text)
+
+    def event(self, level: str, text: str) -> None:
+        """Publish a daemon state change (connect, disconnect, health) the same way."""
+        self._event(level, text, None)
+
+    def _fold_stats(self) -> None:
+        for k, v in _stats_dict(self._decoder.stats).items():
+            self._stats_base[k] = self._stats_base.get(k, 0) + v
+
+    def decoder_stats(self) -> dict[str, int]:
+        """The decoder's counters summed over every connection."""
+        cur = _stats_dict(self._decoder.stats)
+        keys = set(cur) | set(self._stats_base)
+        return {k: self._stats_base.get(k, 0) + cur.get(k, 0) for k in sorted(keys)}
+
+    def refresh_counters(self) -> PipelineCounters:
+        """Copy the decoder's error counts into :attr:`counters` (cheap; call at ~2 Hz)."""
+        st = self.decoder_stats()
+        c = self.counters
+        c.crc_errors = st.get("crc_errors", 0)
+        c.garbage_bytes = st.get("garbage_bytes", 0)
+        c.seq_gaps = st.get("seq_gaps", 0)
+        c.lost_frames = st.get("lost_frames", 0)
+        c.frame_errors = sum(st.get(k, 0) for k in _FRAME_ERROR_KEYS)
+        return c
+
+
+_FRAME_ERROR_KEYS = ("crc_errors", "cobs_errors", "truncated", "oversize", "unknown_types",
+                     "malformed", "version_mismatches")
+
+
+def _stats_dict(stats: Any) -> dict[str, int]:
+    if hasattr(stats, "__dataclass_fields__"):
+        return {f.name: int(getattr(stats, f.name)) for f in fields(stats)
+                if isinstance(getattr(stats, f.name), int)}
+    if isinstance(stats, dict):
+        return {k: int(v) for k, v in stats.items() if isinstance(v, int)}
+    return {k: int(v) for k, v in vars(stats).items() if isinstance(v, int)}

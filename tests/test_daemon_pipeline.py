@@ -1,0 +1,208 @@
+"""Pipeline: wire bytes -> estimates, independent of chunking, with gap / reboot handling."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from test_daemon_fakes import X_TRUE, FakeBoard, make_info, psn4
+
+from firmware_protocol import encode_frame
+from psn_daemon.config.board import BoardConfig
+from psn_daemon.daemon.pipeline import Pipeline
+from psn_daemon.errors import ConfigError, HandshakeError
+from psn_daemon.messages import EstimateFlag
+from psn_daemon.sinks.base import Sink
+
+
+class Collect(Sink):
+    def __init__(self, detail: bool = False) -> None:
+        self.raw: list[bytes] = []
+        self.est: list[object] = []
+        self.details: list[object] = []
+        self.events: list[tuple[str, str]] = []
+        self.truth: list[int] = []
+        self.wants_detail = detail
+
+    def on_raw(self, wire: bytes, t_host_ns: int) -> None:
+        self.raw.append(wire)
+
+    def on_estimate(self, est, detail=None) -> None:  # type: ignore[no-untyped-def]
+        self.est.append(est)
+        self.details.append(detail)
+
+    def on_event(self, t_board_us, level, text) -> None:  # type: ignore[no-untyped-def]
+        self.events.append((level, text))
+
+    def on_truth(self, t_board_us, x_true) -> None:  # type: ignore[no-untyped-def]
+        self.truth.append(t_board_us)
+
+
+def test_converges_to_the_true_state_and_first_is_reinit() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    p = Pipeline(cfg)
+    ests = p.feed(b.info_frame() + b.samples(2000), 0)
+    assert len(ests) == 2000
+    assert ests[0].flags & EstimateFlag.REINIT
+    assert not any(e.flags & EstimateFlag.REINIT for e in ests[1:])
+    x = ests[-1].x
+    assert abs(x[0] - X_TRUE[0]) < 1.0 and abs(x[2] - X_TRUE[2]) < 1.0
+    assert ests[-1].n_used == 4
+    assert ests[1].t_board_us - ests[0].t_board_us == 1000
+    assert p.counters.samples == 2000 and p.counters.reinits == 1
+
+
+def test_result_does_not_depend_on_chunking() -> None:
+    cfg = psn4()
+    wire = (b := FakeBoard(cfg)).info_frame() + b.samples(300)
+    whole = Pipeline(cfg).feed(wire, 0)
+    p = Pipeline(cfg)
+    rng = np.random.default_rng(1)
+    pieces = []
+    i = 0
+    while i < len(wire):
+        n = int(rng.integers(1, 40))
+        pieces += p.feed(wire[i:i + n], i)
+        i += n
+    assert len(pieces) == len(whole)
+    for a, c in zip(whole, pieces, strict=True):
+        assert np.array_equal(a.x, c.x) and np.array_equal(a.P, c.P) and a.seq == c.seq
+
+
+def test_raw_frames_reach_sinks_and_replay_bit_for_bit() -> None:
+    cfg = psn4()
+    wire = (b := FakeBoard(cfg)).info_frame() + b.samples(100, truth=True)
+    sink = Collect()
+    live = Pipeline(cfg, sinks=[sink]).feed(wire, 123)
+    assert b"".join(sink.raw) == wire
+    assert len(sink.truth) == 100
+    again = Pipeline(cfg, sinks=[Collect(detail=True)])
+    replayed = [e for w in sink.raw for e in again.feed(w, 123)]
+    assert [e.seq for e in replayed] == [e.seq for e in live]
+    assert all(np.array_equal(a.x, c.x) and np.array_equal(a.P, c.P) and a.nis == c.nis
+               for a, c in zip(live, replayed, strict=True))
+
+
+def test_detail_sinks_get_step_detail() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    sink, plain = Collect(detail=True), Collect()
+    Pipeline(cfg, sinks=[sink, plain]).feed(b.info_frame() + b.samples(5), 0)
+    d = sink.details[-1]
+    assert d is not None and d.signal.shape == (4,) and np.all(d.used)
+    assert np.all(np.isfinite(d.innovation)) and d.loop_us > 0
+    assert plain.details[-1] is None
+
+
+def test_sequence_gap_is_a_longer_prediction() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    p = Pipeline(cfg)
+    p.feed(b.info_frame() + b.samples(50), 0)
+    b.t_us += 5 * b.period_us  # five frames lost on the line
+    b.seq += 5
+    ests = p.feed(b.samples(3), 0)
+    assert ests[0].flags & EstimateFlag.SEQ_GAP and not ests[0].flags & EstimateFlag.REINIT
+    assert ests[0].t_board_us - 1_000_000 == 55 * 1000
+    assert p.refresh_counters().lost_frames == 5 and p.counters.seq_gaps == 1
+    assert not ests[1].flags & EstimateFlag.SEQ_GAP
+
+
+def test_board_time_wraps_without_reinit() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg, t_us=2**32 - 5000)
+    p = Pipeline(cfg)
+    ests = p.feed(b.info_frame() + b.samples(10), 0)
+    assert [e.t_board_us - ests[0].t_board_us for e in ests] == [1000 * i for i in range(10)]
+    assert ests[-1].t_board_us > 2**32
+    assert p.counters.reinits == 1
+
+
+@pytest.mark.parametrize("how", ["seq_restart", "time_back", "big_gap"])
+def test_reboot_or_long_gap_reinitialises(how: str) -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg, seq=1000)
+    sink = Collect()
+    p = Pipeline(cfg, sinks=[sink])
+    p.feed(b.info_frame() + b.samples(100), 0)
+    if how == "seq_restart":
+        b.seq, b.t_us = 0, 500
+    elif how == "time_back":
+        b.t_us = 500
+    else:
+        b.t_us += 2_000_000  # 2 s > max_gap_s 0.5 s
+    ests = p.feed(b.samples(5), 0)
+    assert ests[0].flags & EstimateFlag.REINIT
+    assert not ests[1].flags & EstimateFlag.REINIT
+    assert p.counters.reinits == 2
+    assert p.counters.reboots == (0 if how == "big_gap" else 1)
+    assert p.counters.time_gaps == (1 if how == "big_gap" else 0)
+    assert any("initialised" in t for _, t in sink.events)
+    if how != "big_gap":
+        assert ests[0].t_board_us == 500
+
+
+def test_garbage_and_crc_errors_are_counted_and_skipped() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    p = Pipeline(cfg)
+    good = b.samples(10)
+    bad = bytearray(b.samples(1))
+    bad[5] ^= 0x55
+    junk = bytes(range(1, 200)) + b"\x00"
+    ests = p.feed(b.info_frame() + good + bytes(bad) + junk + b.samples(10), 0)
+    assert len(ests) == 20
+    c = p.refresh_counters()
+    assert c.crc_errors + c.frame_errors >= 1 and c.garbage_bytes >= 199
+    assert ests[10].flags & EstimateFlag.SEQ_GAP  # the corrupted frame is a lost frame
+
+
+def test_saturated_channel_is_not_fused() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    p = Pipeline(cfg)
+    from firmware_protocol import Samples
+    p.feed(b.info_frame(), 0)
+    s = Samples(t_us=5, channels=(0, 1, 2, 3), offsets_us=(0,) * 4, counts=b.counts(),
+                gain_idx=(0,) * 4, flags=(1, 0, 0, 0))
+    (e,) = p.feed(encode_frame(s, b.seq), 0)
+    assert e.flags & EstimateFlag.SATURATED and e.n_used == 3
+
+
+def test_samples_before_info_are_counted_not_estimated() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    p = Pipeline(cfg)
+    assert p.feed(b.samples(5), 0) == []
+    assert p.counters.samples_before_info == 5
+    assert len(p.feed(b.info_frame() + b.samples(5), 0)) == 5
+
+
+def test_info_mismatch_names_both_sides() -> None:
+    cfg = psn4()
+    with pytest.raises(HandshakeError, match=r"4 sensors.*reports 2 channels"):
+        Pipeline(cfg, make_info(n_channels=2))
+    board = dataclasses.replace(BoardConfig(), gains=(1.0, 10.0))
+    cfg2 = dataclasses.replace(cfg, sections={**cfg.sections, "board": board})
+    with pytest.raises(HandshakeError, match=r"expects gains \[1.0, 10.0\].*reports \[1.0, 2.0"):
+        Pipeline(cfg2, make_info())
+
+
+def test_channel_mapping_reorders_and_is_checked() -> None:
+    cfg = psn4()
+    board = BoardConfig(channels=(("s1", 3), ("s2", 2), ("s3", 1), ("s4", 0)))
+    cfg2 = dataclasses.replace(cfg, sections={**cfg.sections, "board": board})
+    p = Pipeline(cfg2, make_info())
+    assert p.converter is not None and p.converter.channels == (3, 2, 1, 0)
+    bad = BoardConfig(channels=(("s1", 0), ("nope", 1)))
+    with pytest.raises(ConfigError, match=r"board\.channels"):
+        Pipeline(dataclasses.replace(cfg, sections={"board": bad}))
+
+
+def test_protocol_version_mismatch_is_a_handshake_error() -> None:
+    cfg = psn4()
+    p = Pipeline(cfg)
+    with pytest.raises(HandshakeError, match="version"):
+        p.feed(encode_frame(make_info(), 0, version=2), 0)
