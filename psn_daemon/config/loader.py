@@ -135,9 +135,10 @@ def _parse_sensor(f: Fields, name: str, cal: dict[str, float]) -> SensorConfig:
     alpha_deg = f.get("alpha_deg").as_float(lo=-360.0, hi=360.0, unit="degrees")
 
     def beta(k: str, **kw: Any) -> float:
-        if k in f:
-            return f.get(k).as_float(**kw)
-        return cal[k]
+        # The calibration file, when the config names one, overrides the config's own values.
+        if k in cal:
+            return cal[k]
+        return f.get(k).as_float(**kw)
 
     b1 = beta("beta1", lo=0.0, lo_open=True, unit="mV·mm^beta2")
     b2 = beta("beta2", lo=0.0, lo_open=True, unit="dimensionless")
@@ -146,8 +147,12 @@ def _parse_sensor(f: Fields, name: str, cal: dict[str, float]) -> SensorConfig:
     if b3 > 1.5:
         raise f.get("beta3", b3).error(
             f"expected beta3 <= 1.5 so that cos(beta3*theta) stays positive for |theta| < 60°, got {b3}")
-    noise_var = (f.get("noise_var").as_float(lo=0.0, lo_open=True, unit="mV²")
-                 if "noise_var" in f else cal.get("noise_var", 1.0))
+    if "noise_var" in cal:
+        noise_var = cal["noise_var"]
+    elif "noise_var" in f:
+        noise_var = f.get("noise_var").as_float(lo=0.0, lo_open=True, unit="mV²")
+    else:
+        noise_var = 1.0
     return SensorConfig(name=name, x=x, y=y, alpha=math.radians(alpha_deg),
                         beta=(b1, b2, b3, b4), noise_var=noise_var)
 
@@ -201,6 +206,15 @@ def _parse_q(node: Node) -> ProcessNoise:
     return ProcessNoise(model="per_step", per_step=diag, step_rate_hz=rate)  # type: ignore[arg-type]
 
 
+#: Ranges a calibration file's betas must lie in (the config's own checks, see _parse_sensor).
+_CAL_BETA_RANGES: dict[str, dict[str, Any]] = {
+    "beta1": {"lo": 0.0, "lo_open": True, "unit": "mV·mm^beta2"},
+    "beta2": {"lo": 0.0, "lo_open": True, "unit": "dimensionless"},
+    "beta3": {"lo": 0.0, "hi": 1.5, "unit": "dimensionless"},
+    "beta4": {"lo": -100.0, "unit": "mm"},
+}
+
+
 def load_calibration(path: str | Path) -> dict[str, dict[str, float]]:
     """Read a calibration file (``spec: psn-calibration/1``) into {sensor: {beta1..4, noise_var}}.
 
@@ -218,7 +232,7 @@ def load_calibration(path: str | Path) -> dict[str, dict[str, float]]:
     for name in sensors.value:
         sf = names.get(name).mapping(required=("beta1", "beta2", "beta3", "beta4"),
                                      optional=("noise_var", "stderr", "n_points"))
-        vals = {k: sf.get(k).as_float() for k in ("beta1", "beta2", "beta3", "beta4")}
+        vals = {k: sf.get(k).as_float(**kw) for k, kw in _CAL_BETA_RANGES.items()}
         if "noise_var" in sf:
             vals["noise_var"] = sf.get("noise_var").as_float(lo=0.0, lo_open=True, unit="mV²")
         out[str(name)] = vals
