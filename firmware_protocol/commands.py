@@ -92,7 +92,7 @@ class Start:
     @classmethod
     def decode(cls, payload: bytes) -> Self:
         """Parse; raises :class:`MalformedError` on a wrong length or unknown gain mode."""
-        _check_len("", payload, _START.size, cls.TYPE)
+        _check_len(payload, _START.size, cls.TYPE)
         rate, mask, mode, idx = _START.unpack(payload)
         if mode not in (_GAIN_MODE_AUTO, _GAIN_MODE_FIXED):
             raise MalformedError(f"START gain_mode {mode} unknown", int(cls.TYPE))
@@ -145,7 +145,7 @@ class SetGain:
     @classmethod
     def decode(cls, payload: bytes) -> Self:
         """Parse; raises :class:`MalformedError` on a wrong length."""
-        _check_len("", payload, _SET_GAIN.size, cls.TYPE)
+        _check_len(payload, _SET_GAIN.size, cls.TYPE)
         ch, g = _SET_GAIN.unpack(payload)
         return cls(ch, None if g == GAIN_AUTO_WIRE else g)
 
@@ -168,7 +168,7 @@ class Ping:
     @classmethod
     def decode(cls, payload: bytes) -> Self:
         """Parse; raises :class:`MalformedError` on a wrong length."""
-        _check_len("", payload, _PING.size, cls.TYPE)
+        _check_len(payload, _PING.size, cls.TYPE)
         return cls(_PING.unpack(payload)[0])
 
 

@@ -101,10 +101,9 @@ def _check_uint(name: str, value: int, bits: int) -> None:
         raise EncodeError(f"{name}={value!r} must be an integer in [0, 2**{bits})")
 
 
-def _check_len(name: str, payload: bytes, n: int, msg_type: MsgType) -> None:
+def _check_len(payload: bytes, n: int, msg_type: MsgType) -> None:
     if len(payload) != n:
-        raise MalformedError(f"{msg_type.name} payload {name} must be {n} bytes, got {len(payload)}",
-                             int(msg_type))
+        raise MalformedError(f"{msg_type.name} payload must be {n} bytes, got {len(payload)}", int(msg_type))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -299,7 +298,7 @@ class Status:
     @classmethod
     def decode(cls, payload: bytes) -> Self:
         """Parse a STATUS payload; raises :class:`MalformedError`."""
-        _check_len("", payload, _STATUS.size, cls.TYPE)
+        _check_len(payload, _STATUS.size, cls.TYPE)
         up, ovr, drop, rxe, state, rate, mask = _STATUS.unpack(payload)
         try:
             st = BoardState(state)
@@ -344,7 +343,7 @@ class Ack:
     @classmethod
     def decode(cls, payload: bytes) -> Self:
         """Parse an ACK payload; raises :class:`MalformedError`."""
-        _check_len("", payload, _ACK.size, cls.TYPE)
+        _check_len(payload, _ACK.size, cls.TYPE)
         return cls(*_ACK.unpack(payload))
 
 
@@ -380,7 +379,7 @@ class Nack:
     @classmethod
     def decode(cls, payload: bytes) -> Self:
         """Parse a NACK payload; raises :class:`MalformedError`."""
-        _check_len("", payload, _NACK.size, cls.TYPE)
+        _check_len(payload, _NACK.size, cls.TYPE)
         typ, seq, code, detail = _NACK.unpack(payload)
         try:
             ec = ErrorCode(code)
@@ -457,5 +456,5 @@ class SimTruth:
     @classmethod
     def decode(cls, payload: bytes) -> Self:
         """Parse a SIM_TRUTH payload; raises :class:`MalformedError`."""
-        _check_len("", payload, _SIM_TRUTH.size, cls.TYPE)
+        _check_len(payload, _SIM_TRUTH.size, cls.TYPE)
         return cls(*_SIM_TRUTH.unpack(payload))
