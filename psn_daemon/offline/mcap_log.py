@@ -13,6 +13,7 @@ saw it (the MCAP ``publish_time``).
 from __future__ import annotations
 
 import logging
+import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,7 +100,9 @@ def _records(lf: LogFile) -> Iterator[object]:
             for rec in StreamReader(f).records:
                 n += 1
                 yield rec
-        except McapError as exc:
+        except (McapError, struct.error, ValueError, EOFError) as exc:
+            # McapError (EndOfFile...) at a cut-off end; struct.error / ValueError from a record
+            # whose bytes stop short or are garbled.
             if n == 0:
                 raise InputError(f"{lf.path}: not an MCAP file ({type(exc).__name__}: {exc})"
                                  ) from exc
@@ -108,9 +111,6 @@ def _records(lf: LogFile) -> Iterator[object]:
                 log.warning("%s: recording ends early (%s: %s), probably cut off by a crash; "
                             "read everything up to its last complete chunk", lf.path,
                             type(exc).__name__, exc)
-        except (ValueError, EOFError) as exc:  # a garbled record inside a chunk
-            lf.truncated = True
-            log.warning("%s: corrupt record (%s); stopping there", lf.path, exc)
     finally:
         f.close()
 
