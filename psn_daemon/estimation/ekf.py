@@ -9,12 +9,22 @@ Per step, a sensor can be left out of the update for three reasons, each counted
 - *out of model*: the predicted geometry is outside eq. (1)/(2)'s domain (|u| >= r or
   d + beta4 <= 0), so h and H are undefined there;
 - *gated*: its squared Mahalanobis distance ``nu_i² / S_ii`` exceeds the configured gate.
+
+Non-finite signals (NaN, ±inf) count as *missing*. No NaN or inf ever reaches ``x`` or ``P``:
+an update whose result would be non-finite (or have a non-positive variance), e.g. from a
+garbage signal of 1e300 mV, is *rejected* (the prior is kept, ``n_rejected`` counts it). A gap in
+board time longer than ``filter.max_gap_s`` re-initialises the filter (``n_resets`` counts it).
+
+:mod:`psn_daemon.estimation.fast_ekf` implements the same filter faster; this module is the
+reference it is tested against.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,6 +44,9 @@ class StepResult:
     ``innovation`` and ``h_pred`` have one entry per sensor (NaN where not used); ``S`` is the
     innovation covariance of the used sensors only, in the order of ``np.flatnonzero(used)``.
     ``nis`` is ``nu^T S^-1 nu`` over the used sensors (NaN when none was used).
+    ``reinit`` is True when the filter (re-)started from ``x0, P0`` at this sample (first
+    sample, after :meth:`Ekf.reset` or after a gap longer than ``max_gap_s``); ``rejected`` is
+    True when the update was discarded because it would have made x or P non-finite.
     """
 
     t: float
@@ -50,10 +63,39 @@ class StepResult:
     missing: BoolArray
     out_of_model: BoolArray
     gated: BoolArray
+    reinit: bool = False
+    rejected: bool = False
 
     @property
     def n_used(self) -> int:
         return int(self.used.sum())
+
+
+class EkfLike(Protocol):
+    """What the daemon relies on; :class:`Ekf` and :class:`~psn_daemon.estimation.fast_ekf.FastEkf`
+    both provide it, with identical results (to rounding) and identical counters."""
+
+    m: int
+    n_out_of_model: int
+    n_gated: int
+    n_steps: int
+    n_rejected: int
+    n_resets: int
+
+    @property
+    def x(self) -> FloatArray: ...
+
+    @property
+    def P(self) -> FloatArray: ...
+
+    def step(self, t: float, y: FloatArray) -> StepResult: ...
+
+    def reset(self, x0: FloatArray | None = None, P0: FloatArray | None = None) -> None: ...
+
+
+def is_sane(x: FloatArray, P: FloatArray) -> bool:
+    """True when ``x`` and ``P`` are finite and P's diagonal is positive (the update guard)."""
+    return bool(np.isfinite(x).all() and np.isfinite(P).all() and (np.diag(P) > 0.0).all())
 
 
 class Ekf:
@@ -73,6 +115,8 @@ class Ekf:
         self.n_out_of_model = 0
         self.n_gated = 0
         self.n_steps = 0
+        self.n_rejected = 0
+        self.n_resets = 0
         self.reset()
 
     # -- state --------------------------------------------------------------------------------
@@ -100,58 +144,91 @@ class Ekf:
         ``K = P H^T (H P H^T + R)^-1``, ``x += K (y - h(x))`` and the Joseph form
         ``P = (I - K H) P (I - K H)^T + K R K^T``.
         """
-        y = np.asarray(y, dtype=float)
+        y = np.asarray(y, dtype=float).reshape(-1)
         if y.shape != (self.m,):
             raise ValueError(f"expected {self.m} signals, got shape {y.shape}")
         x_prior = self.x.copy() if x_prior is None else x_prior
         P_prior = self.P.copy() if P_prior is None else P_prior
         meas = measure(self.x, self.sensors)
-        missing = ~np.isfinite(y)
+        missing = ~np.isfinite(y)      # NaN is "no sample"; ±inf is garbage, treated alike
         out_of_model = ~missing & ~meas.valid
         cand = ~missing & meas.valid
         nu_all = np.where(cand, y - meas.h, np.nan)
         gated = np.zeros(self.m, dtype=bool)
         if self.gate is not None and cand.any():
-            s_ii = np.einsum("ij,jk,ik->i", meas.H, self.P, meas.H) + self.R_diag
-            with np.errstate(invalid="ignore"):
+            with np.errstate(all="ignore"):
+                s_ii = np.einsum("ij,jk,ik->i", meas.H, self.P, meas.H) + self.R_diag
                 gated = cand & (nu_all * nu_all > self.gate * s_ii)
         used = cand & ~gated
         idx = np.flatnonzero(used)
         self.n_out_of_model += int(out_of_model.sum())
         self.n_gated += int(gated.sum())
         self.n_steps += 1
+        rejected = False
+        S = np.zeros((0, 0))
+        nis = math.nan
         if idx.size:
             H = meas.H[idx]
             nu = nu_all[idx]
             R = np.diag(self.R_diag[idx])
-            PHt = self.P @ H.T
-            S = H @ PHt + R
-            S = 0.5 * (S + S.T)
-            # K = P H^T S^-1, by solving S K^T = H P (S is symmetric) rather than inverting.
-            K = np.linalg.solve(S, PHt.T).T
-            self.x = self.x + K @ nu
-            IKH = np.eye(5) - K @ H
-            P = IKH @ self.P @ IKH.T + K @ R @ K.T
-            self.P = 0.5 * (P + P.T)
-            nis = float(nu @ np.linalg.solve(S, nu))
-        else:
-            S = np.zeros((0, 0))
-            nis = math.nan
+            with np.errstate(all="ignore"):
+                PHt = self.P @ H.T
+                S = H @ PHt + R
+                S = 0.5 * (S + S.T)
+                try:
+                    # K = P H^T S^-1, by solving S K^T = H P (S is symmetric) rather than inverting.
+                    K = np.linalg.solve(S, PHt.T).T
+                    x_new = self.x + K @ nu
+                    IKH = np.eye(5) - K @ H
+                    P = IKH @ self.P @ IKH.T + K @ R @ K.T
+                    P = 0.5 * (P + P.T)
+                    nis = float(nu @ np.linalg.solve(S, nu))
+                except np.linalg.LinAlgError:
+                    x_new, P = self.x, np.full((5, 5), np.nan)
+            if is_sane(x_new, P) and math.isfinite(nis):
+                self.x, self.P = x_new, P
+            else:
+                rejected = True
+                self.n_rejected += 1
+                used = np.zeros(self.m, dtype=bool)
+                S = np.zeros((0, 0))
+                nis = math.nan
         innovation = np.where(used, nu_all, np.nan)
         return StepResult(t=t, tau=tau, x=self.x.copy(), P=self.P.copy(), x_prior=x_prior,
                           P_prior=P_prior, h_pred=np.where(meas.valid, meas.h, np.nan),
                           innovation=innovation, S=S, nis=nis, used=used, missing=missing,
-                          out_of_model=out_of_model, gated=gated)
+                          out_of_model=out_of_model, gated=gated, rejected=rejected)
 
     def step(self, t: float, y: FloatArray) -> StepResult:
-        """One sample: predict from the previous sample's time to ``t`` (s), then update."""
-        if self.t is None:
+        """One sample: predict from the previous sample's time to ``t`` (s), then update.
+
+        ``tau = t - t_prev`` may vary from step to step (a dropped frame is a longer
+        prediction); ``tau > max_gap_s`` re-initialises the filter instead.
+
+        :raises ValueError: when ``t`` is not finite or earlier than the previous sample.
+        """
+        tau = _step_tau(self.t, t, self.cfg.filter.max_gap_s)
+        reinit = self.t is None or tau < 0.0
+        if tau < 0.0:
+            self.reset()
+            self.n_resets += 1
             tau = 0.0
-        else:
-            tau = t - self.t
-            if not tau >= 0.0:
-                raise ValueError(f"time went backwards: {t} s after {self.t} s")
-            if tau > 0.0:
-                self.predict(tau)
+        elif tau > 0.0:
+            self.predict(tau)
         self.t = t
-        return self.update(y, t=t, tau=tau)
+        res = self.update(y, t=t, tau=tau)
+        if reinit:
+            res = dataclasses.replace(res, reinit=True)
+        return res
+
+
+def _step_tau(t_prev: float | None, t: float, max_gap_s: float) -> float:
+    """The prediction interval to ``t`` (s): 0 at the first sample, -1 for "gap: re-initialise"."""
+    if not math.isfinite(t):
+        raise ValueError(f"sample time must be finite, got {t!r}")
+    if t_prev is None:
+        return 0.0
+    tau = t - t_prev
+    if tau < 0.0:
+        raise ValueError(f"time went backwards: {t} s after {t_prev} s")
+    return -1.0 if tau > max_gap_s else tau

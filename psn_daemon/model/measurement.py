@@ -64,24 +64,35 @@ class Measurement:
 
 
 def measure(x: FloatArray, arr: SensorArray) -> Measurement:
-    """Evaluate eq. (4)'s h(x) (eqs. (1), (2) through ^Si T_G) and H = ∂h/∂x for every sensor."""
+    """Evaluate eq. (4)'s h(x) (eqs. (1), (2) through ^Si T_G) and H = ∂h/∂x for every sensor.
+
+    A sensor is *valid* ("in model") when eq. (2) is defined with a non-zero ``r cos(theta)``
+    (``|u| < r`` strictly, so dtheta/du = 1 / (r cos theta) is finite), eq. (1) is defined
+    (``d + beta4 > 0``) and h and H came out finite. Invalid rows are zero, so no NaN or inf is
+    ever returned, whatever ``x`` is (including non-finite or astronomically large states).
+    """
     q1, q2, lam = float(x[0]), float(x[2]), float(x[4])
     r = arr.radius
-    u, w = sensor_frame(q1, q2, arr.sx, arr.sy, arr.cos_a, arr.sin_a)
-    valid = np.abs(u) < r
-    # Evaluate only the in-domain sensors, so no NaN is ever formed.
-    uu = np.where(valid, u, 0.0)
-    theta, d, dth_du, dd_du = theta_d_partials(uu, w, r)
     b = arr.beta
-    valid &= d + b[:, 3] > 0.0
-    d_safe = np.where(valid, d, 1.0 - b[:, 3])
-    h, p = sensor_response_partials(d_safe, theta, lam, b[:, 0], b[:, 1], b[:, 2], b[:, 3])
-    dh_du = p.theta * dth_du + p.d * dd_du
-    dh_dw = p.d
-    H = np.zeros((arr.m, 5))
-    H[:, 0] = dh_du * -arr.sin_a + dh_dw * arr.cos_a
-    H[:, 2] = dh_du * arr.cos_a + dh_dw * arr.sin_a
-    H[:, 4] = p.lam
+    with np.errstate(all="ignore"):
+        u, w = sensor_frame(q1, q2, arr.sx, arr.sy, arr.cos_a, arr.sin_a)
+        valid = (np.abs(u) < r) & np.isfinite(w)
+        # Evaluate only the in-domain sensors, so no NaN is ever formed.
+        uu = np.where(valid, u, 0.0)
+        ww = np.where(valid, w, r + 1.0)
+        valid &= r * r - uu * uu > 0.0
+        uu = np.where(valid, uu, 0.0)
+        theta, d, dth_du, dd_du = theta_d_partials(uu, ww, r)
+        valid &= d + b[:, 3] > 0.0
+        d_safe = np.where(valid, d, 1.0 - b[:, 3])
+        h, p = sensor_response_partials(d_safe, theta, lam, b[:, 0], b[:, 1], b[:, 2], b[:, 3])
+        dh_du = p.theta * dth_du + p.d * dd_du
+        dh_dw = p.d
+        H = np.zeros((arr.m, 5))
+        H[:, 0] = dh_du * -arr.sin_a + dh_dw * arr.cos_a
+        H[:, 2] = dh_du * arr.cos_a + dh_dw * arr.sin_a
+        H[:, 4] = p.lam
+    valid &= np.isfinite(h) & np.isfinite(H).all(axis=1)
     h = np.where(valid, h, 0.0)
     H[~valid] = 0.0
     return Measurement(h=h, H=H, valid=valid, u=u, w=w,

@@ -1,0 +1,446 @@
+"""The paper's EKF, eqs. (3)–(5), specialised for speed; same results as :class:`~.ekf.Ekf`.
+
+Two implementations of one filter, chosen by the number of sensors m (:func:`make_ekf`):
+
+- **scalar** (small m): pure Python floats and :mod:`math`, no numpy in the loop. It exploits
+  the structure of the problem:
+
+  * Phi of eq. (3) is block-sparse (two 2×2 constant-velocity blocks and a 1), so the
+    prediction ``Phi P Phi^T + Q`` is 20 multiply-adds on the 15 unique entries of P.
+  * H has non-zeros only in columns 0, 2, 4 (h depends on q1, q2, lambda, not on velocities).
+  * R is diagonal, so the batch update of eq. (5) equals m sequential scalar updates, all
+    linearised at the prior ``x_{k+1|k}`` (each uses ``nu_j - H_j (x - x_prior)``, H_j at the
+    prior): the posterior x and P, and the NIS (the sum of the sequential normalised
+    innovations, a Cholesky factorisation of the batch S), are the batch ones exactly, up to
+    rounding. Each scalar update keeps the Joseph form ``P = A P A^T + r k k^T``,
+    ``A = I - k h``, computed explicitly, not simplified to ``P - k h P``.
+
+- **vector** (large m): the batch update with numpy, using only H's three non-zero columns.
+
+The batch innovation covariance S is built only by :meth:`FastEkf.step` (for its
+:class:`~.ekf.StepResult`); :meth:`FastEkf.step_into` skips S and all per-step allocations.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+
+from psn_daemon.config.types import PsnConfig
+from psn_daemon.estimation.ekf import Ekf, FloatArray, StepResult, _step_tau
+from psn_daemon.estimation.fast_vec import _FULL, _IU, REJECTED, VecCore
+
+#: Up to this many sensors the scalar path is faster than the numpy one (tools/bench_ekf.py).
+SCALAR_MAX_M = 32
+
+_INF = math.inf
+
+#: Per-sensor status codes (:attr:`StepOut.status`). REJECTED: in model and in gate, but the
+#: whole update was discarded by the guard (it would have made x or P non-finite).
+USED, MISSING, OUT_OF_MODEL, GATED = 0, 1, 2, 3
+
+
+def _pack(P: FloatArray) -> tuple[float, ...]:
+    """Upper triangle of P (row by row), averaged with the lower one, as 15 Python floats."""
+    P = np.asarray(P, dtype=float)
+    return tuple((0.5 * (P + P.T))[_IU].tolist())
+
+
+def _unpack(p: tuple[float, ...]) -> FloatArray:
+    """The full symmetric 5×5 P from its 15-entry upper triangle."""
+    return np.asarray(p)[_FULL]
+
+
+class StepOut:
+    """Mutable per-step output reused by :meth:`FastEkf.step_into` (no allocation per step).
+
+    ``x`` (5,) and ``P`` (5, 5) are filled in place; ``status`` (m,) holds a code per sensor:
+    ``USED``, ``MISSING``, ``OUT_OF_MODEL``, ``GATED`` or ``REJECTED``. Scalars as in
+    :class:`~.ekf.StepResult`; the ``n_*`` are this step's counts.
+    """
+
+    __slots__ = ("P", "n_gated", "n_missing", "n_out_of_model", "n_used", "nis", "reinit",
+                 "rejected", "status", "t", "tau", "x")
+
+    def __init__(self, m: int) -> None:
+        self.x = np.zeros(5)
+        self.P = np.zeros((5, 5))
+        self.status = np.zeros(m, dtype=np.int8)
+        self.t = math.nan
+        self.tau = 0.0
+        self.nis = math.nan
+        self.n_used = self.n_missing = self.n_out_of_model = self.n_gated = 0
+        self.reinit = self.rejected = False
+
+
+class FastEkf:
+    """Drop-in for :class:`~.ekf.Ekf` (same constructor, ``step``, ``reset``, counters).
+
+    :param mode: ``"scalar"``, ``"vector"`` or ``"auto"`` (scalar when m <= SCALAR_MAX_M).
+    """
+
+    def __init__(self, cfg: PsnConfig, mode: Literal["auto", "scalar", "vector"] = "auto") -> None:
+        self.cfg = cfg
+        self.m = len(cfg.sensors)
+        if mode == "auto":
+            mode = "scalar" if self.m <= SCALAR_MAX_M else "vector"
+        if mode not in ("scalar", "vector"):
+            raise ValueError(f"mode must be auto, scalar or vector, got {mode!r}")
+        self.mode = mode
+        self.names = cfg.sensor_names
+        self.R_diag = cfg.r_diag()
+        r = cfg.object.radius
+        self._r = r
+        self._sensors = tuple(
+            (s.x, s.y, math.cos(s.alpha), math.sin(s.alpha), *map(float, s.beta), float(rv))
+            for s, rv in zip(cfg.sensors, self.R_diag, strict=True))
+        f = cfg.filter
+        self._gate = f.gate_mahalanobis2
+        self._max_gap = f.max_gap_s
+        pn = f.process_noise
+        self._cwna = pn.model == "cwna"
+        self._qa, self._qb = pn.accel_psd
+        self._ql = pn.lambda_psd
+        self._qd = tuple(v * pn.step_rate_hz for v in pn.per_step)
+        self._vec = VecCore(cfg) if mode == "vector" else None
+        self.n_out_of_model = 0
+        self.n_gated = 0
+        self.n_steps = 0
+        self.n_rejected = 0
+        self.n_resets = 0
+        # Filled by each step; read by step() to build a StepResult.
+        self._status: list[int] | np.ndarray = [MISSING] * self.m
+        self._hrow: list[tuple[float, float, float, float] | None] = [None] * self.m
+        self._nu = [math.nan] * self.m
+        self._nis = math.nan
+        self._prior: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
+        self.reset()
+
+    # -- state ----------------------------------------------------------------------------
+
+    def reset(self, x0: FloatArray | None = None, P0: FloatArray | None = None) -> None:
+        """Return to the configured (or given) initial state and forget the time origin."""
+        f = self.cfg.filter
+        self._x = tuple(float(v) for v in (f.x0 if x0 is None else np.asarray(x0, dtype=float)))
+        self._p = _pack(np.diag(f.p0) if P0 is None else P0)
+        self.t: float | None = None
+
+    @property
+    def x(self) -> FloatArray:
+        """State ``[q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]`` (a new array)."""
+        return np.array(self._x)
+
+    @property
+    def P(self) -> FloatArray:
+        """Full 5×5 covariance (a new array)."""
+        return _unpack(self._p)
+
+    # -- stepping -----------------------------------------------------------------------------
+
+    def _advance(self, t: float, y: FloatArray) -> tuple[float, bool, bool]:
+        """Predict to ``t`` (s) and update with ``y`` (mV); returns ``(tau, reinit, rejected)``."""
+        tau = _step_tau(self.t, t, self._max_gap)
+        reinit = self.t is None
+        if tau < 0.0:
+            self.reset()
+            self.n_resets += 1
+            reinit = True
+            tau = 0.0
+        elif tau > 0.0:
+            self._predict(tau)
+        self.t = t
+        vec = self._vec
+        if vec is not None:
+            ya = np.asarray(y, dtype=float).reshape(-1)
+            if ya.shape != (self.m,):
+                raise ValueError(f"expected {self.m} signals, got shape {ya.shape}")
+            self._prior = (self._x, self._p)
+            self._x, self._p, rejected, self._nis, n_oom, n_gated = vec.update(
+                self._x, self._p, ya)
+            self._status = vec.status
+        else:
+            yl = y.tolist() if isinstance(y, np.ndarray) else list(y)
+            if len(yl) != self.m:
+                raise ValueError(f"expected {self.m} signals, got {len(yl)}")
+            rejected, n_oom, n_gated = self._update(yl)
+        self.n_out_of_model += n_oom
+        self.n_gated += n_gated
+        self.n_rejected += rejected
+        self.n_steps += 1
+        return tau, reinit, rejected
+
+    def step_into(self, t: float, y: FloatArray, out: StepOut) -> StepOut:
+        """Like :meth:`step` but writes into ``out`` (no S, no allocation); returns ``out``."""
+        tau, reinit, rejected = self._advance(t, y)
+        out.x[:] = self._x
+        P = out.P
+        (P[0, 0], P[0, 1], P[0, 2], P[0, 3], P[0, 4], P[1, 1], P[1, 2], P[1, 3], P[1, 4],
+         P[2, 2], P[2, 3], P[2, 4], P[3, 3], P[3, 4], P[4, 4]) = self._p
+        P[1, 0], P[2, 0], P[3, 0], P[4, 0] = P[0, 1], P[0, 2], P[0, 3], P[0, 4]
+        P[2, 1], P[3, 1], P[4, 1], P[3, 2], P[4, 2], P[4, 3] = (
+            P[1, 2], P[1, 3], P[1, 4], P[2, 3], P[2, 4], P[3, 4])
+        st = self._status
+        out.status[:] = st
+        out.t, out.tau, out.nis, out.reinit, out.rejected = t, tau, self._nis, reinit, rejected
+        if isinstance(st, list):
+            out.n_used = st.count(USED)
+            out.n_missing = st.count(MISSING)
+            out.n_out_of_model = st.count(OUT_OF_MODEL)
+            out.n_gated = st.count(GATED)
+        else:
+            counts = np.bincount(st, minlength=5)
+            out.n_used, out.n_missing, out.n_out_of_model, out.n_gated = counts[:4].tolist()
+        return out
+
+    def step(self, t: float, y: FloatArray) -> StepResult:
+        """One sample, as :meth:`.ekf.Ekf.step`: predict over ``tau = t - t_prev`` (s), update
+        with the signals ``y`` (mV, NaN/inf = no sample); returns the full :class:`StepResult`
+        including the batch innovation covariance S of eq. (5) over the used sensors."""
+        tau, reinit, rejected = self._advance(t, y)
+        st = np.array(self._status, dtype=np.int8)
+        used = st == USED
+        idx = np.flatnonzero(used)
+        x_prior, p_prior = self._prior
+        P_prior = _unpack(p_prior)
+        vec = self._vec
+        if vec is not None:
+            h_pred = np.where(vec.valid, vec.h, math.nan)
+            H3, nu = vec.H3, vec.nu
+        else:
+            h_pred = np.full(self.m, math.nan)
+            H3 = np.zeros((self.m, 3))
+            for i, row in enumerate(self._hrow):
+                if row is not None:
+                    h_pred[i] = row[0]
+                    H3[i] = row[1:]
+            nu = np.array(self._nu)
+        if idx.size:
+            H = np.zeros((idx.size, 5))
+            H[:, (0, 2, 4)] = H3[idx]
+            S = H @ P_prior @ H.T + np.diag(self.R_diag[idx])
+            S = 0.5 * (S + S.T)
+        else:
+            S = np.zeros((0, 0))
+        innovation = np.where(used, nu, math.nan)
+        return StepResult(t=t, tau=tau, x=self.x, P=self.P, x_prior=np.array(x_prior),
+                          P_prior=P_prior, h_pred=h_pred, innovation=innovation, S=S,
+                          nis=self._nis, used=used, missing=st == MISSING,
+                          out_of_model=st == OUT_OF_MODEL, gated=st == GATED,
+                          reinit=reinit, rejected=rejected)
+
+    # -- eq. (5), prediction --------------------------------------------------------------
+
+    def _predict(self, t: float) -> None:
+        """Eq. (5): ``x = Phi x``, ``P = Phi P Phi^T + Q(tau)``, Phi of eq. (3), on 15 floats."""
+        x0, x1, x2, x3, x4 = self._x
+        (p00, p01, p02, p03, p04, p11, p12, p13, p14,
+         p22, p23, p24, p33, p34, p44) = self._p
+        self._x = (x0 + t * x1, x1, x2 + t * x3, x3, x4)
+        # Phi P Phi^T for Phi = blockdiag([[1, t], [0, 1]], [[1, t], [0, 1]], 1).
+        a01 = p01 + t * p11
+        a23 = p23 + t * p33
+        n00 = p00 + t * p01 + t * a01
+        n02 = p02 + t * p12 + t * (p03 + t * p13)
+        n22 = p22 + t * p23 + t * a23
+        n03 = p03 + t * p13
+        n12 = p12 + t * p13
+        n04 = p04 + t * p14
+        n24 = p24 + t * p34
+        if self._cwna:
+            t2 = t * t
+            qa, qb = self._qa, self._qb
+            n00 += qa * t2 * t / 3.0
+            a01 += qa * t2 / 2.0
+            p11 += qa * t
+            n22 += qb * t2 * t / 3.0
+            a23 += qb * t2 / 2.0
+            p33 += qb * t
+            p44 += self._ql * t
+        else:
+            q0, q1, q2, q3, q4 = self._qd
+            n00 += q0 * t
+            p11 += q1 * t
+            n22 += q2 * t
+            p33 += q3 * t
+            p44 += q4 * t
+        self._p = (n00, a01, n02, n03, n04, p11, n12, p13, p14, n22, a23, n24, p33, p34, p44)
+
+    # -- eq. (5), update --------------------------------------------------------------------
+
+    def _update(self, y: list[float]) -> tuple[bool, int, int]:
+        """Eq. (5) update as sequential scalar Joseph updates.
+
+        Returns ``(rejected, n_out_of_model, n_gated)`` for this step.
+        """
+        X0, _, X2, _, X4 = xp = self._x
+        pp = self._p
+        self._prior = (xp, pp)
+        r = self._r
+        rr = r * r
+        gate = self._gate
+        status = self._status
+        hrow = self._hrow
+        nus = self._nu
+        cand: list[int] = []
+        # Pass 1: h and H at the prior for every sensor (eqs. (1), (2) through ^Si T_G).
+        for i, (sx, sy, ca, sa, b1, b2, b3, b4, _rv) in enumerate(self._sensors):
+            dx = X0 - sx
+            dy = X2 - sy
+            u = -sa * dx + ca * dy
+            w = ca * dx + sa * dy
+            yi = y[i]
+            if not (-r < u < r and -_INF < w < _INF):
+                hrow[i] = None
+                status[i] = MISSING if not -_INF < yi < _INF else OUT_OF_MODEL
+                continue
+            root2 = rr - u * u
+            if not root2 > 0.0:
+                hrow[i] = None
+                status[i] = MISSING if not -_INF < yi < _INF else OUT_OF_MODEL
+                continue
+            root = math.sqrt(root2)
+            base = w - root + b4
+            if not base > 0.0:
+                hrow[i] = None
+                status[i] = MISSING if not -_INF < yi < _INF else OUT_OF_MODEL
+                continue
+            theta = math.asin(u / r)
+            g = b1 * base ** (-b2)
+            bt = b3 * theta
+            c = math.cos(bt)
+            hh = X4 * g * c
+            dh_dd = -b2 * hh / base
+            dh_du = (-X4 * g * b3 * math.sin(bt)) * (1.0 / root) + dh_dd * (u / root)
+            H0 = dh_du * -sa + dh_dd * ca
+            H2 = dh_du * ca + dh_dd * sa
+            H4 = g * c
+            if not abs(hh) + abs(H0) + abs(H2) + abs(H4) < _INF:
+                hrow[i] = None
+                status[i] = MISSING if not -_INF < yi < _INF else OUT_OF_MODEL
+                continue
+            hrow[i] = (hh, H0, H2, H4)
+            if not -_INF < yi < _INF:
+                status[i] = MISSING
+                continue
+            status[i] = USED
+            nus[i] = yi - hh
+            cand.append(i)
+        if gate is not None and cand:
+            (p00, p01, p02, p03, p04, p11, p12, p13, p14,
+             p22, p23, p24, p33, p34, p44) = pp
+            keep = []
+            for i in cand:
+                _, a, b, c = hrow[i]
+                s = (a * (p00 * a + p02 * b + p04 * c) + b * (p02 * a + p22 * b + p24 * c)
+                     + c * (p04 * a + p24 * b + p44 * c) + self._sensors[i][8])
+                nu = nus[i]
+                if nu * nu > gate * s:
+                    status[i] = GATED
+                else:
+                    keep.append(i)
+            cand = keep
+        n_oom = status.count(OUT_OF_MODEL)
+        n_gated = status.count(GATED)
+        if not cand:
+            self._nis = math.nan
+            return False, n_oom, n_gated
+        # Pass 2: sequential scalar updates, each in Joseph form.
+        x0, x1, x2, x3, x4 = xp
+        (p00, p01, p02, p03, p04, p11, p12, p13, p14,
+         p22, p23, p24, p33, p34, p44) = pp
+        nis = 0.0
+        sens = self._sensors
+        for i in cand:
+            _, a, b, c = hrow[i]
+            rv = sens[i][8]
+            v = nus[i] - (a * (x0 - X0) + b * (x2 - X2) + c * (x4 - X4))
+            # f = P h^T
+            f0 = p00 * a + p02 * b + p04 * c
+            f1 = p01 * a + p12 * b + p14 * c
+            f2 = p02 * a + p22 * b + p24 * c
+            f3 = p03 * a + p23 * b + p34 * c
+            f4 = p04 * a + p24 * b + p44 * c
+            s = a * f0 + b * f2 + c * f4 + rv
+            inv = 1.0 / s
+            k0 = f0 * inv
+            k1 = f1 * inv
+            k2 = f2 * inv
+            k3 = f3 * inv
+            k4 = f4 * inv
+            x0 += k0 * v
+            x1 += k1 * v
+            x2 += k2 * v
+            x3 += k3 * v
+            x4 += k4 * v
+            nis += v * v * inv
+            # Joseph form: AP = (I - k h) P = P - k f^T; P' = AP (I - k h)^T + r k k^T
+            #            = AP - g k^T + r k k^T with g = AP h^T.
+            m00 = p00 - k0 * f0
+            m01 = p01 - k0 * f1
+            m02 = p02 - k0 * f2
+            m03 = p03 - k0 * f3
+            m04 = p04 - k0 * f4
+            m10 = p01 - k1 * f0
+            m11 = p11 - k1 * f1
+            m12 = p12 - k1 * f2
+            m13 = p13 - k1 * f3
+            m14 = p14 - k1 * f4
+            m20 = p02 - k2 * f0
+            m22 = p22 - k2 * f2
+            m23 = p23 - k2 * f3
+            m24 = p24 - k2 * f4
+            m30 = p03 - k3 * f0
+            m32 = p23 - k3 * f2
+            m33 = p33 - k3 * f3
+            m34 = p34 - k3 * f4
+            m40 = p04 - k4 * f0
+            m42 = p24 - k4 * f2
+            m44 = p44 - k4 * f4
+            e0 = rv * k0 - (m00 * a + m02 * b + m04 * c)
+            e1 = rv * k1 - (m10 * a + m12 * b + m14 * c)
+            e2 = rv * k2 - (m20 * a + m22 * b + m24 * c)
+            e3 = rv * k3 - (m30 * a + m32 * b + m34 * c)
+            e4 = rv * k4 - (m40 * a + m42 * b + m44 * c)
+            p00 = m00 + e0 * k0
+            p01 = m01 + e0 * k1
+            p02 = m02 + e0 * k2
+            p03 = m03 + e0 * k3
+            p04 = m04 + e0 * k4
+            p11 = m11 + e1 * k1
+            p12 = m12 + e1 * k2
+            p13 = m13 + e1 * k3
+            p14 = m14 + e1 * k4
+            p22 = m22 + e2 * k2
+            p23 = m23 + e2 * k3
+            p24 = m24 + e2 * k4
+            p33 = m33 + e3 * k3
+            p34 = m34 + e3 * k4
+            p44 = m44 + e4 * k4
+        # Guard: no NaN or inf may reach the state, and variances stay positive.
+        tot = (x0 + x1 + x2 + x3 + x4 + p00 + p01 + p02 + p03 + p04 + p11 + p12 + p13 + p14
+               + p22 + p23 + p24 + p33 + p34 + p44 + nis)
+        if (-_INF < tot < _INF and p00 > 0.0 and p11 > 0.0 and p22 > 0.0 and p33 > 0.0
+                and p44 > 0.0):
+            self._x = (x0, x1, x2, x3, x4)
+            self._p = (p00, p01, p02, p03, p04, p11, p12, p13, p14,
+                       p22, p23, p24, p33, p34, p44)
+            self._nis = nis
+            return False, n_oom, n_gated
+        for i in cand:
+            status[i] = REJECTED
+        self._nis = math.nan
+        return True, n_oom, n_gated
+
+
+def make_ekf(cfg: PsnConfig, fast: bool = True) -> FastEkf | Ekf:
+    """The EKF for ``cfg``: :class:`FastEkf` (scalar or numpy path by m) or the reference
+    :class:`~.ekf.Ekf`. Both implement :class:`~.ekf.EkfLike`."""
+    if fast:
+        return FastEkf(cfg)
+    return Ekf(cfg)
+
+
+__all__ = ["GATED", "MISSING", "OUT_OF_MODEL", "REJECTED", "SCALAR_MAX_M", "USED", "FastEkf",
+           "StepOut", "make_ekf"]

@@ -1,0 +1,156 @@
+"""The numpy ("vector") path of :class:`~.fast_ekf.FastEkf`, for many sensors.
+
+The batch update of eq. (5) exactly as :class:`~.ekf.Ekf` computes it (Joseph form, K by a
+linear solve), but with the structure used: H has non-zeros only in columns 0, 2, 4 (q1, q2,
+lambda), so ``S = H3 P33 H3^T + R`` and ``P H^T = P[:, (0, 2, 4)] H3^T``; R is diagonal, so
+``K R K^T = (K * r) K^T``; one solve gives both K and the NIS. h and H of eqs. (1), (2) are
+evaluated in one vectorised pass with no NaN ever formed (out-of-model rows are masked first).
+Units: mm, s, mV, as in :mod:`psn_daemon.model`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from psn_daemon.config.types import PsnConfig
+from psn_daemon.estimation.ekf import FloatArray
+
+_COLS = np.array([0, 2, 4])
+# Map from the 5×5 matrix to the 15-tuple of its upper triangle (row by row) and back.
+_IU = np.triu_indices(5)
+_FULL = np.empty((5, 5), dtype=np.intp)
+for _k, (_i, _j) in enumerate(zip(*_IU, strict=True)):
+    _FULL[_i, _j] = _FULL[_j, _i] = _k
+
+#: Index arrays into the 15-entry upper triangle: P33 = P[(0,2,4)][:, (0,2,4)], Pc = P[:, (0,2,4)].
+_FULL33 = _FULL[np.ix_(_COLS, _COLS)]
+_FULLC = _FULL[:, _COLS]
+_I5 = np.eye(5)
+
+USED, MISSING, OUT_OF_MODEL, GATED, REJECTED = 0, 1, 2, 3, 4
+
+
+class VecCore:
+    """Vectorised h, H and batch Joseph update over all m sensors at once."""
+
+    def __init__(self, cfg: PsnConfig) -> None:
+        s = cfg.sensors
+        self.m = len(s)
+        self.sx = np.array([e.x for e in s], dtype=float)
+        self.sy = np.array([e.y for e in s], dtype=float)
+        self.ca = np.cos([e.alpha for e in s])
+        self.sa = np.sin([e.alpha for e in s])
+        beta = np.array([e.beta for e in s], dtype=float)
+        self.b1, self.b2, self.b3, self.b4 = (beta[:, k].copy() for k in range(4))
+        self.mb2 = -self.b2
+        self.r = cfg.object.radius
+        self.R = cfg.r_diag()
+        self.gate = cfg.filter.gate_mahalanobis2
+        # Detail of the last update, read by FastEkf.step().
+        self.status = np.full(self.m, MISSING, dtype=np.int8)
+        self.h = np.zeros(self.m)
+        self.H3 = np.zeros((self.m, 3))
+        self.valid = np.zeros(self.m, dtype=bool)
+        self.nu = np.zeros(self.m)
+
+    def measure(self, x0: float, x2: float, x4: float) -> None:
+        """h (mV) and the non-zero columns of H at ``(q1, q2, lambda)``; sets ``valid``."""
+        r = self.r
+        ca, sa = self.ca, self.sa
+        if True:  # the caller holds np.errstate(all="ignore")
+            dx = x0 - self.sx
+            dy = x2 - self.sy
+            u = ca * dy - sa * dx
+            w = ca * dx + sa * dy
+            root2 = r * r - u * u
+            valid = (np.abs(u) < r) & (root2 > 0.0) & np.isfinite(w)
+            root = np.sqrt(np.where(valid, root2, 1.0))
+            base = w - root + self.b4
+            valid &= base > 0.0
+            base = np.where(valid, base, 1.0)
+            u = np.where(valid, u, 0.0)
+            bt = self.b3 * np.arcsin(u / r)
+            g = self.b1 * base ** self.mb2
+            c = np.cos(bt)
+            gc = g * c
+            h = x4 * gc
+            dh_dd = self.mb2 * h / base
+            dh_du = (-x4 * g * self.b3 * np.sin(bt)) * (1.0 / root) + dh_dd * (u / root)
+            H3 = self.H3
+            H3[:, 0] = dh_du * -sa + dh_dd * ca
+            H3[:, 1] = dh_du * ca + dh_dd * sa
+            H3[:, 2] = gc
+            valid &= np.isfinite(h + H3.sum(axis=1))
+        H3[~valid] = 0.0
+        self.h = np.where(valid, h, 0.0)
+        self.valid = valid
+
+    def update(self, x: tuple[float, ...], p: tuple[float, ...], y: FloatArray
+               ) -> tuple[tuple[float, ...], tuple[float, ...], bool, float, int, int]:
+        """Eq. (5) update of ``(x, P)`` (P as its 15-entry upper triangle) with ``y`` (mV).
+
+        Returns ``(x, p, rejected, nis, n_out_of_model, n_gated)``; fills ``status`` and ``nu``.
+        """
+        with np.errstate(all="ignore"):
+            return self._update(x, p, y)
+
+    def _update(self, x: tuple[float, ...], p: tuple[float, ...], y: FloatArray
+                ) -> tuple[tuple[float, ...], tuple[float, ...], bool, float, int, int]:
+        self.measure(x[0], x[2], x[4])
+        valid = self.valid
+        missing = ~np.isfinite(y)
+        status = self.status
+        status[:] = OUT_OF_MODEL
+        status[valid] = USED
+        status[missing] = MISSING
+        cand = valid & ~missing
+        nu = np.where(cand, y - self.h, 0.0)
+        self.nu = nu
+        pa = np.asarray(p)
+        P33 = pa[_FULL33]
+        n_gated = 0
+        if self.gate is not None and cand.any():
+            H3 = self.H3
+            s_ii = np.einsum("ij,jk,ik->i", H3, P33, H3) + self.R
+            gated = cand & (nu * nu > self.gate * s_ii)
+            status[gated] = GATED
+            n_gated = int(gated.sum())
+            cand &= ~gated
+        n_oom = int(np.count_nonzero(status == OUT_OF_MODEL))
+        idx = np.flatnonzero(cand)
+        if not idx.size:
+            return x, p, False, math.nan, n_oom, n_gated
+        # Only H's columns 0, 2, 4 are non-zero and R is diagonal:
+        #   P H^T = Pc H3^T with Pc = P[:, (0, 2, 4)],  S = H3 P33 H3^T + R,  K R K^T = (K r) K^T.
+        # One solve of S gives both K = P H^T S^-1 and S^-1 nu (for the NIS). (The 3×3
+        # information form via the push-through identity is faster but loses digits when
+        # P is wide, e.g. right after initialisation, so the m×m solve is kept.)
+        H3u = self.H3[idx]
+        nuu = nu[idx]
+        ru = self.R[idx]
+        Pc = pa[_FULLC]
+        P = pa[_FULL]
+        PHt = Pc @ H3u.T                                    # (5, k)
+        S = H3u @ PHt[_COLS]                                # (k, k)
+        S = 0.5 * (S + S.T)
+        S.flat[:: idx.size + 1] += ru
+        try:
+            sol = np.linalg.solve(S, np.column_stack((PHt.T, nuu)))
+        except np.linalg.LinAlgError:
+            sol = np.full((idx.size, 6), np.nan)
+        K = sol[:, :5].T                                    # (5, k)
+        nis = float(nuu @ sol[:, 5])
+        xv = np.asarray(x) + K @ nuu
+        IKH = _I5.copy()
+        IKH[:, _COLS] -= K @ H3u
+        Pn = IKH @ P @ IKH.T + (K * ru) @ K.T
+        Pn = 0.5 * (Pn + Pn.T)
+        if np.isfinite(xv).all() and np.isfinite(Pn).all() and (np.diag(Pn) > 0.0).all() \
+                and math.isfinite(nis):
+            return tuple(xv.tolist()), tuple(Pn[_IU].tolist()), False, nis, n_oom, n_gated
+        status[idx] = REJECTED
+        return x, p, True, math.nan, n_oom, n_gated
+
+
