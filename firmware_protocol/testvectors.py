@@ -19,11 +19,14 @@ Vector kinds (``"kind"``):
 from __future__ import annotations
 
 import argparse
+import binascii
 import json
 from dataclasses import fields as dc_fields
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+from cobs import cobs
 
 from .commands import MESSAGE_CLASSES, GetInfo, Message, Ping, SetGain, Start, Stop
 from .framing import HEADER, encode_frame, encode_raw
@@ -110,11 +113,8 @@ def _messages() -> list[tuple[str, Message, int]]:
     ]
 
 
-def _raw_frame(version: int, msg_type: int, seq: int, payload: bytes) -> bytes:
-    import binascii
-
-    from cobs import cobs
-
+def craft_frame(version: int, msg_type: int, seq: int, payload: bytes) -> bytes:
+    """Wire bytes of an arbitrary (possibly illegal) frame with a correct CRC, for tests and faults."""
     raw = HEADER.pack(version, msg_type, seq) + payload
     raw += binascii.crc_hqx(raw, 0xFFFF).to_bytes(2, "big")
     return cobs.encode(raw) + b"\x00"
@@ -122,8 +122,6 @@ def _raw_frame(version: int, msg_type: int, seq: int, payload: bytes) -> bytes:
 
 def _bad() -> list[dict[str, Any]]:
     good = encode_raw(Ping(7), 9)
-    from cobs import cobs
-
     flipped = bytearray(good)
     flipped[7] ^= 0x04
     return [
@@ -131,13 +129,13 @@ def _bad() -> list[dict[str, Any]]:
          "python": "CrcError", "c": "DROP"},
         {"name": "bad_cobs", "wire_hex": "05112200", "python": "CobsError", "c": "DROP"},
         {"name": "bad_too_short", "wire_hex": "03018200", "python": "TruncatedError", "c": "DROP"},
-        {"name": "bad_version_ping", "wire_hex": _raw_frame(2, 0x85, 9, b"\x01\x00\x00\x00").hex(),
+        {"name": "bad_version_ping", "wire_hex": craft_frame(2, 0x85, 9, b"\x01\x00\x00\x00").hex(),
          "python": "ProtocolVersionError", "c": "REJECT 133 9 5 1"},
-        {"name": "bad_unknown_type", "wire_hex": _raw_frame(1, 0x99, 10, b"").hex(),
+        {"name": "bad_unknown_type", "wire_hex": craft_frame(1, 0x99, 10, b"").hex(),
          "python": "UnknownTypeError", "c": "REJECT 153 10 1 0"},
-        {"name": "bad_length_ping", "wire_hex": _raw_frame(1, 0x85, 11, b"\x01\x02\x03").hex(),
+        {"name": "bad_length_ping", "wire_hex": craft_frame(1, 0x85, 11, b"\x01\x02\x03").hex(),
          "python": "MalformedError", "c": "REJECT 133 11 2 3"},
-        {"name": "bad_start_gain_mode", "wire_hex": _raw_frame(
+        {"name": "bad_start_gain_mode", "wire_hex": craft_frame(
             1, 0x82, 12, (1000).to_bytes(2, "little") + (15).to_bytes(8, "little") + b"\x07\x00").hex(),
          "python": "MalformedError", "c": "REJECT 130 12 3 10"},
     ]

@@ -1,0 +1,288 @@
+"""Python codec: round trips (hypothesis), shared vectors, encoder errors, pure framer, helpers."""
+
+from __future__ import annotations
+
+import binascii
+import struct
+
+import pytest
+from cobs import cobs
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import firmware_protocol as fp
+from firmware_protocol import (
+    Ack,
+    BoardState,
+    ChannelFlag,
+    EncodeError,
+    ErrorCode,
+    Frame,
+    GetInfo,
+    Info,
+    Log,
+    MsgType,
+    Nack,
+    Ping,
+    ProtocolVersionError,
+    Samples,
+    SeqTracker,
+    SetGain,
+    SimTruth,
+    Start,
+    Status,
+    Stop,
+    StreamDecoder,
+    TimestampUnwrapper,
+    decode_frame,
+    encode_frame,
+)
+from firmware_protocol.testvectors import (
+    build_vectors,
+    craft_frame,
+    dumps,
+    load_vectors,
+    message_from,
+    vectors_path,
+)
+
+u8, u16, u32, u64 = (st.integers(0, 2**b - 1) for b in (8, 16, 32, 64))
+f32_pos = st.floats(min_value=0.125, max_value=1048576.0, width=32)
+f64 = st.floats(allow_nan=False, allow_infinity=True)
+
+
+@st.composite
+def samples(draw: st.DrawFn, n: int | None = None) -> Samples:
+    k = draw(st.integers(1, 64)) if n is None else n
+    ch = tuple(sorted(draw(st.sets(st.integers(0, 63), min_size=k, max_size=k))))
+    return Samples(draw(u32), ch, tuple(draw(st.lists(u16, min_size=k, max_size=k))),
+                   tuple(draw(st.lists(u16, min_size=k, max_size=k))),
+                   tuple(draw(st.lists(st.integers(0, 15), min_size=k, max_size=k))),
+                   tuple(draw(st.lists(st.integers(0, 3), min_size=k, max_size=k))))
+
+
+infos = st.builds(Info, st.just(1), st.tuples(u8, u8, u8), u32, st.integers(1, 64), st.integers(1, 16), u16,
+                  f32_pos, st.lists(f32_pos, min_size=1, max_size=16).map(tuple), st.booleans())
+statuses = st.builds(Status, u64, u32, u32, u32, st.sampled_from(BoardState), u16, u64)
+acks = st.builds(Ack, u8, u32, u32)
+nacks = st.builds(Nack, u8, u32, st.sampled_from([c for c in ErrorCode if c != ErrorCode.OK]), u32)
+logs = st.builds(Log, u8, st.text(max_size=60))
+truths = st.builds(SimTruth, u32, f64, f64, f64, f64, f64)
+commands = st.one_of(
+    st.just(GetInfo()), st.just(Stop()), st.builds(Ping, u32),
+    st.builds(Start, st.integers(1, 65535), st.integers(1, 2**64 - 1), st.booleans(), st.integers(0, 15)),
+    st.builds(SetGain, st.one_of(st.integers(0, 63), st.just(0xFF)),
+              st.one_of(st.none(), st.integers(0, 15))),
+)
+messages = st.one_of(samples(), infos, statuses, acks, nacks, logs, truths, commands)
+
+
+@settings(max_examples=300, deadline=None)
+@given(msg=messages, seq=u32)
+def test_every_message_round_trips_through_payload_frame_and_stream(msg: fp.Message, seq: int) -> None:
+    assert type(msg).decode(msg.encode()) == msg
+    wire = encode_frame(msg, seq)
+    assert wire.endswith(b"\x00") and b"\x00" not in wire[:-1]
+    assert len(wire) <= fp.MAX_WIRE
+    assert decode_frame(wire) == (len(wire), Frame(seq, msg))
+    dec = StreamDecoder()
+    assert dec.feed(wire) == [Frame(seq, msg)]
+    assert dec.stats.frames == 1 and dec.stats.garbage_bytes == 0
+
+
+def test_all_twelve_message_types_are_covered() -> None:
+    assert set(fp.MESSAGE_CLASSES) == {int(t) for t in MsgType}
+    assert {v["type"] for v in load_vectors() if v["kind"] == "message"} == {t.name for t in MsgType}
+
+
+def test_crc_is_ccitt_false() -> None:
+    assert binascii.crc_hqx(b"123456789", fp.CRC_INIT) == 0x29B1
+
+
+def test_ping_frame_matches_the_spec_worked_example() -> None:
+    """Built by hand from PROTOCOL.md, independent of the codec."""
+    raw = bytes([0x01, 0x85]) + (41).to_bytes(4, "little") + bytes.fromhex("efbeadde")
+    raw += binascii.crc_hqx(raw, 0xFFFF).to_bytes(2, "big")
+    assert fp.encode_raw(Ping(0xDEADBEEF), 41) == raw
+    assert encode_frame(Ping(0xDEADBEEF), 41) == cobs.encode(raw) + b"\x00"
+    assert raw[-2:] == b"\x90\x08"
+    # COBS by hand: [01 85 29] 00 -> 04 01 85 29; 00 -> 01; 00 -> 01; [ef be ad de 90 08] -> 07 ...
+    assert encode_frame(Ping(0xDEADBEEF), 41).hex() == "04018529010107efbeadde900800"
+
+
+MESSAGE_VECTORS = [v for v in load_vectors() if v["kind"] == "message"]
+BAD_VECTORS = [v for v in load_vectors() if v["kind"] == "bad"]
+
+
+@pytest.mark.parametrize("vec", MESSAGE_VECTORS, ids=lambda v: v["name"])
+def test_python_matches_shared_vectors(vec: dict) -> None:
+    msg = message_from(vec["type"], vec["fields"])
+    wire = bytes.fromhex(vec["wire_hex"])
+    assert encode_frame(msg, vec["seq"]) == wire
+    assert decode_frame(wire) == (len(wire), Frame(vec["seq"], msg))
+
+
+@pytest.mark.parametrize("vec", BAD_VECTORS, ids=lambda v: v["name"])
+def test_python_refuses_bad_vectors_with_the_named_reason(vec: dict) -> None:
+    wire = bytes.fromhex(vec["wire_hex"])
+    used, res = decode_frame(wire)
+    assert used == len(wire)
+    assert type(res).__name__ == vec["python"]
+    assert isinstance(res, fp.FrameError) and str(res)
+
+
+def test_vectors_file_is_frozen() -> None:
+    """A codec change that alters any byte must fail here, not rewrite the vectors silently."""
+    assert vectors_path().read_text(encoding="utf-8") == dumps(build_vectors())
+
+
+@pytest.mark.parametrize(("msg", "needle"), [
+    (Samples(0, (0, 1), (0,), (0, 0), (0, 0), (0, 0)), "offsets_us"),
+    (Samples(0, (1, 1), (0, 0), (0, 0), (0, 0), (0, 0)), "ascending"),
+    (Samples(0, (64,), (0,), (0,), (0,), (0,)), "ascending"),
+    (Samples(0, (0,), (0,), (70000,), (0,), (0,)), "counts"),
+    (Samples(0, (0,), (0,), (0,), (16,), (0,)), "gain_idx"),
+    (Samples(0, (0,), (0,), (0,), (0,), (4,)), "flags"),
+    (Samples(2**32, (0,), (0,), (0,), (0,), (0,)), "t_us"),
+    (Samples(0, (), (), (), (), ()), "channels"),
+    (Info(1, (1, 2), 0, 4, 12, 1000, 3300.0, (1.0,)), "firmware_version"),
+    (Info(1, (1, 2, 3), 0, 4, 12, 1000, 3300.0, ()), "gains"),
+    (Info(1, (1, 2, 3), 0, 4, 12, 1000, 3300.0, (1.0,) * 17), "gains"),
+    (Info(1, (1, 2, 3), 0, 65, 12, 1000, 3300.0, (1.0,)), "n_channels"),
+    (Info(1, (1, 2, 3), 0, 4, 17, 1000, 3300.0, (1.0,)), "adc_bits"),
+    (Info(1, (1, 2, 3), 0, 4, 12, 1000, 3300.0, (0.0,)), "positive"),
+    (Status(-1, 0, 0, 0, BoardState.IDLE, 0, 0), "uptime_us"),
+    (Nack(0x82, 1, ErrorCode.OK), "OK"),
+    (Ack(0x82, 2**32), "cmd_seq"),
+    (Log(20, "x" * 241), "240"),
+    (Log(20, "µ" * 121), "240"),
+    (Start(0, 0xF), "rate_hz"),
+    (Start(1000, 0), "channel_mask"),
+    (Start(1000, 2**64), "channel_mask"),
+    (Start(1000, 1, False, 16), "fixed_gain_idx"),
+    (SetGain(64, 1), "channel"),
+    (SetGain(0, 16), "gain_idx"),
+    (Ping(-1), "token"),
+])
+def test_encoder_rejects_bad_fields_with_a_clear_error(msg: fp.Message, needle: str) -> None:
+    with pytest.raises(EncodeError, match=needle) as info:
+        encode_frame(msg, 0)
+    assert isinstance(info.value, ValueError)
+
+
+def test_encode_frame_checks_seq_and_message_type() -> None:
+    with pytest.raises(EncodeError, match="seq"):
+        encode_frame(Ping(1), 2**32)
+    with pytest.raises(EncodeError, match="not a protocol message"):
+        encode_frame("hello", 0)  # type: ignore[arg-type]
+
+
+def test_log_at_240_bytes_and_bad_utf8_from_the_board() -> None:
+    assert Log.decode(Log(30, "é" * 120).encode()).text == "é" * 120
+    assert Log.decode(b"\x1e" + "é".encode()[:1] + b"ok").text == "\ufffdok"
+
+
+def test_decode_frame_needs_more_skips_idle_and_bounds_garbage() -> None:
+    wire = encode_frame(Ping(5), 1)
+    assert decode_frame(wire[:-1]) == (0, None)
+    assert decode_frame(b"\x00\x00\x00" + wire) == (3, None)
+    used, res = decode_frame(b"\x01" * (fp.MAX_ENCODED + 10))
+    assert (used, type(res)) == (10, fp.OversizeError)
+
+
+def test_decode_frame_splits_a_segment_that_lost_its_delimiter() -> None:
+    a, b = encode_frame(Ping(1), 1), encode_frame(Ping(2), 2)
+    buf = a[:-1] + b"\x5a" + b  # delimiter of a corrupted into 0x5A
+    got: list = []
+    while buf:
+        used, res = decode_frame(buf)
+        assert used > 0
+        got.append(res)
+        buf = buf[used:]
+    frames = [r for r in got if isinstance(r, Frame)]
+    assert frames == [Frame(1, Ping(1)), Frame(2, Ping(2))]
+    assert sum(isinstance(r, fp.FrameError) for r in got) == 1
+
+
+def test_decode_frame_reports_unknown_type_and_malformed_payload() -> None:
+    _, res = decode_frame(craft_frame(1, 0x42, 77, b"abc"))
+    assert isinstance(res, fp.UnknownTypeError) and (res.msg_type, res.seq) == (0x42, 77)
+    _, res = decode_frame(craft_frame(1, int(MsgType.SAMPLES), 78, b"\x00" * 4 + b"\x02" + b"\x00" * 6))
+    assert isinstance(res, fp.MalformedError) and res.seq == 78 and "N=2" in str(res)
+
+
+def test_version_mismatch_raises_and_the_decoder_carries_on() -> None:
+    good = [encode_frame(Ping(i), i) for i in range(4)]
+    alien = encode_frame(Ping(99), 2, version=2)
+    dec = StreamDecoder()
+    with pytest.raises(ProtocolVersionError) as info:
+        dec.feed(good[0] + good[1] + alien + good[2] + good[3])
+    err = info.value
+    assert isinstance(err, ValueError)
+    assert (err.got, err.expected, err.msg_type, err.seq) == (2, 1, int(MsgType.PING), 2)
+    assert [f.seq for f in err.frames] == [0, 1]
+    assert "version 2" in str(err)
+    assert [f.seq for f in dec.feed(b"")] == [2, 3]  # buffered frames after the alien one
+    assert dec.stats.version_mismatches == 1
+    assert dec.stats.frames == 4 and dec.stats.seq_gaps == 0 and dec.stats.duplicates == 1
+    quiet = StreamDecoder(raise_on_version_mismatch=False)
+    assert [f.seq for f in quiet.feed(good[0] + alien + good[3])] == [0, 3]
+    assert quiet.stats.version_mismatches == 1
+
+
+def test_unknown_types_are_counted_and_keep_the_sequence() -> None:
+    dec = StreamDecoder()
+    out = dec.feed(encode_frame(Ping(0), 10) + craft_frame(1, 0x42, 11, b"") + encode_frame(Stop(), 12))
+    assert [f.seq for f in out] == [10, 12]
+    assert dec.stats.unknown_types == 1 and dec.stats.seq_gaps == 0 and dec.stats.garbage_bytes == 0
+
+
+def test_seq_tracker_is_wrap_safe() -> None:
+    t = SeqTracker()
+    assert [t.update(s) for s in (0xFFFFFFFE, 0xFFFFFFFF, 0, 1, 5, 5, 6)] == [0, 0, 0, 0, 3, 0, 0]
+    assert t.duplicates == 1
+    assert t.update(2) == 0 and t.resets == 1  # backwards: sender restarted
+    t.reset()
+    assert t.update(1000) == 0
+
+
+def test_stream_counts_gaps_across_the_wrap() -> None:
+    seqs = [0xFFFFFFFD, 0xFFFFFFFE, 1, 2, 6]  # missing 0xFFFFFFFF, 0, then 3, 4, 5
+    dec = StreamDecoder()
+    out = dec.feed(b"".join(encode_frame(Ping(s), s) for s in seqs))
+    assert len(out) == 5
+    assert (dec.stats.seq_gaps, dec.stats.lost_frames) == (2, 5)
+    dec.reset_sequence()
+    dec.feed(encode_frame(Ping(0), 0))
+    assert (dec.stats.seq_gaps, dec.stats.seq_resets) == (2, 0)
+
+
+def test_timestamp_unwrapper_crosses_the_u32_wrap() -> None:
+    u = TimestampUnwrapper()
+    t0 = 2**32 - 1500
+    got = [u.unwrap((t0 + k * 1000) % 2**32) for k in range(5)]
+    assert got == [t0 + k * 1000 for k in range(5)]
+    assert u.unwrap((t0 + 3500) % 2**32) == t0 + 3500  # small step back: not a wrap
+    long_run = TimestampUnwrapper()
+    total = [long_run.unwrap((k * 2**30) % 2**32) for k in range(10)]
+    assert total == [k * 2**30 for k in range(10)]
+    assert got[-1] * fp.US_TO_S == pytest.approx((t0 + 4000) / 1e6)
+
+
+def test_info_converts_counts_to_mv() -> None:
+    info = message_from("INFO", next(v for v in load_vectors() if v["name"] == "info_psn4")["fields"])
+    assert isinstance(info, Info)
+    assert info.count_to_mv(2048, 1) == pytest.approx(2048 * 3300.0 / 4096 / 4.0)
+
+
+def test_samples_flags_are_channel_flags() -> None:
+    s = Samples.decode(Samples(1, (0, 1), (0, 5), (1, 2), (3, 4), (1, 3)).encode())
+    assert ChannelFlag(s.flags[1]) == ChannelFlag.SATURATED | ChannelFlag.AMBIENT_OVERLOAD
+    assert s.gain_idx == (3, 4)
+
+
+def test_float_fields_round_to_wire_width() -> None:
+    info = Info(1, (1, 0, 0), 1, 4, 12, 1000, 0.1, (0.1,))
+    back = Info.decode(info.encode())
+    assert back.gains[0] == struct.unpack("<f", struct.pack("<f", 0.1))[0]
+    assert SimTruth.decode(SimTruth(1, 0.1, 0.2, 0.3, 0.4, 0.5).encode()).q1 == 0.1
