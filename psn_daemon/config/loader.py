@@ -41,6 +41,7 @@ SECTION_PARSERS: dict[str, str] = {
     "board": "psn_daemon.config.board:parse_board",
     "stream": "psn_daemon.config.stream:parse_stream",
     "record": "psn_daemon.config.record:parse_record",
+    "rerun": "psn_daemon.config.rerun:parse_rerun",
 }
 
 _CORE_KEYS = ("spec", "object", "sensors", "filter", "calibration")

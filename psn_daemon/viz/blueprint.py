@@ -1,0 +1,69 @@
+"""The default rerun blueprint of psn: the gripper view large on the left, events under it;
+states, sensor signals and filter health on the right. Sent from code with every recording."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import rerun as rr
+import rerun.blueprint as rrb
+
+from psn_daemon.viz import style
+
+log = logging.getLogger(__name__)
+
+#: Plot titles with units, per state.
+STATE_TITLES: dict[str, str] = {
+    "q1": "q1 (mm)", "q2": "q2 (mm)", "q1_dot": "q1 rate (mm/s)", "q2_dot": "q2 rate (mm/s)",
+    "lambda": "λ reflectance",
+}
+
+
+def _window(seconds: float) -> rr.VisibleTimeRange:
+    return rr.VisibleTimeRange(
+        style.TIMELINE,
+        start=rr.TimeRangeBoundary.cursor_relative(seconds=-seconds),
+        end=rr.TimeRangeBoundary.cursor_relative())
+
+
+def make_blueprint(sensor_names: Sequence[str], *, x_range: tuple[float, float],
+                   y_range: tuple[float, float], plot_window_s: float = 10.0) -> rrb.Blueprint:
+    """The default layout. ``x_range``/``y_range`` are the gripper view's bounds in G (mm)."""
+    win = [_window(plot_window_s)]
+
+    def ts(name: str, origin: str, legend: bool = False, **kw: object) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(
+            name=name, origin=origin, time_ranges=win,
+            plot_legend=rrb.PlotLegend(corner="LeftTop", visible=legend), **kw)  # type: ignore[arg-type]
+
+    # The view's space is G with y negated (see style.FRAME_G), so its bounds are too.
+    gripper = rrb.Spatial2DView(
+        name="Gripper frame G (mm)", origin=style.GRIPPER,
+        visual_bounds=rrb.VisualBounds2D(x_range=x_range, y_range=(-y_range[1], -y_range[0])),
+        background=(20, 20, 24))
+    events = rrb.TextLogView(name="Events", origin=style.EVENTS)
+    t = STATE_TITLES
+    positions = rrb.Horizontal(ts(t["q1"], style.state_path("q1")), ts(t["q2"], style.state_path("q2")),
+                               ts(t["lambda"], style.state_path("lambda")))
+    rates = rrb.Horizontal(ts(t["q1_dot"], style.state_path("q1_dot")),
+                           ts(t["q2_dot"], style.state_path("q2_dot")),
+                           ts("trace P", style.TRACE_P))
+    sensors = rrb.Horizontal(*[ts(f"{n} (mV)", style.sensor_path(n), legend=True) for n in sensor_names])
+    health = rrb.Horizontal(
+        ts("NIS, χ² 95 %", style.NIS, legend=True),
+        ts("innovation (mV)", style.INNOVATION),
+        rrb.Tabs(ts("loop time (µs)", style.LOOP_US), ts("raw counts", style.COUNTS, legend=True),
+                 ts("gain index", style.GAIN, legend=True), ts("sensors used", style.N_USED),
+                 ts("health", style.HEALTH), name="health"))
+    right = rrb.Vertical(positions, rates, sensors, health)
+    left = rrb.Vertical(gripper, events, row_shares=[4, 1])
+    return rrb.Blueprint(
+        rrb.Horizontal(left, right, column_shares=[2, 3]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        # No play_state: the viewer follows a live stream and plays a file from its start
+        # ("following" for a file makes `rerun --screenshot-to` shoot before the data loads).
+        rrb.TimePanel(state="collapsed", timeline=style.TIMELINE),
+        collapse_panels=False,
+    )

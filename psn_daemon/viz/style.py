@@ -1,0 +1,81 @@
+"""Entity paths, colours and timeline of psn's rerun recordings (documented in docs/rerun.md).
+
+Every path psn logs to is built here, so the writer, the blueprint, the tests and the docs agree.
+Colours are RGB(A) 0-255. The estimate's colour is deliberately a saturated orange that nothing
+else in the viewer uses, so a screenshot test can find it in the gripper view.
+"""
+
+from __future__ import annotations
+
+import logging
+
+log = logging.getLogger(__name__)
+
+#: The timeline every temporal row is on: the board's clock, as a duration since its epoch.
+TIMELINE = "board_time"
+APPLICATION_ID = "psn"
+
+# -- entity paths ---------------------------------------------------------------------------------
+GRIPPER = "/gripper"                      #: origin of the 2-D view
+FRAME_G = "/gripper/G"                    #: the gripper frame G (a y-flip so that +y points up)
+PALM = f"{FRAME_G}/palm"
+SENSORS = f"{FRAME_G}/sensors"            #: sensor face centres (points, labelled)
+SENSOR_FACES = f"{FRAME_G}/sensors/faces"
+SENSOR_LOS = f"{FRAME_G}/sensors/los"     #: lines of sight
+SENSOR_HITS = f"{FRAME_G}/sensors/hits"   #: where each line of sight meets the estimated cylinder
+EST_OUTLINE = f"{FRAME_G}/estimate"       #: estimated cylinder outline
+EST_CENTRE = f"{FRAME_G}/estimate/centre"
+EST_COV = f"{FRAME_G}/estimate/cov_2sigma"  #: 2σ ellipse of (q1, q2) from P, rotated
+EST_TRAIL = f"{FRAME_G}/estimate/trail"
+TRUTH_OUTLINE = f"{FRAME_G}/truth"        #: true cylinder (simulated board only)
+TRUTH_CENTRE = f"{FRAME_G}/truth/centre"
+
+STATE = "/state"                          #: /state/<name>: [value, +2σ, −2σ]
+
+
+def state_path(name: str) -> str:
+    return f"{STATE}/{name}"
+
+
+def truth_path(name: str) -> str:
+    """The true value of a state, a child of its state entity so both share one plot."""
+    return f"{STATE}/{name}/truth"
+
+
+SENSOR_SERIES = "/sensors"                #: /sensors/<name>: [signal y, h(x̂)] in mV
+
+
+def sensor_path(name: str) -> str:
+    return f"{SENSOR_SERIES}/{name}"
+
+
+COUNTS = "/raw/counts"                    #: raw ADC counts, one series per sensor
+GAIN = "/raw/gain"                        #: gain index, one series per sensor
+INNOVATION = "/filter/innovation"         #: y − h(x̂⁻), mV, one series per sensor
+NIS = "/filter/nis"                       #: [NIS, χ²₀.₉₅(n_used)]
+TRACE_P = "/filter/trace_P"               #: trace of P (the paper's proposed health monitor)
+N_USED = "/filter/n_used"
+LOOP_US = "/health/loop_us"               #: loop processing time per frame, µs
+HEALTH = "/health/status"                 #: 0 OK, 1 WARN, 2 ERROR, 3 STALE
+EVENTS = "/events"                        #: TextLog
+
+# -- colours --------------------------------------------------------------------------------------
+EST_RGB = (255, 120, 0)                   # saturated orange: the estimate, everywhere
+EST_BAND_RGB = (255, 190, 120)
+COV_RGB = (255, 220, 0)                   # yellow: the 2σ ellipse
+TRUTH_RGB = (40, 200, 90)                 # green: simulator truth
+SENSOR_RGB = (90, 160, 255)
+LOS_RGBA = (90, 160, 255, 110)
+PALM_RGB = (150, 150, 150)
+H_PRED_RGB = (200, 200, 200)
+CHI2_RGB = (220, 60, 60)
+
+#: One colour per sensor for multi-series plots (counts, gain, innovation); up to 8, then reused.
+SENSOR_PALETTE = (
+    (90, 160, 255), (230, 80, 200), (0, 200, 200), (170, 120, 255),
+    (120, 200, 60), (255, 90, 90), (200, 170, 90), (160, 160, 160),
+)
+
+
+def sensor_colour(i: int) -> tuple[int, int, int]:
+    return SENSOR_PALETTE[i % len(SENSOR_PALETTE)]

@@ -1,0 +1,296 @@
+"""Turn batches of estimates into rerun rows: the one logging code behind the live sink, replay
+and the offline experiment writer.
+
+Input is columnar (numpy arrays of N samples), so a batch costs one ``send_columns`` per entity
+(rerun's fixed per-call overhead dominates, so entities are few and wide). The gripper view is
+redrawn at ``geometry_rate_hz`` of *board* time, not per sample. All times are board time, µs,
+stored on the ``board_time`` duration timeline (ns, exact). Lengths mm, signals mV; the state
+is ``[q1, q1_dot, q2, q2_dot, lambda]`` in the gripper frame G.
+
+Not thread-safe: one writer is driven by one thread (``set_time`` in rerun is thread-local).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import rerun as rr
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from psn_daemon.config.types import STATE_NAMES
+from psn_daemon.messages import EstimateFlag, Health
+from psn_daemon.model.measurement import SensorArray
+from psn_daemon.viz import geometry, style
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+#: Derived event kinds: gain switches and gating/out-of-model edges come from StepDetail; re-inits
+#: and health changes from the estimates' flags (only when the daemon doesn't report them itself).
+ALL_DERIVED = frozenset({"gain", "gated", "reinit", "health"})
+#: At most this many derived events per kind and batch; the rest are summarised in one line.
+MAX_EVENTS_PER_BATCH = 20
+
+
+@dataclass(frozen=True, eq=False)
+class EstimateColumns:
+    """N estimates as columns. ``t_us`` board time (µs), ``x`` (N, 5), ``P`` (N, 5, 5)."""
+
+    t_us: IntArray
+    x: FloatArray
+    P: FloatArray
+    nis: FloatArray
+    n_used: IntArray
+    health: IntArray
+    flags: IntArray
+
+    def __len__(self) -> int:
+        return len(self.t_us)
+
+
+@dataclass(frozen=True, eq=False)
+class DetailColumns:
+    """N step details as columns, each (N, m) except ``loop_us`` (N,). See ``StepDetail``."""
+
+    counts: NDArray[np.int64]
+    gain_idx: NDArray[np.int64]
+    signal: FloatArray
+    h_pred: FloatArray
+    innovation: FloatArray
+    used: NDArray[np.bool_]
+    out_of_model: NDArray[np.bool_]
+    gated: NDArray[np.bool_]
+    loop_us: FloatArray
+
+
+def _tc(t_us: IntArray) -> rr.TimeColumn:
+    return rr.TimeColumn(style.TIMELINE, duration=np.asarray(t_us, dtype=np.int64).astype("timedelta64[us]"))
+
+
+class RerunWriter:
+    """Logs psn data into a :class:`rerun.RecordingStream` (which owns the sinks).
+
+    :param rec: the recording stream.
+    :param arr: the sensors (poses in G, radius) for the gripper view.
+    :param geometry_rate_hz: redraw rate of the gripper view, per second of board time.
+    :param trail_s: length of the trail of past estimates, s.
+    :param los_length: drawn length of each line of sight, mm.
+    :param derive: which events to derive from the data (see :data:`ALL_DERIVED`).
+    """
+
+    def __init__(self, rec: rr.RecordingStream, arr: SensorArray, *, geometry_rate_hz: float = 30.0,
+                 trail_s: float = 1.5, los_length: float = 160.0,
+                 derive: frozenset[str] = frozenset({"gain", "gated"})) -> None:
+        self.rec = rec
+        self.arr = arr
+        self.los_length = los_length
+        self.derive = derive
+        self._geom_period_us = max(1, round(1e6 / geometry_rate_hz))
+        self._trail_us = int(trail_s * 1e6)
+        self._trail: collections.deque[tuple[int, float, float]] = collections.deque()
+        self._last_geom_k: int | None = None
+        self._last_truth_k: int | None = None
+        self._prev_gain: IntArray | None = None
+        self._prev_gated: NDArray[np.bool_] | None = None
+        self._prev_oom: NDArray[np.bool_] | None = None
+        self._prev_health: int | None = None
+        self.last_t_us: int | None = None
+        # chi2 95 % bound of the NIS for k = 0..m used sensors (k = 0: no bound).
+        self._chi2 = np.r_[np.nan, chi2.ppf(0.95, np.arange(1, arr.m + 1))]
+        self.rows_written = 0
+
+    # -- static --------------------------------------------------------------------------------
+
+    def log_static(self, *, with_truth: bool = True) -> None:
+        """Series styles and the fixed geometry (palm, sensors, lines of sight)."""
+        rec, arr = self.rec, self.arr
+        names = list(arr.names)
+        # G has +y out of the palm; a 2-D view draws +y down, so G is flipped once here.
+        rec.log(style.FRAME_G, rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        rec.log(style.PALM, rr.LineStrips2D([geometry.palm_outline(arr)], colors=[style.PALM_RGB],
+                                            radii=0.6, labels=["palm"], show_labels=False), static=True)
+        rec.log(style.SENSORS, rr.Points2D(np.column_stack([arr.sx, arr.sy]), radii=2.0,
+                                           colors=[style.SENSOR_RGB], labels=names,
+                                           show_labels=True), static=True)
+        rec.log(style.SENSOR_FACES, rr.LineStrips2D(geometry.face_segments(arr), radii=1.2,
+                                                    colors=[style.SENSOR_RGB]), static=True)
+        rec.log(style.SENSOR_LOS, rr.LineStrips2D(geometry.los_segments(arr, self.los_length),
+                                                  radii=0.35, colors=[style.LOS_RGBA]), static=True)
+        for n in STATE_NAMES:
+            rec.log(style.state_path(n), rr.SeriesLines(
+                names=[n, "+2σ", "−2σ"], colors=[style.EST_RGB, style.EST_BAND_RGB, style.EST_BAND_RGB],
+                widths=[2.0, 1.0, 1.0]), static=True)
+            if with_truth:
+                rec.log(style.truth_path(n), rr.SeriesLines(names=["truth"], colors=[style.TRUTH_RGB],
+                                                            widths=[1.5]), static=True)
+        for i, n in enumerate(names):
+            rec.log(style.sensor_path(n), rr.SeriesLines(
+                names=[f"{n} y", f"{n} h(x̂)"], colors=[style.sensor_colour(i), style.H_PRED_RGB],
+                widths=[1.5, 1.5]), static=True)
+        palette = [style.sensor_colour(i) for i in range(arr.m)]
+        rec.log(style.COUNTS, rr.SeriesLines(names=names, colors=palette), static=True)
+        rec.log(style.GAIN, rr.SeriesLines(names=names, colors=palette, interpolation_mode="StepAfter"),
+                static=True)
+        rec.log(style.INNOVATION, rr.SeriesLines(names=names, colors=palette), static=True)
+        rec.log(style.NIS, rr.SeriesLines(names=["NIS", "χ² 95 %"], colors=[style.EST_RGB, style.CHI2_RGB],
+                                          widths=[1.5, 1.5]), static=True)
+        rec.log(style.TRACE_P, rr.SeriesLines(names=["trace P"], colors=[style.EST_RGB]), static=True)
+        rec.log(style.N_USED, rr.SeriesLines(names=["sensors used"], interpolation_mode="StepAfter"),
+                static=True)
+        rec.log(style.LOOP_US, rr.SeriesLines(names=["loop µs"], colors=[(120, 200, 255)]), static=True)
+        rec.log(style.HEALTH, rr.SeriesLines(names=["health 0 OK 1 WARN 2 ERROR 3 STALE"],
+                                             interpolation_mode="StepAfter"), static=True)
+
+    # -- temporal ------------------------------------------------------------------------------
+
+    def write(self, est: EstimateColumns, det: DetailColumns | None = None) -> None:
+        """Log N estimates (and their step details) in one send_columns per entity."""
+        n = len(est)
+        if n == 0:
+            return
+        rec = self.rec
+        tc = _tc(est.t_us)
+        x, P = est.x, est.P
+        sig2 = 2.0 * np.sqrt(np.clip(np.diagonal(P, axis1=1, axis2=2), 0.0, None))  # (N, 5)
+        for j, name in enumerate(STATE_NAMES):
+            v = np.column_stack([x[:, j], x[:, j] + sig2[:, j], x[:, j] - sig2[:, j]])
+            rec.send_columns(style.state_path(name), indexes=[tc], columns=rr.Scalars.columns(scalars=v))
+        k = np.clip(est.n_used, 0, self.arr.m)
+        nis = np.column_stack([est.nis, self._chi2[k]])
+        rec.send_columns(style.NIS, indexes=[tc], columns=rr.Scalars.columns(scalars=nis))
+        rec.send_columns(style.TRACE_P, indexes=[tc], columns=rr.Scalars.columns(
+            scalars=np.trace(P, axis1=1, axis2=2)))
+        rec.send_columns(style.N_USED, indexes=[tc], columns=rr.Scalars.columns(
+            scalars=est.n_used.astype(float)))
+        rec.send_columns(style.HEALTH, indexes=[tc], columns=rr.Scalars.columns(
+            scalars=est.health.astype(float)))
+        if det is not None:
+            for i, name in enumerate(self.arr.names):
+                v = np.column_stack([det.signal[:, i], det.h_pred[:, i]])
+                rec.send_columns(style.sensor_path(name), indexes=[tc], columns=rr.Scalars.columns(scalars=v))
+            rec.send_columns(style.COUNTS, indexes=[tc], columns=rr.Scalars.columns(
+                scalars=det.counts.astype(float)))
+            rec.send_columns(style.GAIN, indexes=[tc], columns=rr.Scalars.columns(
+                scalars=det.gain_idx.astype(float)))
+            rec.send_columns(style.INNOVATION, indexes=[tc], columns=rr.Scalars.columns(
+                scalars=det.innovation))
+            rec.send_columns(style.LOOP_US, indexes=[tc], columns=rr.Scalars.columns(scalars=det.loop_us))
+        self._derive_events(est, det)
+        self._write_geometry(est)
+        self.last_t_us = int(est.t_us[-1])
+        self.rows_written += n
+
+    def write_truth(self, t_us: IntArray, x_true: FloatArray) -> None:
+        """Simulator truth: (N,) board µs and (N, 5) states, plotted beside each state and drawn
+        as a green cylinder in the gripper view."""
+        if len(t_us) == 0:
+            return
+        tc = _tc(t_us)
+        for j, name in enumerate(STATE_NAMES):
+            self.rec.send_columns(style.truth_path(name), indexes=[tc],
+                                  columns=rr.Scalars.columns(scalars=x_true[:, j]))
+        kk = np.asarray(t_us, dtype=np.int64) // self._geom_period_us
+        for i in self._decimate(kk, "_last_truth_k"):
+            c = np.array([x_true[i, 0], x_true[i, 2]])
+            self._set_time(int(t_us[i]))
+            self.rec.log(style.TRUTH_OUTLINE, rr.LineStrips2D(
+                [geometry.circle_strip(c, self.arr.radius)], colors=[style.TRUTH_RGB], radii=0.6))
+            self.rec.log(style.TRUTH_CENTRE, rr.Points2D([c], colors=[style.TRUTH_RGB], radii=1.5))
+
+    def write_events(self, t_us: list[int], levels: list[str], texts: list[str]) -> None:
+        """Text-log events at board times (µs), one send_columns."""
+        if not t_us:
+            return
+        self.rec.send_columns(style.EVENTS, indexes=[_tc(np.asarray(t_us, dtype=np.int64))],
+                              columns=rr.TextLog.columns(text=texts, level=levels))
+
+    # -- helpers -------------------------------------------------------------------------------
+
+    def _set_time(self, t_us: int) -> None:
+        self.rec.set_time(style.TIMELINE, duration=np.timedelta64(int(t_us), "us"))
+
+    def _decimate(self, kk: IntArray, attr: str) -> NDArray[np.intp]:
+        """Indices where the geometry period index ``kk`` changes (the first sample of each)."""
+        last = getattr(self, attr)
+        prev = np.r_[kk[0] - 1 if last is None else last, kk[:-1]]
+        setattr(self, attr, int(kk[-1]))
+        return np.flatnonzero(kk != prev)
+
+    def _write_geometry(self, est: EstimateColumns) -> None:
+        rec, arr = self.rec, self.arr
+        kk = est.t_us // self._geom_period_us
+        for i in self._decimate(kk, "_last_geom_k"):
+            t = int(est.t_us[i])
+            c = np.array([est.x[i, 0], est.x[i, 2]])
+            if est.flags[i] & EstimateFlag.REINIT:
+                self._trail.clear()             # don't draw a line across a re-initialisation
+            self._trail.append((t, float(c[0]), float(c[1])))
+            while self._trail and self._trail[0][0] < t - self._trail_us:
+                self._trail.popleft()
+            self._set_time(t)
+            rec.log(style.EST_OUTLINE, rr.LineStrips2D(
+                [geometry.circle_strip(c, arr.radius)], colors=[style.EST_RGB], radii=0.9))
+            rec.log(style.EST_CENTRE, rr.Points2D([c], colors=[style.EST_RGB], radii=1.5))
+            P2 = est.P[i][np.ix_([0, 2], [0, 2])]
+            rec.log(style.EST_COV, rr.LineStrips2D(
+                [geometry.cov_ellipse_strip(c, P2)], colors=[style.COV_RGB], radii=0.6))
+            pts = np.array([(p[1], p[2]) for p in self._trail])
+            seg, alpha = geometry.trail_segments(pts)
+            cols = np.column_stack([np.tile(style.EST_RGB, (len(alpha), 1)), alpha]).astype(np.uint8)
+            rec.log(style.EST_TRAIL, rr.LineStrips2D(seg, colors=cols, radii=0.5))
+            hits, ok = geometry.los_hits(arr, c)
+            rec.log(style.SENSOR_HITS, rr.Points2D(hits[ok], colors=[style.SENSOR_RGB], radii=1.2))
+
+    def _derive_events(self, est: EstimateColumns, det: DetailColumns | None) -> None:
+        ts: list[int] = []
+        lv: list[str] = []
+        tx: list[str] = []
+        names = self.arr.names
+
+        def add(kind: str, rows: list[tuple[int, str, str]]) -> None:
+            for t, level, text in rows[:MAX_EVENTS_PER_BATCH]:
+                ts.append(t)
+                lv.append(level)
+                tx.append(text)
+            if len(rows) > MAX_EVENTS_PER_BATCH:
+                ts.append(rows[-1][0])
+                lv.append("DEBUG")
+                tx.append(f"... and {len(rows) - MAX_EVENTS_PER_BATCH} more {kind} events")
+
+        if det is not None and "gain" in self.derive:
+            g = det.gain_idx
+            prev = np.vstack([g[:1] if self._prev_gain is None else self._prev_gain[None], g[:-1]])
+            rows = [(int(est.t_us[i]), "INFO", f"gain switch {names[s]}: {prev[i, s]} → {g[i, s]}")
+                    for i, s in zip(*np.nonzero(g != prev), strict=True)]
+            add("gain", rows)
+            self._prev_gain = g[-1].copy()
+        if det is not None and "gated" in self.derive:
+            for mask, attr, what in ((det.gated, "_prev_gated", "gated out (Mahalanobis gate)"),
+                                     (det.out_of_model, "_prev_oom", "out of the model's domain")):
+                last = getattr(self, attr)
+                prev = np.vstack([np.zeros_like(mask[:1]) if last is None else last[None], mask[:-1]])
+                rows = [(int(est.t_us[i]), "WARN", f"{names[s]} {what}")
+                        for i, s in zip(*np.nonzero(mask & ~prev), strict=True)]
+                add(what.split()[0], rows)
+                setattr(self, attr, mask[-1].copy())
+        if "reinit" in self.derive:
+            rows = [(int(est.t_us[i]), "WARN", "filter re-initialised")
+                    for i in np.flatnonzero(est.flags & EstimateFlag.REINIT)]
+            add("re-init", rows)
+        if "health" in self.derive:
+            h = est.health
+            prev = np.r_[h[0] if self._prev_health is None else self._prev_health, h[:-1]]
+            rows = []
+            for i in np.flatnonzero(h != prev):
+                level = "INFO" if h[i] == Health.OK else ("WARN" if h[i] == Health.WARN else "ERROR")
+                rows.append((int(est.t_us[i]), level,
+                             f"health {Health(int(prev[i])).name} → {Health(int(h[i])).name}"))
+            add("health", rows)
+            self._prev_health = int(h[-1])
+        self.write_events(ts, lv, tx)
