@@ -91,6 +91,7 @@ class PipelineCounters:
     nacks: int = 0
     board_logs: int = 0
     truth: int = 0
+    sink_errors: int = 0
     nis_avg: float = math.nan
     dof_avg: float = math.nan
 
@@ -139,10 +140,14 @@ class Pipeline:
         self._decoder = StreamDecoder()
         self._stats_base: dict[str, int] = {}
         self._pending = bytearray()
+        self._sink_warned: set[tuple[int, str]] = set()
         self._last_seq: int | None = None
         self._t_raw: int | None = None
         self._t_us = 0
         self._reinit = True
+        self._reinit_reason = "start"
+        #: ``counters.estimates`` at the last re-initialisation
+        self.estimates_at_reinit = 0
         self._gap = False
         if info is not None:
             self.configure(info)
@@ -184,9 +189,18 @@ class Pipeline:
         self._out = StepOut(self.m) if hasattr(new, "step_into") else None
         self.max_gap_us = cfg.filter.max_gap_s * 1e6
 
-    def resync(self) -> None:
+    def resync(self, t_host_ns: int | None = None) -> None:
         """Forget partial bytes and the sequence/time origin (a new connection): the next frames
-        start a fresh decoder, whose counts are added to the running totals."""
+        start a fresh decoder, whose counts are added to the running totals. Sinks get
+        ``on_resync(t_host_ns)`` (default: now), so a recording can mark the point for replay."""
+        t = time.monotonic_ns() if t_host_ns is None else t_host_ns
+        for s in self.sinks:
+            hook = getattr(s, "on_resync", None)
+            if hook is not None:
+                try:
+                    hook(t)
+                except Exception as exc:
+                    self._sink_failed(s, "on_resync", exc)
         self._fold_stats()
         self._decoder = StreamDecoder()
         self._pending.clear()
@@ -229,7 +243,10 @@ class Pipeline:
 
     def _frame(self, wire: bytes, t_host_ns: int, out: list[Estimate]) -> None:
         for s in self.sinks:
-            s.on_raw(wire, t_host_ns)
+            try:
+                s.on_raw(wire, t_host_ns)
+            except Exception as exc:
+                self._sink_failed(s, "on_raw", exc)
         try:
             frames = self._decoder.feed(wire)
         except ProtocolVersionError as exc:
@@ -258,7 +275,10 @@ class Pipeline:
                 x = np.array((msg.q1, msg.q1_dot, msg.q2, msg.q2_dot, msg.lam))
                 t_us = self._unwrap_other(msg.t_us)
                 for s in self.sinks:
-                    s.on_truth(t_us, x)
+                    try:
+                        s.on_truth(t_us, x)
+                    except Exception as exc:
+                        self._sink_failed(s, "on_truth", exc)
         elif type(msg) is Status:
             self.last_status = msg
         elif type(msg) is Info:
@@ -316,6 +336,7 @@ class Pipeline:
         self._t_raw = s.t_us
         if self._reinit:
             self.ekf.reset()
+            self.estimates_at_reinit = c.estimates
             c.reinits += 1
             flags |= EstimateFlag.REINIT
             self._reinit = False
@@ -352,6 +373,7 @@ class Pipeline:
         if reinit and not flags & EstimateFlag.REINIT:
             # The EKF restarted on its own (a gap beyond max_gap_s it saw first).
             flags |= EstimateFlag.REINIT
+            self.estimates_at_reinit = c.estimates
             c.reinits += 1
         if rejected:
             c.rejected += 1
@@ -382,10 +404,16 @@ class Pipeline:
                                 out_of_model=res.out_of_model, gated=res.gated,
                                 loop_us=(t1 - t0) * 1e-3)
             for sk in self.sinks:
-                sk.on_estimate(est, detail if sk.wants_detail else None)
+                try:
+                    sk.on_estimate(est, detail if sk.wants_detail else None)
+                except Exception as exc:
+                    self._sink_failed(sk, "on_estimate", exc)
         else:
             for sk in self.sinks:
-                sk.on_estimate(est)
+                try:
+                    sk.on_estimate(est)
+                except Exception as exc:
+                    self._sink_failed(sk, "on_estimate", exc)
         self.latency.add(time.perf_counter_ns() - t0)
         return est
 
@@ -396,7 +424,20 @@ class Pipeline:
         log.log(logging.ERROR if level == "ERROR" else logging.WARNING if level == "WARN"
                 else logging.INFO, "%s", text)
         for s in self.sinks:
-            s.on_event(t_board_us, level, text)
+            try:
+                s.on_event(t_board_us, level, text)
+            except Exception as exc:
+                self._sink_failed(s, "on_event", exc)
+
+    def _sink_failed(self, sink: Sink, hook: str, exc: Exception) -> None:
+        """A sink raised: count it, log the first failure per sink and hook, carry on (a broken
+        sink must not stop the estimates reaching the others)."""
+        self.counters.sink_errors += 1
+        key = (id(sink), hook)
+        if key not in self._sink_warned:
+            self._sink_warned.add(key)
+            log.error("sink %s failed in %s (further failures counted, not logged): %r",
+                      getattr(sink, "name", type(sink).__name__), hook, exc)
 
     def event(self, level: str, text: str) -> None:
         """Publish a daemon state change (connect, disconnect, health) the same way."""

@@ -55,6 +55,10 @@ class Sink:
     def on_truth(self, t_board_us: int, x_true: NDArray[np.float64]) -> None:
         """Simulator truth ``[q1, q1_dot, q2, q2_dot, lambda]`` at a board time (SIM_TRUTH)."""
 
+    def on_resync(self, t_host_ns: int) -> None:
+        """The loop reset the pipeline for a new connection (``Pipeline.resync``) at this host
+        time; a recorder marks the point so that replay repeats it."""
+
     wants_detail = False
 
     def close(self) -> None:

@@ -33,6 +33,10 @@ SINKS: dict[str, str] = {
     "recorder": "psn_daemon.sinks.recorder:create",
 }
 
+#: name -> "module:function" adding a sink's own options to ``psn-daemon run``'s parser
+#: (``function(parser)``); point it at a light module, since every CLI start imports it.
+SINK_ARGUMENTS: dict[str, str] = {}
+
 ENTRY_POINT_GROUP = "psn.sinks"
 
 
@@ -58,6 +62,12 @@ def load_factory(name: str, target: str) -> SinkFactory:
         return getattr(mod, attr)  # type: ignore[no-any-return]
     except (ImportError, AttributeError) as exc:
         raise ConfigError(f"sink {name!r}: cannot load {target!r}: {exc}") from exc
+
+
+def add_sink_arguments(parser: Any) -> None:
+    """Let each sink in :data:`SINK_ARGUMENTS` add its options to the ``run`` parser."""
+    for name, target in SINK_ARGUMENTS.items():
+        load_factory(name, target)(parser)  # type: ignore[call-arg]
 
 
 def build_sinks(cfg: Any, args: Any = None, names: Iterable[str] | None = None) -> list[Sink]:

@@ -1,0 +1,206 @@
+"""``psn-daemon run --config C (--port P | --sim SCENARIO)``: the daemon.
+
+Opens the board's port, handshakes, and streams estimates to the sinks until SIGTERM/SIGINT
+(exit 0 after STOP to the board and the sinks flushed); SIGHUP reloads the filter tuning.
+``--sim SCENARIO`` starts the simulated board on a pty in this process and connects to it
+through exactly the same path as a real port. With a TTY on stdout a one-line status is kept
+up to date twice a second; otherwise a status line is printed every few seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from types import FrameType
+from typing import Any, TextIO
+
+from psn_daemon.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+HELP = "run the daemon: read the board, estimate, publish to the sinks (or --sim a board)"
+
+#: without a TTY, one status line per this many seconds
+PLAIN_STATUS_PERIOD_S = 5.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from psn_daemon.daemon.status_server import default_socket_path
+    from psn_daemon.sinks.registry import add_sink_arguments
+
+    p.add_argument("--config", "-c", required=True, type=Path, help="psn config YAML")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--port", "-p", default=None,
+                     help="serial device or pyserial URL of the board (default: board.port)")
+    src.add_argument("--sim", metavar="SCENARIO", type=Path, default=None,
+                     help="start the simulated board on a pty with this scenario and use it")
+    p.add_argument("--sim-fast", action="store_true",
+                   help="with --sim: pace the simulation by the daemon's reading speed")
+    p.add_argument("--sim-link", default=None, metavar="PATH",
+                   help="with --sim: keep a symlink to the board's pty at PATH")
+    p.add_argument("--status-socket", default=None, metavar="PATH",
+                   help=f"Unix socket for `psn-daemon status` (default: {default_socket_path()}); "
+                        "'none' disables it")
+    p.add_argument("--sinks", default=None, metavar="NAMES",
+                   help="comma-separated sinks to consider (default: every registered sink; "
+                        "each starts only if its config enables it)")
+    p.add_argument("--status-line", choices=("auto", "tty", "plain", "off"), default="auto",
+                   help="live status: carriage-return updated (tty), a line every "
+                        f"{PLAIN_STATUS_PERIOD_S:g} s (plain), or none; auto picks by stdout")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop cleanly after S seconds (as on SIGTERM)")
+    add_sink_arguments(p)
+
+
+def format_status(doc: dict[str, Any]) -> str:
+    """The one-line live status from a :meth:`Daemon.snapshot` document."""
+    parts = [f"{doc['health']:<5}", f"{doc['link']:<9}",
+             f"{doc['rates']['estimates_hz']:6.0f} est/s"]
+    est = doc.get("estimate")
+    if est is not None:
+        x = est["x"]
+        nis = est["nis"]
+        parts.append(f"q1 {x[0]:+7.2f} q2 {x[2]:7.2f} mm lam {x[4]:.3f}")
+        c = doc["counters"]
+        nis_avg = c["nis_avg"]
+        parts.append(f"NIS {nis_avg:5.2f}/{c['dof_avg']:.1f}" if math.isfinite(nis_avg)
+                     else f"NIS {nis:5.2f}")
+    c = doc["counters"]
+    parts.append(f"crc {c['crc_errors']} lost {c['lost_frames']} reinit {c['reinits']}")
+    lp = doc["loop_us"]
+    if math.isfinite(lp["p50"]):
+        parts.append(f"loop {lp['p50']:.0f}/{lp['p99']:.0f} µs")
+    if doc["reasons"] and doc["health"] != "OK":
+        parts.append("; ".join(doc["reasons"]))
+    return " | ".join(parts)
+
+
+class StatusPrinter:
+    """Prints :func:`format_status`: rewritten in place on a TTY, else every few seconds."""
+
+    def __init__(self, out: TextIO, tty: bool, period_s: float = PLAIN_STATUS_PERIOD_S) -> None:
+        self.out = out
+        self.tty = tty
+        self.period_s = period_s
+        self._next = 0.0
+        self._width = 0
+        self._dirty = False
+
+    def __call__(self, doc: dict[str, Any]) -> None:
+        line = format_status(doc)
+        if self.tty:
+            pad = max(0, self._width - len(line))
+            self._width = len(line)
+            self.out.write("\r" + line + " " * pad)
+            self._dirty = True
+        else:
+            now = time.monotonic()
+            if now < self._next:
+                return
+            self._next = now + self.period_s
+            self.out.write(line + "\n")
+        self.out.flush()
+
+    def close(self) -> None:
+        if self._dirty:
+            self.out.write("\n")
+            self.out.flush()
+            self._dirty = False
+
+
+def run(args: argparse.Namespace) -> int:
+    from psn_daemon.config import load_config
+    from psn_daemon.config.board import board_config
+    from psn_daemon.daemon.runner import Daemon
+    from psn_daemon.daemon.status_server import default_socket_path
+    from psn_daemon.sinks.registry import build_sinks, close_sinks
+
+    cfg = load_config(args.config)
+    board = board_config(cfg)
+    sim = None
+    if args.sim is not None:
+        from psn_daemon.sim.board import SimBoard
+
+        sim = SimBoard(args.sim, cfg, fast=args.sim_fast, link=args.sim_link).start()
+        port = sim.port
+        log.info("simulated board (%s) on %s", args.sim, port)
+    else:
+        port = args.port or board.port
+        if not port:
+            raise ConfigError("no board port: give --port, --sim, or board.port in the config",
+                              path=str(args.config), key="board.port")
+    sock = args.status_socket or default_socket_path()
+    if sock.lower() == "none":
+        sock = None
+    mode = args.status_line
+    if mode == "auto":
+        mode = "tty" if sys.stdout.isatty() else "plain"
+    printer = StatusPrinter(sys.stdout, tty=mode == "tty") if mode != "off" else None
+    names = [n.strip() for n in args.sinks.split(",") if n.strip()] if args.sinks else None
+    try:
+        sinks = build_sinks(cfg, args, names)
+        daemon = Daemon(cfg, port, sinks=sinks, config_path=args.config, status_socket=sock,
+                        on_status=printer)
+    except BaseException:
+        if sim is not None:
+            sim.stop()
+        if "sinks" in locals():
+            close_sinks(sinks)
+        raise
+    if args.duration is not None:
+        daemon.on_status = _with_deadline(printer, args.duration, daemon.request_stop)
+    old = _install_signals(daemon)
+    try:
+        return daemon.run()
+    finally:
+        _restore_signals(old)
+        if printer is not None:
+            printer.close()
+        if sim is not None:
+            sim.stop()
+
+
+def _with_deadline(printer: StatusPrinter | None, duration_s: float | None,
+                   stop: Callable[[], None]) -> Callable[[dict[str, Any]], None] | None:
+    if duration_s is None:
+        return printer
+    end = time.monotonic() + duration_s
+
+    def on_status(doc: dict[str, Any]) -> None:
+        if printer is not None:
+            printer(doc)
+        if time.monotonic() >= end:
+            stop()
+
+    return on_status
+
+
+_Handler = Callable[[int, FrameType | None], Any] | int | None
+
+
+def _install_signals(daemon: Any) -> dict[int, _Handler]:
+    """SIGTERM/SIGINT stop, SIGHUP reloads; the handlers only set flags the loop polls."""
+    def stop(signum: int, frame: FrameType | None) -> None:
+        daemon.request_stop()
+
+    def reload(signum: int, frame: FrameType | None) -> None:
+        daemon.request_reload()
+
+    old: dict[int, _Handler] = {}
+    for sig, h in ((signal.SIGTERM, stop), (signal.SIGINT, stop), (signal.SIGHUP, reload)):
+        # ValueError: not the main thread (embedded use); the caller stops the daemon then.
+        with contextlib.suppress(ValueError):
+            old[sig] = signal.signal(sig, h)
+    return old
+
+
+def _restore_signals(old: dict[int, _Handler]) -> None:
+    for sig, h in old.items():
+        signal.signal(sig, h if h is not None else signal.SIG_DFL)
