@@ -47,7 +47,11 @@ _SPEC_NAME, _SPEC_MAJOR, _SPEC_MINOR = "psn-scenario", 1, 0
 
 #: Optional top-level sections parsed by other modules: name -> "module:function".
 #: Each function takes the section's :class:`Node` and returns a frozen dataclass.
-SCENARIO_SECTIONS: dict[str, str] = {}
+SCENARIO_SECTIONS: dict[str, str] = {
+    "board": "psn_daemon.sim.board_config:parse_board",
+    "faults": "psn_daemon.sim.faults:parse_faults",
+    "sweep": "psn_daemon.sim.sweep:parse_sweep",
+}
 
 DEFAULT_CONFIG = "../psn4.yaml"
 _CORE_KEYS = ("spec", "name", "description", "duration_s", "seed", "config", "trajectory",

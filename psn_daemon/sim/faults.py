@@ -1,0 +1,293 @@
+"""Fault injection of the simulated board: the scenario's ``faults:`` section and its injector.
+
+Registered in :data:`psn_daemon.sim.scenario.SCENARIO_SECTIONS`; absent means a faultless
+board. Times ``at_s``, ``from_s`` and ``until_s`` are scenario time (s since the host's first
+START, the clock of the scenario's trajectory); durations carry their unit.
+
+.. code-block:: yaml
+
+    faults:
+      seed: 7                     # of the fault RNG; default: the scenario's seed + 1
+      corrupt:                    # flip random bits in transmitted bytes
+        byte_rate: 1.0e-4         # probability per byte
+        from_s: 0.0               # optional window, scenario time
+        until_s: 30.0
+      drop:                       # frames generated (their seq consumed) but never sent
+        frame_rate: 0.01          # probability per frame
+        types: [samples]          # which frames: samples, truth, status, log, all (default samples)
+        from_s: 0.0
+        until_s: null
+      stalls:                     # nothing leaves the board for a while
+        - {at_s: 2.0, duration_ms: 300, buffered: false}
+      disconnects:                # the pty closes, as on a USB unplug
+        - {at_s: 5.0, reconnect_after_s: 1.0}   # null or absent: stays unplugged
+      reboots:                    # watchdog reset: seq restarts at 0, the µs clock jumps
+        - {at_s: 8.0, resume: false}            # resume: streaming resumes without a START
+      garbage_at_boot_bytes: 64   # random bytes sent before the first frame after each boot
+
+Semantics, each visible on the wire:
+
+- ``corrupt``: each transmitted byte is XORed with a random non-zero mask with probability
+  ``byte_rate`` (CRC/COBS errors at the host, salvage of neighbouring frames).
+- ``drop``: a dropped frame still consumes its sequence number (the host sees a seq gap).
+- ``stalls``: for ``duration_ms`` of wall-clock time nothing is written (real and fast mode
+  alike, so host read timeouts can be tested); with ``buffered: false`` the firmware also misses
+  its sweeps (STATUS.overruns grows, SAMPLES timestamps jump, seq does not skip); with
+  ``buffered: true`` the sweeps are taken and delivered in a burst afterwards.
+- ``disconnects``: the pseudo-terminal is closed; pyserial on the host side then raises
+  ``SerialException`` on its next read, exactly as on a USB unplug. After
+  ``reconnect_after_s`` (wall clock) a new pty appears (re-pointing the ``--link`` symlink)
+  and, as a bus-powered board does on re-plug, the board boots afresh.
+- ``reboots``: the board restarts: seq from 0, the µs counter from ``board.clock.start_us``,
+  idle unless ``resume``; a LOG ``boot`` frame announces it.
+- ``garbage_at_boot_bytes``: the bootloader's noise, sent before the first frame after each
+  boot (at first power-up: before the reply to the host's first command).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from psn_daemon.config.validate import Fields, Node
+
+log = logging.getLogger(__name__)
+
+FRAME_KINDS = ("samples", "truth", "status", "log", "reply")
+_TYPES_CHOICES = (*FRAME_KINDS, "all")
+
+
+@dataclass(frozen=True)
+class Window:
+    """A scenario-time window ``[from_s, until_s)``, s; ``until_s`` None is open-ended."""
+
+    from_s: float = 0.0
+    until_s: float | None = None
+
+    def contains(self, t_s: float) -> bool:
+        return t_s >= self.from_s and (self.until_s is None or t_s < self.until_s)
+
+
+@dataclass(frozen=True)
+class CorruptFault:
+    """Per-byte bit flips with probability ``byte_rate`` inside ``window``."""
+
+    byte_rate: float
+    window: Window = field(default_factory=Window)
+
+
+@dataclass(frozen=True)
+class DropFault:
+    """Frames of ``kinds`` dropped with probability ``frame_rate`` inside ``window``."""
+
+    frame_rate: float
+    kinds: frozenset[str] = frozenset({"samples"})
+    window: Window = field(default_factory=Window)
+
+
+@dataclass(frozen=True)
+class StallFault:
+    """No output for ``duration_ms`` (ms, wall clock) from scenario time ``at_s``."""
+
+    at_s: float
+    duration_ms: float
+    buffered: bool = False
+
+
+@dataclass(frozen=True)
+class DisconnectFault:
+    """Close the pty at ``at_s``; reopen a new one ``reconnect_after_s`` (s, wall clock) later."""
+
+    at_s: float
+    reconnect_after_s: float | None = None
+
+
+@dataclass(frozen=True)
+class RebootFault:
+    """Reset the board at ``at_s``; ``resume`` restarts streaming at the old rate unasked."""
+
+    at_s: float
+    resume: bool = False
+
+
+@dataclass(frozen=True)
+class FaultsConfig:
+    """The parsed ``faults:`` section; the default injects nothing."""
+
+    seed: int | None = None
+    corrupt: CorruptFault | None = None
+    drop: DropFault | None = None
+    stalls: tuple[StallFault, ...] = ()
+    disconnects: tuple[DisconnectFault, ...] = ()
+    reboots: tuple[RebootFault, ...] = ()
+    garbage_at_boot_bytes: int = 0
+
+    @property
+    def any(self) -> bool:
+        return bool(self.corrupt or self.drop or self.stalls or self.disconnects or self.reboots
+                    or self.garbage_at_boot_bytes)
+
+
+# -- parsing --------------------------------------------------------------------------------------
+
+
+def parse_faults(node: Node) -> FaultsConfig:
+    """Parse the ``faults:`` section; ``{}`` or null gives no faults.
+
+    :raises ConfigError: naming the file, the key path and the expectation.
+    """
+    if node.value is None:
+        return FaultsConfig()
+    f = node.mapping(optional=("seed", "corrupt", "drop", "stalls", "disconnects", "reboots",
+                               "garbage_at_boot_bytes"))
+    kw: dict[str, object] = {}
+    if (n := f.opt("seed")) is not None:
+        kw["seed"] = n.as_int(lo=0)
+    if (n := f.opt("corrupt")) is not None:
+        cf = n.mapping(required=("byte_rate",), optional=("from_s", "until_s"))
+        kw["corrupt"] = CorruptFault(
+            byte_rate=cf.get("byte_rate").as_float(lo=0.0, hi=1.0, unit="probability per byte"),
+            window=_window(cf))
+    if (n := f.opt("drop")) is not None:
+        df = n.mapping(required=("frame_rate",), optional=("types", "from_s", "until_s"))
+        kinds: frozenset[str] = frozenset({"samples"})
+        if (tn := df.opt("types")) is not None:
+            names = [it.as_str(choices=_TYPES_CHOICES) for it in tn.sequence(min_len=1)]
+            kinds = frozenset(FRAME_KINDS) if "all" in names else frozenset(names)
+        kw["drop"] = DropFault(
+            frame_rate=df.get("frame_rate").as_float(lo=0.0, hi=1.0, unit="probability per frame"),
+            kinds=kinds, window=_window(df))
+    if (n := f.opt("stalls")) is not None:
+        out = []
+        for it in n.sequence():
+            sf = it.mapping(required=("at_s", "duration_ms"), optional=("buffered",))
+            out.append(StallFault(
+                at_s=_at(sf), duration_ms=sf.get("duration_ms").as_float(lo=0.0, hi=600_000.0, unit="ms"),
+                buffered=sf.get("buffered").as_bool() if sf.opt("buffered") is not None else False))
+        kw["stalls"] = tuple(sorted(out, key=lambda s: s.at_s))
+    if (n := f.opt("disconnects")) is not None:
+        outd = []
+        for it in n.sequence():
+            df2 = it.mapping(required=("at_s",), optional=("reconnect_after_s",))
+            rn = df2.opt("reconnect_after_s")
+            outd.append(DisconnectFault(
+                at_s=_at(df2),
+                reconnect_after_s=None if rn is None else rn.as_float(lo=0.0, hi=3600.0, unit="s")))
+        kw["disconnects"] = tuple(sorted(outd, key=lambda s: s.at_s))
+    if (n := f.opt("reboots")) is not None:
+        outr = []
+        for it in n.sequence():
+            rf = it.mapping(required=("at_s",), optional=("resume",))
+            outr.append(RebootFault(
+                at_s=_at(rf), resume=rf.get("resume").as_bool() if rf.opt("resume") is not None else False))
+        kw["reboots"] = tuple(sorted(outr, key=lambda s: s.at_s))
+    if (n := f.opt("garbage_at_boot_bytes")) is not None:
+        kw["garbage_at_boot_bytes"] = n.as_int(lo=0, hi=1 << 20)
+    return FaultsConfig(**kw)  # type: ignore[arg-type]
+
+
+def _at(f: Fields) -> float:
+    return f.get("at_s").as_float(lo=0.0, hi=1e6, unit="s, scenario time")
+
+
+def _window(f: Fields) -> Window:
+    lo = f.get("from_s").as_float(lo=0.0, unit="s") if f.opt("from_s") is not None else 0.0
+    hi = None
+    if (n := f.opt("until_s")) is not None:
+        hi = n.as_float(lo=0.0, unit="s")
+        if hi <= lo:
+            raise n.error(f"expected until_s > from_s ({lo} s), got {hi}")
+    return Window(lo, hi)
+
+
+# -- injection ------------------------------------------------------------------------------------
+
+
+@dataclass
+class FaultCounters:
+    """What the injector did (for tests and the simulator's exit summary)."""
+
+    bytes_corrupted: int = 0
+    frames_dropped: int = 0
+    stalls: int = 0
+    disconnects: int = 0
+    reconnects: int = 0
+    reboots: int = 0
+    garbage_bytes: int = 0
+
+
+Event = StallFault | DisconnectFault | RebootFault
+
+
+class FaultInjector:
+    """Applies a :class:`FaultsConfig`; stateful (which timed events fired), no I/O.
+
+    :param cfg: the faults.
+    :param rng: the fault RNG (independent of the electronics' noise, so adding a fault does not
+        change the noise of a run).
+    """
+
+    def __init__(self, cfg: FaultsConfig, rng: np.random.Generator) -> None:
+        self.cfg = cfg
+        self.rng = rng
+        self.counters = FaultCounters()
+        events: list[Event] = [*cfg.stalls, *cfg.disconnects, *cfg.reboots]
+        self._events = sorted(events, key=lambda e: e.at_s)
+        self._next = 0
+
+    def next_event_s(self) -> float | None:
+        """Scenario time of the next timed event not yet fired, s, or None."""
+        return self._events[self._next].at_s if self._next < len(self._events) else None
+
+    def due(self, t_s: float) -> list[Event]:
+        """The timed events whose time has come at scenario time ``t_s`` (each returned once)."""
+        out: list[Event] = []
+        while self._next < len(self._events) and self._events[self._next].at_s <= t_s:
+            ev = self._events[self._next]
+            self._next += 1
+            out.append(ev)
+            if isinstance(ev, StallFault):
+                self.counters.stalls += 1
+            elif isinstance(ev, DisconnectFault):
+                self.counters.disconnects += 1
+            else:
+                self.counters.reboots += 1
+            log.info("fault at t=%.3f s: %s", t_s, ev)
+        return out
+
+    def drop(self, kind: str, t_s: float) -> bool:
+        """Whether to drop one frame of ``kind`` (one of :data:`FRAME_KINDS`) at ``t_s``."""
+        d = self.cfg.drop
+        if d is None or kind not in d.kinds or not d.window.contains(t_s) or d.frame_rate <= 0:
+            return False
+        if self.rng.random() < d.frame_rate:
+            self.counters.frames_dropped += 1
+            return True
+        return False
+
+    def corrupt(self, data: bytes, t_s: float) -> bytes:
+        """``data`` with random bit flips at the configured per-byte rate (unchanged outside
+        the window)."""
+        c = self.cfg.corrupt
+        if c is None or c.byte_rate <= 0 or not data or not c.window.contains(t_s):
+            return data
+        n = self.rng.binomial(len(data), c.byte_rate)
+        if n == 0:
+            return data
+        buf = bytearray(data)
+        idx = self.rng.choice(len(buf), size=min(n, len(buf)), replace=False)
+        masks = self.rng.integers(1, 256, size=idx.size)
+        for i, m in zip(idx.tolist(), masks.tolist(), strict=True):
+            buf[i] ^= m
+        self.counters.bytes_corrupted += int(idx.size)
+        return bytes(buf)
+
+    def garbage(self) -> bytes:
+        """The boot-time garbage burst (random bytes, zeros included), possibly empty."""
+        n = self.cfg.garbage_at_boot_bytes
+        if n <= 0:
+            return b""
+        self.counters.garbage_bytes += n
+        return self.rng.integers(0, 256, size=n, dtype=np.uint8).tobytes()
