@@ -1,0 +1,158 @@
+#!/usr/bin/env python3
+"""Benchmark one EKF predict+update (eqs. (3)-(5)): psn's plain and fast EKF against filterpy.
+
+All implementations run in the same process on the same data: a programmatic fan layout of m
+sensors (``psn_daemon.model.layouts.fan_config``) watching the paper's Sec. 4.3 motion at a
+jittered 1 kHz. filterpy's ``ExtendedKalmanFilter`` gets the same h(x) and H(x) the plain EKF
+uses (``psn_daemon.model.measurement.measure``), and per step the same tau-dependent Phi and Q.
+The implementations take turns in rounds over the data so that machine noise hits all alike.
+
+Prints median and p99 per step (µs) and the ratios filterpy / psn. Targets: fast >= 5x filterpy
+at m = 4, never slower at m = 64.
+
+    .venv/bin/python tools/bench_ekf.py [--steps 2000] [--rounds 5] [--m 4 16 64]
+    .venv/bin/python tools/bench_ekf.py --soak 1000000      # P symmetric and PD after 1e6 steps
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+# One BLAS thread for every implementation: with more, small numpy products sometimes wait a
+# scheduler quantum for a helper thread on a busy 2-core machine (multi-ms p99 for everyone).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from filterpy.kalman import ExtendedKalmanFilter
+
+from psn_daemon.config.types import PsnConfig
+from psn_daemon.estimation.ekf import Ekf
+from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
+from psn_daemon.estimation.tuning import process_noise, transition
+from psn_daemon.model.layouts import fan_config, synthetic_signals
+from psn_daemon.model.measurement import SensorArray, measure
+
+Stepper = Callable[[float, np.ndarray], object]
+
+
+def _filterpy(cfg: PsnConfig) -> Stepper:
+    arr = SensorArray.from_config(cfg)
+    f = ExtendedKalmanFilter(dim_x=5, dim_z=arr.m)
+    f.x = np.array(cfg.filter.x0, dtype=float)
+    f.P = np.diag(cfg.filter.p0).astype(float)
+    f.R = np.diag(cfg.r_diag())
+    pn = cfg.filter.process_noise
+
+    def hx(x: np.ndarray) -> np.ndarray:
+        return measure(x, arr).h
+
+    def HJ(x: np.ndarray) -> np.ndarray:
+        return measure(x, arr).H
+
+    last = [math.nan]
+
+    def step(t: float, y: np.ndarray) -> object:
+        tau = 0.0 if math.isnan(last[0]) else t - last[0]
+        last[0] = t
+        if tau > 0.0:
+            f.F = transition(tau)
+            f.Q = process_noise(pn, tau)
+            f.predict()
+        f.update(y, HJ, hx)
+        return f.x
+
+    return step
+
+
+def _steppers(cfg: PsnConfig) -> dict[str, Stepper]:
+    plain = Ekf(cfg)
+    fast = FastEkf(cfg)
+    fast_full = FastEkf(cfg)
+    out = StepOut(len(cfg.sensors))
+    return {
+        "filterpy": _filterpy(cfg),
+        "plain": plain.step,
+        f"fast[{fast.mode}].step_into": lambda t, y: fast.step_into(t, y, out),
+        f"fast[{fast.mode}].step": fast_full.step,
+    }
+
+
+def bench(m: int, steps: int, rounds: int) -> dict[str, np.ndarray]:
+    cfg = fan_config(m)
+    t, y, _ = synthetic_signals(cfg, steps * rounds, seed=m)
+    steppers = _steppers(cfg)
+    times: dict[str, list[float]] = {k: [] for k in steppers}
+    clock = time.perf_counter_ns
+    for r in range(rounds):
+        sl = range(r * steps, (r + 1) * steps)
+        for name, step in steppers.items():
+            acc = times[name]
+            for k in sl:
+                tk, yk = float(t[k]), y[k]
+                t0 = clock()
+                step(tk, yk)
+                acc.append(clock() - t0)
+    return {k: np.asarray(v[steps // 10:]) * 1e-3 for k, v in times.items()}   # µs, warm
+
+
+def soak(n: int, m: int = 4) -> int:
+    """Run the fast EKF n steps on noisy data and check that P stays symmetric and PD."""
+    cfg = fan_config(m)
+    chunk = 20_000
+    f = FastEkf(cfg)
+    out = StepOut(m)
+    worst_asym = 0.0
+    min_eig = math.inf
+    done = 0
+    t_chunk, y_chunk, _ = synthetic_signals(cfg, chunk, seed=1)    # reused, shifted in time
+    t0 = time.perf_counter()
+    while done < n:
+        k = min(chunk, n - done)
+        t = t_chunk + done * 1e-3
+        for i in range(k):
+            f.step_into(float(t[i]), y_chunk[i], out)
+        P = out.P
+        worst_asym = max(worst_asym, float(np.abs(P - P.T).max()))
+        min_eig = min(min_eig, float(np.linalg.eigvalsh(P).min()))
+        done += k
+    dt = time.perf_counter() - t0
+    ok = worst_asym == 0.0 and min_eig > 0.0 and np.isfinite(f.P).all()
+    print(f"soak: {n} steps, m={m}, {dt:.1f} s ({dt / n * 1e6:.1f} µs/step); "
+          f"max |P - P^T| = {worst_asym:.1e}, min eig(P) = {min_eig:.3e}; "
+          f"out_of_model={f.n_out_of_model} rejected={f.n_rejected}: {'OK' if ok else 'FAIL'}")
+    return 0 if ok else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=2000, help="steps per round")
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--m", type=int, nargs="+", default=[4, 16, 64])
+    ap.add_argument("--soak", type=int, default=0, help="instead: run N steps and check P")
+    a = ap.parse_args(argv)
+    if a.soak:
+        return soak(a.soak)
+    print(f"{'m':>3} {'implementation':<26} {'median µs':>10} {'p99 µs':>9} "
+          f"{'filterpy/this (median)':>23} {'(p99)':>7}")
+    for m in a.m:
+        res = bench(m, a.steps, a.rounds)
+        fp = res["filterpy"]
+        fp_med, fp_p99 = float(np.median(fp)), float(np.percentile(fp, 99))
+        for name, v in res.items():
+            med, p99 = float(np.median(v)), float(np.percentile(v, 99))
+            print(f"{m:>3} {name:<26} {med:>10.1f} {p99:>9.1f} {fp_med / med:>22.2f}x "
+                  f"{fp_p99 / p99:>6.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
