@@ -1,0 +1,281 @@
+"""The rerun sink, fed directly with known estimates: what lands in the .rrd, late viewers,
+bad settings. The daemon-level tests (sim board, SIGTERM) are in test_rerun_daemon.py."""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from psn_daemon.config.loader import load_config, loads_config
+from psn_daemon.config.rerun import RerunConfig, add_rerun_arguments, settings_from
+from psn_daemon.config.types import STATE_NAMES, PsnConfig
+from psn_daemon.errors import ConfigError
+from psn_daemon.messages import Estimate, EstimateFlag, Health
+from psn_daemon.model.measurement import SensorArray, measure
+from psn_daemon.sinks import rerun_sink
+from psn_daemon.sinks.base import StepDetail
+from psn_daemon.sinks.rerun_sink import RerunSink
+from psn_daemon.viz import geometry, style
+from psn_daemon.viz.rrd_read import n_blueprints, read_rrd
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "config" / "psn4.yaml"
+T0_US = 3_000_000_007          # a board clock well past a u32 wrap, odd to catch rounding
+
+
+@pytest.fixture(autouse=True)
+def _strict() -> None:
+    rr.set_strict_mode(True)
+
+
+@pytest.fixture(scope="module")
+def cfg() -> PsnConfig:
+    return load_config(CONFIG)
+
+
+def make_run(cfg: PsnConfig, n: int, seed: int = 1):
+    """n estimates at 1 kHz with details, plus truth, around a cylinder moving in G."""
+    arr = SensorArray.from_config(cfg)
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        t = k * 1e-3
+        xt = np.array([6 * np.sin(3 * t), 18 * np.cos(3 * t), 85 + 20 * np.sin(2 * t),
+                       40 * np.cos(2 * t), 1.0])
+        x = xt + rng.normal(0, [0.3, 3, 0.5, 3, 0.01])
+        A = rng.normal(size=(5, 5))
+        P = A @ A.T * 0.1 + np.eye(5)
+        m = measure(x, arr)
+        y = measure(xt, arr).h + rng.normal(0, 1, arr.m)
+        gain = np.full(arr.m, 1 if k < n // 2 else 2, dtype=np.int64)   # one gain switch per sensor
+        gated = np.zeros(arr.m, bool)
+        if k == n // 3:
+            gated[1] = True
+        est = Estimate(seq=k, t_board_us=T0_US + 1000 * k, t_host_ns=k, x=x, P=P,
+                       nis=float(rng.chisquare(4)), n_used=4 - int(gated.sum()), health=Health.OK,
+                       flags=EstimateFlag.REINIT if k == 0 else EstimateFlag.NONE)
+        det = StepDetail(counts=(y * 40).astype(np.int64), gain_idx=gain, signal=y, h_pred=m.h,
+                         innovation=y - m.h, used=~gated, out_of_model=~m.valid, gated=gated,
+                         loop_us=float(20 + k % 7))
+        out.append((est, det, xt))
+    return out
+
+
+def feed(sink: RerunSink, run) -> None:
+    for est, det, xt in run:
+        sink.on_estimate(est, det)
+        sink.on_truth(est.t_board_us, xt)
+
+
+def test_file_holds_every_estimate_exactly(tmp_path: Path, cfg: PsnConfig) -> None:
+    path = tmp_path / "run.rrd"
+    run = make_run(cfg, 600)
+    sink = RerunSink(RerunConfig(rrd=str(path)), cfg, announce=lambda s: None)
+    sink.on_event(None, "INFO", "connected to /dev/pts/3")     # before any board time
+    feed(sink, run[:300])
+    sink.on_event(None, "WARN", "board re-handshake")
+    time.sleep(0.06)                                            # let the logger thread batch
+    feed(sink, run[300:])
+    sink.close()
+    sink.close()                                                # idempotent
+
+    d = read_rrd(path)
+    t_ns = np.array([e.t_board_us for e, _, _ in run], dtype=np.int64) * 1000
+    X = np.stack([e.x for e, _, _ in run])
+    P = np.stack([e.P for e, _, _ in run])
+    for j, name in enumerate(STATE_NAMES):
+        rows = d[style.state_path(name)]
+        np.testing.assert_array_equal(rows["t"], t_ns)
+        v = np.array(rows["Scalars:scalars"])
+        np.testing.assert_array_equal(v[:, 0], X[:, j])                      # same values, bit for bit
+        np.testing.assert_allclose(v[:, 1] - v[:, 0], 2 * np.sqrt(P[:, j, j]), rtol=1e-12)
+        truth = d[style.truth_path(name)]
+        np.testing.assert_array_equal(truth["t"], t_ns)
+        np.testing.assert_array_equal(np.array(truth["Scalars:scalars"])[:, 0],
+                                      np.stack([xt for _, _, xt in run])[:, j])
+    nis = np.array(d[style.NIS]["Scalars:scalars"])
+    np.testing.assert_array_equal(nis[:, 0], [e.nis for e, _, _ in run])
+    assert np.isclose(nis[0, 1], 9.4877, atol=1e-3)              # chi2 95 % with 4 dof
+    np.testing.assert_allclose(np.array(d[style.TRACE_P]["Scalars:scalars"])[:, 0],
+                               np.trace(P, axis1=1, axis2=2))
+    sig = np.array(d[style.sensor_path("s2")]["Scalars:scalars"])
+    np.testing.assert_array_equal(sig[:, 0], [det.signal[1] for _, det, _ in run])
+    np.testing.assert_array_equal(sig[:, 1], [det.h_pred[1] for _, det, _ in run])
+    assert len(d[style.COUNTS]["t"]) == len(d[style.GAIN]["t"]) == len(d[style.LOOP_US]["t"]) == 600
+
+    # Entity paths and the blueprint.
+    expected = {style.EST_OUTLINE, style.EST_CENTRE, style.EST_COV, style.EST_TRAIL, style.TRUTH_OUTLINE,
+                style.SENSOR_HITS, style.INNOVATION, style.EVENTS, style.HEALTH, style.N_USED,
+                style.SENSORS + "#static", style.SENSOR_LOS + "#static", style.PALM + "#static",
+                style.FRAME_G + "#static"}
+    assert expected <= set(d), expected - set(d)
+    assert n_blueprints(path) == 1
+    # The gripper view: ~30 Hz redraws, the last outline centred on an estimate, radius r.
+    outl = d[style.EST_OUTLINE]
+    assert 15 <= len(outl["t"]) <= 20
+    i = int(np.searchsorted(t_ns, outl["t"][-1]))
+    strip = np.array(outl["LineStrips2D:strips"][-1][0])
+    np.testing.assert_allclose(np.hypot(strip[:, 0] - X[i, 0], strip[:, 1] - X[i, 2]),
+                               cfg.object.radius, rtol=1e-5)
+    # The 2σ ellipse: every point at Mahalanobis distance 2 under the (q1, q2) block of P.
+    cov = d[style.EST_COV]
+    i = int(np.searchsorted(t_ns, cov["t"][-1]))
+    pts = np.array(cov["LineStrips2D:strips"][-1][0]) - X[i, [0, 2]]
+    P2 = P[i][np.ix_([0, 2], [0, 2])]
+    np.testing.assert_allclose(np.einsum("ni,ij,nj->n", pts, np.linalg.inv(P2), pts), 4.0, rtol=1e-4)
+
+    # Events: the untimed ones take the board time around them; derived gain switches and gating.
+    ev = d[style.EVENTS]
+    texts = [r[0] for r in ev["TextLog:text"]]
+    times = dict(zip(texts, ev["t"], strict=True))
+    assert times["connected to /dev/pts/3"] == t_ns[0]
+    assert t_ns[0] < times["board re-handshake"] <= t_ns[-1]
+    assert sum("gain switch" in t for t in texts) == 4       # one per sensor
+    assert "gain switch s1: 1 → 2" in texts
+    assert times["s2 gated out (Mahalanobis gate)"] == t_ns[200]
+    assert [r[0] for r in ev["TextLog:level"]][texts.index("board re-handshake")] == "WARN"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _rerun_exe() -> str:
+    exe = Path(sys.executable).parent / "rerun"
+    return str(exe) if exe.exists() else (shutil.which("rerun") or "rerun")
+
+
+def test_late_viewer_receives_history_and_live_data(tmp_path: Path, cfg: PsnConfig) -> None:
+    port = _free_port()
+    run = make_run(cfg, 1000, seed=2)
+    lines: list[str] = []
+    sink = RerunSink(RerunConfig(serve=True, port=port, server_memory_limit="32MB"), cfg,
+                     announce=lines.append)
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    assert any(f"rerun --connect {url}" in s for s in lines)    # the exact command is printed
+    feed(sink, run[:500])
+    time.sleep(0.2)
+    out = tmp_path / "dl"
+    proc = subprocess.Popen([_rerun_exe(), "download", "-o", str(out), url],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 20
+        f = out / "output.rrd"
+        while time.monotonic() < deadline and (not f.exists() or f.stat().st_size < 50_000):
+            time.sleep(0.1)
+        assert f.exists(), "rerun download never wrote anything"
+        feed(sink, run[500:])                                  # live, after the viewer attached
+        time.sleep(1.0)
+        sink.close()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.terminate()
+            proc.wait(timeout=5)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    d = read_rrd(f)
+    t_ns = np.array([e.t_board_us for e, _, _ in run], dtype=np.int64) * 1000
+    np.testing.assert_array_equal(d[style.state_path("q2")]["t"], t_ns)    # history + live, no gap
+    np.testing.assert_array_equal(np.array(d[style.state_path("q2")]["Scalars:scalars"])[:, 0],
+                                  [e.x[2] for e, _, _ in run])
+    assert n_blueprints(f) == 1 and style.SENSORS + "#static" in d
+
+
+def test_busy_port_falls_back_to_the_file(tmp_path: Path, cfg: PsnConfig) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = busy.getsockname()[1]
+        sink = RerunSink(RerunConfig(rrd=str(tmp_path / "a.rrd"), serve=True, port=port), cfg,
+                         announce=lambda s: None)
+        assert sink.active and sink.url is None
+        assert any(f"127.0.0.1:{port}" in p and "in use" in p for p in sink.problems), sink.problems
+        feed(sink, make_run(cfg, 50))
+        sink.close()
+    assert len(read_rrd(tmp_path / "a.rrd")[style.state_path("q1")]["t"]) == 50
+
+
+def test_unwritable_path_keeps_the_server(tmp_path: Path, cfg: PsnConfig) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    sink = RerunSink(RerunConfig(rrd=str(blocker / "x.rrd"), serve=True, port=0), cfg,
+                     announce=lambda s: None)
+    assert sink.active and sink.url is not None and sink.rrd_path is None
+    assert any("cannot record to" in p for p in sink.problems)
+    feed(sink, make_run(cfg, 20))
+    sink.close()
+
+
+def test_nothing_works_means_no_sink(tmp_path: Path, cfg: PsnConfig, caplog) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    ns = argparse.Namespace(rrd=str(blocker / "x.rrd"))
+    assert rerun_sink.create(cfg, ns) is None
+    assert "runs without rerun" in caplog.text
+    assert rerun_sink.create(cfg, None) is None                  # not asked for: silently off
+
+
+def test_spawn_without_display_fails_fast(tmp_path: Path, cfg: PsnConfig, monkeypatch) -> None:
+    for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(k, raising=False)
+    t0 = time.monotonic()
+    sink = RerunSink(RerunConfig(rrd=str(tmp_path / "s.rrd"), spawn_viewer=True, port=0), cfg,
+                     announce=lambda s: None)
+    assert time.monotonic() - t0 < 2.0
+    assert sink.active and sink.url is not None                  # spawn implies the server
+    assert any("no display" in p for p in sink.problems), sink.problems
+    feed(sink, make_run(cfg, 20))
+    sink.close()
+    assert len(read_rrd(tmp_path / "s.rrd")[style.state_path("q1")]["t"]) == 20
+
+
+def test_offline_sink_writes_in_the_callers_thread(tmp_path: Path, cfg: PsnConfig) -> None:
+    path = tmp_path / "replay.rrd"
+    sink = RerunSink.offline(path, cfg)
+    assert sink._thread is None
+    feed(sink, make_run(cfg, 450))
+    sink.close()
+    assert len(read_rrd(path)[style.state_path("lambda")]["t"]) == 450
+
+
+def test_cli_overrides_and_config_section(cfg: PsnConfig) -> None:
+    p = argparse.ArgumentParser()
+    add_rerun_arguments(p)
+    base = RerunConfig(rrd="cfg.rrd", port=9000)
+    s = settings_from(base, p.parse_args(["--rerun-serve", "--rerun-bind", "0.0.0.0"]))
+    assert (s.rrd, s.serve, s.port, s.bind) == ("cfg.rrd", True, 9000, "0.0.0.0")
+    s = settings_from(base, p.parse_args(["--rerun-serve", "9100", "--rrd", "x.rrd", "--web-viewer", "9191"]))
+    assert (s.rrd, s.port, s.web_viewer_port, s.needs_server) == ("x.rrd", 9100, 9191, True)
+    assert not settings_from(None, p.parse_args([])).active
+    with pytest.raises(ValueError, match="IP address"):
+        settings_from(base, p.parse_args(["--rerun-bind", "localhost:9"]))
+
+    text = CONFIG.read_text() + "\nrerun:\n  rrd: out.rrd\n  serve: true\n  port: 9877\n"
+    r = loads_config(text).sections["rerun"]
+    assert (r.rrd, r.serve, r.port, r.bind) == ("out.rrd", True, 9877, "127.0.0.1")
+    for bad, msg in (("  bind: everywhere\n", "IP address"), ("  server_memory_limit: lots\n", "64MB"),
+                     ("  port: 70000\n", "65535"), ("  sreve: true\n", "did you mean 'serve'")):
+        with pytest.raises(ConfigError, match=msg):
+            loads_config(CONFIG.read_text() + "\nrerun:\n" + bad)
+
+
+def test_geometry_helpers(cfg: PsnConfig) -> None:
+    arr = SensorArray.from_config(cfg)
+    hits, ok = geometry.los_hits(arr, np.array([0.0, 90.0]))
+    assert ok.all()
+    np.testing.assert_allclose(np.hypot(hits[:, 0], hits[:, 1] - 90.0), cfg.object.radius)
+    seg, alpha = geometry.trail_segments(np.arange(10.0).reshape(5, 2))
+    assert seg.shape == (4, 2, 2) and alpha[0] < alpha[-1]
