@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 from psn_daemon.config.validate import Node
 
@@ -76,3 +77,11 @@ def parse_record(node: Node) -> RecordConfig:
             else d.compression)
     return RecordConfig(enabled=enabled, path=path, rotate_mb=rotate, chunk_kb=chunk,
                         flush_s=flush, compression=comp)
+
+
+def add_run_arguments(parser: Any) -> None:
+    """``psn-daemon run --record PATH`` (registered in ``sinks.registry.SINK_ARGUMENTS``)."""
+    parser.add_argument(
+        "--record", default=None, metavar="PATH",
+        help="record the raw log (MCAP) whatever record.enabled says: a file name template "
+             "({time}, {index}) or a directory ending in '/' (default names inside)")

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 from psn_daemon.config.validate import Node
 
@@ -94,3 +95,9 @@ def parse_stream(node: Node) -> StreamConfig:
             raise dn.error("duplicate destination")
         dests = tuple(parsed)
     return StreamConfig(enabled=enabled, destinations=dests)
+
+
+def add_run_arguments(parser: Any) -> None:
+    """``psn-daemon run --no-stream`` (registered in ``sinks.registry.SINK_ARGUMENTS``)."""
+    parser.add_argument("--no-stream", action="store_true",
+                        help="do not send estimates to the stream destinations")

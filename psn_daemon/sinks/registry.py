@@ -35,7 +35,10 @@ SINKS: dict[str, str] = {
 
 #: name -> "module:function" adding a sink's own options to ``psn-daemon run``'s parser
 #: (``function(parser)``); point it at a light module, since every CLI start imports it.
-SINK_ARGUMENTS: dict[str, str] = {}
+SINK_ARGUMENTS: dict[str, str] = {
+    "udp_stream": "psn_daemon.config.stream:add_run_arguments",
+    "recorder": "psn_daemon.config.record:add_run_arguments",
+}
 
 ENTRY_POINT_GROUP = "psn.sinks"
 
