@@ -31,6 +31,7 @@ SinkFactory = Callable[[Any, Any], Sink | None]
 SINKS: dict[str, str] = {
     "udp_stream": "psn_daemon.sinks.udp_stream:create",
     "recorder": "psn_daemon.sinks.recorder:create",
+    "rerun": "psn_daemon.sinks.rerun_sink:create",
 }
 
 #: name -> "module:function" adding a sink's own options to ``psn-daemon run``'s parser
@@ -38,6 +39,7 @@ SINKS: dict[str, str] = {
 SINK_ARGUMENTS: dict[str, str] = {
     "udp_stream": "psn_daemon.config.stream:add_run_arguments",
     "recorder": "psn_daemon.config.record:add_run_arguments",
+    "rerun": "psn_daemon.config.rerun:add_rerun_arguments",
 }
 
 ENTRY_POINT_GROUP = "psn.sinks"
