@@ -147,9 +147,13 @@ def find_embedded(seg: bytes, start: int = 0, *, skip_whole: bool = False) -> tu
             limit = min(n, s + MAX_ENCODED)
             while e <= limit:
                 if not (skip_whole and s == 0 and e == n) and e - s >= _MIN_RAW:
-                    res = decode_segment(seg[s:e])
-                    if type(res) is Frame:
-                        return s, e, res
+                    # The chain landed on e, so seg[s:e] is well-formed COBS: check the CRC
+                    # cheaply before building a frame (or an error object).
+                    cand = seg[s:e]
+                    if not _crc(_cobs_decode(cand), CRC_INIT):
+                        res = decode_segment(cand)
+                        if type(res) is Frame:
+                            return s, e, res
                 if e == n:
                     break
                 e += seg[e]

@@ -155,6 +155,7 @@ class StreamDecoder:
         self.seq = SeqTracker()
         self.raise_on_version_mismatch = raise_on_version_mismatch
         self._pending = b""
+        self._backlog = False
 
     @property
     def pending_bytes(self) -> int:
@@ -171,6 +172,7 @@ class StreamDecoder:
     def reset(self) -> None:
         """Drop buffered bytes and the sequence state (after reopening the port); keeps stats."""
         self._pending = b""
+        self._backlog = False
         self.seq.reset()
 
     def feed(self, chunk: bytes) -> list[Frame]:
@@ -184,16 +186,18 @@ class StreamDecoder:
         """
         st = self.stats
         st.bytes += len(chunk)
-        data = self._pending + bytes(chunk) if self._pending else bytes(chunk)
+        chunk = bytes(chunk)
+        if 0 not in chunk and not self._backlog:  # mid-frame: just buffer, no re-splitting
+            self._pending += chunk
+            if len(self._pending) > MAX_ENCODED:
+                self._trim()
+            return []
+        data = self._pending + chunk if self._pending else chunk
+        self._backlog = False
         parts = data.split(b"\x00")
-        pending = parts.pop()
-        if len(pending) > MAX_ENCODED:
-            cut = len(pending) - MAX_ENCODED
-            st.oversize += 1
-            st.garbage_bytes += cut
-            log.debug("%d bytes without a delimiter; dropped the oldest %d", len(pending), cut)
-            pending = pending[cut:]
-        self._pending = pending
+        self._pending = parts.pop()
+        if len(self._pending) > MAX_ENCODED:
+            self._trim()
         out: list[Frame] = []
         update = self.seq.update
         for i, seg in enumerate(parts):
@@ -215,6 +219,7 @@ class StreamDecoder:
                     rest = parts[i + 1:]
                     if rest:
                         self._pending = b"\x00".join(rest) + b"\x00" + self._pending
+                        self._backlog = True  # complete frames wait in _pending
                     st.frames += len(out)
                     st.seq_resets, st.duplicates = self.seq.resets, self.seq.duplicates
                     res.frames = out
@@ -224,6 +229,14 @@ class StreamDecoder:
         st.frames += len(out)
         st.seq_resets, st.duplicates = self.seq.resets, self.seq.duplicates
         return out
+
+    def _trim(self) -> None:
+        """Keep only the newest MAX_ENCODED pending bytes: a frame may still start inside them."""
+        cut = len(self._pending) - MAX_ENCODED
+        self.stats.oversize += 1
+        self.stats.garbage_bytes += cut
+        log.debug("%d bytes without a delimiter; dropped the oldest %d", len(self._pending), cut)
+        self._pending = self._pending[cut:]
 
     def _track(self, seq: int) -> None:
         gap = self.seq.update(seq)
