@@ -43,6 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="calibrated region: d >= this (default 10 mm, the paper's Fig. 2)")
     p.add_argument("--lambda", dest="lam", type=float, default=1.0,
                    help="reflectance gain of the calibration surface (default 1: white paper)")
+    p.add_argument("--max-nfev", type=int, default=None, metavar="N",
+                   help="cap on model evaluations per least-squares run (default: scipy's)")
     p.add_argument("--plots", metavar="DIR", help="write the Fig. 2 error projections as PNGs here")
     p.add_argument("--rrd", metavar="FILE", help="also log the Fig. 2 projections to this rerun file")
     p.add_argument("--capture", action="store_true",
@@ -83,11 +85,14 @@ def run(args: argparse.Namespace) -> int:
                         ("--lambda", args.lam, 0.0)):
         if not (math.isfinite(v) and v > lo):
             raise InputError(f"{name} must be a positive number, got {v}")
+    if args.max_nfev is not None and args.max_nfev < 1:
+        raise InputError(f"--max-nfev must be at least 1, got {args.max_nfev}")
     if args.f_scale_mv is not None and not (math.isfinite(args.f_scale_mv) and args.f_scale_mv > 0):
         raise InputError(f"--f-scale-mv must be a positive number of mV, got {args.f_scale_mv}")
 
     opts = FitOptions(loss=args.loss, f_scale_mv=args.f_scale_mv, fit_region=args.fit_region,
-                      theta_max_deg=args.theta_max_deg, d_min_mm=args.d_min_mm, lam=args.lam)
+                      theta_max_deg=args.theta_max_deg, d_min_mm=args.d_min_mm, lam=args.lam,
+                      max_nfev=args.max_nfev)
     result = fit_sweep(sweep, cfg.object.radius, opts)
     print(format_report(result))
     out = write_calibration(result, args.out, sweep=str(sweep.source), config=str(args.config))
