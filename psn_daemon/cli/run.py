@@ -45,6 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --sim: pace the simulation by the daemon's reading speed")
     p.add_argument("--sim-link", default=None, metavar="PATH",
                    help="with --sim: keep a symlink to the board's pty at PATH")
+    p.add_argument("--sim-keep-running", action="store_true",
+                   help="with --sim: keep running after the scenario's duration_s (default: stop "
+                        "cleanly when the scenario is complete)")
     p.add_argument("--status-socket", default=None, metavar="PATH",
                    help=f"Unix socket for `psn-daemon status` (default: {default_socket_path()}); "
                         "'none' disables it")
@@ -143,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
     if mode == "auto":
         mode = "tty" if sys.stdout.isatty() else "plain"
     printer = StatusPrinter(sys.stdout, tty=mode == "tty") if mode != "off" else None
-    names = [n.strip() for n in args.sinks.split(",") if n.strip()] if args.sinks else None
+    names = [n.strip() for n in args.sinks.split(",") if n.strip()] if args.sinks is not None \
+        else None
     try:
         sinks = build_sinks(cfg, args, names)
         daemon = Daemon(cfg, port, sinks=sinks, config_path=args.config, status_socket=sock,
@@ -156,6 +160,8 @@ def run(args: argparse.Namespace) -> int:
         raise
     if args.duration is not None:
         daemon.on_status = _with_deadline(printer, args.duration, daemon.request_stop)
+    if sim is not None and not args.sim_keep_running:
+        daemon.on_status = _stop_when_finished(daemon.on_status, sim, daemon.request_stop)
     old = _install_signals(daemon)
     try:
         return daemon.run()
@@ -177,6 +183,18 @@ def _with_deadline(printer: StatusPrinter | None, duration_s: float | None,
         if printer is not None:
             printer(doc)
         if time.monotonic() >= end:
+            stop()
+
+    return on_status
+
+
+def _stop_when_finished(inner: Callable[[dict[str, Any]], None] | None, sim: Any,
+                        stop: Callable[[], None]) -> Callable[[dict[str, Any]], None]:
+    def on_status(doc: dict[str, Any]) -> None:
+        if inner is not None:
+            inner(doc)
+        if sim.finished.is_set():
+            log.info("scenario complete; stopping")
             stop()
 
     return on_status
