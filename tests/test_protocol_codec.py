@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import binascii
 import struct
+from pathlib import Path
 
 import pytest
 from cobs import cobs
@@ -286,3 +287,21 @@ def test_float_fields_round_to_wire_width() -> None:
     back = Info.decode(info.encode())
     assert back.gains[0] == struct.unpack("<f", struct.pack("<f", 0.1))[0]
     assert SimTruth.decode(SimTruth(1, 0.1, 0.2, 0.3, 0.4, 0.5).encode()).q1 == 0.1
+
+
+def test_spec_worked_examples_are_the_real_bytes() -> None:
+    """Every worked example in PROTOCOL.md must be byte-identical to the shared vector."""
+    import re
+
+    doc = (Path(fp.__file__).parent / "PROTOCOL.md").read_text(encoding="utf-8")
+    hex_stream = "".join(re.findall(r"(?<![0-9A-Za-z])[0-9a-f]{2}(?![0-9A-Za-z])", doc))
+    wires = {v["name"]: v["wire_hex"] for v in load_vectors()}
+    for name in ("ping", "ack_ping", "samples_4ch", "start_auto", "nack_version", "get_info", "stop",
+                 "bad_cobs", "bad_too_short", "bad_version_ping"):
+        assert wires[name] in hex_stream, f"PROTOCOL.md example for {name} differs from the vector"
+
+
+def test_spec_names_every_type_and_error_code() -> None:
+    doc = (Path(fp.__file__).parent / "PROTOCOL.md").read_text(encoding="utf-8")
+    for name in [t.name for t in MsgType] + [c.name for c in ErrorCode]:
+        assert name in doc, name
