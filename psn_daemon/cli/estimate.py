@@ -1,0 +1,39 @@
+"""``psn-daemon estimate --config C --input signals.csv --output estimates.csv``.
+
+Runs the paper's EKF (eqs. (3)-(5)) offline over a CSV of calibrated signals and writes one
+estimate per input row. Formats: ``docs/estimate.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HELP = "run the EKF offline over a CSV of calibrated signals and write the estimates as CSV"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", "-c", type=Path, required=True, help="the psn YAML config")
+    p.add_argument("--input", "-i", type=Path, required=True,
+                   help="signals CSV: column t (s) and one column per sensor (mV)")
+    p.add_argument("--output", "-o", type=Path, required=True,
+                   help="estimates CSV to write (replaced only when the run succeeds)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from psn_daemon.config import load_config
+    from psn_daemon.offline.estimate import estimate_csv
+
+    cfg = load_config(args.config)
+    try:
+        s = estimate_csv(cfg, args.input, args.output)
+    except OSError as exc:
+        print(f"psn-daemon estimate: error: cannot write {args.output}: "
+              f"{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    print(f"psn-daemon estimate: {s.rows} estimates written to {args.output} "
+          f"(out of model: {s.n_out_of_model} sensor-samples, gated: {s.n_gated}, "
+          f"rows without update: {s.no_update_rows}, rejected updates: {s.n_rejected}, "
+          f"re-initialisations after gaps: {s.n_resets})", file=sys.stderr)
+    return 0
