@@ -16,6 +16,11 @@ Two families:
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .framing import Frame
+
 
 class ProtocolError(ValueError):
     """Base of every error the protocol package raises or returns on purpose."""
@@ -79,7 +84,7 @@ class ProtocolVersionError(FrameError):
         self.expected = expected
         self.msg_type = msg_type
         self.seq = seq
-        self.frames: list = []
+        self.frames: list[Frame] = []
         super().__init__(
             f"peer speaks protocol version {got}, this side speaks {expected} "
             f"(frame type 0x{msg_type:02X}, seq {seq}); update the firmware or the host"

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass
 from .errors import (
     CobsError,
     CrcError,
+    FrameError,
     MalformedError,
     ProtocolVersionError,
     TruncatedError,
@@ -244,7 +245,7 @@ class StreamDecoder:
             self.stats.seq_gaps += 1
             self.stats.lost_frames += gap
 
-    def _bad_segment(self, seg: bytes, res: Exception, out: list[Frame]) -> None:
+    def _bad_segment(self, seg: bytes, res: FrameError, out: list[Frame]) -> None:
         """Count a segment that did not decode; salvage embedded frames from damaged ones."""
         st = self.stats
         if isinstance(res, UnknownTypeError | MalformedError):

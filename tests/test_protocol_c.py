@@ -133,6 +133,13 @@ def test_c_refuses_bad_vectors_as_specified(harness: Path) -> None:
         assert out[2 * i] == v["c"], v["name"]
 
 
+def test_c_receiver_drops_frames_longer_than_its_buffer(harness: Path) -> None:
+    """A board-to-host INFO echoed back (38 B COBS) exceeds PSN_RX_CAP: dropped, then resync."""
+    info = message_from("INFO", next(v for v in load_vectors() if v["name"] == "info_psn4")["fields"])
+    out = run(harness, ["DECODE " + (encode_frame(info, 1) + encode_frame(Ping(5), 2)).hex()])
+    assert out == ["DROP", expected_command(Ping(5), 2), "END"]
+
+
 def _random_board_msg(rng: random.Random) -> Message:
     kind = rng.randrange(7)
     if kind == 0:

@@ -6,8 +6,8 @@ median over ``--repeats`` runs. Peers measured in the same run:
 
 * ``floor``: bytes.split + cobs.decode + crc_hqx only, no header or payload parsing; the cost
   every COBS/CRC-16 decoder in Python pays, so ``x floor`` is this codec's parsing overhead.
-* ``decode_frame loop``: the pure framer called frame by frame (pymodbus style), without the
-  stream decoder's split fast path.
+* ``decode_frame``: the pure framer called frame by frame on a buffer fed 4 kB reads (pymodbus
+  style), without the stream decoder's split fast path.
 
 Usage: ``.venv/bin/python tools/bench_protocol.py [--repeats 7] [--frames 20000]``
 """
@@ -60,16 +60,19 @@ def run_stream(pieces: list[bytes]) -> int:
     return n
 
 
-def run_framer(data: bytes) -> int:
+def run_framer(pieces: list[bytes]) -> int:
+    """Pure framer as a pymodbus-style reader uses it: append each read, consume ``used``."""
     n = 0
-    view = data
-    while view:
-        used, res = decode_frame(view)
-        if used == 0:
-            break
-        if type(res) is Frame:
-            n += 1
-        view = view[used:]
+    buf = b""
+    for p in pieces:
+        buf += p
+        while True:
+            used, res = decode_frame(buf)
+            if used == 0:
+                break
+            if type(res) is Frame:
+                n += 1
+            buf = buf[used:]
     return n
 
 
@@ -118,7 +121,9 @@ def main(argv: list[str] | None = None) -> int:
         pieces = chunks(faulty, 4096)
         rows.append(("StreamDecoder, 1 % bit flips", median_rate(
             lambda p=pieces: run_stream(p), int(n_frames * 0.98), args.repeats)))
-        rows.append(("decode_frame loop", median_rate(lambda d=data: run_framer(d), n_frames, args.repeats)))
+        pieces = chunks(data, 4096)
+        rows.append(("decode_frame, 4096 B reads", median_rate(lambda p=pieces: run_framer(p), n_frames,
+                                                                args.repeats)))
         for name, rate in rows:
             print(f"{label:<22}{name:<30}{rate:>12,.0f}{rate / RATE_HZ:>9.0f}x{rate / floor:>9.2f}")
             if n_channels == 4 and name.startswith("StreamDecoder"):

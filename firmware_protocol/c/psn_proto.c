@@ -219,7 +219,8 @@ size_t psn_encode_log(uint8_t *out, uint32_t seq, uint8_t level, const char *tex
         return 0;
     uint8_t *p = begin(raw, PSN_LOG, seq);
     p = put8(p, level);
-    memcpy(p, text, text_len);
+    if (text_len)
+        memcpy(p, text, text_len);
     return finish(out, raw, p + text_len);
 }
 
