@@ -135,7 +135,7 @@ def test_health_rules() -> None:
     c = counters(frames=1000, samples=1000, nis_avg=40.0, dof_avg=4.0)
     assert m4.evaluate(0.0, "streaming", None, c, estimates_since_reinit=10) == Health.OK
     c.samples = c.frames = 2000
-    assert m4.evaluate(0.1, "streaming", None, c, estimates_since_reinit=1000) == Health.WARN
+    assert m4.evaluate(0.1, "streaming", None, c, estimates_since_reinit=1500) == Health.WARN
     assert "NIS average 40.00 vs expected 4.00" in m4.reasons[0]
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from test_daemon_fakes import X_TRUE, FakeBoard, make_info, psn4
 
 from firmware_protocol import encode_frame
 from psn_daemon.config.board import BoardConfig
-from psn_daemon.daemon.pipeline import Pipeline
+from psn_daemon.daemon.pipeline import NIS_BURN_IN, Pipeline
 from psn_daemon.errors import ConfigError, HandshakeError
 from psn_daemon.messages import EstimateFlag
 from psn_daemon.sinks.base import Sink
@@ -52,6 +53,17 @@ def test_converges_to_the_true_state_and_first_is_reinit() -> None:
     assert ests[-1].n_used == 4
     assert ests[1].t_board_us - ests[0].t_board_us == 1000
     assert p.counters.samples == 2000 and p.counters.reinits == 1
+    assert math.isfinite(p.counters.nis_avg) and p.counters.dof_avg == 4.0
+
+
+def test_nis_average_skips_the_convergence_burn_in() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    p = Pipeline(cfg)
+    p.feed(b.info_frame() + b.samples(NIS_BURN_IN), 0)
+    assert math.isnan(p.counters.nis_avg)
+    p.feed(b.samples(1), 0)
+    assert math.isfinite(p.counters.nis_avg)
 
 
 def test_result_does_not_depend_on_chunking() -> None:

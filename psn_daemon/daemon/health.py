@@ -38,7 +38,8 @@ class HealthThresholds:
 
     :param window_s: length of the sliding window, s.
     :param nis_lo, nis_hi: band of ``nis_avg / dof_avg`` (dimensionless).
-    :param min_estimates: estimates since the last re-init before the NIS rule applies.
+    :param min_estimates: estimates since the last re-init before the NIS rule applies (the
+        average itself starts after the pipeline's burn-in of 500).
     :param frame_error_rate: fraction of frames damaged or lost.
     :param out_of_model_rate: fraction of sensor-steps out of model or gated.
     """
@@ -46,7 +47,7 @@ class HealthThresholds:
     window_s: float = 5.0
     nis_lo: float = 0.2
     nis_hi: float = 5.0
-    min_estimates: int = 500
+    min_estimates: int = 1000
     frame_error_rate: float = 0.01
     out_of_model_rate: float = 0.25
 

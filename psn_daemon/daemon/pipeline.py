@@ -58,6 +58,9 @@ _HALF = 1 << 31
 MAX_PENDING = MAX_WIRE
 #: EWMA weight of the running NIS average (about the last 200 estimates)
 NIS_ALPHA = 1.0 / 200.0
+#: estimates after each re-initialisation left out of the NIS average: the convergence from x0
+#: gives NIS values thousands of times the steady state, which would read as inconsistency
+NIS_BURN_IN = 500
 
 
 @dataclass
@@ -65,7 +68,8 @@ class PipelineCounters:
     """Running totals since the pipeline was built (across reconnects). Mutable on purpose:
     the loop bumps them per frame without allocating.
 
-    ``nis_avg`` and ``dof_avg`` are EWMAs of the NIS and of the number of sensors used; for a
+    ``nis_avg`` and ``dof_avg`` are EWMAs of the NIS and of the number of sensors used, since the
+    last re-initialisation after a burn-in of :data:`NIS_BURN_IN` estimates (NaN before); for a
     consistent filter ``nis_avg ≈ dof_avg`` (the NIS is chi² with n_used degrees of freedom).
     """
 
@@ -337,6 +341,7 @@ class Pipeline:
         if self._reinit:
             self.ekf.reset()
             self.estimates_at_reinit = c.estimates
+            c.nis_avg = c.dof_avg = math.nan
             c.reinits += 1
             flags |= EstimateFlag.REINIT
             self._reinit = False
@@ -374,6 +379,7 @@ class Pipeline:
             # The EKF restarted on its own (a gap beyond max_gap_s it saw first).
             flags |= EstimateFlag.REINIT
             self.estimates_at_reinit = c.estimates
+            c.nis_avg = c.dof_avg = math.nan
             c.reinits += 1
         if rejected:
             c.rejected += 1
@@ -386,8 +392,8 @@ class Pipeline:
         if n_used == 0:
             flags |= EstimateFlag.NO_UPDATE
             c.no_update += 1
-        else:
-            if c.nis_avg != c.nis_avg:  # NaN: first update
+        elif c.estimates - self.estimates_at_reinit >= NIS_BURN_IN:
+            if c.nis_avg != c.nis_avg:  # NaN: first update after the burn-in
                 c.nis_avg = nis
                 c.dof_avg = float(n_used)
             else:
