@@ -24,7 +24,7 @@ from psn_daemon.model.measurement import SensorArray, measure
 from psn_daemon.sinks import rerun_sink
 from psn_daemon.sinks.base import StepDetail
 from psn_daemon.sinks.rerun_sink import RerunSink
-from psn_daemon.viz import geometry, style
+from psn_daemon.viz import geometry, style, viewer
 from psn_daemon.viz.rrd_read import n_blueprints, read_rrd
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -162,6 +162,7 @@ def test_late_viewer_receives_history_and_live_data(tmp_path: Path, cfg: PsnConf
     lines: list[str] = []
     sink = RerunSink(RerunConfig(serve=True, port=port, server_memory_limit="32MB"), cfg,
                      announce=lines.append)
+    sink.wait_ready()
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     assert any(f"rerun --connect {url}" in s for s in lines)    # the exact command is printed
     feed(sink, run[:500])
@@ -201,6 +202,7 @@ def test_busy_port_falls_back_to_the_file(tmp_path: Path, cfg: PsnConfig) -> Non
         port = busy.getsockname()[1]
         sink = RerunSink(RerunConfig(rrd=str(tmp_path / "a.rrd"), serve=True, port=port), cfg,
                          announce=lambda s: None)
+        sink.wait_ready()
         assert sink.active and sink.url is None
         assert any(f"127.0.0.1:{port}" in p and "in use" in p for p in sink.problems), sink.problems
         feed(sink, make_run(cfg, 50))
@@ -213,31 +215,42 @@ def test_unwritable_path_keeps_the_server(tmp_path: Path, cfg: PsnConfig) -> Non
     blocker.write_text("not a directory")
     sink = RerunSink(RerunConfig(rrd=str(blocker / "x.rrd"), serve=True, port=0), cfg,
                      announce=lambda s: None)
+    sink.wait_ready()
     assert sink.active and sink.url is not None and sink.rrd_path is None
     assert any("cannot record to" in p for p in sink.problems)
     feed(sink, make_run(cfg, 20))
     sink.close()
 
 
-def test_nothing_works_means_no_sink(tmp_path: Path, cfg: PsnConfig, caplog) -> None:
+def test_nothing_works_means_no_output_and_no_harm(tmp_path: Path, cfg: PsnConfig, caplog) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    ns = argparse.Namespace(rrd=str(blocker / "x.rrd"))
-    assert rerun_sink.create(cfg, ns) is None
+    sink = rerun_sink.create(cfg, argparse.Namespace(rrd=str(blocker / "x.rrd")))
+    assert sink is not None
+    feed(sink, make_run(cfg, 30))                               # the loop can't tell
+    sink.wait_ready()
+    assert not sink.active and any("cannot record to" in p for p in sink.problems)
+    feed(sink, make_run(cfg, 30))
+    sink.close()
     assert "runs without rerun" in caplog.text
-    assert rerun_sink.create(cfg, None) is None                  # not asked for: silently off
+    assert rerun_sink.create(cfg, None) is None                  # not asked for: off
 
 
 def test_spawn_without_display_fails_fast(tmp_path: Path, cfg: PsnConfig, monkeypatch) -> None:
     for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
         monkeypatch.delenv(k, raising=False)
     t0 = time.monotonic()
+    with pytest.raises(viewer.ViewerUnavailableError, match="no display"):
+        viewer.spawn_native_viewer("rerun+http://127.0.0.1:1/proxy")
+    assert time.monotonic() - t0 < 0.5                            # checked, not tried
+    t0 = time.monotonic()
     sink = RerunSink(RerunConfig(rrd=str(tmp_path / "s.rrd"), spawn_viewer=True, port=0), cfg,
                      announce=lambda s: None)
-    assert time.monotonic() - t0 < 2.0
+    assert time.monotonic() - t0 < 1.0                            # the loop is not held up
+    feed(sink, make_run(cfg, 20))
+    sink.wait_ready()
     assert sink.active and sink.url is not None                  # spawn implies the server
     assert any("no display" in p for p in sink.problems), sink.problems
-    feed(sink, make_run(cfg, 20))
     sink.close()
     assert len(read_rrd(tmp_path / "s.rrd")[style.state_path("q1")]["t"]) == 20
 

@@ -14,17 +14,17 @@ from __future__ import annotations
 
 import collections
 import logging
-from dataclasses import dataclass
 
 import numpy as np
 import rerun as rr
 from numpy.typing import NDArray
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from psn_daemon.config.types import STATE_NAMES
 from psn_daemon.messages import EstimateFlag, Health
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.viz import geometry, style
+from psn_daemon.viz.batch import DetailColumns, EstimateColumns
 
 log = logging.getLogger(__name__)
 
@@ -36,37 +36,6 @@ IntArray = NDArray[np.int64]
 ALL_DERIVED = frozenset({"gain", "gated", "reinit", "health"})
 #: At most this many derived events per kind and batch; the rest are summarised in one line.
 MAX_EVENTS_PER_BATCH = 20
-
-
-@dataclass(frozen=True, eq=False)
-class EstimateColumns:
-    """N estimates as columns. ``t_us`` board time (µs), ``x`` (N, 5), ``P`` (N, 5, 5)."""
-
-    t_us: IntArray
-    x: FloatArray
-    P: FloatArray
-    nis: FloatArray
-    n_used: IntArray
-    health: IntArray
-    flags: IntArray
-
-    def __len__(self) -> int:
-        return len(self.t_us)
-
-
-@dataclass(frozen=True, eq=False)
-class DetailColumns:
-    """N step details as columns, each (N, m) except ``loop_us`` (N,). See ``StepDetail``."""
-
-    counts: NDArray[np.int64]
-    gain_idx: NDArray[np.int64]
-    signal: FloatArray
-    h_pred: FloatArray
-    innovation: FloatArray
-    used: NDArray[np.bool_]
-    out_of_model: NDArray[np.bool_]
-    gated: NDArray[np.bool_]
-    loop_us: FloatArray
 
 
 def _tc(t_us: IntArray) -> rr.TimeColumn:
@@ -102,7 +71,7 @@ class RerunWriter:
         self._prev_health: int | None = None
         self.last_t_us: int | None = None
         # chi2 95 % bound of the NIS for k = 0..m used sensors (k = 0: no bound).
-        self._chi2 = np.r_[np.nan, chi2.ppf(0.95, np.arange(1, arr.m + 1))]
+        self._chi2 = np.r_[np.nan, chdtri(np.arange(1, arr.m + 1), 0.05)]
         self.rows_written = 0
 
     # -- static --------------------------------------------------------------------------------

@@ -1,0 +1,74 @@
+"""Plain data passed from the daemon to the rerun logger: batches of columns and what opening
+the outputs achieved. No rerun import here, so the daemon's process never loads rerun.
+
+Board time is µs; the state is ``[q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]`` in G; signals
+are mV.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True, eq=False)
+class EstimateColumns:
+    """N estimates as columns. ``t_us`` board time (µs), ``x`` (N, 5), ``P`` (N, 5, 5)."""
+
+    t_us: IntArray
+    x: FloatArray
+    P: FloatArray
+    nis: FloatArray
+    n_used: IntArray
+    health: IntArray
+    flags: IntArray
+
+    def __len__(self) -> int:
+        return len(self.t_us)
+
+
+@dataclass(frozen=True, eq=False)
+class DetailColumns:
+    """N step details as columns, each (N, m) except ``loop_us`` (N,). See ``StepDetail``."""
+
+    counts: NDArray[np.int64]
+    gain_idx: NDArray[np.int64]
+    signal: FloatArray
+    h_pred: FloatArray
+    innovation: FloatArray
+    used: NDArray[np.bool_]
+    out_of_model: NDArray[np.bool_]
+    gated: NDArray[np.bool_]
+    loop_us: FloatArray
+
+
+
+@dataclass(frozen=True, eq=False)
+class Batch:
+    """Everything one drain of the sink's queue produced, as columns (board time in µs)."""
+
+    est: EstimateColumns | None = None
+    det: DetailColumns | None = None
+    truth_t_us: NDArray[np.int64] | None = None
+    truth_x: NDArray[np.float64] | None = None
+    ev_t_us: list[int] = field(default_factory=list)
+    ev_level: list[str] = field(default_factory=list)
+    ev_text: list[str] = field(default_factory=list)
+
+
+@dataclass
+class OpenInfo:
+    """What opening the recording achieved: ``active`` is False when no output works."""
+
+    active: bool = False
+    problems: list[str] = field(default_factory=list)   # settings that could not be honoured
+    announce: list[str] = field(default_factory=list)   # lines for the user (viewer command)
+    url: str | None = None                              # gRPC URL a viewer connects to
+    web_url: str | None = None
+    rrd: str | None = None
+    port: int | None = None

@@ -1,0 +1,160 @@
+"""A rerun recording with psn's outputs attached: the .rrd file and/or the gRPC server (in one
+``set_sinks`` call: each sink call in rerun replaces the previous ones), the default blueprint,
+the static styles, and the viewers. Batches of columns go in through :meth:`Recording.write`.
+
+This is where rerun runs: in the daemon it lives in a child process
+(:mod:`psn_daemon.viz.logger_proc`) so its Python-side work never holds the daemon's GIL;
+offline (replay, experiments) it runs in the caller's thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+
+from psn_daemon.config.rerun import RerunConfig
+from psn_daemon.model.measurement import SensorArray
+from psn_daemon.viz import geometry, style, viewer
+from psn_daemon.viz.batch import Batch, OpenInfo
+from psn_daemon.viz.blueprint import make_blueprint
+from psn_daemon.viz.writer import RerunWriter
+
+log = logging.getLogger(__name__)
+
+
+class Recording:
+    """Opens the outputs named by ``settings`` and logs :class:`Batch` es into them.
+
+    Never raises for a bad setting: each one becomes a line in ``info.problems`` (and an ERROR
+    log line) and the others carry on.
+    """
+
+    def __init__(self, settings: RerunConfig, arr: SensorArray, *, recording_id: str | None = None,
+                 derive: frozenset[str] = frozenset({"gain", "gated"})) -> None:
+        self.settings = settings
+        self.arr = arr
+        self.info = OpenInfo()
+        self._viewer_proc: Any = None
+        self._web_proc: Any = None
+        self._procs_checked = False
+        self._t_start = time.monotonic()
+        sinks = self._open_sinks()
+        self.info.active = bool(sinks)
+        if not sinks:
+            return
+        self.rec = rr.RecordingStream(style.APPLICATION_ID,
+                                      recording_id=recording_id or str(uuid.uuid4()))
+        xr, yr = geometry.view_bounds(arr, settings.los_length)
+        self.blueprint = make_blueprint(arr.names, x_range=xr, y_range=yr,
+                                        plot_window_s=settings.plot_window_s)
+        self.rec.set_sinks(*sinks, default_blueprint=self.blueprint)
+        self.writer = RerunWriter(self.rec, arr, geometry_rate_hz=settings.geometry_rate_hz,
+                                  trail_s=settings.trail_s, los_length=settings.los_length,
+                                  derive=derive)
+        self.writer.log_static()
+        # The first TimeColumn/Scalars in a process cost ~10 ms: pay that now.
+        rr.TimeColumn(style.TIMELINE, duration=np.zeros(1, dtype="timedelta64[us]"))
+        self._start_viewers()
+
+    # -- set-up --------------------------------------------------------------------------------
+
+    def _problem(self, text: str) -> None:
+        self.info.problems.append(text)
+        log.error("rerun: %s", text)
+
+    def _open_sinks(self) -> list[Any]:
+        s = self.settings
+        sinks: list[Any] = []
+        if s.rrd:
+            p = Path(s.rrd)
+            try:
+                p.parent.mkdir(parents=True, exist_ok=True)
+                sinks.append(rr.FileSink(str(p)))
+                self.info.rrd = str(p)
+            except (OSError, RuntimeError) as exc:
+                self._problem(f"cannot record to {p}: {exc}; continuing without the .rrd file")
+        if s.needs_server:
+            port = s.port
+            try:
+                if port == 0:
+                    port = viewer.free_port(s.bind)
+                # rerun reports a busy port only asynchronously (a log line, then silence).
+                viewer.check_port_free(s.bind, port)
+                sinks.append(rr.GrpcServerSink(bind_ip=s.bind, port=port,
+                                               server_memory_limit=s.server_memory_limit))
+                self.info.port = port
+                self.info.url = viewer.grpc_url(viewer.public_host(s.bind), port)
+            except OSError as exc:
+                self._problem(f"gRPC server: {exc.strerror or exc} (another daemon or viewer on the "
+                              f"port? pick one with --rerun-serve PORT); continuing without the "
+                              f"live server")
+        return sinks
+
+    def _start_viewers(self) -> None:
+        s, info = self.settings, self.info
+        if info.rrd is not None:
+            info.announce.append(f"rerun: recording to {info.rrd} (open with: rerun {info.rrd})")
+        if info.url is None:
+            if s.spawn_viewer or s.web_viewer_port is not None:
+                self._problem("no gRPC server, so no viewer can be started")
+            return
+        info.announce.append(f"rerun: live view at {info.url}; attach a viewer with: "
+                             f"rerun --connect {info.url}")
+        if s.bind not in ("127.0.0.1", "::1"):
+            log.warning("rerun: the gRPC server listens on %s, not only on loopback", s.bind)
+        if s.spawn_viewer:
+            try:
+                self._viewer_proc = viewer.spawn_native_viewer(info.url)
+                info.announce.append("rerun: started a native viewer")
+            except (viewer.ViewerUnavailableError, OSError) as exc:
+                self._problem(f"not starting a viewer: {exc}; the other outputs carry on "
+                              f"(attach later with: rerun --connect {info.url})")
+        if s.web_viewer_port is not None:
+            try:
+                self._web_proc = viewer.serve_web_viewer(s.bind, s.web_viewer_port, info.url)
+                info.web_url = viewer.web_url(viewer.public_host(s.bind), s.web_viewer_port, info.url)
+                info.announce.append(f"rerun: web viewer at {info.web_url}")
+            except (viewer.ViewerUnavailableError, OSError) as exc:
+                self._problem(f"web viewer: {exc}; the other outputs carry on")
+
+    # -- data ----------------------------------------------------------------------------------
+
+    def write(self, b: Batch) -> None:
+        """Log one batch (estimates, details, truth, events)."""
+        w = self.writer
+        if b.est is not None and len(b.est):
+            w.write(b.est, b.det)
+        if b.truth_t_us is not None and b.truth_x is not None and len(b.truth_t_us):
+            w.write_truth(b.truth_t_us, b.truth_x)
+        w.write_events(b.ev_t_us, b.ev_level, b.ev_text)
+
+    def check_processes(self) -> list[str]:
+        """Report a viewer process that died soon after its start (checked once, after ~3 s)."""
+        if self._procs_checked or time.monotonic() - self._t_start < 3.0:
+            return []
+        self._procs_checked = True
+        new: list[str] = []
+        for what, proc in (("native viewer", self._viewer_proc), ("web viewer", self._web_proc)):
+            if proc is not None and proc.poll() is not None:
+                new.append(f"the {what} exited at once with code {proc.returncode}")
+                self._problem(new[-1])
+        return new
+
+    def close(self) -> int:
+        """Flush, write the .rrd footer, stop the server and the web viewer; rows written."""
+        if not self.info.active:
+            return 0
+        try:
+            self.rec.flush(timeout_sec=10.0)
+        except Exception as exc:
+            log.error("rerun: flush failed: %s", exc)
+        self.rec.disconnect()
+        viewer.stop_process(self._web_proc)
+        self.info.active = False
+        return self.writer.rows_written
