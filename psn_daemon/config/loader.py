@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import importlib
 import math
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-
-import yaml
 
 from psn_daemon.config.types import (
     N_STATE,
@@ -22,8 +21,7 @@ from psn_daemon.config.types import (
     PsnConfig,
     SensorConfig,
 )
-from psn_daemon.config.validate import Fields, Node, load_yaml
-from psn_daemon.errors import ConfigError
+from psn_daemon.config.validate import Fields, Node, load_yaml, loads_yaml
 
 CONFIG_SPEC = "psn-config/1"
 CALIBRATION_SPEC = "psn-calibration/1"
@@ -55,12 +53,12 @@ def load_config(path: str | Path) -> PsnConfig:
     return parse_config(raw, source=str(p), text=text, base_dir=p.parent)
 
 
+_NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
 def loads_config(text: str, source: str = "<string>", base_dir: Path | None = None) -> PsnConfig:
     """Validate a config given as YAML text (used by replay, where the config is recorded)."""
-    try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"malformed YAML: {exc}", path=source) from exc
+    raw = loads_yaml(text, source)
     return parse_config(raw, source=source, text=text, base_dir=base_dir or Path.cwd())
 
 
@@ -80,7 +78,7 @@ def parse_config(raw: Any, *, source: str, text: str = "", base_dir: Path) -> Ps
             cal_path = base_dir / cal_path
         calib = load_calibration(cal_path)
     sensors = _parse_sensors(f.get("sensors"), calib)
-    filt = _parse_filter(f.get("filter"), n_sensors=len(sensors))
+    filt = _parse_filter(f.get("filter"), tuple(s.name for s in sensors))
     sections: dict[str, Any] = {}
     for name, target in SECTION_PARSERS.items():
         mod_name, func_name = target.split(":")
@@ -113,6 +111,10 @@ def _parse_sensors(node: Node, calib: dict[str, dict[str, float]]) -> tuple[Sens
     for it in items:
         name_node = it.mapping(optional=_SENSOR_KEYS).get("name")
         name = name_node.as_str()
+        if not _NAME_RE.match(name):
+            # Names head CSV columns and rerun paths: no spaces, commas or slashes.
+            raise name_node.error(f"expected a name of letters, digits, '_', '-' or '.', "
+                                  f"got {name!r}")
         cal = calib.get(name, {})
         required = ["name", "x", "y", "alpha_deg"]
         required += [k for k in ("beta1", "beta2", "beta3", "beta4") if k not in cal]
@@ -161,7 +163,8 @@ def _parse_sensor(f: Fields, name: str, cal: dict[str, float]) -> SensorConfig:
 _FILTER_KEYS = ("preset", "rate_hz", "Q", "R", "x0", "P0", "gate_mahalanobis2", "max_gap_s")
 
 
-def _parse_filter(node: Node, n_sensors: int) -> FilterConfig:
+def _parse_filter(node: Node, sensor_names: tuple[str, ...]) -> FilterConfig:
+    n_sensors = len(sensor_names)
     f = node.mapping(required=("rate_hz", "x0", "P0"), optional=_FILTER_KEYS)
     preset = f.get("preset").as_str(choices=("default", "paper")) if "preset" in f else "default"
     rate_hz = f.get("rate_hz").as_float(lo=1.0, hi=100_000.0, unit="Hz")
@@ -171,11 +174,14 @@ def _parse_filter(node: Node, n_sensors: int) -> FilterConfig:
         q = ProcessNoise(model="per_step", per_step=PAPER_Q_PER_STEP,
                          step_rate_hz=PAPER_STEP_RATE_HZ)
     else:
-        raise f.get("Q").error("missing required key (or set preset: paper)")
+        raise f.get("Q", None).error("missing required key (or set preset: paper)")
     r: tuple[float, ...] | None = None
     if (rn := f.opt("R")) is not None:
         if isinstance(rn.value, list):
             r = rn.as_floats(n_sensors, lo=0.0, lo_open=True, unit="mV²")
+        elif isinstance(rn.value, dict):
+            rf = rn.mapping(required=sensor_names)
+            r = tuple(rf.get(n).as_float(lo=0.0, lo_open=True, unit="mV²") for n in sensor_names)
         else:
             r = (rn.as_float(lo=0.0, lo_open=True, unit="mV²"),) * n_sensors
     elif preset == "paper":

@@ -7,8 +7,10 @@ range each give a :class:`~psn_daemon.errors.ConfigError`, never a traceback.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import math
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +23,53 @@ from psn_daemon.errors import ConfigError
 _MISSING: Any = object()
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, stricter and closer to YAML 1.2 where 1.1 surprises users:
+
+    - a key repeated in one mapping is an error (PyYAML silently keeps the last one);
+    - ``1e5`` and ``-2E-3`` are floats (YAML 1.1 wants ``1.0e5``; without this they would be
+      strings and fail with a confusing "expected a number, got a string").
+    """
+
+
+def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False) -> Any:
+    seen: dict[Any, yaml.Node] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        try:
+            first = seen.get(key)
+        except TypeError:          # unhashable key: let PyYAML report it
+            first = None
+        if first is not None:
+            raise yaml.constructor.ConstructorError(
+                None, None,
+                f"duplicate key {key!r} (first at line {first.start_mark.line + 1})",
+                key_node.start_mark)
+        if first is None:
+            with contextlib.suppress(TypeError):
+                seen[key] = key_node
+    return loader.construct_mapping(node, deep=deep)
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+_StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"))
+
+
+def loads_yaml(text: str, source: str) -> Any:
+    """Parse YAML text; syntax errors and duplicate keys become a :class:`ConfigError` that
+    names ``source`` and the line and column."""
+    try:
+        return yaml.load(text, Loader=_StrictLoader)   # a SafeLoader subclass: no tags run code
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError(f"malformed YAML{where}: {problem}", path=source) from exc
+
+
 def load_yaml(path: str | Path) -> Any:
     """Parse a YAML file, turning I/O and syntax errors into :class:`ConfigError`."""
     p = Path(path)
@@ -28,13 +77,10 @@ def load_yaml(path: str | Path) -> Any:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"cannot read file ({exc.strerror or exc})", path=str(p)) from exc
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise ConfigError(f"malformed YAML{where}: {problem}", path=str(p)) from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"not UTF-8 text ({exc.reason} at byte {exc.start})",
+                          path=str(p)) from exc
+    return loads_yaml(text, str(p))
 
 
 @dataclass(frozen=True)
@@ -93,7 +139,10 @@ class Node:
         v = self.value
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise self.error(f"expected a number{_unit(unit)}, got {_type_name(v)} {v!r}")
-        f = float(v)
+        try:
+            f = float(v)
+        except OverflowError:
+            f = math.inf
         if not math.isfinite(f):
             raise self.error(f"expected a finite number{_unit(unit)}, got {v!r}")
         if lo is not None and (f < lo or (lo_open and f == lo)):
@@ -190,7 +239,9 @@ def _unknown_key_message(key: str, allowed: set[str]) -> str:
         if key.endswith(suf):
             stem = key[: -len(suf)]
             break
-    same_stem = sorted(a for a in allowed if a == stem or a.startswith(stem + "_"))
+    if stem != key and stem in allowed:
+        return msg + f"; {stem!r} is in mm or s already (units inside psn are mm, s, rad)"
+    same_stem = sorted(a for a in allowed if a.startswith(stem + "_"))
     if same_stem:
         return msg + f"; this key takes its unit in the name: use {' or '.join(same_stem)}"
     close = difflib.get_close_matches(key, sorted(allowed), n=1)
