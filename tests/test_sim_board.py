@@ -346,9 +346,9 @@ def test_stop_is_idempotent_and_looks_like_an_unplug() -> None:
     assert isinstance(host.command(fp.Ping(3)), fp.Ack)
     board.stop()
     board.stop()
-    with pytest.raises(serial.SerialException):
+    with pytest.raises(OSError):          # SerialException or EIO, as on an unplug
         for _ in range(20):
-            host.ser.read(1)
+            host.poll()
     host.close()
 
 

@@ -178,6 +178,7 @@ class SimBoard:
         host_seen = False
         stall_until = 0.0                  # wall clock
         stall: StallFault | None = None
+        stall_sim0 = 0.0                   # simulation time at which the stall began
         reconnect_at: float | None = None  # wall clock, while unplugged
         unplugged = False
         while not self._stop.is_set():
@@ -190,12 +191,15 @@ class SimBoard:
             last = now
             if stall is not None and not stalled:       # a stall just ended
                 if not stall.buffered:
+                    if self.fast:   # the virtual clock missed exactly the stall's length
+                        sim = max(sim, stall_sim0 + stall.duration_ms / 1000.0)
                     fw.skip_until(sim)
                 stall = None
             with self._lock:
                 for ev in self.injector.due(fw.scenario_s(sim)):
                     if isinstance(ev, StallFault):
                         stall, stall_until, stalled = ev, now + ev.duration_ms / 1000.0, True
+                        stall_sim0 = sim
                         fw._log(30, f"stall {ev.duration_ms:g} ms (fault injection)", sim)
                     elif isinstance(ev, RebootFault):
                         fw.boot(sim, resume=ev.resume)
