@@ -15,15 +15,25 @@ object:
 
 # Layout. The paper does not give one, so this is ours. Four sensors on the palm, in a row
 # 60 mm wide, their lines of sight converging: the outer pair tilted 15 deg inwards, the inner
-# pair 5 deg. Why:
+# pair 10 deg. Why:
 #  - Lateral position: the left and right pairs see the cylinder at opposite angles theta, so a
 #    sideways move raises one side's signal and lowers the other's.
 #  - Range against reflectance: lambda scales every signal alike, range does not. With the lines
 #    of sight converging, the ratio of outer to inner signals changes with range (theta and d
 #    change differently per sensor), which separates q2 from lambda. Parallel sensors would
 #    leave q2 and lambda nearly collinear.
+#  - The two pairs must not "agree" anywhere in range. The first layout (inner pair tilted
+#    5 deg, alpha 85/95) had an exact singularity at q1 = 0, q2 = 125 mm, inside the working
+#    range: there dh/dq2 became parallel to dh/dlambda (H rank 2, smallest singular value
+#    0.0006 mV per unit, condition number 3536, one-frame CRLB of q2 731 mm), so range was
+#    unobservable there. With the inner pair at 10 deg (tools/observability.py, R = I, lambda
+#    = 1, lambda in % for the singular values, |q1| <= 12 mm, q2 = 40..150 mm): smallest
+#    singular value 0.017 mV per unit (at q2 = 150 mm), condition number <= 98, one-frame CRLB
+#    sd q1 <= 1.95 mm, sd q2 <= 0.35 mm at 70 mm, 2.3 mm at 100 mm, 26 mm at 150 mm; q2 and
+#    lambda stay strongly correlated (|corr| <= 0.9993), the weak direction of any intensity
+#    PSN, so at long range the filter leans on averaging over many frames.
 #  - Coverage: the tilts are small enough that all four lines of sight pass within r = 32.75 mm
-#    of the centre over the working range (|q1| <= 12 mm at q2 = 40 mm up to q2 = 150 mm), so
+#    of the centre over the working range (|q1| <= 12 mm, q2 = 40 mm up to q2 = 150 mm), so
 #    no sensor leaves the model's domain (|u| < r) there. Measured: tools/observability.py.
 #  - Calibration: beta1..beta4 below are those of our four hand-made heads (slightly different,
 #    as the paper's were); re-fit them with `psn-daemon calibrate`.
@@ -40,7 +50,7 @@ sensors:
   - name: s2
     x: -10.0
     y: 0.0
-    alpha_deg: 85.0
+    alpha_deg: 80.0
     beta1: 438000.0
     beta2: 1.98
     beta3: 1.02
@@ -49,7 +59,7 @@ sensors:
   - name: s3
     x: 10.0
     y: 0.0
-    alpha_deg: 95.0
+    alpha_deg: 100.0
     beta1: 461000.0
     beta2: 2.01
     beta3: 0.98
@@ -68,10 +78,22 @@ sensors:
 filter:
   preset: default          # or: paper (Q = diag(1, 2, 0.1, 0.5, 0.001) per step at 1 kHz, R = I)
   rate_hz: 1000.0
+  # Tuned on the paper's experiments in simulation against a truth that is not eq. (1)
+  # (`psn-daemon experiments`, docs/experiments.md), where it meets all their bounds.
   Q:
     model: cwna            # continuous white-noise acceleration, scaled by each step's tau
-    accel_psd: [2000.0, 2000.0]   # mm^2/s^3 for q1 and q2
-    lambda_psd: 0.01              # 1/s, random walk of the reflectance gain
+    accel_psd: [500.0, 500.0]     # mm^2/s^3 for q1 and q2: tracks Sec. 4.3's 8 mm, 0.5 Hz swing
+                                  # (79 mm/s^2) with 0.6 mm RMS error; 2000 was too noisy at rest
+    lambda_psd: 0.001             # 1/s, random walk of the reflectance gain; the 0.2 -> 1 step
+                                  # of Sec. 4.2 still reconverges in ~0.04 s
   x0: [0.0, 0.0, 80.0, 0.0, 1.0]  # q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda
-  P0: [400.0, 100.0, 400.0, 100.0, 0.25]
+  # P0 is small on purpose, not because x0 is good. When H P H^T >> R the EKF update takes
+  # nearly the full Gauss-Newton step whatever P's size, and with h ~ 1/d^2 that step from an
+  # x0 20 mm off overshoots out of the model's domain (|u| >= r), where the filter stays lost.
+  # A small P0 keeps the first updates a fraction of that step; the large velocity variance
+  # lets the filter walk in through the velocity states (from 20-25 mm off: < 0.1 s at 1 kHz).
+  P0: [0.01, 100.0, 0.01, 100.0, 1.0e-6]
+  # No Mahalanobis gate: the legitimate large innovations (initial error, a reflectance step
+  # of 0.2 -> 1, ~190 mV against S of ~2 mV^2) would be gated out and the filter locked out.
+  gate_mahalanobis2: null
   max_gap_s: 0.5

@@ -96,7 +96,7 @@ def test_missing_spec() -> None:
      r"truth.near_field_mm: only allowed with kind: fig2"),
     ("trajectory: {kind: stationary, q1: 0, q2: 70}\ntruth: {noise: 1}",
      r"truth.noise: unknown key 'noise'"),
-    ("trajectory: {kind: stationary, q1: 0, q2: 70}\nboard: {}", r"board: unknown key 'board'"),
+    ("trajectory: {kind: stationary, q1: 0, q2: 70}\nwidget: {}", r"widget: unknown key 'widget'"),
 ])
 def test_bad_values_name_file_and_key(patch: str, match: str) -> None:
     lines = MINIMAL.strip().splitlines()
@@ -126,8 +126,8 @@ def test_extension_sections(monkeypatch: pytest.MonkeyPatch) -> None:
 
     mod.parse_board = parse_board  # type: ignore[attr-defined]
     monkeypatch.setitem(sys.modules, "_psn_test_sections", mod)
-    monkeypatch.setitem(scenario_mod.SCENARIO_SECTIONS, "board", "_psn_test_sections:parse_board")
-    assert _load(MINIMAL).sections == {"board": {"adc_bits": 12}}
-    assert _load(MINIMAL + "board: {adc_bits: 10}\n").sections["board"] == {"adc_bits": 10}
-    with pytest.raises(ConfigError, match=r"board.adc_bit: unknown key"):
-        _load(MINIMAL + "board: {adc_bit: 10}\n")
+    monkeypatch.setitem(scenario_mod.SCENARIO_SECTIONS, "gadget", "_psn_test_sections:parse_board")
+    assert _load(MINIMAL).sections["gadget"] == {"adc_bits": 12}
+    assert _load(MINIMAL + "gadget: {adc_bits: 10}\n").sections["gadget"] == {"adc_bits": 10}
+    with pytest.raises(ConfigError, match=r"gadget.adc_bit: unknown key"):
+        _load(MINIMAL + "gadget: {adc_bit: 10}\n")

@@ -1,0 +1,72 @@
+"""``psn-daemon experiments``: the paper's Sec. 4.1-4.3 reproduced in simulation.
+
+Each experiment samples a scenario's world at the filter rate (offline, no board), runs the
+EKF over it and scores the result against the paper's figures; a table goes to stdout and
+Fig. 4-6-style plots to ``--out``. The logic lives in :mod:`psn_daemon.experiments`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from pathlib import Path
+
+HELP = "reproduce the paper's experiments (Sec. 4.1-4.3) in simulation: table and plots"
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=Path("experiments-out"),
+                   help="folder for the PNG plots (default: experiments-out)")
+    p.add_argument("--tuning", choices=("paper", "default", "both"), default="both",
+                   help="filter tuning: the config's (default), the paper's Q and R (paper), or both")
+    p.add_argument("--config", type=Path, default=None,
+                   help="PSN config (default: each scenario's, config/psn4.yaml)")
+    p.add_argument("--only", choices=("4.1", "4.2", "4.3"), action="append",
+                   help="run only this experiment (repeatable)")
+    p.add_argument("--no-plots", action="store_true", help="print the table only")
+
+
+def _fmt(v: float, unit: str) -> str:
+    if math.isinf(v):
+        return "never"
+    return f"{v:.3g} {unit}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from psn_daemon.config.loader import load_config
+    from psn_daemon.experiments.paper import EXPERIMENTS, run_experiment
+
+    tunings = ("default", "paper") if args.tuning == "both" else (args.tuning,)
+    keys = args.only or list(EXPERIMENTS)
+    cfg = load_config(args.config) if args.config is not None else None
+    rows: list[tuple[str, ...]] = []
+    plots: list[Path] = []
+    t0 = time.perf_counter()
+    ok_default = True
+    for key in keys:
+        for tuning in tunings:
+            res = run_experiment(key, tuning=tuning, cfg=cfg)
+            for m in res.metrics:
+                rows.append((key, m.name, m.paper, _fmt(m.value, m.unit),
+                             f"<= {_fmt(m.bound, m.unit)}", "pass" if m.passed else "FAIL", tuning))
+            if tuning == "default":
+                ok_default &= res.passed
+            if not args.no_plots:
+                from psn_daemon.experiments.plots import plot_experiment
+                plots.append(plot_experiment(res, args.out))
+    head = ("sec", "metric", "paper", "ours", "bound", "result", "tuning")
+    widths = [max(len(r[i]) for r in (head, *rows)) for i in range(len(head))]
+    line = "  ".join(f"{{:<{w}}}" for w in widths)
+    print(line.format(*head))
+    print(line.format(*("-" * w for w in widths)))
+    for r in rows:
+        print(line.format(*r))
+    print(f"\n{len(keys)} experiment(s) x {len(tunings)} tuning(s) in {time.perf_counter() - t0:.1f} s")
+    for p in plots:
+        print(f"wrote {p}")
+    # The exit status reports our default tuning only; the paper preset is shown for comparison.
+    return 0 if ok_default or "default" not in tunings else 1

@@ -1,0 +1,113 @@
+"""The paper's experiments (Sec. 4.1-4.3) in simulation meet their bounds with our default tuning.
+
+Fixed seeds (each scenario's own), the mismatched ``fig2`` truth, 1 mV noise, 1 kHz. Horizons
+are shortened where the bound does not need the full run, to keep the suite fast.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from psn_daemon.cli.main import main
+from psn_daemon.config import load_config
+from psn_daemon.experiments.paper import EXPERIMENTS, ExperimentResult, convergence_time, run_experiment
+from psn_daemon.experiments.runner import with_tuning
+
+ROOT = Path(__file__).resolve().parent.parent
+CFG = load_config(ROOT / "config" / "psn4.yaml")
+
+
+def _metric(res: ExperimentResult, start: str) -> float:
+    (m,) = [m for m in res.metrics if m.name.startswith(start)]
+    return m.value
+
+
+@pytest.fixture(scope="module")
+def e41() -> ExperimentResult:
+    return run_experiment("4.1", cfg=CFG, duration_s=6.0)
+
+
+@pytest.fixture(scope="module")
+def e42() -> ExperimentResult:
+    return run_experiment("4.2", cfg=CFG, duration_s=16.0)
+
+
+@pytest.fixture(scope="module")
+def e43() -> ExperimentResult:
+    return run_experiment("4.3", cfg=CFG, duration_s=14.0)
+
+
+def test_4_1_stationary_converges_from_20_mm(e41: ExperimentResult) -> None:
+    r = e41.run
+    e0 = np.array(EXPERIMENTS["4.1"].x0) - r.truth[0]
+    assert abs(e0[0]) >= 20.0 and abs(e0[2]) >= 20.0          # initial error in each axis
+    tc = convergence_time(r.t, r.position_error, 0.5)
+    assert tc < 1.0
+    after = r.t >= 3.0
+    assert r.position_error[after].max() < 0.5
+    assert np.abs(r.error[after, 4] / r.truth[after, 4]).max() < 0.05
+    speed = np.hypot(r.estimate[after, 1], r.estimate[after, 3])
+    assert np.sqrt(np.mean(speed**2)) < 5.0                      # mm/s, "converged to zero"
+    assert e41.passed
+
+
+def test_4_2_black_then_white(e42: ExperimentResult) -> None:
+    r = e42.run
+    black = (r.t >= 5.0) & (r.t < 10.0)
+    assert np.all(r.truth[black, 4] == pytest.approx(0.2))
+    assert np.abs(r.error[black, 0]).max() < 1.0                 # lateral, mm
+    assert np.abs(r.error[black, 2]).max() < 2.0                 # range, mm
+    lam_rel = r.error[:, 4] / r.truth[:, 4]
+    assert convergence_time(r.t, lam_rel, 0.05, 10.0) - 10.0 < 1.0
+    late = r.t >= 12.0
+    assert r.position_error[late].max() < 0.5
+    assert e42.passed
+
+
+def test_4_3_sinusoidal_approach(e43: ExperimentResult) -> None:
+    r = e43.run
+    assert np.ptp(r.truth[:, 0]) == pytest.approx(16.0, abs=0.01)   # 8 mm amplitude
+    tc = _metric(e43, "convergence time")
+    assert tc < 10.0
+    after = r.t >= tc
+    assert np.sqrt(np.mean(r.position_error[after] ** 2)) <= 1.0
+    assert e43.passed
+
+
+def test_convergence_time() -> None:
+    t = np.arange(10.0)
+    err = np.array([5, 3, 0.1, 2, 0.2, 0.1, 0.1, 0.3, 0.1, 0.0])
+    assert convergence_time(t, err, 0.5) == 4.0
+    assert convergence_time(t, err, 10.0) == 0.0
+    assert math.isinf(convergence_time(t, np.ones(10), 0.5))
+    assert convergence_time(t, err, 0.5, t_from=5.0) == 5.0
+
+
+def test_paper_tuning_is_the_papers_q_and_r() -> None:
+    p = with_tuning(CFG, "paper")
+    assert p.filter.process_noise.model == "per_step"
+    assert p.filter.process_noise.per_step == (1.0, 2.0, 0.1, 0.5, 0.001)
+    np.testing.assert_array_equal(p.r_diag(), np.ones(4))
+    assert with_tuning(CFG, "default") is CFG
+    with pytest.raises(ValueError, match="unknown tuning"):
+        with_tuning(CFG, "mine")
+
+
+def test_run_result_columns(e41: ExperimentResult) -> None:
+    cols = e41.run.columns()
+    n = e41.run.t.size
+    assert {"t", "true_q1", "est_lambda", "sigma_q2", "y_s1", "nis"} <= set(cols)
+    assert all(v.shape == (n,) for v in cols.values())
+
+
+def test_cli_writes_table_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["experiments", "--only", "4.1", "--tuning", "default", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "max position error, 2nd half" in out and "pass" in out and "FAIL" not in out
+    png = tmp_path / "fig4_stationary_default.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
