@@ -56,33 +56,35 @@ class VecCore:
         self.nu = np.zeros(self.m)
 
     def measure(self, x0: float, x2: float, x4: float) -> None:
-        """h (mV) and the non-zero columns of H at ``(q1, q2, lambda)``; sets ``valid``."""
+        """Eqs. (1), (2) through ^Si T_G: h (mV) and H's non-zero columns at ``(q1, q2, lambda)``
+        (mm, mm, –) for all sensors; sets ``valid`` (in model). Call under
+        ``np.errstate(all="ignore")``, as :meth:`update` does."""
         r = self.r
         ca, sa = self.ca, self.sa
-        if True:  # the caller holds np.errstate(all="ignore")
-            dx = x0 - self.sx
-            dy = x2 - self.sy
-            u = ca * dy - sa * dx
-            w = ca * dx + sa * dy
-            root2 = r * r - u * u
-            valid = (np.abs(u) < r) & (root2 > 0.0) & np.isfinite(w)
-            root = np.sqrt(np.where(valid, root2, 1.0))
-            base = w - root + self.b4
-            valid &= base > 0.0
-            base = np.where(valid, base, 1.0)
-            u = np.where(valid, u, 0.0)
-            bt = self.b3 * np.arcsin(u / r)
-            g = self.b1 * base ** self.mb2
-            c = np.cos(bt)
-            gc = g * c
-            h = x4 * gc
-            dh_dd = self.mb2 * h / base
-            dh_du = (-x4 * g * self.b3 * np.sin(bt)) * (1.0 / root) + dh_dd * (u / root)
-            H3 = self.H3
-            H3[:, 0] = dh_du * -sa + dh_dd * ca
-            H3[:, 1] = dh_du * ca + dh_dd * sa
-            H3[:, 2] = gc
-            valid &= np.isfinite(h + H3.sum(axis=1))
+        # (The caller holds np.errstate(all="ignore"): masked rows may overflow harmlessly.)
+        dx = x0 - self.sx
+        dy = x2 - self.sy
+        u = ca * dy - sa * dx
+        w = ca * dx + sa * dy
+        root2 = r * r - u * u
+        valid = (np.abs(u) < r) & (root2 > 0.0) & np.isfinite(w)
+        root = np.sqrt(np.where(valid, root2, 1.0))
+        base = w - root + self.b4
+        valid &= base > 0.0
+        base = np.where(valid, base, 1.0)
+        u = np.where(valid, u, 0.0)
+        bt = self.b3 * np.arcsin(u / r)
+        g = self.b1 * base ** self.mb2
+        c = np.cos(bt)
+        gc = g * c
+        h = x4 * gc
+        dh_dd = self.mb2 * h / base
+        dh_du = (-x4 * g * self.b3 * np.sin(bt)) * (1.0 / root) + dh_dd * (u / root)
+        H3 = self.H3
+        H3[:, 0] = dh_du * -sa + dh_dd * ca
+        H3[:, 1] = dh_du * ca + dh_dd * sa
+        H3[:, 2] = gc
+        valid &= np.isfinite(h + H3.sum(axis=1))
         H3[~valid] = 0.0
         self.h = np.where(valid, h, 0.0)
         self.valid = valid
