@@ -92,6 +92,12 @@ def _messages() -> list[tuple[str, Message, int]]:
         ("samples_64ch", Samples(4_000_000_000, tuple(range(64)), tuple(15 * i for i in range(64)),
                                  tuple((977 * i) % 65536 for i in range(64)),
                                  tuple(i % 16 for i in range(64)), tuple(i % 4 for i in range(64))), 254),
+        # The raw frame's only zero is at offset 4, then 254 non-zero bytes end it: the COBS
+        # encoding ends with a full 0xFF block and no trailing code byte.
+        ("samples_cobs_block_ends_frame", Samples(
+            0x01010101, tuple(range(1, 42)), tuple(0x0101 + i for i in range(41)),
+            tuple(0x0201 + i for i in range(41)), tuple(1 + i % 15 for i in range(41)),
+            tuple(i % 4 for i in range(41))), 0x01000101),
         ("status_streaming", Status(3_600_000_123, 2, 5, 1, BoardState.STREAMING, 1000, 0xF), 100),
         ("status_idle", Status(0, 0, 0, 0, BoardState.IDLE, 0, 0), 1),
         ("ack_ping", Ack(int(MsgType.PING), 41, 0xDEADBEEF), 42),

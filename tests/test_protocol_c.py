@@ -210,6 +210,54 @@ def test_c_receiver_resyncs_and_keeps_every_intact_command(harness: Path) -> Non
     assert all(line in ("DROP", "END") or line.startswith(("COMMAND", "REJECT")) for line in out)
 
 
+def test_c_decodes_random_commands_like_python(harness: Path) -> None:
+    rng = random.Random(11)
+    cases: list[tuple[Message, int]] = []
+    for _ in range(400):
+        kind = rng.randrange(5)
+        if kind == 0:
+            msg: Message = Start(rng.randint(1, 65535), rng.randint(1, 2**64 - 1), rng.random() < 0.5,
+                                 rng.randrange(16))
+        elif kind == 1:
+            gain = rng.choice((None, rng.randrange(16)))
+            msg = SetGain(rng.choice((ALL_CHANNELS, rng.randrange(64))), gain)
+        elif kind == 2:
+            msg = Ping(rng.getrandbits(32))
+        else:
+            msg = rng.choice((GetInfo(), Stop()))
+        cases.append((msg, rng.getrandbits(32)))
+    stream = b"".join(encode_frame(m, s) for m, s in cases)
+    out = run(harness, ["DECODE " + stream.hex()])
+    assert out == [expected_command(m, s) for m, s in cases] + ["END"]
+
+
+def _sanitizer_harness(tmp_path: Path) -> Path | None:
+    exe = tmp_path / "psn_harness_asan"
+    res = subprocess.run([GCC, *STRICT, "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all",
+                          "-I", str(C_DIR), "-o", str(exe), str(C_DIR / "psn_proto.c"),
+                          str(C_DIR / "test_harness.c")], capture_output=True, text=True, check=False)
+    if res.returncode != 0:
+        return None
+    probe = subprocess.run([str(exe)], input="", capture_output=True, text=True, check=False)
+    return exe if probe.returncode == 0 else None
+
+
+def test_c_under_address_and_ub_sanitizers(tmp_path: Path) -> None:
+    """Random bytes and every vector through the receiver and encoders with ASan + UBSan."""
+    exe = _sanitizer_harness(tmp_path)
+    if exe is None:
+        pytest.skip("gcc here cannot build or run -fsanitize=address,undefined binaries")
+    rng = random.Random(3)
+    noise = bytes(rng.getrandbits(8) for _ in range(30000))
+    lines = ["DECODE " + noise.hex()]
+    lines += [f"DECODE {v['wire_hex']}" for v in load_vectors()]
+    lines += [request(_random_board_msg(rng), rng.getrandbits(32)) for _ in range(200)]
+    res = subprocess.run([str(exe)], input="\n".join(lines) + "\n", capture_output=True, text=True,
+                         check=False, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "runtime error" not in res.stderr, res.stderr[-2000:]
+
+
 def test_c_check_start_limits(harness: Path) -> None:
     def req(msg: Start) -> str:
         return f"CHECK_START {encode_frame(msg, 1).hex()} 4 4 1000"
