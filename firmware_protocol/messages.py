@@ -15,9 +15,11 @@ illegal value; the framer turns that into a counted, returned reason.
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
+from itertools import pairwise
 from typing import ClassVar, Self
 
 from .errors import EncodeError, MalformedError
@@ -168,8 +170,8 @@ class Info:
         _check_uint("max_rate_hz", self.max_rate_hz, 16)
         if not 1 <= len(self.gains) <= MAX_GAINS:
             raise EncodeError(f"gains has {len(self.gains)} entries, must have 1..{MAX_GAINS}")
-        if not all(g > 0 for g in self.gains) or not self.full_scale_mv > 0:
-            raise EncodeError("gains and full_scale_mv must be positive")
+        if not (all(0 < g < math.inf for g in self.gains) and 0 < self.full_scale_mv < math.inf):
+            raise EncodeError("gains and full_scale_mv must be positive and finite")
         fw = self.firmware_version
         head = _INFO_HEAD.pack(self.protocol_version, fw[0], fw[1], fw[2], self.board_id,
                                self.n_channels, self.adc_bits, self.max_rate_hz, self.full_scale_mv,
@@ -186,12 +188,30 @@ class Info:
             raise MalformedError(f"INFO with {ng} gains must be {_INFO_HEAD.size + 4 * ng} bytes, "
                                  f"got {len(payload)}", int(cls.TYPE))
         gains = struct.unpack_from(f"<{ng}f", payload, _INFO_HEAD.size)
+        if not (1 <= nch <= MAX_CHANNELS and 1 <= bits <= 16 and 0 < fs < math.inf
+                and all(0 < g < math.inf for g in gains)):
+            raise MalformedError(f"INFO out of range: n_channels={nch}, adc_bits={bits}, "
+                                 f"full_scale_mv={fs}, gains={list(gains)}", int(cls.TYPE))
         return cls(pv, (fw0, fw1, fw2), bid, nch, bits, rate, fs, gains, bool(flags & _INFO_SIMULATED))
 
 
-# Low nibble of a gain/flags byte is the gain index, the high nibble the ChannelFlag bits.
+# Low nibble of a gain/flags byte is the gain index, bits 4-5 the ChannelFlag bits (6-7 reserved).
 _LO_NIBBLE = bytes(b & 0x0F for b in range(256))
-_HI_NIBBLE = bytes(b >> 4 for b in range(256))
+_HI_NIBBLE = bytes((b >> 4) & 0x03 for b in range(256))
+# Channel lists already checked (strictly ascending, < 64), so the per-frame check is one lookup.
+_CHANNELS_OK: dict[bytes, tuple[int, ...]] = {}
+_CHANNELS_OK_MAX = 1024
+
+
+def _checked_channels(raw: bytes) -> tuple[int, ...] | None:
+    ch = _CHANNELS_OK.get(raw)
+    if ch is None:
+        if raw[-1] >= MAX_CHANNELS or any(a >= b for a, b in pairwise(raw)):
+            return None
+        ch = tuple(raw)
+        if len(_CHANNELS_OK) < _CHANNELS_OK_MAX:
+            _CHANNELS_OK[raw] = ch
+    return ch
 _SAMPLES_T = struct.Struct("<IB")
 _U16_ARRAYS: dict[int, struct.Struct] = {n: struct.Struct(f"<{2 * n}H") for n in range(MAX_CHANNELS + 1)}
 
@@ -210,6 +230,8 @@ class Samples:
         5+3N      N×u16  counts          raw ADC count
         5+5N      N×u8   gain_flags      bits 0-3 gain index, bit 4 SATURATED,
                                          bit 5 AMBIENT_OVERLOAD, bits 6-7 zero (ignored on receive)
+
+    A payload whose channels are not strictly ascending in 0..63 is malformed.
 
     ``gain_idx[i]`` and ``flags[i]`` are plain ints; ``ChannelFlag(flags[i])`` names the bits.
     """
@@ -232,7 +254,7 @@ class Samples:
                 raise EncodeError(f"{name} has {len(getattr(self, name))} entries, channels has {n}")
         _check_uint("t_us", self.t_us, 32)
         if any(not 0 <= c < MAX_CHANNELS for c in self.channels) or any(
-                a >= b for a, b in zip(self.channels, self.channels[1:], strict=False)):
+                a >= b for a, b in pairwise(self.channels)):
             raise EncodeError(f"channels={self.channels} must be strictly ascending in 0..63")
         for name, bits in (("offsets_us", 16), ("counts", 16), ("gain_idx", 4), ("flags", 2)):
             for v in getattr(self, name):
@@ -250,12 +272,13 @@ class Samples:
         if len(payload) != 5 + 6 * n or not 1 <= n <= MAX_CHANNELS:
             raise MalformedError(f"SAMPLES with N={n} must be {5 + 6 * n} bytes (N in 1..64), "
                                  f"got {len(payload)}", int(cls.TYPE))
-        channels = payload[5:5 + n]
-        if max(channels) >= MAX_CHANNELS:
-            raise MalformedError(f"SAMPLES channel index {max(channels)} > 63", int(cls.TYPE))
+        channels = _checked_channels(payload[5:5 + n])
+        if channels is None:
+            raise MalformedError(f"SAMPLES channels {list(payload[5:5 + n])} are not strictly ascending "
+                                 f"in 0..63", int(cls.TYPE))
         u16 = _U16_ARRAYS[n].unpack_from(payload, 5 + n)
         gf = payload[5 + 5 * n:]
-        return cls(_SAMPLES_T.unpack_from(payload)[0], tuple(channels), u16[:n], u16[n:],
+        return cls(_SAMPLES_T.unpack_from(payload)[0], channels, u16[:n], u16[n:],
                    tuple(gf.translate(_LO_NIBBLE)), tuple(gf.translate(_HI_NIBBLE)))
 
 

@@ -305,3 +305,34 @@ def test_spec_names_every_type_and_error_code() -> None:
     doc = (Path(fp.__file__).parent / "PROTOCOL.md").read_text(encoding="utf-8")
     for name in [t.name for t in MsgType] + [c.name for c in ErrorCode]:
         assert name in doc, name
+
+
+@pytest.mark.parametrize(("payload", "needle"), [
+    (Samples(0, (1, 2), (0,) * 2, (0,) * 2, (0,) * 2, (0,) * 2).encode()[:5] + b"\x02\x01" + b"\x00" * 10,
+     "ascending"),
+    (Samples(0, (1,), (0,), (0,), (0,), (0,)).encode()[:5] + b"\x40" + b"\x00" * 5, "ascending"),
+    (Samples(0, (1,), (0,), (0,), (0,), (0,)).encode() + b"\x00", "must be"),
+])
+def test_samples_decode_refuses_bad_payloads(payload: bytes, needle: str) -> None:
+    with pytest.raises(fp.MalformedError, match=needle):
+        Samples.decode(payload)
+
+
+def test_samples_reserved_bits_are_ignored_on_receipt() -> None:
+    payload = bytearray(Samples(0, (1,), (0,), (0,), (5,), (1,)).encode())
+    payload[-1] |= 0xC0
+    s = Samples.decode(bytes(payload))
+    assert (s.gain_idx, s.flags) == ((5,), (1,))
+
+
+@pytest.mark.parametrize("field", ["n_channels", "adc_bits", "gain"])
+def test_info_decode_refuses_values_the_host_cannot_convert_with(field: str) -> None:
+    good = bytearray(Info(1, (1, 0, 0), 1, 4, 12, 1000, 3300.0, (1.0, 2.0)).encode())
+    if field == "n_channels":
+        good[8] = 0
+    elif field == "adc_bits":
+        good[9] = 17
+    else:
+        good[-4:] = struct.pack("<f", 0.0)
+    with pytest.raises(fp.MalformedError, match="INFO out of range"):
+        Info.decode(bytes(good))
