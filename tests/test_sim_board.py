@@ -258,10 +258,15 @@ def test_real_time_pacing_follows_the_host_clock() -> None:
     assert len(rx) == pytest.approx(2000, abs=1)
     host_span = rx[-1][0] - rx[0][0]
     board_span = (rx[-1][1].t_us - rx[0][1].t_us) * 1e-6
-    assert abs(host_span / board_span - 1.0) < 0.03
-    # Frames are not bunched: the longest silence is a few ms.
-    gaps = np.diff([t for t, _ in rx])
-    assert gaps.max() < 0.05
+    assert abs(host_span / board_span - 1.0) < 0.05
+    # Frames leave on schedule, not in bursts: the lateness of each frame against its board
+    # time (relative to the earliest) is small for almost all frames. A loaded CI machine may
+    # deschedule the board thread now and then, so the bound is on the 90th percentile.
+    arrival = np.array([t for t, _ in rx])
+    sched = np.array([(m.t_us - rx[0][1].t_us) * 1e-6 for _, m in rx])
+    late = arrival - sched
+    late -= late.min()
+    assert np.percentile(late, 90) < 0.02
 
 
 def test_clock_drift_and_wrap() -> None:

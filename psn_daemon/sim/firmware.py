@@ -125,9 +125,9 @@ class Firmware:
         self.counters.boots += 1
         self.counters.overruns = self.counters.dropped_tx = self.counters.rx_errors = 0
         self.next_status_us = 0
-        garbage = self.faults.garbage()
-        if garbage:
-            self.tx += garbage
+        # Boot-loader noise (fault injection), then a 0x00 that ends any partial frame at the
+        # host's decoder (PROTOCOL.md §2 allows extra delimiters before the first frame).
+        self.tx += self.faults.garbage() + b"\x00"
         self._log(fp.LogLevel.INFO, f"boot: psn-sim fw {'.'.join(map(str, self.cfg.firmware_version))}, "
                   f"{self.m} channels, boot #{self.counters.boots}", sim_s)
         if resume and was is not None:
@@ -191,8 +191,7 @@ class Firmware:
         self._emit(fp.Ack(typ, seq, detail), "reply", sim_s)
 
     def _bad_command(self, seg: bytes, res: fp.FrameError, sim_s: float) -> None:
-        if isinstance(res, fp.ProtocolVersionError):
-            self.counters.rx_errors += 1
+        if isinstance(res, fp.ProtocolVersionError):   # PROTOCOL.md §6: NACK, nothing else
             self._nack(res.msg_type, res.seq, ErrorCode.VERSION_MISMATCH, sim_s, fp.PROTOCOL_VERSION)
         elif isinstance(res, fp.UnknownTypeError):
             self._nack(res.msg_type, res.seq, ErrorCode.UNKNOWN_COMMAND, sim_s)
@@ -271,13 +270,13 @@ class Firmware:
         self.offsets_us = tuple(round(j * slot) for j in range(len(self.channels)))
         self.sweep_k = 0
         self.sweep0_us = self.uptime_us(sim_s) + 1
+        self._status(sim_s)   # PROTOCOL.md §3: ACK(START), then STATUS(streaming)
         self._log(fp.LogLevel.INFO, f"streaming {len(self.channels)} channels at {rate_hz} Hz", sim_s)
-        self._status(sim_s)
 
     def _stop_stream(self, sim_s: float, why: str) -> None:
         self.streaming = False
+        self._status(sim_s)   # PROTOCOL.md §3: ACK(STOP), then STATUS(idle)
         self._log(fp.LogLevel.INFO, f"stopped ({why}) after {self.sweep_k} sweeps", sim_s)
-        self._status(sim_s)
 
     # -- production -------------------------------------------------------------------------------
 
