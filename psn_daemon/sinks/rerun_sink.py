@@ -1,7 +1,7 @@
 """The rerun sink: live inspection of the daemon in the rerun viewer, recorded to an .rrd file.
 
 Hot path: :meth:`RerunSink.on_estimate` and the other hooks only append to a deque (under a
-microsecond). A feeder thread drains the deque every ``batch_period_ms`` (25 ms by default),
+microsecond). A feeder thread drains the deque every ``batch_period_ms`` (40 ms by default),
 stacks the batch into numpy columns and ships it to the **rerun logger process**
 (:mod:`psn_daemon.viz.logger_proc`), which logs one ``send_columns`` per entity into the .rrd
 file and the gRPC server. rerun never runs in the daemon's process, so it can't hold the GIL the
@@ -32,6 +32,7 @@ import collections
 import logging
 import sys
 import threading
+import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -51,6 +52,8 @@ log = logging.getLogger(__name__)
 
 #: Backlog the deque holds before the oldest items are dropped (and counted), in items.
 MAX_BACKLOG = 20_000
+#: The feeder packs at most this many queued items at a time (then yields the GIL).
+SLICE = 12
 #: Offline mode writes every this many estimates.
 OFFLINE_BATCH = 200
 
@@ -233,15 +236,20 @@ class RerunSink(Sink):
             self._n_dropped_reported = dropped
         if not items:
             return
-        try:
-            batch = self._batch(items)
-        except Exception:  # malformed input must never take the daemon down
-            log.exception("rerun: could not pack a batch of %d items; dropped", n)
-            return
-        if self._proc is not None:
-            self._proc.send(batch)
-        else:
-            self._rec.write(batch)
+        # Pack and ship in slices, letting go of the GIL between them (sleep(0)), so the loop
+        # never waits on the feeder for more than one slice (~50 µs).
+        step = SLICE if self._proc is not None else n
+        for i in range(0, n, step):
+            try:
+                batch = self._batch(items[i:i + step])
+            except Exception:  # malformed input must never take the daemon down
+                log.exception("rerun: could not pack a batch of %d items; dropped", n)
+                continue
+            if self._proc is not None:
+                self._proc.send(batch)
+                time.sleep(0)
+            else:
+                self._rec.write(batch)
 
     def _batch(self, items: list[tuple[Any, ...]]) -> Batch:
         """Columns of one drain, in order, so an untimed event gets the board time before it."""

@@ -8,6 +8,7 @@ are mV.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -72,3 +73,32 @@ class OpenInfo:
     web_url: str | None = None
     rrd: str | None = None
     port: int | None = None
+
+
+def _cat(parts: list[Any]) -> Any:
+    return np.concatenate(parts) if parts else None
+
+
+def merge(batches: list[Batch]) -> Batch:
+    """One batch from consecutive ones (fewer, larger ``send_columns`` in the logger process).
+
+    Step details are kept only if every estimate-carrying batch has them.
+    """
+    if len(batches) == 1:
+        return batches[0]
+    with_est = [b for b in batches if b.est is not None]
+    est = det = None
+    if with_est:
+        e = [b.est for b in with_est]
+        est = EstimateColumns(**{f: np.concatenate([getattr(x, f) for x in e])
+                                 for f in EstimateColumns.__dataclass_fields__})
+        if all(b.det is not None for b in with_est):
+            d = [b.det for b in with_est]
+            det = DetailColumns(**{f: np.concatenate([getattr(x, f) for x in d])
+                                   for f in DetailColumns.__dataclass_fields__})
+    tt = [b.truth_t_us for b in batches if b.truth_t_us is not None]
+    tx = [b.truth_x for b in batches if b.truth_x is not None]
+    return Batch(est=est, det=det, truth_t_us=_cat(tt), truth_x=_cat(tx),
+                 ev_t_us=[t for b in batches for t in b.ev_t_us],
+                 ev_level=[lv for b in batches for lv in b.ev_level],
+                 ev_text=[tx_ for b in batches for tx_ in b.ev_text])

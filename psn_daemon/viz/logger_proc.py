@@ -21,6 +21,7 @@ import contextlib
 import logging
 import os
 import pickle
+import select
 import signal
 import struct
 import subprocess
@@ -31,6 +32,10 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 _LEN = struct.Struct("<Q")
+#: at most this many waiting batches are merged into one write
+MAX_COALESCE = 64
+#: niceness added to the logger process (its gRPC server and web viewer included)
+NICE = 10
 
 
 def send_frame(fd: int, obj: Any) -> None:
@@ -153,7 +158,11 @@ def child_main(in_fd: int, out_fd: int, level: int) -> int:
     """The logger process: open the recording, write batches until ``close`` or end of input."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
+    # Background work: on a busy machine the scheduler should favour the daemon's loop.
+    with contextlib.suppress(OSError):
+        os.nice(NICE)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from psn_daemon.viz.batch import merge
     from psn_daemon.viz.recording import Recording
 
     msg = recv_frame(in_fd)
@@ -165,12 +174,21 @@ def child_main(in_fd: int, out_fd: int, level: int) -> int:
     if not rec.info.active:
         return 0
     errors = 0
-    while True:
+    closing = False
+    while not closing:
         msg = recv_frame(in_fd)
         if msg is None or msg[0] == "close":
             break
+        # Coalesce whatever else is already waiting: fewer, larger send_columns.
+        batches = [msg[1]]
+        while len(batches) < MAX_COALESCE and select.select([in_fd], [], [], 0)[0]:
+            more = recv_frame(in_fd)
+            if more is None or more[0] == "close":
+                closing = True
+                break
+            batches.append(more[1])
         try:
-            rec.write(msg[1])
+            rec.write(merge(batches))
         except Exception:  # one bad batch must not end the recording
             errors += 1
             if errors <= 5 or errors % 1000 == 0:
