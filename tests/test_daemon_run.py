@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import random
+import re
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -233,7 +234,9 @@ def test_sighup_reload_applies_filter_tuning_without_dropping_the_link(tmp_path:
     with SimBoard(scenario(), fast=True) as board, \
             running(cfg, board.port, config_path=path) as (d, tap, out):
         assert wait_for(lambda: len(tap.flags) > 500)
-        path.write_text(src.replace("max_gap_s: 0.5", "max_gap_s: 0.25\n  gate_mahalanobis2: 16.0"))
+        tuned = re.sub(r"(?m)^  (gate_mahalanobis2|max_gap_s):.*$", "", src)
+        tuned = tuned.replace("\nfilter:\n", "\nfilter:\n  max_gap_s: 0.25\n  gate_mahalanobis2: 16.0\n")
+        path.write_text(tuned)
         d.request_reload()
         assert wait_for(lambda: d.n_reloads == 1, 3.0)
         assert d.pipeline.cfg.filter.gate_mahalanobis2 == 16.0
