@@ -200,7 +200,7 @@ class SimBoard:
                     if isinstance(ev, StallFault):
                         stall, stall_until, stalled = ev, now + ev.duration_ms / 1000.0, True
                         stall_sim0 = sim
-                        fw._log(30, f"stall {ev.duration_ms:g} ms (fault injection)", sim)
+                        fw._log(30, f"main loop stalled {ev.duration_ms:g} ms (fault injection)", sim)
                     elif isinstance(ev, RebootFault):
                         fw.boot(sim, resume=ev.resume)
                     elif isinstance(ev, DisconnectFault) and not unplugged:
