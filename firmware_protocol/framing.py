@@ -41,7 +41,7 @@ from .errors import (
     TruncatedError,
     UnknownTypeError,
 )
-from .messages import PROTOCOL_VERSION
+from .messages import PROTOCOL_VERSION, MsgType
 
 HEADER = struct.Struct("<BBI")
 """ver u8, type u8, seq u32 (little-endian): the first 6 raw bytes of every frame."""
@@ -64,6 +64,10 @@ MAX_WIRE = MAX_ENCODED + 1
 _MIN_RAW = HEADER.size + 2
 _SEQ_MASK = 0xFFFFFFFF
 _KNOWN_TYPES = bytes(sorted(MESSAGE_CLASSES))
+_SAMPLES, _INFO, _LOG = int(MsgType.SAMPLES), int(MsgType.INFO), int(MsgType.LOG)
+_FIXED_RAW_LEN = {int(t): HEADER.size + n + 2 for t, n in (
+    (MsgType.STATUS, 31), (MsgType.ACK, 9), (MsgType.NACK, 10), (MsgType.SIM_TRUTH, 44),
+    (MsgType.GET_INFO, 0), (MsgType.START, 12), (MsgType.STOP, 0), (MsgType.SET_GAIN, 2), (MsgType.PING, 4))}
 _cobs_encode = cobs.encode
 _cobs_decode = cobs.decode
 _CobsDecodeError = cobs.DecodeError
@@ -127,13 +131,29 @@ def decode_segment(seg: bytes) -> Frame | FrameError:
         return exc
 
 
+def _expected_raw_len(raw: bytes) -> int:
+    """Raw length a frame starting like ``raw`` must have: -1 if variable (LOG), 0 if impossible."""
+    typ = raw[1]
+    if typ == _SAMPLES:
+        return HEADER.size + 5 + 6 * raw[10] + 2 if len(raw) > 10 else 0
+    if typ == _INFO:
+        return HEADER.size + 18 + 4 * raw[23] + 2 if len(raw) > 23 else 0
+    if typ == _LOG:
+        return -1
+    return _FIXED_RAW_LEN.get(typ, 0)
+
+
 def find_embedded(seg: bytes, start: int = 0, *, skip_whole: bool = False) -> tuple[int, int, Frame] | None:
     """First complete frame embedded in ``seg[start:]``, as ``(begin, end, frame)``, or None.
 
     A candidate begins where a COBS code byte >= 3 is followed by the version byte and a known
-    type byte (true of every valid frame); its possible ends are the points its COBS chain lands
-    on. Only a CRC-valid frame of a known type and valid payload is accepted, so random data
-    passes with probability about 2**-16 per candidate end. ``skip_whole`` skips the candidate
+    type byte (true of every valid frame). Its possible ends are the points its COBS chain lands
+    on; the header fixes the frame length (except for LOG), so usually one end is CRC-checked.
+    Work per candidate is bounded by a walk of at most MAX_ENCODED bytes: random noise is
+    scanned at tens of MB/s; the worst periodic patterns (``03 01 06`` repeated) at about
+    10 kB/s, hence salvage runs only on damaged segments. Only a
+    CRC-valid frame of a known type and valid payload is accepted, so random data passes with
+    probability about 2**-16 per checked end. ``skip_whole`` skips the candidate
     ``(0, len(seg))`` that the caller already tried.
     """
     n = len(seg)
@@ -143,20 +163,32 @@ def find_embedded(seg: bytes, start: int = 0, *, skip_whole: bool = False) -> tu
     while 0 < i < n - 1:
         s = i - 1
         if seg[s] >= 3 and seg[i + 1] in _KNOWN_TYPES:
-            e = s + seg[s]
+            # Walk the COBS chain; record each landing point and the decoded length up to it.
+            landings: list[tuple[int, int]] = []
             limit = min(n, s + MAX_ENCODED)
-            while e <= limit:
-                if not (skip_whole and s == 0 and e == n) and e - s >= _MIN_RAW:
-                    # The chain landed on e, so seg[s:e] is well-formed COBS: check the CRC
-                    # cheaply before building a frame (or an error object).
-                    cand = seg[s:e]
-                    if not _crc(_cobs_decode(cand), CRC_INIT):
-                        res = decode_segment(cand)
-                        if type(res) is Frame:
-                            return s, e, res
-                if e == n:
+            e, length = s, 0
+            while True:
+                c = seg[e]
+                if e + c > limit:
                     break
-                e += seg[e]
+                length += c - 1
+                e += c
+                landings.append((e, length))
+                if e >= limit:
+                    break
+                if c < 0xFF:
+                    length += 1  # the implied zero, present only if the chain continues
+            if landings:
+                raw = _cobs_decode(seg[s:landings[-1][0]])  # well-formed COBS by construction
+                want = _expected_raw_len(raw)
+                for e, length in landings:
+                    if length < _MIN_RAW or (want >= 0 and length != want):
+                        continue
+                    if (skip_whole and s == 0 and e == n) or _crc(raw[:length], CRC_INIT):
+                        continue
+                    res = decode_segment(seg[s:e])
+                    if type(res) is Frame:
+                        return s, e, res
         i = find(ver, i + 1)
     return None
 
