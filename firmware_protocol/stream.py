@@ -166,7 +166,8 @@ class StreamDecoder:
     def reset_sequence(self) -> None:
         """Forget the last sequence number, so the next frame starts a fresh count (no gap).
 
-        Call it after sending START or after a board reset is known, so the jump is not counted.
+        Call it after (re)opening the port or when a board reset is known, so the jump is not
+        counted as loss. (The board's counter runs on across START/STOP; no reset is needed there.)
         """
         self.seq.reset()
 
