@@ -111,3 +111,16 @@ def test_cli_writes_table_and_plot(tmp_path: Path, capsys: pytest.CaptureFixture
     assert "max position error, 2nd half" in out and "pass" in out and "FAIL" not in out
     png = tmp_path / "fig4_stationary_default.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_fast_and_reference_filters_agree() -> None:
+    """The experiments run FastEkf; on a short stretch it matches the reference Ekf."""
+    from psn_daemon.experiments.runner import run_offline
+    from psn_daemon.sim import World, load_scenario
+
+    w = World(load_scenario(ROOT / "config" / "scenarios" / "paper_4_3_sinusoid.yaml"), CFG)
+    x0 = np.array(EXPERIMENTS["4.3"].x0)
+    a = run_offline(w, CFG, x0=x0, duration_s=0.5, fast=True)
+    b = run_offline(w, CFG, x0=x0, duration_s=0.5, fast=False)
+    np.testing.assert_allclose(a.estimate, b.estimate, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(a.sigma, b.sigma, rtol=1e-6, atol=1e-9)

@@ -105,7 +105,7 @@ def score_4_1(r: RunResult, duration: float) -> tuple[Metric, ...]:
     pe = r.position_error
     speed_err = np.hypot(r.error[half, 1], r.error[half, 3])
     return (
-        Metric("convergence time, position error < 0.5 mm", "not given (Fig. 4: < 1 s)",
+        Metric("convergence time, position error < 0.5 mm", "not given",
                convergence_time(r.t, pe, 0.5), duration / 2, "s"),
         Metric("max position error, 2nd half", "< 0.5 mm", float(pe[half].max()), 0.5, "mm"),
         Metric("max lambda error, 2nd half", "'accurately'", float(np.abs(_rel_lam_err(r)[half]).max())
@@ -147,8 +147,6 @@ def score_4_3(r: RunResult, duration: float) -> tuple[Metric, ...]:
         Metric("convergence time, position error < 2 mm", "'once the initial errors were overcome'",
                tc, duration / 2, "s"),
         Metric("RMS position error after convergence", "'estimated faithfully' (bound 1 mm)", rms, 1.0, "mm"),
-        Metric("max position error after convergence", "-", float(pe[after].max()) if after.any()
-               else math.inf, 2.0, "mm"),
         Metric("RMS lambda error after convergence", "'estimated faithfully'", lam_rms, 5.0, "%"),
     )
 

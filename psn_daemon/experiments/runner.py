@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from psn_daemon.config.loader import PAPER_Q_PER_STEP, PAPER_R, PAPER_STEP_RATE_HZ
 from psn_daemon.config.types import N_STATE, STATE_NAMES, ProcessNoise, PsnConfig
 from psn_daemon.estimation.ekf import Ekf
+from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
 from psn_daemon.sim.world import World
 
 FloatArray = NDArray[np.float64]
@@ -85,13 +86,14 @@ def with_tuning(cfg: PsnConfig, tuning: str) -> PsnConfig:
 
 def run_offline(world: World, cfg: PsnConfig, *, x0: FloatArray | None = None,
                 duration_s: float | None = None, rate_hz: float | None = None,
-                seed: int | None = None, tuning: str = "default") -> RunResult:
+                seed: int | None = None, tuning: str = "default", fast: bool = True) -> RunResult:
     """Sample ``world`` at ``rate_hz`` (default the config's) for ``duration_s`` (default the
     scenario's) and run the EKF over it from ``x0`` (default the config's ``filter.x0``).
 
     All sensors are sampled at the step's instant (offline there is no multiplexing skew).
     The noise comes from ``numpy.random.default_rng(seed)``, seed defaulting to the scenario's,
-    so a run is reproducible.
+    so a run is reproducible. ``fast`` runs :class:`~psn_daemon.estimation.fast_ekf.FastEkf`
+    (the same filter, about 10x quicker), otherwise the reference :class:`Ekf`.
     """
     cfg_t = with_tuning(cfg, tuning)
     rate = cfg_t.filter.rate_hz if rate_hz is None else rate_hz
@@ -101,18 +103,30 @@ def run_offline(world: World, cfg: PsnConfig, *, x0: FloatArray | None = None,
     rng = np.random.default_rng(world.scenario.seed if seed is None else seed)
     y = world.sample(t[:, None], rng)
     truth = world.object_state(t).as_vector()
-    ekf = Ekf(cfg_t)
-    if x0 is not None:
-        ekf.reset(x0=np.asarray(x0, dtype=float))
     est = np.empty((n, N_STATE))
-    sig = np.empty((n, N_STATE))
+    var = np.empty((n, N_STATE))
     nis = np.empty(n)
     used = np.empty(n, dtype=int)
-    for k in range(n):
-        r = ekf.step(float(t[k]), y[k])
-        est[k] = r.x
-        sig[k] = np.sqrt(np.diag(r.P))
-        nis[k] = r.nis
-        used[k] = r.n_used
+    x0a = None if x0 is None else np.asarray(x0, dtype=float)
+    if fast:
+        fekf = FastEkf(cfg_t)
+        fekf.reset(x0=x0a)
+        out = StepOut(world.m)
+        for k in range(n):
+            fekf.step_into(float(t[k]), y[k], out)
+            est[k] = out.x
+            var[k] = np.diag(out.P)
+            nis[k] = out.nis
+            used[k] = out.n_used
+    else:
+        ekf = Ekf(cfg_t)
+        ekf.reset(x0=x0a)
+        for k in range(n):
+            r = ekf.step(float(t[k]), y[k])
+            est[k] = r.x
+            var[k] = np.diag(r.P)
+            nis[k] = r.nis
+            used[k] = r.n_used
+    sig = np.sqrt(var)
     return RunResult(scenario=world.scenario.name, tuning=tuning, t=t, truth=truth, estimate=est,
                      sigma=sig, y=y, nis=nis, n_used=used, sensor_names=world.sensor_names)
