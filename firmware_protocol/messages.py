@@ -395,9 +395,13 @@ class Nack:
         _check_uint("cmd_type", int(self.cmd_type), 8)
         _check_uint("cmd_seq", self.cmd_seq, 32)
         _check_uint("detail", self.detail, 32)
-        if int(self.code) not in ErrorCode._value2member_map_ or self.code == ErrorCode.OK:
+        try:
+            code = ErrorCode(int(self.code))
+        except ValueError:
+            code = ErrorCode.OK
+        if code == ErrorCode.OK:
             raise EncodeError(f"NACK code={self.code!r} must be an ErrorCode other than OK")
-        return _NACK.pack(int(self.cmd_type), self.cmd_seq, int(self.code), self.detail)
+        return _NACK.pack(int(self.cmd_type), self.cmd_seq, int(code), self.detail)
 
     @classmethod
     def decode(cls, payload: bytes) -> Self:
