@@ -172,15 +172,11 @@ class FastEkf:
         return tau, reinit, rejected
 
     def step_into(self, t: float, y: FloatArray, out: StepOut) -> StepOut:
-        """Like :meth:`step` but writes into ``out`` (no S, no allocation); returns ``out``."""
+        """Like :meth:`step` but writes into ``out`` and returns it: no StepResult, no S, no
+        per-sensor arrays allocated (the fast path the daemon uses when no sink wants detail)."""
         tau, reinit, rejected = self._advance(t, y)
         out.x[:] = self._x
-        P = out.P
-        (P[0, 0], P[0, 1], P[0, 2], P[0, 3], P[0, 4], P[1, 1], P[1, 2], P[1, 3], P[1, 4],
-         P[2, 2], P[2, 3], P[2, 4], P[3, 3], P[3, 4], P[4, 4]) = self._p
-        P[1, 0], P[2, 0], P[3, 0], P[4, 0] = P[0, 1], P[0, 2], P[0, 3], P[0, 4]
-        P[2, 1], P[3, 1], P[4, 1], P[3, 2], P[4, 2], P[4, 3] = (
-            P[1, 2], P[1, 3], P[1, 4], P[2, 3], P[2, 4], P[3, 4])
+        out.P[:] = np.asarray(self._p)[_FULL]
         st = self._status
         out.status[:] = st
         out.t, out.tau, out.nis, out.reinit, out.rejected = t, tau, self._nis, reinit, rejected

@@ -47,7 +47,11 @@ def fan_config(m: int, *, width_mm: float = 60.0, tilt_deg: float = 15.0, seed: 
         "x0": [0.0, 0.0, 80.0, 0.0, 1.0],
         "P0": [400.0, 100.0, 400.0, 100.0, 0.25],
     }
-    filt.update(filter_overrides or {})
+    for k, v in (filter_overrides or {}).items():
+        if v is None:
+            filt.pop(k, None)          # None deletes a default (e.g. Q, to use preset: paper)
+        else:
+            filt[k] = v
     doc = {"spec": "psn-config/1", "object": {"radius": radius}, "sensors": sensors,
            "filter": filt}
     return loads_config(yaml.safe_dump(doc, sort_keys=False), source=f"<fan_config m={m}>")
