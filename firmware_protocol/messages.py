@@ -295,7 +295,7 @@ class Status:
         0    u64   uptime_us      µs since boot
         8    u32   overruns       sweeps skipped because the previous one was not finished
         12   u32   dropped_tx     frames discarded because the transmit buffer was full
-        16   u32   rx_errors      received command frames with bad COBS/CRC/version
+        16   u32   rx_errors      received command frames dropped as unreadable (COBS, CRC, length)
         20   u8    state          BoardState: 0 idle, 1 streaming
         21   u16   rate_hz        current sweep rate, Hz (0 when idle)
         23   u64   channel_mask   enabled channels, bit i = channel i
