@@ -1,0 +1,444 @@
+#!/usr/bin/env python3
+"""End-to-end benchmark: simulated board → pty → ``psn-daemon run`` → UDP → ``psn_daemon.client``.
+
+What runs where (every time is ``CLOCK_MONOTONIC``, which all processes on the host share):
+
+- this process: the simulated board (:class:`psn_daemon.sim.board.SimBoard`, real-time pacing)
+  in a thread. Its pty writes are tapped: each chunk the board writes is timestamped just
+  before the write and written, in the same instant, to a second pty (the **baseline**); the
+  order of the two writes alternates so that neither side is favoured.
+- ``psn-daemon run --config C --port <board pty>`` in its own process, streaming to
+- a client process (``EstimateClient``) that records each estimate's seq and receive time, and
+- a baseline reader process that reads the second pty through the daemon's own ``open_link``
+  (pyserial) and timestamps every read: the latency of a bare pty read of the same frames.
+
+Measured over the window (after a warm-up): frames the board wrote vs estimates the client got
+(drops), latency board-write → client-receive (median, p99) vs board-write → bare read, the
+difference of the medians (the daemon's added latency: decode, EKF, UDP), and the daemon's CPU
+share (``utime + stime`` from ``/proc/<pid>/stat`` over the window / wall time).
+Targets (issue 6): zero drops, median added latency ≤ 150 µs, CPU ≤ 20 % of a core at
+1 kHz with 4 sensors. ``--rerun`` repeats the run with the rerun sink on (an ``rrd`` file) and
+reports the daemon's loop p50/p99 (its status socket) and the e2e latency off vs on.
+
+Usage::
+
+    tools/bench_e2e.py                         # 1 kHz, 4 sensors, 60 s
+    tools/bench_e2e.py --duration 10 --big     # 500 Hz, 64 sensors
+    tools/bench_e2e.py --duration 20 --all     # both modes
+    tools/bench_e2e.py --duration 20 --rerun   # rerun sink off, then on
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import pty
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import tty
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+log = logging.getLogger("bench_e2e")
+
+#: issue 6's targets
+TARGET_ADDED_US = 150.0
+TARGET_CPU = 0.20
+#: seconds of streaming before the measurement window opens (imports, handshake, caches)
+WARMUP_S = 2.0
+#: seconds after the window for the last estimates to arrive
+TAIL_S = 0.5
+
+
+# -- helper processes -------------------------------------------------------------------------
+
+def _role_client(out: str) -> None:
+    """Receive estimates until SIGTERM; save seq, receive/host/send times (ns)."""
+    from psn_daemon.client import EstimateClient
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    rows: list[tuple[int, int, int, int]] = []
+    with EstimateClient(port=0) as c:
+        print(c.port, flush=True)
+        while not stop.is_set():
+            try:
+                e = c.recv(timeout_s=0.05)
+            except TimeoutError:
+                continue
+            rows.append((e.seq, e.t_recv_ns, e.t_host_ns, e.t_send_ns))
+    arr = np.array(rows, dtype=np.int64).reshape(-1, 4)
+    np.save(out, arr)
+
+
+def _role_reader(path: str, out: str) -> None:
+    """Read the baseline pty like the daemon does (its Link), timestamp each read; save them."""
+    from psn_daemon.link import open_link
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    chunks: list[tuple[int, bytes]] = []
+    link = open_link(path)
+    print("ready", flush=True)
+    now = time.monotonic_ns
+    from psn_daemon.errors import LinkIOError
+    while not stop.is_set():
+        try:
+            data = link.read(0.02)
+        except LinkIOError:  # the bench closed the pty
+            break
+        if data:
+            chunks.append((now(), data))
+    link.close()
+    times = np.array([t for t, _ in chunks], dtype=np.int64)
+    lens = np.array([len(d) for _, d in chunks], dtype=np.int64)
+    np.savez(out, times=times, lens=lens, data=np.frombuffer(b"".join(d for _, d in chunks),
+                                                             dtype=np.uint8))
+
+
+# -- frame bookkeeping ------------------------------------------------------------------------
+
+def samples_times(chunks: list[tuple[int, bytes]]) -> dict[int, int]:
+    """seq -> time of the chunk that completed each SAMPLES frame (first occurrence)."""
+    from firmware_protocol import StreamDecoder
+    from firmware_protocol.messages import Samples
+
+    dec = StreamDecoder()
+    out: dict[int, int] = {}
+    for t, data in chunks:
+        for fr in dec.feed(data):
+            if type(fr.msg) is Samples:
+                out.setdefault(fr.seq, t)
+    return out
+
+
+class Tap:
+    """Wraps the board's pty write: timestamps each chunk and mirrors it to the baseline pty.
+
+    The two writes alternate in order. When the baseline goes first it gets the whole chunk,
+    and the part the daemon's pty did not take (the board offers it again at the front of its
+    next write) is not mirrored twice.
+    """
+
+    def __init__(self, board: Any, baseline_fd: int) -> None:
+        self.daemon_writes: list[tuple[int, bytes]] = []
+        self.baseline_writes: list[tuple[int, bytes]] = []
+        self._fd = baseline_fd
+        self._orig = board.transport.write
+        self._flip = False
+        self._ahead = 0  # bytes mirrored to the baseline but not yet taken by the daemon's pty
+        board.transport.write = self.write
+
+    def _mirror(self, data: bytes) -> None:
+        t = time.monotonic_ns()
+        view = memoryview(data)
+        while view:
+            view = view[os.write(self._fd, view):]
+        self.baseline_writes.append((t, data))
+
+    def write(self, data: Any) -> int:
+        chunk = bytes(data)
+        self._flip = not self._flip
+        mirrored = self._ahead
+        if self._flip and len(chunk) > mirrored:
+            self._mirror(chunk[mirrored:])
+            mirrored = len(chunk)
+        t = time.monotonic_ns()
+        n = self._orig(data)
+        self.daemon_writes.append((t, chunk[:n]))
+        if n > mirrored:
+            self._mirror(chunk[mirrored:n])
+            mirrored = n
+        self._ahead = max(0, mirrored - n)
+        return n
+
+
+# -- setup --------------------------------------------------------------------------------------
+
+def write_config(tmp: Path, sensors: int, rate_hz: int, stream_port: int,
+                 extra_yaml: str = "") -> Path:
+    """A config for ``sensors`` sensors (psn4.yaml for 4, a fan layout otherwise)."""
+    if sensors == 4:
+        text = (ROOT / "config" / "psn4.yaml").read_text()
+    else:
+        from psn_daemon.model.layouts import fan_config
+        text = fan_config(sensors, filter_overrides={"rate_hz": float(rate_hz)}).text
+    text += (f"\nboard:\n  rate_hz: {rate_hz}\n"
+             f"stream:\n  destinations: [127.0.0.1:{stream_port}]\n{extra_yaml}")
+    p = tmp / f"bench-{sensors}.yaml"
+    p.write_text(text)
+    return p
+
+
+def write_scenario(tmp: Path, config: Path, duration_s: float, sensors: int, rate_hz: int) -> Path:
+    # The mux must fit a sweep of all channels into one period.
+    slot_us = min(50.0, 0.8e6 / rate_hz / sensors)
+    text = f"""spec: psn-scenario/1
+name: bench_e2e
+description: end-to-end benchmark ({sensors} sensors at {rate_hz} Hz)
+config: {config}
+duration_s: {duration_s}
+seed: 6
+trajectory:
+  kind: stationary
+  q1: 2.0
+  q2: 70.0
+reflectance:
+  kind: constant
+  value: 1.0
+truth:
+  kind: eq1
+  noise_rms_mv: 1.0
+  adc_lsb_mv: 0.25
+board:
+  max_rate_hz: {int(1e6 / (sensors * slot_us))}
+  electronics:
+    mux_slot_us: {slot_us:g}
+"""
+    p = tmp / f"bench-{sensors}.scenario.yaml"
+    p.write_text(text)
+    return p
+
+
+def proc_cpu_s(pid: int) -> float:
+    """utime + stime of a process, s."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def query_status(path: str, timeout_s: float = 2.0) -> dict[str, Any] | None:
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(timeout_s)
+            s.connect(path)
+            buf = b""
+            while chunk := s.recv(65536):
+                buf += chunk
+        return json.loads(buf)  # type: ignore[no-any-return]
+    except (OSError, ValueError):
+        return None
+
+
+@dataclass(frozen=True)
+class Result:
+    """One measured run. Latencies in µs, CPU as a fraction of one core."""
+
+    label: str
+    sensors: int
+    rate_hz: int
+    window_s: float
+    written: int
+    received: int
+    dropped: int
+    board_dropped_tx: int
+    lat_med_us: float
+    lat_p99_us: float
+    base_med_us: float
+    base_p99_us: float
+    added_med_us: float
+    read_med_us: float
+    proc_med_us: float
+    inproc_med_us: float
+    inproc_p99_us: float
+    cpu: float
+    loop_p50_us: float | None
+    loop_p99_us: float | None
+
+    def lines(self) -> list[str]:
+        loop = ("" if self.loop_p99_us is None else
+                f"   daemon loop (status socket): p50 {self.loop_p50_us:.1f} µs, "
+                f"p99 {self.loop_p99_us:.1f} µs")
+        ok = (self.dropped == 0, self.added_med_us <= TARGET_ADDED_US, self.cpu <= TARGET_CPU)
+        mark = ["ok" if o else "MISSED" for o in ok]
+        out = [
+            f"[{self.label}] {self.sensors} sensors at {self.rate_hz} Hz, window {self.window_s:.1f} s",
+            f"   frames written {self.written}, estimates received {self.received}, "
+            f"dropped {self.dropped} ({mark[0]}); board tx drops {self.board_dropped_tx}",
+            f"   board write -> client estimate: median {self.lat_med_us:.1f} µs, "
+            f"p99 {self.lat_p99_us:.1f} µs",
+            f"   board write -> bare pty read (baseline): median {self.base_med_us:.1f} µs, "
+            f"p99 {self.base_p99_us:.1f} µs",
+            f"   added by the daemon (median - median): {self.added_med_us:.1f} µs "
+            f"(target <= {TARGET_ADDED_US:g}: {mark[1]}); of which its pty read "
+            f"{self.read_med_us:.1f} µs, read -> send {self.proc_med_us:.1f} µs (medians)",
+            f"   daemon read -> client receive (in-daemon + UDP): median {self.inproc_med_us:.1f} µs,"
+            f" p99 {self.inproc_p99_us:.1f} µs",
+            f"   daemon CPU: {100 * self.cpu:.1f} % of one core (target <= "
+            f"{100 * TARGET_CPU:g} %: {mark[2]})",
+        ]
+        if loop:
+            out.append(loop)
+        return out
+
+
+# -- one run ----------------------------------------------------------------------------------
+
+def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Path,
+             extra_yaml: str = "", verbose: bool = False) -> Result:
+    from psn_daemon.sim.board import SimBoard
+
+    me = [sys.executable, str(Path(__file__).resolve())]
+    out_c = tmp / f"{label}-client.npy"
+    out_r = tmp / f"{label}-reader.npz"
+    status = str(tmp / f"{label}-status.sock")
+    procs: list[subprocess.Popen[str]] = []
+    master = slave = -1
+    board = None
+    try:
+        client = subprocess.Popen([*me, "--_role", "client", "--_out", str(out_c)],
+                                  stdout=subprocess.PIPE, text=True)
+        procs.append(client)
+        assert client.stdout is not None
+        port = int(client.stdout.readline())
+        cfg = write_config(tmp, sensors, rate_hz, port, extra_yaml)
+        scen = write_scenario(tmp, cfg, duration_s + WARMUP_S + 30.0, sensors, rate_hz)
+        master, slave = pty.openpty()
+        tty.setraw(slave)
+        reader = subprocess.Popen([*me, "--_role", "reader", "--_path", os.ttyname(slave),
+                                   "--_out", str(out_r)], stdout=subprocess.PIPE, text=True)
+        procs.append(reader)
+        assert reader.stdout is not None
+        if reader.stdout.readline().strip() != "ready":
+            raise RuntimeError("the baseline reader did not start")
+        board = SimBoard(scen, fast=False)
+        tap = Tap(board, master)
+        board.start()
+        cmd = [sys.executable, "-m", "psn_daemon.cli.main", *(["-v"] if verbose else []), "run",
+               "--config", str(cfg), "--port", board.port, "--status-socket", status,
+               "--status-line", "off"]
+        daemon = subprocess.Popen(cmd, cwd=tmp, stdout=subprocess.DEVNULL,
+                                  stderr=None if verbose else subprocess.DEVNULL, text=True)
+        procs.insert(0, daemon)
+        t_wait = time.monotonic() + 60.0
+        while board.firmware.counters.samples_sent == 0:
+            if daemon.poll() is not None or time.monotonic() > t_wait:
+                raise RuntimeError(f"daemon did not start streaming (exit {daemon.poll()}); "
+                                   f"rerun with -v: {' '.join(cmd)}")
+            time.sleep(0.05)
+        time.sleep(WARMUP_S)
+        t0, cpu0 = time.monotonic_ns(), proc_cpu_s(daemon.pid)
+        time.sleep(duration_s)
+        t1, cpu1 = time.monotonic_ns(), proc_cpu_s(daemon.pid)
+        st = query_status(status)
+        time.sleep(TAIL_S)
+        board_stats = board.stats()
+    finally:
+        for p in procs:  # daemon first, so that the client sees its last estimates
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        if board is not None:
+            board.stop()
+        for fd in (master, slave):
+            if fd >= 0:
+                os.close(fd)
+    return analyse(label, sensors, rate_hz, tap, out_c, out_r, t0, t1, cpu1 - cpu0, st,
+                   board_stats)
+
+
+def analyse(label: str, sensors: int, rate_hz: int, tap: Tap, out_c: Path, out_r: Path,
+            t0: int, t1: int, cpu_s: float, st: dict[str, Any] | None,
+            board_stats: dict[str, Any]) -> Result:
+    written_d = samples_times(tap.daemon_writes)
+    written_b = samples_times(tap.baseline_writes)
+    z = np.load(out_r)
+    pos = np.concatenate([[0], np.cumsum(z["lens"])])
+    raw = z["data"].tobytes()
+    read_chunks = [(int(t), raw[pos[i]:pos[i + 1]]) for i, t in enumerate(z["times"])]
+    read_b = samples_times(read_chunks)
+    cl = np.load(out_c)
+    recv = {int(s): (int(tr), int(th), int(ts)) for s, tr, th, ts in cl}
+    window = sorted(s for s, t in written_d.items() if t0 <= t <= t1)
+    got = [s for s in window if s in recv]
+    lat = np.array([recv[s][0] - written_d[s] for s in got]) * 1e-3
+    rd = np.array([recv[s][1] - written_d[s] for s in got]) * 1e-3
+    proc = np.array([recv[s][2] - recv[s][1] for s in got]) * 1e-3
+    inproc = np.array([recv[s][0] - recv[s][1] for s in got]) * 1e-3
+    base = np.array([read_b[s] - written_b[s] for s in window if s in read_b and s in written_b]
+                    ) * 1e-3
+    loop = (st or {}).get("loop_us") or {}
+
+    def q(a: np.ndarray, p: float) -> float:
+        return float(np.percentile(a, p)) if len(a) else float("nan")
+
+    return Result(label=label, sensors=sensors, rate_hz=rate_hz, window_s=(t1 - t0) * 1e-9,
+                  written=len(window), received=len(got), dropped=len(window) - len(got),
+                  board_dropped_tx=int(board_stats.get("board_dropped_tx", 0)),
+                  lat_med_us=q(lat, 50), lat_p99_us=q(lat, 99),
+                  base_med_us=q(base, 50), base_p99_us=q(base, 99),
+                  added_med_us=q(lat, 50) - q(base, 50), read_med_us=q(rd, 50),
+                  proc_med_us=q(proc, 50), inproc_med_us=q(inproc, 50),
+                  inproc_p99_us=q(inproc, 99), cpu=cpu_s / ((t1 - t0) * 1e-9),
+                  loop_p50_us=loop.get("p50"), loop_p99_us=loop.get("p99"))
+
+
+# -- main -------------------------------------------------------------------------------------
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0, help="measurement window, s")
+    ap.add_argument("--big", action="store_true", help="500 Hz with 64 sensors instead")
+    ap.add_argument("--all", action="store_true", help="both: 1 kHz/4 sensors and 500 Hz/64")
+    ap.add_argument("--rate", type=int, default=None, help="override the sample rate, Hz")
+    ap.add_argument("--sensors", type=int, default=None, help="override the sensor count")
+    ap.add_argument("--rerun", action="store_true",
+                    help="run twice, rerun sink off then on (records an .rrd), and compare")
+    ap.add_argument("--rerun-yaml", default="rerun:\n  rrd: {tmp}/bench.rrd\n",
+                    help="config section that turns the rerun sink on ({tmp}: the work dir)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("-v", "--verbose", action="store_true", help="show the daemon's log")
+    ap.add_argument("--_role", help=argparse.SUPPRESS)
+    ap.add_argument("--_out", help=argparse.SUPPRESS)
+    ap.add_argument("--_path", help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a._role == "client":
+        _role_client(a._out)
+        return 0
+    if a._role == "reader":
+        _role_reader(a._path, a._out)
+        return 0
+    logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING)
+    modes = [(4, 1000), (64, 500)] if a.all else [(64, 500)] if a.big else [(4, 1000)]
+    if a.rate or a.sensors:
+        modes = [(a.sensors or m, a.rate or r) for m, r in modes[:1]]
+    results: list[Result] = []
+    with tempfile.TemporaryDirectory(prefix="psn-bench-") as td:
+        tmp = Path(td)
+        for m, r in modes:
+            phases = [("rerun-off", ""), ("rerun-on", a.rerun_yaml.format(tmp=tmp))] if a.rerun \
+                else [(f"{m}x{r}Hz", "")]
+            for label, extra in phases:
+                res = run_once(label, m, r, a.duration, tmp, extra, a.verbose)
+                results.append(res)
+                print("\n".join(res.lines()), flush=True)
+    if a.rerun and len(results) >= 2:
+        off, on = results[-2], results[-1]
+        print(f"rerun sink: loop p99 off {off.loop_p99_us} µs / on {on.loop_p99_us} µs; "
+              f"e2e p99 off {off.lat_p99_us:.1f} µs / on {on.lat_p99_us:.1f} µs; "
+              f"CPU off {100 * off.cpu:.1f} % / on {100 * on.cpu:.1f} %")
+    if a.json is not None:
+        a.json.write_text(json.dumps([r.__dict__ for r in results], indent=2))
+    ok = all(r.dropped == 0 and r.added_med_us <= TARGET_ADDED_US and r.cpu <= TARGET_CPU
+             for r in results if r.sensors == 4)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
