@@ -244,7 +244,9 @@ class FaultInjector:
     def due(self, t_s: float) -> list[Event]:
         """The timed events whose time has come at scenario time ``t_s`` (each returned once)."""
         out: list[Event] = []
-        while self._next < len(self._events) and self._events[self._next].at_s <= t_s:
+        # The tolerance absorbs the rounding of (t0 + at_s) - t0, so an event the fast runner
+        # advanced the clock exactly to does fire.
+        while self._next < len(self._events) and self._events[self._next].at_s <= t_s + 1e-9:
             ev = self._events[self._next]
             self._next += 1
             out.append(ev)

@@ -45,8 +45,9 @@ _CMD_LEN = {MsgType.GET_INFO: 0, MsgType.START: 12, MsgType.STOP: 0, MsgType.SET
             MsgType.PING: 4}
 #: Payload offsets of START's fields, for BAD_ARGUMENT's detail.
 _START_RATE, _START_MASK, _START_MODE, _START_GAIN = 0, 2, 10, 11
-#: A stream more than this far behind real time skips sweeps (counted as overruns), s.
-MAX_BACKLOG_S = 0.5
+#: A stream more than this far behind real time (the host was suspended) skips sweeps, counted
+#: as overruns, s. Shorter hiccups of the simulator thread are caught up with correct timestamps.
+MAX_BACKLOG_S = 2.0
 
 
 @dataclass
