@@ -124,3 +124,30 @@ def test_fast_and_reference_filters_agree() -> None:
     b = run_offline(w, CFG, x0=x0, duration_s=0.5, fast=False)
     np.testing.assert_allclose(a.estimate, b.estimate, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(a.sigma, b.sigma, rtol=1e-6, atol=1e-9)
+
+
+def test_psn4_layout_is_observable_over_the_working_range() -> None:
+    """What config/psn4.yaml's layout comment claims, measured by tools/observability.py."""
+    import importlib.util
+
+    import yaml
+
+    from psn_daemon.config.loader import loads_config
+    from psn_daemon.model.measurement import SensorArray, measure
+
+    spec = importlib.util.spec_from_file_location("observability", ROOT / "tools" / "observability.py")
+    assert spec is not None and spec.loader is not None
+    ob = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ob)
+    res = ob.analyse(ROOT / "config" / "psn4.yaml", 12.0, 40.0, 150.0, 2.0)
+    assert np.nanmin(res["n_valid"]) == 4
+    assert np.nanmin(res["smin"]) > 0.01
+    assert np.nanmax(res["cond"]) < 120.0
+    # The first layout (inner pair at 85/95 deg) was singular near q1 = 0, q2 = 125 mm.
+    raw = yaml.safe_load((ROOT / "config" / "psn4.yaml").read_text())
+    raw["sensors"][1]["alpha_deg"], raw["sensors"][2]["alpha_deg"] = 85.0, 95.0
+    old = SensorArray.from_config(loads_config(yaml.safe_dump(raw)))
+    sv = min(np.linalg.svd(measure(np.array([0.0, 0, q2, 0, 1.0]), old).H[:, [0, 2, 4]]
+                           * np.array([1, 1, 0.01]), compute_uv=False)[-1]
+             for q2 in np.arange(120.0, 130.0, 0.25))
+    assert sv < 0.002
