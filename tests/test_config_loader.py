@@ -100,6 +100,7 @@ BAD_VALUES = [
     ("sensors.0.alpha_deg", 400.0, "sensors[0].alpha_deg", "<= 360.0"),
     ("sensors.0.beta1", -1.0, "sensors[0].beta1", "> 0.0"),
     ("sensors.0.beta2", 0.0, "sensors[0].beta2", "> 0.0"),
+    ("sensors.0.beta2", 20.0, "sensors[0].beta2", "<= 10.0"),
     ("sensors.2.beta3", 2.0, "sensors[2].beta3", "beta3 <= 1.5"),
     ("sensors.0.beta4", -200.0, "sensors[0].beta4", ">= -100.0"),
     ("sensors.0.noise_var", 0.0, "sensors[0].noise_var", "> 0.0"),

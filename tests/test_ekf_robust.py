@@ -74,6 +74,22 @@ def test_garbage_huge_values_never_make_nan(ekf) -> None:
         _sane(ekf)
 
 
+def test_overflowing_model_is_out_of_model_in_both_paths() -> None:
+    """A surface almost touching the sensor with a steep calibration: h = inf in eq. (1)
+    (numpy) or OverflowError (Python's pow) — both paths call it out of model."""
+    import dataclasses
+
+    cfg = fan_config(1)
+    s = dataclasses.replace(cfg.sensors[0], beta=(4.5e5, 200.0, 1.0, 5.0))
+    cfg = dataclasses.replace(cfg, sensors=(s,))
+    x0 = np.array([0.0, 0.0, cfg.object.radius - 5.0 + 1e-3, 0.0, 1.0])   # d + beta4 = 1 µm
+    for f in (Ekf(cfg), FastEkf(cfg, mode="scalar"), FastEkf(cfg, mode="vector")):
+        f.reset(x0=x0)
+        r = f.step(0.0, np.array([100.0]))
+        assert r.out_of_model.all() and f.n_out_of_model == 1
+        _sane(f)
+
+
 def test_overflowing_update_is_rejected_identically() -> None:
     results = []
     for f in (Ekf(CFG4), FastEkf(CFG4, mode="scalar"), FastEkf(CFG4, mode="vector")):

@@ -144,7 +144,7 @@ def _parse_sensor(f: Fields, name: str, cal: dict[str, float]) -> SensorConfig:
         return f.get(k).as_float(**kw)
 
     b1 = beta("beta1", lo=0.0, lo_open=True, unit="mV·mm^beta2")
-    b2 = beta("beta2", lo=0.0, lo_open=True, unit="dimensionless")
+    b2 = beta("beta2", lo=0.0, lo_open=True, hi=10.0, unit="dimensionless")   # 1/d^2 is typical
     b3 = beta("beta3", lo=0.0, unit="dimensionless")
     b4 = beta("beta4", lo=-100.0, unit="mm")
     if b3 > 1.5:
@@ -216,7 +216,7 @@ def _parse_q(node: Node) -> ProcessNoise:
 #: Ranges a calibration file's betas must lie in (the config's own checks, see _parse_sensor).
 _CAL_BETA_RANGES: dict[str, dict[str, Any]] = {
     "beta1": {"lo": 0.0, "lo_open": True, "unit": "mV·mm^beta2"},
-    "beta2": {"lo": 0.0, "lo_open": True, "unit": "dimensionless"},
+    "beta2": {"lo": 0.0, "lo_open": True, "hi": 10.0, "unit": "dimensionless"},
     "beta3": {"lo": 0.0, "hi": 1.5, "unit": "dimensionless"},
     "beta4": {"lo": -100.0, "unit": "mm"},
 }

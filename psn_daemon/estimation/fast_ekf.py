@@ -303,7 +303,10 @@ class FastEkf:
                 status[i] = MISSING if not -_INF < yi < _INF else OUT_OF_MODEL
                 continue
             theta = math.asin(u / r)
-            g = b1 * base ** (-b2)
+            try:
+                g = b1 * base ** (-b2)
+            except OverflowError:          # Python's pow raises where numpy gives inf
+                g = _INF
             bt = b3 * theta
             c = math.cos(bt)
             hh = X4 * g * c
