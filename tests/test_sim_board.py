@@ -271,14 +271,16 @@ def test_real_time_pacing_follows_the_host_clock() -> None:
 
 def test_clock_drift_and_wrap() -> None:
     """The µs counter starts at start_us, wraps at 2**32, and runs (1 + ppm) fast."""
-    board_cfg = BoardSimConfig(clock=ClockConfig(drift_ppm=250.0, start_us=2**32 - 2_000_000))
+    board_cfg = BoardSimConfig(clock=ClockConfig(drift_ppm=5000.0, start_us=2**32 - 2_000_000))
     with SimBoard(make_scenario(4.0), fast=True, board=board_cfg) as board:
         host = Host(board.port)
         _stream(host, board, 1000)
         host.close()
         fw = board.firmware
-        # 1 s of true time is 1 000 250 board µs.
-        assert fw.uptime_us(fw.boot_s + 1.0) == 1_000_250
+        # 1 s of true time is 1 005 000 board µs.
+        assert fw.uptime_us(fw.boot_s + 1.0) == 1_005_000
+    # The board counts its 1000 Hz in its own (fast) µs: 4 s of true (world) time hold 4020.
+    assert len(host.samples()) == pytest.approx(4020, abs=1)
     t_raw = [s.t_us for s in host.samples()]
     assert max(t_raw) > 2**32 - 10_000 and min(t_raw) < 3_000_000     # it wrapped
     unwrap = fp.TimestampUnwrapper()

@@ -97,7 +97,8 @@ class Firmware:
 
     def uptime_us(self, sim_s: float) -> int:
         """Board µs since boot at simulation time ``sim_s`` (s)."""
-        return max(0, math.floor((sim_s - self.boot_s) * US_PER_S * self._scale))
+        # The 1e-6 µs keeps float rounding (1.005 * 1e6 = 1004999.9999...) off the tick below.
+        return max(0, math.floor((sim_s - self.boot_s) * US_PER_S * self._scale + 1e-6))
 
     def sim_s_at(self, uptime_us: float) -> float:
         """Simulation time (s) at which the board's uptime reaches ``uptime_us``."""
