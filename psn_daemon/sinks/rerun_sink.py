@@ -46,7 +46,7 @@ from psn_daemon.config.types import PsnConfig
 from psn_daemon.messages import Estimate
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.sinks.base import Sink, StepDetail
-from psn_daemon.viz.batch import Batch, DetailColumns, EstimateColumns, OpenInfo
+from psn_daemon.viz.batch import Batch, DetailColumns, EstimateColumns, OpenInfo, ViewScales
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +107,7 @@ class RerunSink(Sink):
         self._thread: threading.Thread | None = None
         self.arr = SensorArray.from_config(cfg)
         rid = recording_id or str(uuid.uuid4())
+        scales = ViewScales.from_config(cfg.filter.rate_hz, cfg.r_diag())
         self._proc: Any = None
         self._rec: Any = None
         self.active = True
@@ -114,7 +115,7 @@ class RerunSink(Sink):
         if threaded:
             from psn_daemon.viz.logger_proc import LoggerProcess
 
-            self._proc = LoggerProcess(settings, self.arr, rid, derive)
+            self._proc = LoggerProcess(settings, self.arr, rid, derive, scales)
             self._proc.on_problem = self.problems.append
             self._proc.on_ready = self._on_ready
             try:
@@ -133,7 +134,7 @@ class RerunSink(Sink):
         else:
             from psn_daemon.viz.recording import Recording
 
-            self._rec = Recording(settings, self.arr, recording_id=rid, derive=derive)
+            self._rec = Recording(settings, self.arr, recording_id=rid, derive=derive, scales=scales)
             self._on_ready(self._rec.info)
 
     def _on_ready(self, info: OpenInfo | None) -> None:

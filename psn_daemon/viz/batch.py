@@ -75,6 +75,25 @@ class OpenInfo:
     port: int | None = None
 
 
+@dataclass(frozen=True)
+class ViewScales:
+    """Fixed plot ranges where auto-ranging would make a plot unreadable (the filter's start-up
+    transient is orders of magnitude above the steady state).
+
+    :param loop_max_us: top of the loop-time plot, µs (twice the sample period: an overrun shows
+        as a clipped spike).
+    :param innovation_mv: half-height of the innovation plot, mV.
+    """
+
+    loop_max_us: float = 2000.0
+    innovation_mv: float = 10.0
+
+    @classmethod
+    def from_config(cls, rate_hz: float, r_diag: NDArray[np.float64]) -> ViewScales:
+        return cls(loop_max_us=2e6 / rate_hz,
+                   innovation_mv=float(max(5.0, 8.0 * np.sqrt(np.max(r_diag)))))
+
+
 def _cat(parts: list[Any]) -> Any:
     return np.concatenate(parts) if parts else None
 

@@ -8,8 +8,11 @@ from collections.abc import Sequence
 
 import rerun as rr
 import rerun.blueprint as rrb
+import rerun.blueprint.encodings as rrbe
+from scipy.special import chdtri
 
 from psn_daemon.viz import style
+from psn_daemon.viz.batch import ViewScales
 
 log = logging.getLogger(__name__)
 
@@ -28,9 +31,15 @@ def _window(seconds: float) -> rr.VisibleTimeRange:
 
 
 def make_blueprint(sensor_names: Sequence[str], *, x_range: tuple[float, float],
-                   y_range: tuple[float, float], plot_window_s: float = 10.0) -> rrb.Blueprint:
-    """The default layout. ``x_range``/``y_range`` are the gripper view's bounds in G (mm)."""
+                   y_range: tuple[float, float], plot_window_s: float = 10.0,
+                   scales: ViewScales | None = None) -> rrb.Blueprint:
+    """The default layout. ``x_range``/``y_range`` are the gripper view's bounds in G (mm).
+
+    NIS, innovation and loop-time plots get fixed ranges (``scales``; NIS up to 3× its χ² 95 %
+    bound for all sensors), so the filter's start-up transient doesn't flatten them."""
     win = [_window(plot_window_s)]
+    sc = scales or ViewScales()
+    nis_top = 3.0 * float(chdtri(max(1, len(sensor_names)), 0.05))
 
     def ts(name: str, origin: str, legend: bool = False, **kw: object) -> rrb.TimeSeriesView:
         return rrb.TimeSeriesView(
@@ -42,7 +51,12 @@ def make_blueprint(sensor_names: Sequence[str], *, x_range: tuple[float, float],
         name="Gripper frame G (mm)", origin=style.GRIPPER,
         visual_bounds=rrb.VisualBounds2D(x_range=x_range, y_range=(-y_range[1], -y_range[0])),
         background=(20, 20, 24))
-    events = rrb.TextLogView(name="Events", origin=style.EVENTS)
+    # The entity path is always /events: show only time, level and text.
+    events = rrb.TextLogView(
+        name="Events", origin=style.EVENTS,
+        columns=rrb.archetypes.TextLogColumns(text_log_columns=[
+            rrbe.TextLogColumn("EntityPath", visible=False), rrbe.TextLogColumn("LogLevel"),
+            rrbe.TextLogColumn("Body")]))
     t = STATE_TITLES
     positions = rrb.Horizontal(ts(t["q1"], style.state_path("q1")), ts(t["q2"], style.state_path("q2")),
                                ts(t["lambda"], style.state_path("lambda")))
@@ -51,9 +65,11 @@ def make_blueprint(sensor_names: Sequence[str], *, x_range: tuple[float, float],
                            ts("trace P", style.TRACE_P))
     sensors = rrb.Horizontal(*[ts(f"{n} (mV)", style.sensor_path(n), legend=True) for n in sensor_names])
     health = rrb.Horizontal(
-        ts("NIS, χ² 95 %", style.NIS, legend=True),
-        ts("innovation (mV)", style.INNOVATION),
-        rrb.Tabs(ts("loop time (µs)", style.LOOP_US), ts("raw counts", style.COUNTS, legend=True),
+        ts("NIS, χ² 95 %", style.NIS, legend=True, axis_y=rrb.ScalarAxis(range=(0.0, nis_top))),
+        ts("innovation (mV)", style.INNOVATION,
+           axis_y=rrb.ScalarAxis(range=(-sc.innovation_mv, sc.innovation_mv))),
+        rrb.Tabs(ts("loop time (µs)", style.LOOP_US, axis_y=rrb.ScalarAxis(range=(0.0, sc.loop_max_us))),
+                 ts("raw counts", style.COUNTS, legend=True),
                  ts("gain index", style.GAIN, legend=True), ts("sensors used", style.N_USED),
                  ts("health", style.HEALTH), name="health"))
     right = rrb.Vertical(positions, rates, sensors, health)

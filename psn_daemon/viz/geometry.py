@@ -103,3 +103,12 @@ def trail_segments(points: FloatArray, max_alpha: int = 220) -> tuple[FloatArray
     seg = np.stack([points[:-1], points[1:]], axis=1)
     alpha = np.linspace(0.0, float(max_alpha), k - 1 + 1)[1:]
     return seg, alpha.astype(np.uint8)
+
+
+def magnification(offsets: FloatArray, min_size: float) -> int:
+    """The power of ten (1, 10, 100, ...) that makes a shape of these ``offsets`` (mm, from its
+    centre) at least ``min_size`` mm in its largest extent; 1 if it already is (or is empty)."""
+    size = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1]))) if len(offsets) else 0.0
+    if size <= 0.0 or size >= min_size:
+        return 1
+    return int(10 ** min(6, int(np.ceil(np.log10(min_size / size)))))

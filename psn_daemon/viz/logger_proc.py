@@ -73,8 +73,9 @@ class LoggerProcess:
     ~1-2 s (Python, numpy, rerun imports) before it has opened its outputs and reports
     ``ready`` (:meth:`wait_ready`). Batches sent before that wait in the pipe."""
 
-    def __init__(self, settings: Any, arr: Any, recording_id: str, derive: frozenset[str]) -> None:
-        self._args = (settings, arr, recording_id, derive)
+    def __init__(self, settings: Any, arr: Any, recording_id: str, derive: frozenset[str],
+                 scales: Any = None) -> None:
+        self._args = (settings, arr, recording_id, derive, scales)
         self.info: Any = None
         self.rows_written = 0
         self.dead = False
@@ -168,8 +169,8 @@ def child_main(in_fd: int, out_fd: int, level: int) -> int:
     msg = recv_frame(in_fd)
     if msg is None or msg[0] != "open":
         return 2
-    _, settings, arr, recording_id, derive = msg
-    rec = Recording(settings, arr, recording_id=recording_id, derive=derive)
+    _, settings, arr, recording_id, derive, scales = msg
+    rec = Recording(settings, arr, recording_id=recording_id, derive=derive, scales=scales)
     send_frame(out_fd, ("ready", rec.info))
     if not rec.info.active:
         return 0

@@ -21,7 +21,7 @@ import rerun as rr
 from psn_daemon.config.rerun import RerunConfig
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.viz import geometry, style, viewer
-from psn_daemon.viz.batch import Batch, OpenInfo
+from psn_daemon.viz.batch import Batch, OpenInfo, ViewScales
 from psn_daemon.viz.blueprint import make_blueprint
 from psn_daemon.viz.writer import RerunWriter
 
@@ -36,7 +36,8 @@ class Recording:
     """
 
     def __init__(self, settings: RerunConfig, arr: SensorArray, *, recording_id: str | None = None,
-                 derive: frozenset[str] = frozenset({"gain", "gated"})) -> None:
+                 derive: frozenset[str] = frozenset({"gain", "gated"}),
+                 scales: ViewScales | None = None) -> None:
         self.settings = settings
         self.arr = arr
         self.info = OpenInfo()
@@ -52,7 +53,7 @@ class Recording:
                                       recording_id=recording_id or str(uuid.uuid4()))
         xr, yr = geometry.view_bounds(arr, settings.los_length)
         self.blueprint = make_blueprint(arr.names, x_range=xr, y_range=yr,
-                                        plot_window_s=settings.plot_window_s)
+                                        plot_window_s=settings.plot_window_s, scales=scales)
         self.rec.set_sinks(*sinks, default_blueprint=self.blueprint)
         self.writer = RerunWriter(self.rec, arr, geometry_rate_hz=settings.geometry_rate_hz,
                                   trail_s=settings.trail_s, los_length=settings.los_length,

@@ -26,6 +26,7 @@ SENSOR_HITS = f"{FRAME_G}/sensors/hits"   #: where each line of sight meets the 
 EST_OUTLINE = f"{FRAME_G}/estimate"       #: estimated cylinder outline
 EST_CENTRE = f"{FRAME_G}/estimate/centre"
 EST_COV = f"{FRAME_G}/estimate/cov_2sigma"  #: 2σ ellipse of (q1, q2) from P, rotated
+EST_COV_MAG = f"{FRAME_G}/estimate/cov_2sigma_magnified"  #: the same ×10^k when it is tiny
 EST_TRAIL = f"{FRAME_G}/estimate/trail"
 TRUTH_OUTLINE = f"{FRAME_G}/truth"        #: true cylinder (simulated board only)
 TRUTH_CENTRE = f"{FRAME_G}/truth/centre"

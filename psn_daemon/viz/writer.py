@@ -36,6 +36,8 @@ IntArray = NDArray[np.int64]
 ALL_DERIVED = frozenset({"gain", "gated", "reinit", "health"})
 #: At most this many derived events per kind and batch; the rest are summarised in one line.
 MAX_EVENTS_PER_BATCH = 20
+#: A 2σ ellipse whose largest semi-axis is below this is also drawn magnified, mm.
+MIN_VISIBLE_MM = 4.0
 
 
 def _tc(t_us: IntArray) -> rr.TimeColumn:
@@ -65,6 +67,7 @@ class RerunWriter:
         self._trail: collections.deque[tuple[int, float, float]] = collections.deque()
         self._last_geom_k: int | None = None
         self._last_truth_k: int | None = None
+        self._mag_shown = False
         self._prev_gain: IntArray | None = None
         self._prev_gated: NDArray[np.bool_] | None = None
         self._prev_oom: NDArray[np.bool_] | None = None
@@ -169,8 +172,10 @@ class RerunWriter:
             c = np.array([x_true[i, 0], x_true[i, 2]])
             self._set_time(int(t_us[i]))
             self.rec.log(style.TRUTH_OUTLINE, rr.LineStrips2D(
-                [geometry.circle_strip(c, self.arr.radius)], colors=[style.TRUTH_RGB], radii=0.6))
-            self.rec.log(style.TRUTH_CENTRE, rr.Points2D([c], colors=[style.TRUTH_RGB], radii=1.5))
+                [geometry.circle_strip(c, self.arr.radius)], colors=[style.TRUTH_RGB], radii=0.45,
+                draw_order=35.0))   # thin, over the estimate's outline, so both stay visible
+            self.rec.log(style.TRUTH_CENTRE, rr.Points2D([c], colors=[style.TRUTH_RGB], radii=1.2,
+                                                         draw_order=45.0))
 
     def write_events(self, t_us: list[int], levels: list[str], texts: list[str]) -> None:
         """Text-log events at board times (µs), one send_columns."""
@@ -204,11 +209,23 @@ class RerunWriter:
                 self._trail.popleft()
             self._set_time(t)
             rec.log(style.EST_OUTLINE, rr.LineStrips2D(
-                [geometry.circle_strip(c, arr.radius)], colors=[style.EST_RGB], radii=0.9))
-            rec.log(style.EST_CENTRE, rr.Points2D([c], colors=[style.EST_RGB], radii=1.5))
+                [geometry.circle_strip(c, arr.radius)], colors=[style.EST_RGB], radii=1.0, draw_order=30.0))
+            rec.log(style.EST_CENTRE, rr.Points2D([c], colors=[style.EST_RGB], radii=1.5, draw_order=40.0))
             P2 = est.P[i][np.ix_([0, 2], [0, 2])]
-            rec.log(style.EST_COV, rr.LineStrips2D(
-                [geometry.cov_ellipse_strip(c, P2)], colors=[style.COV_RGB], radii=0.6))
+            strip = geometry.cov_ellipse_strip(c, P2)
+            rec.log(style.EST_COV, rr.LineStrips2D([strip], colors=[style.COV_RGB], radii=0.5,
+                                                   draw_order=38.0))
+            # A well-converged 2σ ellipse is a fraction of a mm: invisible at the scale of the
+            # gripper. Then also draw it magnified by a power of ten, and say so in its label.
+            k = geometry.magnification(strip - c, MIN_VISIBLE_MM)
+            if k > 1:
+                rec.log(style.EST_COV_MAG, rr.LineStrips2D(
+                    [c + k * (strip - c)], colors=[style.COV_RGB], radii=0.35, draw_order=37.0,
+                    labels=[f"2σ ×{k}"], show_labels=True))
+                self._mag_shown = True
+            elif self._mag_shown:
+                rec.log(style.EST_COV_MAG, rr.Clear(recursive=False))
+                self._mag_shown = False
             pts = np.array([(p[1], p[2]) for p in self._trail])
             seg, alpha = geometry.trail_segments(pts)
             cols = np.column_stack([np.tile(style.EST_RGB, (len(alpha), 1)), alpha]).astype(np.uint8)
