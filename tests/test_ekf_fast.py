@@ -100,9 +100,10 @@ def test_fast_matches_reference_over_long_messy_run(m: int, mode: str, gate: flo
         assert kinds["gated"] > 0
 
 
-def test_step_into_matches_step() -> None:
+@pytest.mark.parametrize("impl", ["fast", "plain"])
+def test_step_into_matches_step(impl: str) -> None:
     cfg, t, y = _messy_run(4, 600, seed=3, gate=9.0)
-    a, b = FastEkf(cfg), FastEkf(cfg)
+    a, b = (FastEkf(cfg), FastEkf(cfg)) if impl == "fast" else (Ekf(cfg), Ekf(cfg))
     out = StepOut(cfg_m := len(cfg.sensors))
     for k in range(len(t)):
         r = a.step(float(t[k]), y[k])

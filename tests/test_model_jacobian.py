@@ -57,7 +57,8 @@ def test_jacobian_matches_central_differences(pt: tuple[SensorArray, np.ndarray]
     meas = measure(x, arr)
     assert meas.valid.all()
     for j in range(5):
-        step = 1e-5 * max(1.0, abs(x[j])) if j != 4 else 1e-6 * max(1.0, abs(x[4]))
+        # Steps small against the geometry (d + beta4 >= 1 mm) so truncation stays ~1e-8.
+        step = 1e-4 if j != 4 else 1e-6
         xp, xm = x.copy(), x.copy()
         xp[j] += step
         xm[j] -= step

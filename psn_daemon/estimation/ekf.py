@@ -71,6 +71,33 @@ class StepResult:
         return int(self.used.sum())
 
 
+#: Per-sensor status codes of :attr:`StepOut.status`. REJECTED: in model and in gate, but the
+#: whole update was discarded by the guard (it would have made x or P non-finite).
+USED, MISSING, OUT_OF_MODEL, GATED, REJECTED = 0, 1, 2, 3, 4
+
+
+class StepOut:
+    """Mutable per-step output reused by ``step_into`` of both EKFs (no StepResult per step).
+
+    ``x`` (5,) and ``P`` (5, 5) are filled in place; ``status`` (m,) holds a code per sensor:
+    ``USED``, ``MISSING``, ``OUT_OF_MODEL``, ``GATED`` or ``REJECTED``. Scalars as in
+    :class:`~.ekf.StepResult`; the ``n_*`` are this step's counts.
+    """
+
+    __slots__ = ("P", "n_gated", "n_missing", "n_out_of_model", "n_used", "nis", "reinit",
+                 "rejected", "status", "t", "tau", "x")
+
+    def __init__(self, m: int) -> None:
+        self.x = np.zeros(5)
+        self.P = np.zeros((5, 5))
+        self.status = np.zeros(m, dtype=np.int8)
+        self.t = math.nan
+        self.tau = 0.0
+        self.nis = math.nan
+        self.n_used = self.n_missing = self.n_out_of_model = self.n_gated = 0
+        self.reinit = self.rejected = False
+
+
 class EkfLike(Protocol):
     """What the daemon relies on; :class:`Ekf` and :class:`~psn_daemon.estimation.fast_ekf.FastEkf`
     both provide it, with identical results (to rounding) and identical counters."""
@@ -89,6 +116,8 @@ class EkfLike(Protocol):
     def P(self) -> FloatArray: ...
 
     def step(self, t: float, y: FloatArray) -> StepResult: ...
+
+    def step_into(self, t: float, y: FloatArray, out: StepOut) -> StepOut: ...
 
     def reset(self, x0: FloatArray | None = None, P0: FloatArray | None = None) -> None: ...
 
@@ -220,6 +249,26 @@ class Ekf:
         if reinit:
             res = dataclasses.replace(res, reinit=True)
         return res
+
+
+    def step_into(self, t: float, y: FloatArray, out: StepOut) -> StepOut:
+        """:meth:`step`, with the result copied into ``out`` (same interface as the fast EKF)."""
+        r = self.step(t, y)
+        out.x[:] = r.x
+        out.P[:] = r.P
+        st = out.status
+        st[:] = OUT_OF_MODEL
+        st[r.used] = USED
+        st[r.missing] = MISSING
+        st[r.gated] = GATED
+        if r.rejected:
+            st[~(r.missing | r.out_of_model | r.gated)] = REJECTED
+        out.t, out.tau, out.nis, out.reinit, out.rejected = t, r.tau, r.nis, r.reinit, r.rejected
+        out.n_used = int(r.used.sum())
+        out.n_missing = int(r.missing.sum())
+        out.n_out_of_model = int(r.out_of_model.sum())
+        out.n_gated = int(r.gated.sum())
+        return out
 
 
 def _step_tau(t_prev: float | None, t: float, max_gap_s: float) -> float:

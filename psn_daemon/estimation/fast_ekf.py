@@ -29,18 +29,24 @@ from typing import Literal
 import numpy as np
 
 from psn_daemon.config.types import PsnConfig
-from psn_daemon.estimation.ekf import Ekf, FloatArray, StepResult, _step_tau
-from psn_daemon.estimation.fast_vec import _FULL, _IU, REJECTED, VecCore
+from psn_daemon.estimation.ekf import (
+    GATED,
+    MISSING,
+    OUT_OF_MODEL,
+    REJECTED,
+    USED,
+    Ekf,
+    FloatArray,
+    StepOut,
+    StepResult,
+    _step_tau,
+)
+from psn_daemon.estimation.fast_vec import _FULL, _IU, VecCore
 
 #: Up to this many sensors the scalar path is faster than the numpy one (tools/bench_ekf.py).
 SCALAR_MAX_M = 32
 
 _INF = math.inf
-
-#: Per-sensor status codes (:attr:`StepOut.status`). REJECTED: in model and in gate, but the
-#: whole update was discarded by the guard (it would have made x or P non-finite).
-USED, MISSING, OUT_OF_MODEL, GATED = 0, 1, 2, 3
-
 
 def _pack(P: FloatArray) -> tuple[float, ...]:
     """Upper triangle of P (row by row), averaged with the lower one, as 15 Python floats."""
@@ -51,28 +57,6 @@ def _pack(P: FloatArray) -> tuple[float, ...]:
 def _unpack(p: tuple[float, ...]) -> FloatArray:
     """The full symmetric 5×5 P from its 15-entry upper triangle."""
     return np.asarray(p)[_FULL]
-
-
-class StepOut:
-    """Mutable per-step output reused by :meth:`FastEkf.step_into` (no allocation per step).
-
-    ``x`` (5,) and ``P`` (5, 5) are filled in place; ``status`` (m,) holds a code per sensor:
-    ``USED``, ``MISSING``, ``OUT_OF_MODEL``, ``GATED`` or ``REJECTED``. Scalars as in
-    :class:`~.ekf.StepResult`; the ``n_*`` are this step's counts.
-    """
-
-    __slots__ = ("P", "n_gated", "n_missing", "n_out_of_model", "n_used", "nis", "reinit",
-                 "rejected", "status", "t", "tau", "x")
-
-    def __init__(self, m: int) -> None:
-        self.x = np.zeros(5)
-        self.P = np.zeros((5, 5))
-        self.status = np.zeros(m, dtype=np.int8)
-        self.t = math.nan
-        self.tau = 0.0
-        self.nis = math.nan
-        self.n_used = self.n_missing = self.n_out_of_model = self.n_gated = 0
-        self.reinit = self.rejected = False
 
 
 class FastEkf:

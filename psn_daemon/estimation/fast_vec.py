@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from psn_daemon.config.types import PsnConfig
-from psn_daemon.estimation.ekf import FloatArray
+from psn_daemon.estimation.ekf import GATED, MISSING, OUT_OF_MODEL, REJECTED, USED, FloatArray
 
 _COLS = np.array([0, 2, 4])
 # Map from the 5×5 matrix to the 15-tuple of its upper triangle (row by row) and back.
@@ -29,7 +29,6 @@ _FULL33 = _FULL[np.ix_(_COLS, _COLS)]
 _FULLC = _FULL[:, _COLS]
 _I5 = np.eye(5)
 
-USED, MISSING, OUT_OF_MODEL, GATED, REJECTED = 0, 1, 2, 3, 4
 
 
 class VecCore:
