@@ -19,8 +19,9 @@ from psn_daemon.sim.world import World
 ROOT = Path(__file__).resolve().parent.parent
 PSN4 = ROOT / "config" / "psn4.yaml"
 SCENARIO = ROOT / "config" / "scenarios" / "paper_4_1_stationary.yaml"
-#: Start 20 mm off in q1 and q2 and 30 % off in lambda (truth: q = (5, 70) mm, lambda = 1).
-X0 = np.array([-15.0, 0.0, 50.0, 0.0, 1.3])
+#: The experiments module's Sec. 4.1 start: 21 mm off in q1, 25 mm in q2 and 40 % in lambda
+#: (truth: q = (5, 70) mm, lambda = 1).
+X0 = np.array([-16.0, 0.0, 95.0, 0.0, 0.6])
 
 
 @pytest.fixture(scope="module")
@@ -75,6 +76,6 @@ def test_calibrated_config_through_the_experiments_scorer(calibrated) -> None:
     from psn_daemon.experiments.runner import run_offline
     world, cfg_cal = calibrated
     ex = paper.EXPERIMENTS["4.1"]
-    run = run_offline(world, cfg_cal, x0=X0, duration_s=6.0)
+    run = run_offline(world, cfg_cal, x0=np.array(ex.x0), duration_s=6.0)
     metrics = ex.score(run, 6.0)
     assert all(m.passed for m in metrics), [(m.name, m.value, m.bound) for m in metrics]

@@ -49,8 +49,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rrd", metavar="FILE", help="also log the Fig. 2 projections to this rerun file")
     p.add_argument("--capture", action="store_true",
                    help="capture the sweep through the board link instead of reading SWEEP")
-    p.add_argument("--sim", metavar="SCENARIO",
-                   help="with --capture: run the simulated board on this calibration-sweep scenario")
+    p.add_argument("--sim", metavar="SCENARIO", action="append",
+                   help="with --capture: run the simulated board on this calibration-sweep scenario "
+                        "(repeat for one sweep per sensor; the sweeps are concatenated)")
     p.add_argument("--port", metavar="DEV", help="with --capture: a board's serial port (instead of --sim)")
     p.add_argument("--capture-to", metavar="CSV", help="with --capture: also save the captured sweep as CSV")
 
