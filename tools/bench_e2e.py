@@ -17,8 +17,9 @@ Measured over the window (after a warm-up): frames the board wrote vs estimates 
 difference of the medians (the daemon's added latency: decode, EKF, UDP), and the daemon's CPU
 share (``utime + stime`` from ``/proc/<pid>/stat`` over the window / wall time).
 Targets (issue 6): zero drops, median added latency ≤ 150 µs, CPU ≤ 20 % of a core at
-1 kHz with 4 sensors. ``--rerun`` repeats the run with the rerun sink on (an ``rrd`` file) and
-reports the daemon's loop p50/p99 (its status socket) and the e2e latency off vs on.
+1 kHz with 4 sensors. ``--rerun`` (``--record``) adds a run with the rerun sink (the MCAP
+recorder) on, back to back with the plain one, and reports the daemon's loop p50/p99 (from
+its status socket), the e2e latency and the CPU of both.
 
 Usage::
 
@@ -399,9 +400,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=int, default=None, help="override the sample rate, Hz")
     ap.add_argument("--sensors", type=int, default=None, help="override the sensor count")
     ap.add_argument("--rerun", action="store_true",
-                    help="run twice, rerun sink off then on (records an .rrd), and compare")
+                    help="add a run with the rerun sink on (records an .rrd), and compare")
     ap.add_argument("--rerun-yaml", default="rerun:\n  rrd: {tmp}/bench.rrd\n",
                     help="config section that turns the rerun sink on ({tmp}: the work dir)")
+    ap.add_argument("--record", action="store_true",
+                    help="add a run with the MCAP recorder on, and compare")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("-v", "--verbose", action="store_true", help="show the daemon's log")
     ap.add_argument("--_role", help=argparse.SUPPRESS)
@@ -422,21 +425,34 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="psn-bench-") as td:
         tmp = Path(td)
         for m, r in modes:
-            phases = [("rerun-off", ""), ("rerun-on", a.rerun_yaml.format(tmp=tmp))] if a.rerun \
-                else [(f"{m}x{r}Hz", "")]
+            # Phases of one mode run back to back, each with a fresh board and daemon, so that
+            # a sink's cost is the difference between two runs under the same conditions.
+            phases = [(f"{m}x{r}Hz", "")]
+            if a.rerun:
+                phases.append((f"{m}x{r}Hz+rerun", a.rerun_yaml.format(tmp=tmp)))
+            if a.record:
+                phases.append((f"{m}x{r}Hz+record",
+                               f"record:\n  enabled: true\n  path: {tmp}/{m}x{r}-{{index}}.mcap\n"))
+            mode_results = []
             for label, extra in phases:
                 res = run_once(label, m, r, a.duration, tmp, extra, a.verbose)
-                results.append(res)
+                mode_results.append(res)
                 print("\n".join(res.lines()), flush=True)
-    if a.rerun and len(results) >= 2:
-        off, on = results[-2], results[-1]
-        print(f"rerun sink: loop p99 off {off.loop_p99_us} µs / on {on.loop_p99_us} µs; "
-              f"e2e p99 off {off.lat_p99_us:.1f} µs / on {on.lat_p99_us:.1f} µs; "
-              f"CPU off {100 * off.cpu:.1f} % / on {100 * on.cpu:.1f} %")
+            base = mode_results[0]
+            for other in mode_results[1:]:
+                print(f"{other.label} vs {base.label}: daemon loop p99 {other.loop_p99_us} vs "
+                      f"{base.loop_p99_us} µs (p50 {other.loop_p50_us} vs {base.loop_p50_us}); "
+                      f"e2e median {other.lat_med_us:.1f} vs {base.lat_med_us:.1f} µs, p99 "
+                      f"{other.lat_p99_us:.1f} vs {base.lat_p99_us:.1f} µs; CPU "
+                      f"{100 * other.cpu:.1f} vs {100 * base.cpu:.1f} %", flush=True)
+            results += mode_results
+        load = os.getloadavg()
+        print(f"host: {os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
+              "(other work on the host inflates every latency here, baseline included)")
     if a.json is not None:
         a.json.write_text(json.dumps([r.__dict__ for r in results], indent=2))
     ok = all(r.dropped == 0 and r.added_med_us <= TARGET_ADDED_US and r.cpu <= TARGET_CPU
-             for r in results if r.sensors == 4)
+             for r in results if r.sensors == 4 and "+" not in r.label)
     return 0 if ok else 1
 
 

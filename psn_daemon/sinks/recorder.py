@@ -15,9 +15,10 @@ Every message's ``publish_time`` is the host's ``time.monotonic_ns()`` receive t
 loop saw it (so that replay reproduces the loop bit for bit); ``log_time`` is the same instant
 on the wall clock (``publish_time + clock_offset_ns``) so that MCAP tools show real dates.
 
-The real-time loop only enqueues (~1 µs); a background thread owns the file. The MCAP Writer is
-not exception-safe, so every value is checked before a Writer call, and a write error (disk
-full...) stops the recorder with one logged error and counted drops instead of a corrupt file.
+The real-time loop only appends to a deque (~1 µs); a background thread polls it every 10 ms
+and owns the file. The MCAP Writer is not exception-safe, so every value is checked before a
+Writer call, and a write error (disk full...) stops the recorder with one logged error and
+counted drops instead of a corrupt file.
 The thread closes the chunk in progress every ``flush_s`` seconds, so a crash of the daemon loses
 at most that much; such a file is read back by :mod:`psn_daemon.offline.mcap_log`. Past
 ``rotate_mb`` the file is finished and a new one started with everything registered again.
@@ -30,11 +31,11 @@ import dataclasses
 import datetime as _dt
 import json
 import logging
-import queue
 import struct
 import threading
 import time
 import uuid
+from collections import deque
 from pathlib import Path
 from typing import IO, Any
 
@@ -67,8 +68,10 @@ TRUTH = struct.Struct("<Q5d")
 
 _U32 = 0xFFFFFFFF
 _U64 = 1 << 64
-_STOP = object()
-_FLUSH = object()
+#: the writer thread looks for queued messages this often, s
+POLL_S = 0.01
+#: messages written between two yields of the GIL
+SLICE = 16
 
 
 def _compression(name: str) -> CompressionType:
@@ -108,7 +111,9 @@ class McapRecorder(Sink):
         self.start = _dt.datetime.now(_dt.UTC)
         # Wall minus monotonic, ns: log_time = publish_time + offset. Fixed for the recording.
         self.clock_offset_ns = time.time_ns() - time.monotonic_ns()
-        self._q: queue.Queue[Any] = queue.Queue(maxsize=max_queue)
+        self._q: deque[tuple[str, int, bytes]] = deque()
+        self._max_queue = max_queue
+        self._stop = threading.Event()
         self._packer = DatagramPacker()
         self.n_raw = 0
         self.n_estimates = 0
@@ -163,11 +168,11 @@ class McapRecorder(Sink):
         if self._closed or self.failed is not None:
             self.n_dropped += 1
             return
-        try:
-            self._q.put_nowait(item)
-        except queue.Full:
+        if len(self._q) < self._max_queue:
+            self._q.append(item)  # atomic; no wake-up of the writer (see _run)
+        else:
             self.n_dropped += 1
-            self._warn_once("full", f"recorder queue full ({self._q.maxsize} messages): the disk "
+            self._warn_once("full", f"recorder queue full ({self._max_queue} messages): the disk "
                                     "is too slow; dropping and counting (n_dropped)")
 
     def _reject(self, why: str) -> None:
@@ -182,28 +187,37 @@ class McapRecorder(Sink):
     # -- writer thread --------------------------------------------------------------------------
 
     def _run(self) -> None:
+        # The writer polls instead of being woken per message: a wake-up per frame would put a
+        # thread switch (and the writer's GIL time) right inside the loop's processing of every
+        # frame. Polling at POLL_S runs it at instants unrelated to the frames, and it yields
+        # the GIL every SLICE messages so that a frame arriving meanwhile waits little.
         flush_s = self.cfg.flush_s
         next_flush = time.monotonic() + flush_s
         rotate = self.cfg.rotate_bytes
+        q = self._q
         while True:
-            try:
-                item = self._q.get(timeout=max(0.0, next_flush - time.monotonic()))
-            except queue.Empty:
-                item = _FLUSH
-            if item is _STOP:
-                break
-            if self.failed is not None:
-                continue
-            try:
-                if item is not _FLUSH:
-                    self._write(*item)
-                if item is _FLUSH or time.monotonic() >= next_flush:
+            stopping = self._stop.wait(POLL_S)
+            n = 0
+            while q:
+                item = q.popleft()
+                if self.failed is None:
+                    try:
+                        self._write(*item)
+                    except Exception as exc:  # the file is now in an unknown state: stop it
+                        self._fail(exc)
+                n += 1
+                if n % SLICE == 0:
+                    time.sleep(0)  # let the real-time loop have the GIL
+            if self.failed is None and time.monotonic() >= next_flush:
+                next_flush = time.monotonic() + flush_s
+                try:
                     self._w.flush()
-                    next_flush = time.monotonic() + flush_s
                     if rotate and self._f is not None and self._f.tell() >= rotate:
                         self._rotate()
-            except Exception as exc:  # the file is now in an unknown state: stop writing it
-                self._fail(exc)
+                except Exception as exc:
+                    self._fail(exc)
+            if stopping and not q:
+                break
         if self.failed is None:
             try:
                 self._finish_file(final=True)
@@ -307,7 +321,7 @@ class McapRecorder(Sink):
         if self._closed:
             return
         self._closed = True
-        self._q.put(_STOP)
+        self._stop.set()
         self._thread.join()
         if self.n_dropped or self.n_rejected:
             log.warning("recorder: %d messages dropped, %d rejected", self.n_dropped, self.n_rejected)
