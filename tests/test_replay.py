@@ -125,3 +125,16 @@ def test_truncated_log_replays_up_to_its_last_chunk(tmp_path: Path) -> None:
     assert 300 < len(got) < len(live)
     assert all(a.x.tobytes() == b.x.tobytes() for a, b in zip(live, got, strict=False))
     assert mcap_log.read_header(cut).config_text == psn4().text
+
+
+def test_cli_stream_sends_the_replayed_estimates_to_a_controller(tmp_path: Path) -> None:
+    from psn_daemon.client import EstimateClient
+    live, files = live_run(tmp_path, n=300)
+    with EstimateClient(port=0) as c:
+        cfg = tmp_path / "c.yaml"
+        cfg.write_text((ROOT / "config" / "psn4.yaml").read_text()
+                       + f"\nstream:\n  destinations: [127.0.0.1:{c.port}]\n")
+        assert main(["replay", *map(str, files), "--config", str(cfg), "--stream"]) == 0
+        got = list(c.iter(timeout_s=0.3))
+    assert [e.seq for e in got] == [e.seq for e in live]
+    assert all(a.x.tobytes() == b.x.tobytes() for a, b in zip(live, got, strict=True))

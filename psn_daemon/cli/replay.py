@@ -9,7 +9,7 @@ deterministic). ``--verify`` checks that against the estimates recorded by the l
 from __future__ import annotations
 
 import argparse
-import csv
+import contextlib
 import logging
 import math
 import sys
@@ -17,16 +17,16 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
 
 import numpy as np
 
 from psn_daemon.client import StreamEstimate, decode
 from psn_daemon.config import load_config, loads_config
-from psn_daemon.config.types import STATE_NAMES, PsnConfig
+from psn_daemon.config.types import PsnConfig
 from psn_daemon.errors import ConfigError, InputError
 from psn_daemon.messages import Estimate
 from psn_daemon.offline import mcap_log
+from psn_daemon.offline.signals_csv import ESTIMATE_COLUMNS, EstimateWriter
 from psn_daemon.sinks.recorder import TOPIC_ESTIMATE, TOPIC_RAW, TOPIC_RESYNC
 
 log = logging.getLogger(__name__)
@@ -156,21 +156,8 @@ def replay(logs: list[Path], cfg: PsnConfig, *, on_estimate: Callable[[Estimate]
                          first_mismatch=first_bad)
 
 
-#: Columns of ``psn-daemon estimate``'s CSV: board time s, the state, its variances, NIS, n_used.
-CSV_COLUMNS = ("t", *STATE_NAMES, *(f"var_{n}" for n in STATE_NAMES), "nis", "n_used")
-
-
-class EstimateCsv:
-    """Writes estimates as CSV rows; floats in ``repr`` (shortest exact) so nothing is rounded."""
-
-    def __init__(self, out: TextIO) -> None:
-        self._w = csv.writer(out, lineterminator="\n")
-        self._w.writerow(CSV_COLUMNS)
-
-    def write(self, e: Estimate) -> None:
-        d = np.diag(e.P)
-        self._w.writerow([repr(e.t_board_us * 1e-6), *map(repr, map(float, e.x)),
-                          *map(repr, map(float, d)), repr(float(e.nis)), e.n_used])
+#: Columns of ``psn-daemon estimate``'s CSV (its writer is reused, so the formats cannot drift).
+CSV_COLUMNS = ESTIMATE_COLUMNS
 
 
 def run(args: argparse.Namespace) -> int:
@@ -181,19 +168,23 @@ def run(args: argparse.Namespace) -> int:
         s = create(cfg, None)
         if s is not None:
             sinks.append(s)
-    out: TextIO | None = None
-    writer = None
     try:
-        if args.output is not None:
-            out = open(args.output, "w", newline="", encoding="utf-8")  # noqa: SIM115
-            writer = EstimateCsv(out)
-        summary = replay(list(args.logs), cfg, verify=args.verify, sinks=sinks,
-                         on_estimate=writer.write if writer is not None else None)
+        with contextlib.ExitStack() as stack:
+            on_est: Callable[[Estimate], None] | None = None
+            if args.output is not None:
+                # Atomic: the CSV appears only if the whole replay succeeds.
+                w = stack.enter_context(EstimateWriter(args.output))
+
+                def on_est(e: Estimate) -> None:
+                    P = e.P
+                    w.write(e.t_board_us * 1e-6, e.x, (P[0, 0], P[1, 1], P[2, 2], P[3, 3], P[4, 4]),
+                            e.nis, e.n_used)
+
+            summary = replay(list(args.logs), cfg, verify=args.verify, sinks=sinks,
+                             on_estimate=on_est)
     finally:
         for s in sinks:
             s.close()
-        if out is not None:
-            out.close()
     print(f"replayed {summary.raw_segments} raw segments from {summary.files} file(s): "
           f"{summary.estimates} estimates" +
           (f" ({summary.truncated_files} file(s) cut off, read to their last chunk)"
