@@ -292,3 +292,11 @@ def test_geometry_helpers(cfg: PsnConfig) -> None:
     np.testing.assert_allclose(np.hypot(hits[:, 0], hits[:, 1] - 90.0), cfg.object.radius)
     seg, alpha = geometry.trail_segments(np.arange(10.0).reshape(5, 2))
     assert seg.shape == (4, 2, 2) and alpha[0] < alpha[-1]
+
+
+def test_magnification_steps() -> None:
+    ring = geometry.circle_strip(np.zeros(2), 1.0)
+    assert geometry.magnification(ring * 5.0, 4.0) == 1
+    assert geometry.magnification(ring * 0.3, 4.0) == 20
+    assert geometry.magnification(ring * 0.5, 4.0) == 10
+    assert geometry.magnification(ring * 0.0, 4.0) == 1

@@ -106,9 +106,15 @@ def trail_segments(points: FloatArray, max_alpha: int = 220) -> tuple[FloatArray
 
 
 def magnification(offsets: FloatArray, min_size: float) -> int:
-    """The power of ten (1, 10, 100, ...) that makes a shape of these ``offsets`` (mm, from its
-    centre) at least ``min_size`` mm in its largest extent; 1 if it already is (or is empty)."""
+    """The smallest factor of the 1-2-5 series (2, 5, 10, 20, 50, ...) that makes a shape of
+    these ``offsets`` (mm, from its centre) at least ``min_size`` mm in its largest extent;
+    1 if it already is (or is degenerate)."""
     size = float(np.max(np.hypot(offsets[:, 0], offsets[:, 1]))) if len(offsets) else 0.0
-    if size <= 0.0 or size >= min_size:
+    if not np.isfinite(size) or size <= 0.0 or size >= min_size:
         return 1
-    return int(10 ** min(6, int(np.ceil(np.log10(min_size / size)))))
+    for decade in range(7):
+        for m in (1, 2, 5):
+            k = m * 10 ** decade
+            if k > 1 and size * k >= min_size:
+                return k
+    return 10 ** 7

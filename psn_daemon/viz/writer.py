@@ -216,7 +216,7 @@ class RerunWriter:
             rec.log(style.EST_COV, rr.LineStrips2D([strip], colors=[style.COV_RGB], radii=0.5,
                                                    draw_order=38.0))
             # A well-converged 2σ ellipse is a fraction of a mm: invisible at the scale of the
-            # gripper. Then also draw it magnified by a power of ten, and say so in its label.
+            # gripper. Then also draw it magnified (1-2-5 steps), and say so in its label.
             k = geometry.magnification(strip - c, MIN_VISIBLE_MM)
             if k > 1:
                 rec.log(style.EST_COV_MAG, rr.LineStrips2D(
