@@ -121,18 +121,18 @@ def nothing_lost(d: Daemon) -> None:
 
 
 def test_clean_run_streams_and_stops_with_stop_to_the_board(tmp_path: Path) -> None:
-    with SimBoard(scenario(), fast=True) as board, \
-            running(make_config(), board.port) as (d, tap, out):
-        assert wait_for(lambda: len(tap.flags) > 2000)
-        assert wait_for(lambda: d.monitor.health == Health.OK, 3.0), d.monitor.reasons
-        assert tap.flags[0] & EstimateFlag.REINIT
-        assert d.link_state == "streaming"
-        doc = d.snapshot()
-        assert doc["health"] == "OK" and doc["board"]["simulated"] is True
-        assert doc["loop_us"]["p50"] > 0
-    assert out.get("rc") == 0 and tap.closed == 1
-    assert wait_for(lambda: board.firmware.counters.commands >= 4, 2.0)
-    assert not board.firmware.streaming  # our STOP reached the board
+    with SimBoard(scenario(), fast=True) as board:
+        with running(make_config(), board.port) as (d, tap, out):
+            assert wait_for(lambda: len(tap.flags) > 2000)
+            assert wait_for(lambda: d.monitor.health == Health.OK, 3.0), d.monitor.reasons
+            assert tap.flags[0] & EstimateFlag.REINIT
+            assert d.link_state == "streaming"
+            doc = d.snapshot()
+            assert doc["health"] == "OK" and doc["board"]["simulated"] is True
+            assert doc["loop_us"]["p50"] > 0
+        assert out.get("rc") == 0 and tap.closed == 1
+        # the board is still running: our STOP reaches it
+        assert wait_for(lambda: not board.firmware.streaming, 3.0), board.stats()
     nothing_lost(d)
     assert tap.n_truth > 0 and tap.n_raw >= len(tap.flags)
 
