@@ -96,9 +96,12 @@ def test_align_keeps_only_unambiguous_samples() -> None:
             signal = np.full(4, float(k))
 
         sink.on_estimate(_E(), _D())  # type: ignore[arg-type]
-    sweep, st = align(sink, cfg)
+    sweep, st = align(sink, cfg, settle_frames=1)
     # Frames 0 and 9 lack a neighbour; 4 and 5 straddle the move.
     assert st.n_kept == 6 and st.n_ambiguous == 4
     np.testing.assert_array_equal(sweep["s1"].signal, [1, 2, 3, 6, 7, 8])
+    # Settling: skip 2 frames after each move (and the first frames, whose history is unknown).
+    sweep, st = align(sink, cfg, settle_frames=2)
+    np.testing.assert_array_equal(sweep["s1"].signal, [2, 3, 7, 8])
     with pytest.raises(CalibrationError, match="SIM_TRUTH"):
         align(CaptureSink(), cfg)

@@ -1,7 +1,8 @@
 # A coarse calibration sweep (paper Sec. 2.2) for `psn-daemon calibrate --capture --sim`:
 # the white cylinder stepped over a 3 mm grid in front of sensor s2, on the simulated board.
 # The paper's sweep is 1 mm over -45..45 mm lateral and up to 250 mm range (19 656 points,
-# about 6.5 min of board time at 20 ms a point); this one takes ~11 s of board time.
+# about 6.5 min of board time at 20 ms a point: config/scenarios/calibration_sweep.yaml); this
+# one takes 18 s of board time.
 spec: psn-scenario/1
 name: calibration_sweep_coarse
 description: 3 mm calibration grid in front of s2 (white paper, Fig. 2-like truth)
@@ -23,4 +24,4 @@ sweep:
   lateral_mm: [-45.0, 45.0]   # u, mm
   range_mm: [36.0, 250.0]     # w, mm (the centre; d = w - r cos(theta) >= 3 mm on axis)
   step_mm: 3.0
-  dwell_s: 0.005              # 5 samples per point at 1 kHz
+  dwell_s: 0.008              # 8 samples per point at 1 kHz; the capture keeps the 4th to 7th

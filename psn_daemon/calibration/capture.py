@@ -102,8 +102,18 @@ class CaptureStats:
     n_ambiguous: int        # no SIM_TRUTH on both sides, or the positioner moved around it
 
 
-def align(sink: CaptureSink, cfg: PsnConfig, source: str = "<capture>") -> tuple[Sweep, CaptureStats]:
+#: SIM_TRUTH frames to skip after each move of the positioner: auto-ranging may switch a
+#: channel's gain once after a jump (the board's note in config/scenarios/calibration_sweep.yaml).
+SETTLE_FRAMES = 3
+
+
+def align(sink: CaptureSink, cfg: PsnConfig, source: str = "<capture>",
+          settle_frames: int = SETTLE_FRAMES) -> tuple[Sweep, CaptureStats]:
     """Pair each sample with the positioner's centre and map it into each sensor's frame.
+
+    A sample is kept when the SIM_TRUTH at or before it reports the same centre as the
+    ``settle_frames`` before that and as the one after it (the positioner neither moved just
+    before the sample nor moved during it).
 
     A NaN signal (the pipeline blanks saturated or overloaded channels) is marked saturated
     when the frame carried the SATURATED flag, so the fit counts it as such.
@@ -120,12 +130,13 @@ def align(sink: CaptureSink, cfg: PsnConfig, source: str = "<capture>") -> tuple
             "needs the positioner's positions (SIM_TRUTH) alongside the samples")
     order = np.argsort(tt, kind="stable")
     tt, q = tt[order], q[order]
+    settle = max(int(settle_frames), 1)
     j = np.searchsorted(tt, ts, side="right") - 1          # truth at or before each sample
-    ok = (j >= 1) & (j + 1 < tt.size)
-    jj = np.clip(j, 1, tt.size - 2)
-    same_prev = np.all(np.abs(q[jj] - q[jj - 1]) <= SAME_POINT_MM, axis=1)
-    same_next = np.all(np.abs(q[jj + 1] - q[jj]) <= SAME_POINT_MM, axis=1)
-    ok &= same_prev & same_next
+    ok = (j >= settle) & (j + 1 < tt.size)
+    jj = np.clip(j, 0, tt.size - 2)
+    moved = np.r_[True, np.any(np.abs(np.diff(q, axis=0)) > SAME_POINT_MM, axis=1)]
+    last_move = np.maximum.accumulate(np.where(moved, np.arange(tt.size), 0))
+    ok &= (jj - last_move[jj] >= settle) & ~moved[jj + 1]
     q1, q2 = q[jj[ok], 0], q[jj[ok], 1]
     y = sig[ok]
     sat = np.isnan(y) & sat_frame[ok][:, None]

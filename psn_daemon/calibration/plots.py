@@ -37,6 +37,7 @@ def write_fig2_pngs(result: CalibrationResult, out_dir: str | Path) -> list[Path
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     o = result.options
     out = Path(out_dir)
@@ -48,7 +49,10 @@ def write_fig2_pngs(result: CalibrationResult, out_dir: str | Path) -> list[Path
     for f in result.fits:
         masks = region_masks(f, o.theta_max_deg, o.d_min_mm)
         cal = f.stats["calibrated"]
-        lin = max(3.0 * (cal.rms_mv if math.isfinite(cal.rms_mv) else 1.0), 1.0)
+        # Linear within the decade above the calibrated region's rms, logarithmic beyond (the
+        # errors below 10 mm are thousands of mV); a decade threshold keeps the labels apart.
+        rms = cal.rms_mv if math.isfinite(cal.rms_mv) else 1.0
+        lin = 10.0 ** math.ceil(math.log10(max(rms, 1.0)))
         fig, (ax_t, ax_d) = plt.subplots(2, 1, figsize=(8, 7), constrained_layout=True)
         for region, m in masks.items():
             c = tuple(v / 255 for v in _COLOURS[region])
@@ -59,7 +63,8 @@ def write_fig2_pngs(result: CalibrationResult, out_dir: str | Path) -> list[Path
                          rasterized=True)
             ax_d.scatter(f.d[m], f.residual[m], s=2, color=c, rasterized=True)
         for ax in (ax_t, ax_d):
-            ax.set_yscale("symlog", linthresh=lin)
+            ax.set_yscale("symlog", linthresh=lin, linscale=1.5)
+            ax.yaxis.set_minor_locator(matplotlib.ticker.NullLocator())
             ax.axhline(0.0, color="k", lw=0.5)
             ax.set_ylabel("error, data - model (mV)")
             ax.grid(True, alpha=0.3)
