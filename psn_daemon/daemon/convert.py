@@ -10,6 +10,7 @@ rather than fusing a clipped value. No I/O.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,49 +92,59 @@ class Converter:
 
     :param info: the board's INFO (full scale, ADC bits, gains table).
     :param channels: board channel of each sensor (see :func:`sensor_channels`).
+
+    :meth:`signals` is the per-frame path: plain Python floats, because for the handful of
+    values in a sweep that is several times faster than building numpy arrays (and the scalar
+    EKF takes a list). :meth:`convert` adds the raw counts and gains as arrays, for sinks that
+    inspect each step.
     """
 
     def __init__(self, info: Info, channels: tuple[int, ...]) -> None:
         self.channels = channels
         self.m = len(channels)
-        # mV per count at each gain index, plus a NaN entry for gain indices the table lacks
-        # (the wire field has 16 values), so a bad index is one table lookup, not a branch.
-        scale = np.full(16, np.nan)
+        # mV per count at each gain index, plus NaN entries for gain indices the table lacks
+        # (the wire field has 16 values), so a bad index is one lookup, not a branch.
+        scale = [math.nan] * 16
         for i, g in enumerate(info.gains):
             scale[i] = info.full_scale_mv / float(1 << info.adc_bits) / g
-        self.scale = scale
-        self._pos_cache: dict[tuple[int, ...], NDArray[np.int64]] = {}
-        self._chan_arr = np.asarray(channels, dtype=np.int64)
+        self.scale = np.array(scale)
+        self._scale = scale
+        self._pos_cache: dict[tuple[int, ...], tuple[int, ...]] = {}
 
-    def _positions(self, frame_channels: tuple[int, ...]) -> NDArray[np.int64]:
+    def _positions(self, frame_channels: tuple[int, ...]) -> tuple[int, ...]:
         """Index into the frame's arrays for each sensor, -1 where its channel is absent."""
         pos = self._pos_cache.get(frame_channels)
         if pos is None:
             where = {c: i for i, c in enumerate(frame_channels)}
-            pos = np.array([where.get(c, -1) for c in self.channels], dtype=np.int64)
+            pos = tuple(where.get(c, -1) for c in self.channels)
             if len(self._pos_cache) < 64:
                 self._pos_cache[frame_channels] = pos
         return pos
 
-    def convert(self, s: Samples) -> Converted:
-        pos = self._positions(s.channels)
-        counts_all = np.array(s.counts, dtype=np.int64)
-        gains_all = np.array(s.gain_idx, dtype=np.int64)
-        flags_all = np.array(s.flags, dtype=np.int64)
-        if pos.min() < 0:
-            present = pos >= 0
-            p = np.where(present, pos, 0)
-            counts = np.where(present, counts_all[p], 0)
-            gidx = np.where(present, gains_all[p], 0)
-            bad = (flags_all[p] & _BAD_FLAGS) != 0
-            signal = counts * self.scale[gidx]
-            signal[~present] = np.nan
+    def signals(self, s: Samples) -> tuple[list[float], bool]:
+        """Signals in mV per sensor (NaN where unusable) and whether a channel was saturated or
+        overloaded."""
+        sc = self._scale
+        if s.channels == self.channels:  # the usual case: sensor i on the i-th channel sent
+            sig = [c * sc[g] for c, g in zip(s.counts, s.gain_idx, strict=True)]
+            flags = s.flags
         else:
-            counts = counts_all[pos]
-            gidx = gains_all[pos]
-            bad = (flags_all[pos] & _BAD_FLAGS) != 0
-            signal = counts * self.scale[gidx]
-        saturated = bool(bad.any())
-        if saturated:
-            signal[bad] = np.nan
-        return Converted(counts=counts, gain_idx=gidx, signal=signal, saturated=saturated)
+            pos = self._positions(s.channels)
+            counts, gains, fl = s.counts, s.gain_idx, s.flags
+            sig = [math.nan if p < 0 else counts[p] * sc[gains[p]] for p in pos]
+            flags = tuple(0 if p < 0 else fl[p] for p in pos)
+        saturated = False
+        if any(flags):
+            for i, f in enumerate(flags):
+                if f & _BAD_FLAGS:
+                    sig[i] = math.nan
+                    saturated = True
+        return sig, saturated
+
+    def convert(self, s: Samples) -> Converted:
+        """:meth:`signals` plus the counts and gain indices per sensor, as arrays."""
+        sig, saturated = self.signals(s)
+        pos = self._positions(s.channels)
+        counts = np.array([0 if p < 0 else s.counts[p] for p in pos], dtype=np.int64)
+        gidx = np.array([0 if p < 0 else s.gain_idx[p] for p in pos], dtype=np.int64)
+        return Converted(counts=counts, gain_idx=gidx, signal=np.array(sig), saturated=saturated)

@@ -350,20 +350,26 @@ class Pipeline:
         elif self._gap:
             flags |= EstimateFlag.SEQ_GAP
             self._gap = False
-        cv = conv.convert(s)
-        if cv.saturated:
+        detail_sinks = self._detail_sinks
+        if detail_sinks:
+            cv = conv.convert(s)
+            sig: Any = cv.signal
+            saturated = cv.saturated
+        else:
+            sig, saturated = conv.signals(s)
+        if saturated:
             flags |= EstimateFlag.SATURATED
             c.saturated += 1
         t_s = self._t_us * 1e-6
         res = None
         o = self._out
-        if o is not None and not self._detail_sinks:
-            self.ekf.step_into(t_s, cv.signal, o)
+        if o is not None and not detail_sinks:
+            self.ekf.step_into(t_s, sig, o)
             x, P = o.x.copy(), o.P.copy()
             nis, n_used, n_oom, n_gated = o.nis, o.n_used, o.n_out_of_model, o.n_gated
             reinit, rejected = o.reinit, o.rejected
         else:
-            res = self.ekf.step(t_s, cv.signal)
+            res = self.ekf.step(t_s, np.asarray(sig, dtype=float))
             x, P, nis = res.x, res.P, res.nis
             n_used, n_oom, n_gated = int(res.used.sum()), int(res.out_of_model.sum()), \
                 int(res.gated.sum())
@@ -404,7 +410,7 @@ class Pipeline:
         c.estimates += 1
         self.last_estimate = est
         t1 = time.perf_counter_ns()
-        if res is not None and self._detail_sinks:
+        if res is not None and detail_sinks:
             detail = StepDetail(counts=cv.counts, gain_idx=cv.gain_idx, signal=cv.signal,
                                 h_pred=res.h_pred, innovation=res.innovation, used=res.used,
                                 out_of_model=res.out_of_model, gated=res.gated,

@@ -8,6 +8,8 @@ daemon on the same port fails to open instead of stealing half the bytes.
 from __future__ import annotations
 
 import logging
+import os
+import select
 
 import serial
 
@@ -18,6 +20,8 @@ log = logging.getLogger(__name__)
 
 #: how long a write may block before it is a :class:`LinkTimeoutError`, s
 WRITE_TIMEOUT_S = 1.0
+#: most bytes taken per read (a USB burst is a few KiB)
+READ_MAX = 65536
 
 
 class SerialLink(Link):
@@ -37,6 +41,13 @@ class SerialLink(Link):
         except (serial.SerialException, OSError, ValueError) as exc:
             self._closed = True
             raise LinkOpenError(f"cannot open {url}: {exc}") from exc
+        # POSIX ports (devices, ptys) are read with one select + one read of everything
+        # available; pyserial's read(n) would loop select/read per call. URL handlers such as
+        # loop:// have no descriptor and go through pyserial.
+        try:
+            self._fd: int | None = self._ser.fileno()
+        except (AttributeError, NotImplementedError, serial.SerialException, OSError):
+            self._fd = None
 
     def _set_timeout(self, timeout_s: float) -> None:
         # Setting pyserial's timeout reconfigures the port (tcsetattr), so only when it changes.
@@ -45,6 +56,18 @@ class SerialLink(Link):
             self._timeout_s = timeout_s
 
     def _read(self, timeout_s: float) -> bytes:
+        fd = self._fd
+        if fd is not None:
+            try:
+                r, _, _ = select.select((fd,), (), (), max(0.0, timeout_s))
+                if not r:
+                    return b""
+                data = os.read(fd, READ_MAX)
+            except OSError as exc:  # EIO after a hang-up (USB unplug, pty closed)
+                raise LinkIOError(f"{self.url}: read failed: {exc}") from exc
+            if not data:
+                raise LinkIOError(f"{self.url}: read failed: device disconnected (end of file)")
+            return data
         try:
             n = self._ser.in_waiting
             if n:
