@@ -288,8 +288,14 @@ class Result:
 
 # -- one run ----------------------------------------------------------------------------------
 
+def set_rt(pid: int, prio: int) -> None:
+    """SCHED_FIFO at ``prio`` for ``pid`` (0: leave it alone); threads it starts inherit it."""
+    if prio:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(prio))
+
+
 def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Path,
-             extra_yaml: str = "", verbose: bool = False) -> Result:
+             extra_yaml: str = "", verbose: bool = False, rt: int = 0) -> Result:
     from psn_daemon.sim.board import SimBoard
 
     me = [sys.executable, str(Path(__file__).resolve())]
@@ -303,6 +309,7 @@ def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Pat
         client = subprocess.Popen([*me, "--_role", "client", "--_out", str(out_c)],
                                   stdout=subprocess.PIPE, text=True)
         procs.append(client)
+        set_rt(client.pid, rt)
         assert client.stdout is not None
         port = int(client.stdout.readline())
         cfg = write_config(tmp, sensors, rate_hz, port, extra_yaml)
@@ -312,6 +319,7 @@ def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Pat
         reader = subprocess.Popen([*me, "--_role", "reader", "--_path", os.ttyname(slave),
                                    "--_out", str(out_r)], stdout=subprocess.PIPE, text=True)
         procs.append(reader)
+        set_rt(reader.pid, rt)
         assert reader.stdout is not None
         if reader.stdout.readline().strip() != "ready":
             raise RuntimeError("the baseline reader did not start")
@@ -324,6 +332,7 @@ def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Pat
         daemon = subprocess.Popen(cmd, cwd=tmp, stdout=subprocess.DEVNULL,
                                   stderr=None if verbose else subprocess.DEVNULL, text=True)
         procs.insert(0, daemon)
+        set_rt(daemon.pid, rt)
         t_wait = time.monotonic() + 60.0
         while board.firmware.counters.samples_sent == 0:
             if daemon.poll() is not None or time.monotonic() > t_wait:
@@ -405,6 +414,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="config section that turns the rerun sink on ({tmp}: the work dir)")
     ap.add_argument("--record", action="store_true",
                     help="add a run with the MCAP recorder on, and compare")
+    ap.add_argument("--rt", type=int, default=0, metavar="PRIO",
+                    help="run the board, daemon, client and baseline reader SCHED_FIFO at PRIO "
+                         "(needs root or CAP_SYS_NICE): shields the measurement from other load "
+                         "on the host, equally for the daemon and the baseline")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("-v", "--verbose", action="store_true", help="show the daemon's log")
     ap.add_argument("--_role", help=argparse.SUPPRESS)
@@ -418,6 +431,7 @@ def main(argv: list[str] | None = None) -> int:
         _role_reader(a._path, a._out)
         return 0
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING)
+    set_rt(0, a.rt)  # this process: the simulated board's thread inherits it
     modes = [(4, 1000), (64, 500)] if a.all else [(64, 500)] if a.big else [(4, 1000)]
     if a.rate or a.sensors:
         modes = [(a.sensors or m, a.rate or r) for m, r in modes[:1]]
@@ -435,7 +449,7 @@ def main(argv: list[str] | None = None) -> int:
                                f"record:\n  enabled: true\n  path: {tmp}/{m}x{r}-{{index}}.mcap\n"))
             mode_results = []
             for label, extra in phases:
-                res = run_once(label, m, r, a.duration, tmp, extra, a.verbose)
+                res = run_once(label, m, r, a.duration, tmp, extra, a.verbose, a.rt)
                 mode_results.append(res)
                 print("\n".join(res.lines()), flush=True)
             base = mode_results[0]
@@ -447,7 +461,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{100 * other.cpu:.1f} vs {100 * base.cpu:.1f} %", flush=True)
             results += mode_results
         load = os.getloadavg()
-        print(f"host: {os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
+        print(f"scheduling: {'SCHED_FIFO ' + str(a.rt) if a.rt else 'normal (SCHED_OTHER)'}; "
+              f"host: {os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
               "(other work on the host inflates every latency here, baseline included)")
     if a.json is not None:
         a.json.write_text(json.dumps([r.__dict__ for r in results], indent=2))

@@ -349,4 +349,7 @@ def create(cfg: Any, args: Any = None) -> McapRecorder | None:
         rc = dataclasses.replace(rc, enabled=True, path=path)
     if not rc.enabled:
         return None
-    return McapRecorder(rc, config_text=cfg.text, config_source=cfg.source)
+    source = str(cfg.source)
+    if Path(source).is_file():
+        source = str(Path(source).resolve())  # so that replay elsewhere finds its calibration file
+    return McapRecorder(rc, config_text=cfg.text, config_source=source)
