@@ -43,8 +43,9 @@ from psn_daemon.estimation.ekf import (
 )
 from psn_daemon.estimation.fast_vec import _FULL, _IU, VecCore
 
-#: Up to this many sensors the scalar path is faster than the numpy one (tools/bench_ekf.py).
-SCALAR_MAX_M = 32
+#: Up to this many sensors the scalar path is faster than the numpy one (measured crossover
+#: ~50 with tools/bench_ekf.py --m 32 48 64; pure Python also has the steadier p99).
+SCALAR_MAX_M = 48
 
 _INF = math.inf
 
