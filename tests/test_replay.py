@@ -12,10 +12,10 @@ from test_daemon_fakes import FakeBoard, psn4
 
 from psn_daemon.cli.main import main
 from psn_daemon.cli.replay import CSV_COLUMNS, recorded_config, replay
-from psn_daemon.config import load_config
+from psn_daemon.config import load_config, loads_config
 from psn_daemon.config.record import RecordConfig
 from psn_daemon.daemon.pipeline import Pipeline
-from psn_daemon.messages import Estimate
+from psn_daemon.messages import Estimate, EstimateFlag
 from psn_daemon.offline import mcap_log
 from psn_daemon.sinks.base import Sink
 from psn_daemon.sinks.recorder import McapRecorder
@@ -31,8 +31,10 @@ class Keep(Sink):
         self.est.append(est)
 
 
-def live_run(tmp_path: Path, n: int = 1500, rotate_mb: float = 0) -> tuple[list[Estimate], list[Path]]:
-    """A live-like run: chunked, noisy wire bytes with a corrupt frame, recorded."""
+def live_run(tmp_path: Path, n: int = 1500, rotate_mb: float = 0, reload_at: int | None = None,
+             resync_at: int | None = None) -> tuple[list[Estimate], list[Path]]:
+    """A live-like run: chunked, noisy wire bytes with a corrupt frame, recorded; optionally a
+    SIGHUP-style tuning reload and a reconnect (pipeline resync) at given byte offsets."""
     cfg = psn4()
     b = FakeBoard(cfg)
     rng = np.random.default_rng(7)
@@ -52,6 +54,14 @@ def live_run(tmp_path: Path, n: int = 1500, rotate_mb: float = 0) -> tuple[list[
     i, t = 0, 1_000_000_000
     while i < len(wire):  # bursts as a USB serial port delivers them
         k = int(rng.integers(1, 400))
+        if reload_at is not None and i <= reload_at < i + k:
+            new = loads_config(cfg.text.replace("accel_psd: [500.0, 500.0]", "accel_psd: [5.0, 9.0]"),
+                               base_dir=ROOT / "config")
+            pipe.set_filter_config(new)
+            rec.on_reconfig(t, new)  # what the loop's reload tells the sinks
+        if resync_at is not None and i <= resync_at < i + k:
+            pipe.resync(t)  # a reconnect: partial bytes and the time origin are forgotten
+            wire[i:i] = b.info_frame()  # the board sends INFO again on the new connection
         pipe.feed(bytes(wire[i:i + k]), t)
         i += k
         t += int(rng.integers(50_000, 2_000_000))
@@ -138,3 +148,13 @@ def test_cli_stream_sends_the_replayed_estimates_to_a_controller(tmp_path: Path)
         got = list(c.iter(timeout_s=0.3))
     assert [e.seq for e in got] == [e.seq for e in live]
     assert all(a.x.tobytes() == b.x.tobytes() for a, b in zip(live, got, strict=True))
+
+
+def test_a_tuning_reload_and_a_reconnect_replay_at_the_same_point(tmp_path: Path) -> None:
+    live, files = live_run(tmp_path, n=1200, reload_at=20_000, resync_at=40_000)
+    assert any(e.flags & EstimateFlag.REINIT for e in live[200:])  # the reconnect re-initialised
+    s = replay(files, recorded_config(files), verify=True)
+    assert s.mismatches == 0 and s.estimates == len(live)
+    # Ignoring the reload (the user's own --config) changes the estimates after it.
+    s2 = replay(files, recorded_config(files), verify=True, follow_reloads=False)
+    assert s2.mismatches > 0

@@ -27,7 +27,7 @@ from psn_daemon.errors import ConfigError, InputError
 from psn_daemon.messages import Estimate
 from psn_daemon.offline import mcap_log
 from psn_daemon.offline.signals_csv import ESTIMATE_COLUMNS, EstimateWriter
-from psn_daemon.sinks.recorder import TOPIC_ESTIMATE, TOPIC_RAW, TOPIC_RESYNC
+from psn_daemon.sinks.recorder import TOPIC_CONFIG, TOPIC_ESTIMATE, TOPIC_RAW, TOPIC_RESYNC
 
 log = logging.getLogger(__name__)
 
@@ -80,6 +80,16 @@ def recorded_config(logs: Iterable[Path]) -> PsnConfig:
                          f"one with --config") from exc
 
 
+def _reloaded(data: bytes, h: mcap_log.LogHeader) -> PsnConfig:
+    base = Path(h.config_source).parent if h.config_source else Path.cwd()
+    try:
+        return loads_config(data.decode("utf-8"), source=f"{h.path}:reloaded config",
+                            base_dir=base if base.is_dir() else Path.cwd())
+    except (ConfigError, UnicodeDecodeError) as exc:
+        raise InputError(f"{h.path}: a config the live run reloaded does not load here ({exc})"
+                         ) from exc
+
+
 def same_estimate(live: StreamEstimate, rep: Estimate) -> str:
     """"" when ``rep`` equals ``live`` bit for bit (health excepted), else what differs."""
     diffs = []
@@ -102,12 +112,15 @@ def same_estimate(live: StreamEstimate, rep: Estimate) -> str:
 
 
 def replay(logs: list[Path], cfg: PsnConfig, *, on_estimate: Callable[[Estimate], None] | None = None,
-           verify: bool = False, sinks: Iterable[object] = ()) -> ReplaySummary:
+           verify: bool = False, sinks: Iterable[object] = (), follow_reloads: bool = True
+           ) -> ReplaySummary:
     """Feed the recorded raw segments of ``logs`` through a fresh Pipeline.
 
     :param on_estimate: called with every replayed estimate, in order.
     :param verify: compare each replayed estimate with the recorded one.
     :param sinks: passed to the Pipeline (e.g. a stream sink).
+    :param follow_reloads: apply the filter tunings the live run reloaded (SIGHUP), where it
+        did; off when the caller chose its own config (then they are logged and skipped).
     """
     from psn_daemon.daemon.pipeline import Pipeline
 
@@ -122,7 +135,7 @@ def replay(logs: list[Path], cfg: PsnConfig, *, on_estimate: Callable[[Estimate]
             pipe.resync()  # another recording: a new connection as far as the pipeline goes
         session = h.session
         lf = mcap_log.LogFile(h.path)
-        topics = (TOPIC_RAW, TOPIC_RESYNC, TOPIC_ESTIMATE) if verify else (TOPIC_RAW, TOPIC_RESYNC)
+        topics = (TOPIC_RAW, TOPIC_RESYNC, TOPIC_CONFIG) + ((TOPIC_ESTIMATE,) if verify else ())
         for m in lf.messages(topics):
             if m.topic == TOPIC_RAW:
                 n_raw += 1
@@ -133,7 +146,15 @@ def replay(logs: list[Path], cfg: PsnConfig, *, on_estimate: Callable[[Estimate]
                     if verify:
                         pending.append(e)
             elif m.topic == TOPIC_RESYNC:
-                pipe.resync()
+                pipe.resync(m.t_host_ns)
+            elif m.topic == TOPIC_CONFIG:
+                if follow_reloads:
+                    pipe.set_filter_config(_reloaded(m.data, h))
+                    log.info("%s: the live run reloaded its filter tuning here; so does replay",
+                             h.path)
+                else:
+                    log.warning("%s: the live run reloaded its filter tuning (SIGHUP); not "
+                                "applied, since --config was given", h.path)
             else:
                 n_rec += 1
                 live = decode(m.data)
@@ -181,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
                             e.nis, e.n_used)
 
             summary = replay(list(args.logs), cfg, verify=args.verify, sinks=sinks,
-                             on_estimate=on_est)
+                             on_estimate=on_est, follow_reloads=args.config is None)
     finally:
         for s in sinks:
             s.close()

@@ -10,6 +10,7 @@ Layout of a file (details in docs/recording.md)::
     channel    /psn/event       JSON {"t_board_us", "level", "text"}
     channel    /psn/truth       simulator truth: u64 t_board_us + 5 f64 (SIM_TRUTH only)
     channel    /psn/resync      empty message: the loop reset the pipeline (a new connection)
+    channel    /psn/config      YAML text of a config the loop switched its filter tuning to (SIGHUP)
 
 Every message's ``publish_time`` is the host's ``time.monotonic_ns()`` receive time exactly as the
 loop saw it (so that replay reproduces the loop bit for bit); ``log_time`` is the same instant
@@ -58,6 +59,7 @@ TOPIC_ESTIMATE = "/psn/estimate"
 TOPIC_EVENT = "/psn/event"
 TOPIC_TRUTH = "/psn/truth"
 TOPIC_RESYNC = "/psn/resync"
+TOPIC_CONFIG = "/psn/config"
 META_RECORDING = "psn.recording"
 META_CONFIG = "psn.config"
 ATTACHMENT_CONFIG = "config.yaml"
@@ -163,6 +165,11 @@ class McapRecorder(Sink):
     def on_resync(self, t_host_ns: int) -> None:
         """The loop called ``Pipeline.resync()`` (a reconnect); replay repeats it at this point."""
         self._put((TOPIC_RESYNC, int(t_host_ns) % _U64, b""))
+
+    def on_reconfig(self, t_host_ns: int, cfg: Any) -> None:
+        """The loop swapped its filter tuning (``Pipeline.set_filter_config``, SIGHUP) to ``cfg``
+        (a PsnConfig); its YAML is recorded so that replay swaps at the same point."""
+        self._put((TOPIC_CONFIG, int(t_host_ns) % _U64, str(getattr(cfg, "text", "")).encode()))
 
     def _put(self, item: tuple[str, int, bytes]) -> None:
         if self._closed or self.failed is not None:
@@ -285,6 +292,7 @@ class McapRecorder(Sink):
                                              "text": {"type": "string"}}}).encode())
         s_tru = w.register_schema("psn.Truth", "x-struct", TRUTH.format.encode())
         s_rsy = w.register_schema("psn.Resync", "", b"")
+        s_cfg = w.register_schema("psn.Config", "", b"")
         self._channels = {
             TOPIC_RAW: w.register_channel(TOPIC_RAW, "psn-wire", s_raw,
                                           {"content": "COBS-framed bytes as read, per read"}),
@@ -292,6 +300,7 @@ class McapRecorder(Sink):
             TOPIC_EVENT: w.register_channel(TOPIC_EVENT, "json", s_evt),
             TOPIC_TRUTH: w.register_channel(TOPIC_TRUTH, "x-struct", s_tru),
             TOPIC_RESYNC: w.register_channel(TOPIC_RESYNC, "", s_rsy),
+            TOPIC_CONFIG: w.register_channel(TOPIC_CONFIG, "yaml", s_cfg),
         }
         self._seq = {}
         self._f, self._w = f, w
