@@ -91,6 +91,13 @@ def test_empty_cells_are_missing_samples(tmp_path: Path) -> None:
     assert np.isnan(rows[1][2]).all()
 
 
+def test_bom_spaces_and_column_order_are_accepted(tmp_path: Path) -> None:
+    p = tmp_path / "s.csv"
+    p.write_bytes("\ufeff s4 , t ,s1,s2,s3\r\n 4.0 , 0.5 ,1,2,3\r\n".encode())
+    ((line, t, y),) = list(iter_signals(p, NAMES))
+    assert line == 2 and t == 0.5 and y.tolist() == [1.0, 2.0, 3.0, 4.0]
+
+
 HEADER = "t,s1,s2,s3,s4\n"
 OK_ROW = "0.0,1,2,3,4\n"
 
