@@ -164,10 +164,11 @@ def test_status_line_formats_and_overwrites_on_a_tty() -> None:
 
 def test_run_cli_on_the_sim_ends_cleanly(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rc = main(["run", "--config", PSN4, "--sim", STATIONARY, "--sim-fast", "--duration", "1.5",
-               "--status-line", "plain", "--status-socket", str(tmp_path / "s.sock"),
+               "--status-line", "tty", "--status-socket", str(tmp_path / "s.sock"),
                "--sinks", ""])
     assert rc == 0
-    assert "streaming" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "OK    | streaming" in out and out.count("\r") >= 2 and out.endswith("\n")
 
 
 def test_run_cli_config_mismatch_exits_non_zero(tmp_path: Path,

@@ -218,3 +218,5 @@ def test_protocol_version_mismatch_is_a_handshake_error() -> None:
     p = Pipeline(cfg)
     with pytest.raises(HandshakeError, match="version"):
         p.feed(encode_frame(make_info(), 0, version=2), 0)
+    with pytest.raises(HandshakeError, match=r"host speaks protocol version 1.*reports version 3"):
+        Pipeline(cfg).feed(encode_frame(make_info(protocol_version=3), 0), 0)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from firmware_protocol.messages import ChannelFlag, Info, Samples
+from firmware_protocol.messages import PROTOCOL_VERSION, ChannelFlag, Info, Samples
 from psn_daemon.config.board import BoardConfig
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.errors import ConfigError, HandshakeError
@@ -49,11 +49,17 @@ def sensor_channels(cfg: PsnConfig, board: BoardConfig) -> tuple[int, ...]:
 def check_info(cfg: PsnConfig, board: BoardConfig, info: Info) -> None:
     """Check the board's INFO against the config; every message names both sides.
 
-    :raises HandshakeError: channel count too small for the mapping, a gains table different
-        from ``board.gains``, a fixed gain index the board lacks, or a rate above its maximum.
+    :raises HandshakeError: another protocol version, channel count too small for the mapping,
+        a gains table different from ``board.gains``, a fixed gain index the board lacks, or a
+        rate above its maximum.
     """
     chans = sensor_channels(cfg, board)
     src = board.source
+    if info.protocol_version != PROTOCOL_VERSION:
+        raise HandshakeError(
+            f"this host speaks protocol version {PROTOCOL_VERSION}, but the board "
+            f"(id {info.board_id}, firmware {'.'.join(map(str, info.firmware_version))}) "
+            f"reports version {info.protocol_version}; update the firmware or the host")
     if max(chans) >= info.n_channels:
         raise HandshakeError(
             f"the config ({src}) has {len(chans)} sensors on channels up to {max(chans)}, "

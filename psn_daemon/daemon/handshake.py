@@ -60,8 +60,12 @@ def start_message(pipeline: Pipeline) -> Start:
 
 
 def handshake(link: Link, pipeline: Pipeline, cmd: Commander,
-              clock: Callable[[], float] = time.monotonic) -> Info:
+              clock: Callable[[], float] = time.monotonic,
+              poll: Callable[[], None] | None = None) -> Info:
     """Identify the board and start it streaming.
+
+    :param poll: called between reads (the daemon ticks its watchdog there and may raise to
+        abandon the handshake on a stop request).
 
     :raises LinkTimeoutError: no INFO or no reply to START within
         ``board.handshake_timeout_s`` (the board is absent, booting or deaf: retried by the
@@ -85,6 +89,8 @@ def handshake(link: Link, pipeline: Pipeline, cmd: Commander,
             get_seq = cmd.send(GetInfo())
             resend_at = now + RESEND_S
         pump(link, pipeline, min(POLL_S, max(0.0, deadline - now)))
+        if poll is not None:
+            poll()
         while pipeline.replies:
             r = pipeline.replies.popleft()
             if isinstance(r, Info):
@@ -99,6 +105,8 @@ def handshake(link: Link, pipeline: Pipeline, cmd: Commander,
         if now >= deadline:
             raise LinkTimeoutError(f"{link.url}: no reply to START within {timeout:g} s")
         pump(link, pipeline, min(POLL_S, max(0.0, deadline - now)))
+        if poll is not None:
+            poll()
         while pipeline.replies:
             r = pipeline.replies.popleft()
             if isinstance(r, Ack) and r.cmd_type == MsgType.START and r.cmd_seq == seq:

@@ -54,6 +54,10 @@ TICK_S = 0.1
 STATUS_PERIOD_S = 0.5
 
 
+class _Cancelled(Exception):  # noqa: N818 - control flow inside the loop, never escapes
+    """A stop was requested while the handshake was waiting for the board."""
+
+
 class _Rehandshake(Exception):  # noqa: N818 - control flow inside the loop, never escapes
     """The open board needs a new handshake (it rebooted idle or fell silent)."""
 
@@ -138,6 +142,8 @@ class Daemon:
             while not self._stop:
                 try:
                     self._session()
+                except _Cancelled:
+                    break
                 except LinkOpenError as exc:
                     self._down("port unavailable", exc)
                 except LinkTimeoutError as exc:
@@ -191,7 +197,7 @@ class Daemon:
     def _handshake(self, link: Link, cmd: Commander) -> None:
         self._set_state("handshake")
         self.n_handshakes += 1
-        info = handshake(link, self.pipeline, cmd)
+        info = handshake(link, self.pipeline, cmd, poll=self._poll)
         self.handshake_error = None
         self._down_logged = False
         now = time.monotonic()
@@ -204,6 +210,14 @@ class Daemon:
         if not self._ready_sent:
             self._ready_sent = True
             self.notifier.notify(READY=1, STATUS=f"streaming from {self.port}")
+
+    def _poll(self) -> None:
+        """Between handshake reads: keep ticking (watchdog, status) and honour a stop."""
+        if self._stop:
+            raise _Cancelled
+        t = time.monotonic()
+        if t >= self._tick_at:
+            self._tick(t)
 
     def _stream(self, link: Link) -> None:
         read = link.read
