@@ -13,6 +13,7 @@ from firmware_protocol import encode_frame
 from psn_daemon.config.board import BoardConfig
 from psn_daemon.daemon.pipeline import NIS_BURN_IN, Pipeline
 from psn_daemon.errors import ConfigError, HandshakeError
+from psn_daemon.estimation.fast_ekf import make_ekf
 from psn_daemon.messages import EstimateFlag
 from psn_daemon.sinks.base import Sink
 
@@ -120,6 +121,24 @@ def test_sequence_gap_is_a_longer_prediction() -> None:
     assert ests[0].t_board_us - 1_000_000 == 55 * 1000
     assert p.refresh_counters().lost_frames == 5 and p.counters.seq_gaps == 1
     assert not ests[1].flags & EstimateFlag.SEQ_GAP
+
+
+def test_gap_prediction_matches_the_filter_stepped_over_the_real_tau() -> None:
+    """Independent check of tau: the same EKF stepped by hand at the board times."""
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    p = Pipeline(cfg)
+    ests = p.feed(b.info_frame() + b.samples(20), 0)
+    b.t_us += 7 * b.period_us
+    b.seq += 7
+    ests += p.feed(b.samples(5), 0)
+    ref = make_ekf(cfg)
+    y = [b.info.count_to_mv(c, 0) for c in b.counts()]
+    times = [1_000_000 + 1000 * i for i in range(20)] + [1_027_000 + 1000 * i for i in range(5)]
+    for e, t_us in zip(ests, times, strict=True):
+        r = ref.step(t_us * 1e-6, np.array(y))
+        assert e.t_board_us == t_us
+        assert np.array_equal(e.x, r.x) and np.array_equal(e.P, r.P)
 
 
 def test_board_time_wraps_without_reinit() -> None:

@@ -131,7 +131,9 @@ def run(args: argparse.Namespace) -> int:
     if args.sim is not None:
         from psn_daemon.sim.board import SimBoard
 
-        sim = SimBoard(args.sim, cfg, fast=args.sim_fast, link=args.sim_link).start()
+        # The board simulates the scenario's own world (its `config:`), not ours: the daemon must
+        # not be able to tell it from a real board, mismatches included.
+        sim = SimBoard(args.sim, fast=args.sim_fast, link=args.sim_link).start()
         port = sim.port
         log.info("simulated board (%s) on %s", args.sim, port)
     else:
