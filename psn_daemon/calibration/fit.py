@@ -203,7 +203,8 @@ def fit_sensor(s: SensorSweep, radius: float, opts: FitOptions) -> SensorFit:
     counts = dict(n_total=s.n, n_non_finite=int((~finite).sum()), n_saturated=int(sat.sum()),
                   n_lateral=int(lateral.sum()), n_contact=int(contact.sum()))
     where = f"sensor {s.name}"
-    _check_identifiable(where, theta[in_fit], d[in_fit], wk[in_fit], counts, opts)
+    _check_identifiable(where, theta[in_fit], d[in_fit], wk[in_fit],
+                        {**counts, "n_outside_region": int((~in_fit).sum())}, opts)
 
     th_f, d_f, y_f = theta[in_fit], d[in_fit], yk[in_fit]
     b4_lo = max(_B4_BOUNDS[0], -float(d_f.min()) + 1e-3)   # keeps d + beta4 > 0 on every point
@@ -279,13 +280,16 @@ def _jacobian(p: FloatArray, d: FloatArray, theta: FloatArray, lam: float) -> Fl
     return np.column_stack([part.beta1 * b1, part.beta2, part.beta3, part.beta4])
 
 
+_REASONS = {"n_non_finite": "non-finite", "n_saturated": "saturated", "n_lateral": "|u| >= r",
+            "n_contact": "d <= 0", "n_outside_region": "outside the calibrated region"}
+
+
 def _check_identifiable(where: str, theta: FloatArray, d: FloatArray, w: FloatArray,
                         counts: dict[str, int], opts: FitOptions) -> None:
     """Refuse sweeps that cannot determine beta1..beta4, with a message saying why."""
     n = int(theta.size)
     if n < opts.min_points:
-        dropped = ", ".join(f"{v} {k[2:].replace('_', '-')}" for k, v in counts.items()
-                            if k != "n_total" and v)
+        dropped = ", ".join(f"{v} {_REASONS[k]}" for k, v in counts.items() if k in _REASONS and v)
         raise CalibrationError(
             f"{where}: only {n} usable sweep points (of {counts['n_total']}; dropped: "
             f"{dropped or 'none'}), need at least {opts.min_points} to determine beta1..beta4")
