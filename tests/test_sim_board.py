@@ -230,7 +230,7 @@ def _stream(host: Host, board: SimBoard, rate_hz: int, mask: int = 0xF, timeout_
     assert isinstance(host.command(fp.Start(rate_hz, mask)), fp.Ack)
     host.until(lambda f: isinstance(f.msg, fp.Status) and f.msg.state == fp.BoardState.IDLE,
                timeout_s)
-    assert board.finished.is_set()
+    assert board.wait_finished(5.0)
 
 
 @pytest.mark.parametrize("rate_hz", [500, 1000, 2000])
@@ -330,7 +330,8 @@ def test_60_s_scenario_in_fast_mode_is_much_faster_than_real_time() -> None:
         host.close()
     assert len(host.samples()) == 60000
     assert host.dec.stats.lost_frames == 0
-    assert wall < 20.0, f"60 s of board time took {wall:.1f} s"
+    # About 2.5 s on an idle 2-core machine; the bound leaves room for a heavily loaded CI box.
+    assert wall < 30.0, f"60 s of board time took {wall:.1f} s"
 
 
 def test_fast_mode_waits_for_a_slow_reader() -> None:

@@ -98,8 +98,9 @@ class SimBoard:
                                  self.injector, limit_tx=not fast)
         self.fast = fast
         self.transport = PtyTransport(link)
+        #: Set once the scenario's last sweep has been written to the pty (not merely produced),
+        #: so a host that drains until it sees nothing new has everything.
         self.finished = threading.Event()
-        self.firmware.on_finished = self.finished.set
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -144,7 +145,8 @@ class SimBoard:
         self.stop()
 
     def wait_finished(self, timeout_s: float | None = None) -> bool:
-        """Block until the scenario's ``duration_s`` has been streamed; False on timeout."""
+        """Block until the scenario's ``duration_s`` has been streamed (its last sweep written
+        to the pty); False on timeout."""
         return self.finished.wait(timeout_s)
 
     @property
@@ -181,6 +183,8 @@ class SimBoard:
         stall_sim0 = 0.0                   # simulation time at which the stall began
         reconnect_at: float | None = None  # wall clock, while unplugged
         unplugged = False
+        written = 0                        # bytes handed to the pty, total
+        end_mark: int | None = None        # ``written`` once the scenario's end is on the wire
         while not self._stop.is_set():
             now = time.monotonic()
             stalled = now < stall_until
@@ -232,10 +236,15 @@ class SimBoard:
                 if sending:
                     n = tr.write(memoryview(fw.tx)[:WRITE_CHUNK])
                     del fw.tx[:n]
+                    written += n
                     sending = bool(fw.tx)
                 if not fw.streaming and fw.world_t0_s is not None and not fw.finished \
                         and fw.scenario_s(sim) >= self.world.duration_s:
                     fw.finish(sim)
+                if fw.finished and end_mark is None:
+                    end_mark = written + len(fw.tx)
+                if end_mark is not None and written >= end_mark and not self.finished.is_set():
+                    self.finished.set()
             timeout = self._timeout(fw, sim, now, stalled, stall_until, sending)
             if timeout > 0 or sending:
                 tr.wait(timeout, want_write=sending)

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,7 +87,6 @@ class Firmware:
         self.tx = bytearray()
         self.world_t0_s: float | None = None
         self.finished = False
-        self.on_finished: Callable[[], None] | None = None
         self._scale = 1.0 + cfg.clock.drift_ppm * 1e-6   # board ticks per true µs
         self._rx = b""
         self.boot(0.0)
@@ -354,8 +352,6 @@ class Firmware:
                   f"{self.world.duration_s:g} s", sim_s)
         if self.cfg.at_end == "stop" and self.streaming:
             self._stop_stream(sim_s, "end of scenario")
-        if self.on_finished is not None:
-            self.on_finished()
 
     def _sweeps(self, n: int) -> None:
         """Sample, convert and queue ``n`` sweeps (vectorised world, sequential gain loop)."""
