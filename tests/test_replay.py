@@ -91,7 +91,7 @@ def test_verify_detects_a_different_estimator(tmp_path: Path) -> None:
 
 
 def test_replay_spans_rotated_files_given_in_any_order(tmp_path: Path) -> None:
-    live, files = live_run(tmp_path, n=6000, rotate_mb=1)
+    live, files = live_run(tmp_path, n=2500, rotate_mb=0.25)  # below the YAML minimum, for speed
     assert len(files) >= 2
     got: list[Estimate] = []
     s = replay(list(reversed(files)), recorded_config(files), on_estimate=got.append, verify=True)
