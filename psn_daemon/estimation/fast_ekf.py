@@ -41,7 +41,7 @@ from psn_daemon.estimation.ekf import (
     StepResult,
     _step_tau,
 )
-from psn_daemon.estimation.fast_vec import _FULL, _IU, VecCore
+from psn_daemon.estimation.fast_vec import _FULL, _FULL33, _IU, VecCore
 
 #: Up to this many sensors the scalar path is faster than the numpy one (measured crossover
 #: ~50 with tools/bench_ekf.py --m 32 48 64; pure Python also has the steadier p99).
@@ -182,26 +182,26 @@ class FastEkf:
         tau, reinit, rejected = self._advance(t, y)
         st = np.array(self._status, dtype=np.int8)
         used = st == USED
-        idx = np.flatnonzero(used)
         x_prior, p_prior = self._prior
-        P_prior = _unpack(p_prior)
+        pa = np.asarray(p_prior)
+        P_prior = pa[_FULL]
         vec = self._vec
         if vec is not None:
             h_pred = np.where(vec.valid, vec.h, math.nan)
-            H3, nu = vec.H3, vec.nu
+            H3u = vec.H3[used]
+            nu = vec.nu
         else:
-            h_pred = np.full(self.m, math.nan)
-            H3 = np.zeros((self.m, 3))
-            for i, row in enumerate(self._hrow):
-                if row is not None:
-                    h_pred[i] = row[0]
-                    H3[i] = row[1:]
+            hrow = self._hrow
+            h_pred = np.array([math.nan if row is None else row[0] for row in hrow])
+            H3u = np.array([hrow[i][1:] for i, c in enumerate(self._status) if c == USED]
+                           ).reshape(-1, 3)
             nu = np.array(self._nu)
-        if idx.size:
-            H = np.zeros((idx.size, 5))
-            H[:, (0, 2, 4)] = H3[idx]
-            S = H @ P_prior @ H.T + np.diag(self.R_diag[idx])
+        k = len(H3u)
+        if k:
+            # Batch S of eq. (5) over the used sensors: H has non-zeros in columns 0, 2, 4 only.
+            S = H3u @ pa[_FULL33] @ H3u.T
             S = 0.5 * (S + S.T)
+            S.flat[:: k + 1] += self.R_diag[used]
         else:
             S = np.zeros((0, 0))
         innovation = np.where(used, nu, math.nan)
