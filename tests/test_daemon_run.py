@@ -59,6 +59,7 @@ class Tap(Sink):
         self.n_raw = 0
         self.n_truth = 0
         self.resyncs = 0
+        self.reconfigs: list[Any] = []
         self.closed = 0
 
     def on_raw(self, wire: bytes, t_host_ns: int) -> None:
@@ -76,6 +77,9 @@ class Tap(Sink):
 
     def on_resync(self, t_host_ns: int) -> None:
         self.resyncs += 1
+
+    def on_reconfig(self, t_host_ns: int, cfg: Any) -> None:
+        self.reconfigs.append(cfg)
 
     def close(self) -> None:
         self.closed += 1
@@ -241,6 +245,7 @@ def test_sighup_reload_applies_filter_tuning_without_dropping_the_link(tmp_path:
         assert wait_for(lambda: d.n_reloads == 1, 3.0)
         assert d.pipeline.cfg.filter.gate_mahalanobis2 == 16.0
         assert d.pipeline.ekf.cfg.filter.max_gap_s == 0.25
+        assert len(tap.reconfigs) == 1 and "gate_mahalanobis2: 16.0" in tap.reconfigs[0].text
         n = len(tap.flags)
         assert wait_for(lambda: len(tap.flags) > n + 500)
         path.write_text("filter: [broken")

@@ -27,6 +27,7 @@ everything that arrived), ``on_estimate`` per SAMPLES frame, ``on_truth`` per SI
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -179,19 +180,21 @@ class Pipeline:
         self._reinit_reason = reason
 
     def set_filter_config(self, cfg: PsnConfig) -> None:
-        """Swap the filter tuning (SIGHUP) without losing the state: a new EKF built from
-        ``cfg`` continues from the current x, P and time. Sensors and board stay as they are."""
+        """Swap the filter tuning (SIGHUP) without losing the state: only ``cfg.filter`` is
+        taken (sensors and board stay as they are); a new EKF built from it continues from the
+        current x, P and time. Live reload and replay both call this with the re-read config."""
+        merged = dataclasses.replace(self.cfg, filter=cfg.filter, text=cfg.text)
         old = self.ekf
-        new = _make_ekf(cfg)
+        new = _make_ekf(merged)
         new.reset(x0=np.array(old.x, dtype=float), P0=np.array(old.P, dtype=float))
         new.t = old.t
         for name in ("n_out_of_model", "n_gated", "n_steps", "n_rejected", "n_resets"):
             if hasattr(old, name):
                 setattr(new, name, getattr(old, name))
-        self.cfg = cfg
+        self.cfg = merged
         self.ekf = new
         self._out = StepOut(self.m) if hasattr(new, "step_into") else None
-        self.max_gap_us = cfg.filter.max_gap_s * 1e6
+        self.max_gap_us = merged.filter.max_gap_s * 1e6
 
     def resync(self, t_host_ns: int | None = None) -> None:
         """Forget partial bytes and the sequence/time origin (a new connection): the next frames

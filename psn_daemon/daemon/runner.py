@@ -21,7 +21,6 @@ frame. Faults and what the loop does:
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import os
@@ -329,10 +328,17 @@ class Daemon:
         except ConfigError as exc:
             self.pipeline.event("ERROR", f"SIGHUP: config not reloaded, keeping the old tuning: {exc}")
             return
-        cfg = dataclasses.replace(self.cfg, filter=new.filter)
-        self.pipeline.set_filter_config(cfg)
-        self.cfg = cfg
+        self.pipeline.set_filter_config(new)
+        self.cfg = self.pipeline.cfg
         self.n_reloads += 1
+        t = time.monotonic_ns()
+        for s in self.sinks:  # a recorder marks the point, so that replay swaps there too
+            hook = getattr(s, "on_reconfig", None)
+            if hook is not None:
+                try:
+                    hook(t, new)
+                except Exception:
+                    log.exception("sink %s failed in on_reconfig", getattr(s, "name", s))
         self.pipeline.event("INFO", f"SIGHUP: filter tuning reloaded from {self.config_path}")
 
     def snapshot(self) -> dict[str, Any]:

@@ -59,6 +59,11 @@ class Sink:
         """The loop reset the pipeline for a new connection (``Pipeline.resync``) at this host
         time; a recorder marks the point so that replay repeats it."""
 
+    def on_reconfig(self, t_host_ns: int, cfg: object) -> None:
+        """The loop applied a reloaded config's filter tuning (SIGHUP) at this host time;
+        ``cfg`` is the re-read :class:`~psn_daemon.config.types.PsnConfig` (its ``text`` the
+        YAML). A recorder marks the point so that replay swaps the tuning there too."""
+
     wants_detail = False
 
     def close(self) -> None:
