@@ -57,7 +57,7 @@ def make_sweep(cfg, kind: str, beta: np.ndarray, seed: int = 7, step: float = 1.
 # -- fit ------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("loss", ["soft_l1", "linear"])
+@pytest.mark.parametrize("loss", ["soft_l1", "huber", "linear"])
 def test_round_trip_eq1_truth_recovers_beta(cfg, loss: str) -> None:
     sweep, _ = make_sweep(cfg, "eq1", TRUE_BETA)
     res = fit_sweep(sweep, cfg.object.radius, FitOptions(loss=loss))
