@@ -139,8 +139,8 @@ def test_file_holds_every_estimate_exactly(tmp_path: Path, cfg: PsnConfig) -> No
     times = dict(zip(texts, ev["t"], strict=True))
     assert times["connected to /dev/pts/3"] == t_ns[0]
     assert t_ns[0] < times["board re-handshake"] <= t_ns[-1]
-    assert sum("gain switch" in t for t in texts) == 4       # one per sensor
-    assert "gain switch s1: 1 → 2" in texts
+    assert sum("gain switch" in t for t in texts) == 1       # all four at once: one line
+    assert "gain switch s1 1 → 2, s2 1 → 2, s3 1 → 2, s4 1 → 2" in texts
     assert times["s2 gated out (Mahalanobis gate)"] == t_ns[200]
     assert [r[0] for r in ev["TextLog:level"]][texts.index("board re-handshake")] == "WARN"
 

@@ -70,8 +70,10 @@ def _stable_screenshot(viewer: object, out: Path, timeout_s: float) -> int:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", type=Path, default=ROOT / "config" / "psn4.yaml")
-    ap.add_argument("--scenario", type=Path, default=ROOT / "config" / "scenarios" / "paper_4_3_sinusoid.yaml")
-    ap.add_argument("--at", type=float, default=9.0, help="board time to pause at, s")
+    ap.add_argument("--scenario", type=Path,
+                    default=ROOT / "config" / "scenarios" / "paper_4_3_sinusoid.yaml")
+    ap.add_argument("--at", type=float, default=13.0,
+                    help="board time to pause at, s (past the filter's start-up transient)")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "img" / "psn-viewer.png")
     ap.add_argument("--settle", type=float, default=45.0, help="max seconds to wait for stable plots")
     a = ap.parse_args(argv)

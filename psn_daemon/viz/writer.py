@@ -252,8 +252,11 @@ class RerunWriter:
         if det is not None and "gain" in self.derive:
             g = det.gain_idx
             prev = np.vstack([g[:1] if self._prev_gain is None else self._prev_gain[None], g[:-1]])
-            rows = [(int(est.t_us[i]), "INFO", f"gain switch {names[s]}: {prev[i, s]} → {g[i, s]}")
-                    for i, s in zip(*np.nonzero(g != prev), strict=True)]
+            rows = []
+            changed = g != prev
+            for i in np.flatnonzero(changed.any(axis=1)):   # one line per sample
+                sw = ", ".join(f"{names[s]} {prev[i, s]} → {g[i, s]}" for s in np.flatnonzero(changed[i]))
+                rows.append((int(est.t_us[i]), "INFO", f"gain switch {sw}"))
             add("gain", rows)
             self._prev_gain = g[-1].copy()
         if det is not None and "gated" in self.derive:
