@@ -397,3 +397,20 @@ def test_cli_prints_the_port_and_stops_cleanly_on_sigterm(tmp_path: Path) -> Non
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_real_time_board_drops_when_the_host_does_not_read() -> None:
+    """PROTOCOL.md §1: a full transmit buffer drops frames, counted in STATUS.dropped_tx, and
+    the host sees the gap in the sequence numbers."""
+    with SimBoard(make_scenario(2.5)) as board:
+        host = Host(board.port)
+        assert isinstance(host.command(fp.Start(1000, 0xF)), fp.Ack)
+        time.sleep(1.5)                     # the pty and the 16 KiB buffer overflow
+        idle = host.until(
+            lambda f: isinstance(f.msg, fp.Status) and f.msg.state == fp.BoardState.IDLE, 10.0)
+        host.close()
+        dropped = board.stats()["board_dropped_tx"]
+    assert dropped > 100
+    assert idle.msg.dropped_tx == dropped
+    # Every dropped SAMPLES or SIM_TRUTH frame is a lost sequence number at the host.
+    assert host.dec.stats.lost_frames == dropped
