@@ -239,3 +239,24 @@ def test_protocol_version_mismatch_is_a_handshake_error() -> None:
         p.feed(encode_frame(make_info(), 0, version=2), 0)
     with pytest.raises(HandshakeError, match=r"host speaks protocol version 1.*reports version 3"):
         Pipeline(cfg).feed(encode_frame(make_info(protocol_version=3), 0), 0)
+
+
+def test_a_diverged_filter_is_reinitialised_and_counted() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    sink = Collect()
+    p = Pipeline(cfg, sinks=[sink])
+    p.feed(b.info_frame() + b.samples(5), 0)
+    real = p.ekf.step_into
+
+    def poisoned(t, y, out):  # type: ignore[no-untyped-def]
+        real(t, y, out)
+        out.P[1, 3] = math.nan
+        return out
+
+    p.ekf.step_into = poisoned  # type: ignore[method-assign]
+    assert p.feed(b.samples(1), 0) == []
+    p.ekf.step_into = real  # type: ignore[method-assign]
+    (e,) = p.feed(b.samples(1), 0)
+    assert p.counters.diverged == 1 and e.flags & EstimateFlag.REINIT
+    assert ("ERROR", "filter diverged: non-finite state or covariance") in sink.events

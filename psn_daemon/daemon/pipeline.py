@@ -377,7 +377,7 @@ class Pipeline:
             n_used, n_oom, n_gated = int(res.used.sum()), int(res.out_of_model.sum()), \
                 int(res.gated.sum())
             reinit, rejected = res.reinit, res.rejected
-        if not math.isfinite(float(x.sum()) + float(P.sum())):  # any NaN/inf entry
+        if not math.isfinite(sum(x.tolist()) + sum(P.ravel().tolist())):  # any NaN/inf entry
             # A diverged filter publishes nothing numeric; restart it from the prior.
             c.diverged += 1
             self.ekf.reset()
