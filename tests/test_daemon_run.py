@@ -198,6 +198,20 @@ def test_board_reboot_is_detected_and_reinitialised(resume: bool) -> None:
     nothing_lost(d)
 
 
+def test_silent_idle_board_is_rehandshaken_after_restart_after_s() -> None:
+    """A reboot whose STATUS frames never arrive: the silence alone triggers the re-handshake."""
+    sc = scenario("faults:\n  reboots:\n    - {at_s: 1.0, resume: false}\n"
+                  "  drop: {frame_rate: 1.0, types: [status]}\n")
+    with SimBoard(sc, fast=True) as board, running(make_config(), board.port) as (d, tap, out):
+        assert wait_for(lambda: d.n_handshakes >= 2, 10.0)
+        n = len(tap.flags)
+        assert wait_for(lambda: len(tap.flags) > n + 500, 10.0)
+    assert "exc" not in out
+    assert tap.saw("no samples for") and d.n_connects == 1
+    assert d.pipeline.last_status is None  # really no STATUS seen
+    nothing_lost(d)
+
+
 def test_stall_goes_stale_and_recovers_without_reconnect() -> None:
     sc = scenario("faults:\n  stalls:\n    - {at_s: 1.0, duration_ms: 400}\n")
     with SimBoard(sc, fast=True) as board, running(make_config(), board.port) as (d, tap, out):
