@@ -28,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", choices=("4.1", "4.2", "4.3"), action="append",
                    help="run only this experiment (repeatable)")
     p.add_argument("--no-plots", action="store_true", help="print the table only")
+    # -- rerun (psn_daemon.viz.offline): --rrd PATH, one .rrd per run (PATH itself if one) --
+    from psn_daemon.config.rerun import add_rrd_argument
+    add_rrd_argument(p)
 
 
 def _fmt(v: float, unit: str) -> str:
@@ -46,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     rows: list[tuple[str, ...]] = []
     plots: list[Path] = []
     t0 = time.perf_counter()
+    rerun_runs: list = []  # -- rerun --
     ok_default = True
     for key in keys:
         for tuning in tunings:
@@ -53,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
             for m in res.metrics:
                 rows.append((key, m.name, m.paper, _fmt(m.value, m.unit),
                              f"<= {_fmt(m.bound, m.unit)}", "pass" if m.passed else "FAIL", tuning))
+            if getattr(args, "rrd", None):  # -- rerun: collect the runs for the .rrd --
+                rerun_runs.append(res)
             if tuning == "default":
                 ok_default &= res.passed
             if not args.no_plots:
@@ -66,6 +72,9 @@ def run(args: argparse.Namespace) -> int:
     for r in rows:
         print(line.format(*r))
     print(f"\n{len(keys)} experiment(s) x {len(tunings)} tuning(s) in {time.perf_counter() - t0:.1f} s")
+    if rerun_runs:  # -- rerun: the same logging code as the live view --
+        from psn_daemon.viz.offline import write_experiments_rrd
+        plots += write_experiments_rrd(args.rrd, rerun_runs, cfg)
     for p in plots:
         print(f"wrote {p}")
     # The exit status reports our default tuning only; the paper preset is shown for comparison.

@@ -46,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(seq, board time, x, P, NIS, flags, bit for bit); exit 1 on a mismatch")
     p.add_argument("--stream", action="store_true",
                    help="also send the estimates to the config's stream destinations")
+    # -- rerun (psn_daemon.sinks.rerun_sink): --rrd PATH writes the replay's rerun view --
+    from psn_daemon.config.rerun import add_rrd_argument
+    add_rrd_argument(p)
 
 
 @dataclass(frozen=True)
@@ -189,6 +192,9 @@ def run(args: argparse.Namespace) -> int:
         s = create(cfg, None)
         if s is not None:
             sinks.append(s)
+    if getattr(args, "rrd", None):  # -- rerun: the same view as live, written as it replays --
+        from psn_daemon.sinks.rerun_sink import RerunSink
+        sinks.append(RerunSink.offline(args.rrd, cfg, derive=frozenset({"gain", "gated", "health"})))
     try:
         with contextlib.ExitStack() as stack:
             on_est: Callable[[Estimate], None] | None = None

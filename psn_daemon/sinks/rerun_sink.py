@@ -46,7 +46,14 @@ from psn_daemon.config.types import PsnConfig
 from psn_daemon.messages import Estimate
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.sinks.base import Sink, StepDetail
-from psn_daemon.viz.batch import Batch, DetailColumns, EstimateColumns, OpenInfo, ViewScales
+from psn_daemon.viz.batch import (
+    Batch,
+    DetailColumns,
+    EstimateColumns,
+    OpenInfo,
+    RrdWriteError,
+    ViewScales,
+)
 
 log = logging.getLogger(__name__)
 
@@ -161,12 +168,12 @@ class RerunSink(Sink):
                 derive: frozenset[str] = frozenset({"gain", "gated"})) -> RerunSink:
         """A file-only sink for replay: every hook writes in the caller's thread.
 
-        :raises OSError: when the file cannot be written.
+        :raises RrdWriteError: (an OSError) when the file cannot be written.
         """
         sink = cls(RerunConfig(rrd=str(path)), cfg, threaded=False, derive=derive,
                    announce=lambda line: log.info("%s", line))
         if not sink.active:
-            raise OSError(f"cannot write {path}: {'; '.join(sink.problems)}")
+            raise RrdWriteError(f"cannot write {path}: {'; '.join(sink.problems)}")
         return sink
 
     # -- what the start-up achieved ------------------------------------------------------------

@@ -13,8 +13,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from psn_daemon.errors import PsnError
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+
+
+class RrdWriteError(PsnError, OSError):
+    """An .rrd file cannot be written (the message names it and why)."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -158,6 +158,18 @@ class RerunWriter:
         self.last_t_us = int(est.t_us[-1])
         self.rows_written += n
 
+    def write_signals(self, t_us: IntArray, y: FloatArray, h_pred: FloatArray) -> None:
+        """Signals and predictions only (offline runs have no raw counts): (N,) µs, (N, m) mV.
+        Also logs the innovations y − h."""
+        if len(t_us) == 0:
+            return
+        tc = _tc(t_us)
+        for i, name in enumerate(self.arr.names):
+            self.rec.send_columns(style.sensor_path(name), indexes=[tc], columns=rr.Scalars.columns(
+                scalars=np.column_stack([y[:, i], h_pred[:, i]])))
+        self.rec.send_columns(style.INNOVATION, indexes=[tc], columns=rr.Scalars.columns(
+            scalars=y - h_pred))
+
     def write_truth(self, t_us: IntArray, x_true: FloatArray) -> None:
         """Simulator truth: (N,) board µs and (N, 5) states, plotted beside each state and drawn
         as a green cylinder in the gripper view."""
@@ -269,7 +281,8 @@ class RerunWriter:
                 add(what.split()[0], rows)
                 setattr(self, attr, mask[-1].copy())
         if "reinit" in self.derive:
-            rows = [(int(est.t_us[i]), "WARN", "filter re-initialised")
+            rows = [(int(est.t_us[i]), "INFO", "filter initialised") if self.rows_written == 0 and i == 0
+                    else (int(est.t_us[i]), "WARN", "filter re-initialised")
                     for i in np.flatnonzero(est.flags & EstimateFlag.REINIT)]
             add("re-init", rows)
         if "health" in self.derive:
