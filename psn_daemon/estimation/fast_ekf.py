@@ -213,8 +213,10 @@ class FastEkf:
 
     # -- eq. (5), prediction --------------------------------------------------------------
 
-    def _predict(self, t: float) -> None:
-        """Eq. (5): ``x = Phi x``, ``P = Phi P Phi^T + Q(tau)``, Phi of eq. (3), on 15 floats."""
+    def _predict(self, tau: float) -> None:
+        """Eq. (5): ``x = Phi x``, ``P = Phi P Phi^T + Q(tau)``, Phi of eq. (3), on 15 floats;
+        ``tau`` in s."""
+        t = tau
         x0, x1, x2, x3, x4 = self._x
         (p00, p01, p02, p03, p04, p11, p12, p13, p14,
          p22, p23, p24, p33, p34, p44) = self._p
