@@ -28,7 +28,7 @@ import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import TextIO
+from typing import Any, TextIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -73,9 +73,9 @@ def iter_signals(path: str | Path, sensor_names: Sequence[str]
             raise _err(path, reader.line_num, f"malformed CSV ({exc})") from exc
 
 
-def _rows(reader: Iterator[list[str]], path: str | Path, names: list[str]
+def _rows(reader: Any, path: str | Path, names: list[str]
           ) -> Iterator[tuple[int, float, NDArray[np.float64]]]:
-    line_of = lambda: reader.line_num  # type: ignore[attr-defined]  # noqa: E731
+    """The rows of a ``csv.reader`` (whose ``line_num`` is the physical line just read)."""
     header = None
     for row in reader:
         if any(c.strip() for c in row):
@@ -84,7 +84,7 @@ def _rows(reader: Iterator[list[str]], path: str | Path, names: list[str]
     if header is None:
         raise InputError(f"{path}: empty file: expected a header row "
                          f"({TIME_COLUMN},{','.join(names)})")
-    hline = line_of()
+    hline = reader.line_num
     seen: dict[str, int] = {}
     for i, col in enumerate(header):
         if col in seen:
@@ -104,7 +104,7 @@ def _rows(reader: Iterator[list[str]], path: str | Path, names: list[str]
     ncol = len(header)
     t_prev = -math.inf
     for row in reader:
-        line = line_of()
+        line = reader.line_num
         if not any(c.strip() for c in row):
             continue                       # blank line: no data
         if len(row) != ncol:
