@@ -143,9 +143,10 @@ def test_clean_run_streams_and_stops_with_stop_to_the_board(tmp_path: Path) -> N
 
 def test_port_gone_goes_stale_reconnects_and_reinitialises(tmp_path: Path) -> None:
     link = tmp_path / "psn-sim"
-    sc = scenario("faults:\n  disconnects:\n    - {at_s: 1.0, reconnect_after_s: 0.4}\n")
+    sc = scenario("faults:\n  disconnects:\n    - {at_s: 3.0, reconnect_after_s: 0.4}\n")
     with SimBoard(sc, fast=True, link=link) as board, \
             running(make_config(), str(link)) as (d, tap, out):
+        assert wait_for(lambda: d.monitor.health == Health.OK)  # before the unplug
         assert wait_for(lambda: d.n_disconnects == 1)
         assert wait_for(lambda: d.monitor.health == Health.STALE, 2.0)
         assert wait_for(lambda: d.n_connects >= 2 and d.link_state == "streaming", 10.0)
@@ -158,7 +159,7 @@ def test_port_gone_goes_stale_reconnects_and_reinitialises(tmp_path: Path) -> No
     assert len(reinits) == 2  # the start and the reconnect
     assert tap.resyncs == 2
     assert sum(1 for lv, t in tap.events if "port lost" in t) == 1  # logged once
-    assert tap.saw("health STALE")
+    assert tap.saw("health STALE"), "\n".join(t for _, t in tap.events)
     assert d.backoff.attempts == 0  # reset by the first good frame
     nothing_lost(d)
 
@@ -213,8 +214,9 @@ def test_silent_idle_board_is_rehandshaken_after_restart_after_s() -> None:
 
 
 def test_stall_goes_stale_and_recovers_without_reconnect() -> None:
-    sc = scenario("faults:\n  stalls:\n    - {at_s: 1.0, duration_ms: 400}\n")
+    sc = scenario("faults:\n  stalls:\n    - {at_s: 3.0, duration_ms: 400}\n")
     with SimBoard(sc, fast=True) as board, running(make_config(), board.port) as (d, tap, out):
+        assert wait_for(lambda: d.monitor.health == Health.OK)  # before the stall
         assert wait_for(lambda: tap.saw("health STALE"), 10.0)
         assert wait_for(lambda: d.monitor.health != Health.STALE, 5.0)
         n = len(tap.flags)

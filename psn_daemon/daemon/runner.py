@@ -137,18 +137,23 @@ class Daemon:
         """
         try:
             if self.status_socket:
-                self._server = StatusServer(self.status_socket, self.snapshot)
+                try:
+                    self._server = StatusServer(self.status_socket, self.snapshot)
+                except OSError as exc:
+                    raise PsnError(f"cannot serve status at {self.status_socket}: {exc}") from exc
             while not self._stop:
                 try:
                     self._session()
                 except _Cancelled:
                     break
                 except LinkOpenError as exc:
+                    self.handshake_error = None  # the port is gone: STALE, not ERROR
                     self._down("port unavailable", exc)
                 except LinkTimeoutError as exc:
                     self.handshake_error = str(exc)
                     self._down("handshake failed", exc)
                 except LinkIOError as exc:
+                    self.handshake_error = None
                     self._down("port lost", exc)
                 if not self._stop:
                     self._sleep(self.backoff.next())
