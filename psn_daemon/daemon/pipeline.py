@@ -33,7 +33,6 @@ import math
 import time
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -43,6 +42,7 @@ from firmware_protocol.messages import Ack, Info, Log, Nack, Samples, SimTruth, 
 from psn_daemon.config.board import BoardConfig, board_config
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.daemon.convert import Converter, check_info, sensor_channels
+from psn_daemon.daemon.counters import FRAME_ERROR_KEYS, PipelineCounters, stats_dict
 from psn_daemon.daemon.timing import LatencyRing
 from psn_daemon.errors import HandshakeError
 from psn_daemon.estimation.fast_ekf import StepOut, make_ekf
@@ -62,46 +62,6 @@ NIS_ALPHA = 1.0 / 200.0
 #: estimates after each re-initialisation left out of the NIS average: the convergence from x0
 #: gives NIS values thousands of times the steady state, which would read as inconsistency
 NIS_BURN_IN = 500
-
-
-@dataclass
-class PipelineCounters:
-    """Running totals since the pipeline was built (across reconnects). Mutable on purpose:
-    the loop bumps them per frame without allocating.
-
-    ``nis_avg`` and ``dof_avg`` are EWMAs of the NIS and of the number of sensors used, since the
-    last re-initialisation after a burn-in of :data:`NIS_BURN_IN` estimates (NaN before); for a
-    consistent filter ``nis_avg ≈ dof_avg`` (the NIS is chi² with n_used degrees of freedom).
-    """
-
-    bytes: int = 0
-    frames: int = 0
-    samples: int = 0
-    estimates: int = 0
-    crc_errors: int = 0
-    garbage_bytes: int = 0
-    frame_errors: int = 0
-    seq_gaps: int = 0
-    lost_frames: int = 0
-    reinits: int = 0
-    reboots: int = 0
-    time_gaps: int = 0
-    diverged: int = 0
-    rejected: int = 0
-    out_of_model: int = 0
-    gated: int = 0
-    saturated: int = 0
-    no_update: int = 0
-    samples_before_info: int = 0
-    nacks: int = 0
-    board_logs: int = 0
-    truth: int = 0
-    sink_errors: int = 0
-    nis_avg: float = math.nan
-    dof_avg: float = math.nan
-
-    def as_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 def _make_ekf(cfg: PsnConfig) -> Any:
@@ -459,12 +419,12 @@ class Pipeline:
         self._event(level, text, None)
 
     def _fold_stats(self) -> None:
-        for k, v in _stats_dict(self._decoder.stats).items():
+        for k, v in stats_dict(self._decoder.stats).items():
             self._stats_base[k] = self._stats_base.get(k, 0) + v
 
     def decoder_stats(self) -> dict[str, int]:
         """The decoder's counters summed over every connection."""
-        cur = _stats_dict(self._decoder.stats)
+        cur = stats_dict(self._decoder.stats)
         keys = set(cur) | set(self._stats_base)
         return {k: self._stats_base.get(k, 0) + cur.get(k, 0) for k in sorted(keys)}
 
@@ -476,18 +436,5 @@ class Pipeline:
         c.garbage_bytes = st.get("garbage_bytes", 0)
         c.seq_gaps = st.get("seq_gaps", 0)
         c.lost_frames = st.get("lost_frames", 0)
-        c.frame_errors = sum(st.get(k, 0) for k in _FRAME_ERROR_KEYS)
+        c.frame_errors = sum(st.get(k, 0) for k in FRAME_ERROR_KEYS)
         return c
-
-
-_FRAME_ERROR_KEYS = ("crc_errors", "cobs_errors", "truncated", "oversize", "unknown_types",
-                     "malformed", "version_mismatches")
-
-
-def _stats_dict(stats: Any) -> dict[str, int]:
-    if hasattr(stats, "__dataclass_fields__"):
-        return {f.name: int(getattr(stats, f.name)) for f in fields(stats)
-                if isinstance(getattr(stats, f.name), int)}
-    if isinstance(stats, dict):
-        return {k: int(v) for k, v in stats.items() if isinstance(v, int)}
-    return {k: int(v) for k, v in vars(stats).items() if isinstance(v, int)}
