@@ -299,7 +299,7 @@ class Daemon:
         if h != self._last_health:
             text = f"health {h.name}" + (f": {'; '.join(self.monitor.reasons)}"
                                          if self.monitor.reasons else "")
-            level = {Health.OK: "INFO", Health.WARN: "WARN"}.get(h, "ERROR")
+            level = {Health.OK: "INFO", Health.WARN: "WARN", Health.STALE: "WARN"}.get(h, "ERROR")
             if self._last_health is not None or h != Health.STALE:
                 p.event(level, text)
             self._last_health = h
