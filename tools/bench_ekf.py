@@ -141,6 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.soak:
         return soak(a.soak)
+    # p99 is sensitive to other processes on the machine (the medians much less): show the load.
+    print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; "
+          f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
     print(f"{'m':>3} {'implementation':<26} {'median µs':>10} {'p99 µs':>9} "
           f"{'filterpy/this (median)':>23} {'(p99)':>7}")
     for m in a.m:
@@ -151,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             med, p99 = float(np.median(v)), float(np.percentile(v, 99))
             print(f"{m:>3} {name:<26} {med:>10.1f} {p99:>9.1f} {fp_med / med:>22.2f}x "
                   f"{fp_p99 / p99:>6.2f}x")
+    print(f"load average at end: {os.getloadavg()[0]:.2f}")
     return 0
 
 
