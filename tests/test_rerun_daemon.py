@@ -85,8 +85,8 @@ def test_stream_estimates_are_all_in_the_rrd_and_replay_writes_the_same(tmp_path
         for j, n in enumerate(STATE_NAMES):
             assert X[n][i] == e.x[j], (n, e.seq)                 # the same float64, bit for bit
     assert len(t_rrd) == len(got)                                  # and nothing else
-    assert len(data[style.truth_path("q2")]["t"]) > 1000          # SIM_TRUTH made it too
-    assert len(data[style.TRUTH_OUTLINE]["t"]) > 30
+    assert len(data[style.truth_path("q2")]["t"]) > 400           # SIM_TRUTH made it too (200 Hz)
+    assert len(data[style.TRUTH]["t"]) > 30
     texts = [r[0] for r in data[style.EVENTS]["TextLog:text"]]
     assert any(t.startswith("connected") for t in texts), texts[:5]
     assert n_blueprints(rrd) == 1
@@ -145,6 +145,6 @@ def test_experiments_write_an_rrd_per_run(tmp_path: Path) -> None:
     assert [f.name for f in files] == ["exp-4.1-default.rrd", "exp-4.1-paper.rrd"]
     d = read_rrd(files[0])
     n = len(d[style.state_path("q1")]["t"])
-    assert n > 1000 and len(d[style.truth_path("q1")]["t"]) == n
+    assert n > 1000 and len(d[style.truth_path("q1")]["t"]) >= n // 5
     assert len(d[style.sensor_path("s1")]["t"]) == n and n_blueprints(files[0]) == 1
     assert any("offline run" in t[0] for t in d[style.EVENTS]["TextLog:text"])

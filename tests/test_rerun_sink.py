@@ -98,10 +98,10 @@ def test_file_holds_every_estimate_exactly(tmp_path: Path, cfg: PsnConfig) -> No
         v = np.array(rows["Scalars:scalars"])
         np.testing.assert_array_equal(v[:, 0], X[:, j])                      # same values, bit for bit
         np.testing.assert_allclose(v[:, 1] - v[:, 0], 2 * np.sqrt(P[:, j, j]), rtol=1e-12)
-        truth = d[style.truth_path(name)]
-        np.testing.assert_array_equal(truth["t"], t_ns)
+        truth = d[style.truth_path(name)]                         # at 200 Hz: every 5th
+        np.testing.assert_array_equal(truth["t"], t_ns[::5])
         np.testing.assert_array_equal(np.array(truth["Scalars:scalars"])[:, 0],
-                                      np.stack([xt for _, _, xt in run])[:, j])
+                                      np.stack([xt for _, _, xt in run])[::5, j])
     nis = np.array(d[style.NIS]["Scalars:scalars"])
     np.testing.assert_array_equal(nis[:, 0], [e.nis for e, _, _ in run])
     assert np.isclose(nis[0, 1], 9.4877, atol=1e-3)              # chi2 95 % with 4 dof
@@ -113,25 +113,28 @@ def test_file_holds_every_estimate_exactly(tmp_path: Path, cfg: PsnConfig) -> No
     assert len(d[style.COUNTS]["t"]) == len(d[style.GAIN]["t"]) == len(d[style.LOOP_US]["t"]) == 600
 
     # Entity paths and the blueprint.
-    expected = {style.EST_OUTLINE, style.EST_CENTRE, style.EST_COV, style.EST_TRAIL, style.TRUTH_OUTLINE,
-                style.SENSOR_HITS, style.INNOVATION, style.EVENTS, style.HEALTH, style.N_USED,
-                style.SENSORS + "#static", style.SENSOR_LOS + "#static", style.PALM + "#static",
-                style.FRAME_G + "#static"}
+    expected = {style.EST, style.EST_COV, style.EST_TRAIL, style.TRUTH, style.SENSOR_HITS,
+                style.INNOVATION, style.EVENTS, style.HEALTH, style.N_USED,
+                style.EST_OUTLINE + "#static", style.EST_CENTRE + "#static", style.EST_COV + "#static",
+                style.TRUTH_OUTLINE + "#static", style.SENSORS + "#static", style.SENSOR_LOS + "#static",
+                style.PALM + "#static", style.FRAME_G + "#static"}
     assert expected <= set(d), expected - set(d)
     assert n_blueprints(path) == 1
-    # The gripper view: ~30 Hz redraws, the last outline centred on an estimate, radius r.
-    outl = d[style.EST_OUTLINE]
-    assert 15 <= len(outl["t"]) <= 20
-    i = int(np.searchsorted(t_ns, outl["t"][-1]))
-    strip = np.array(outl["LineStrips2D:strips"][-1][0])
-    np.testing.assert_allclose(np.hypot(strip[:, 0] - X[i, 0], strip[:, 1] - X[i, 2]),
-                               cfg.object.radius, rtol=1e-5)
-    # The 2σ ellipse: every point at Mahalanobis distance 2 under the (q1, q2) block of P.
+    # The gripper view: ~30 Hz redraws; the outline (radius r) is placed at the estimate.
+    place = d[style.EST]
+    assert 15 <= len(place["t"]) <= 20
+    i = int(np.searchsorted(t_ns, place["t"][-1]))
+    np.testing.assert_allclose(place["Transform3D:translation"][-1][0], [X[i, 0], X[i, 2], 0.0], rtol=1e-6)
+    outline = np.array(d[style.EST_OUTLINE + "#static"]["LineStrips2D:strips"][0][0])
+    np.testing.assert_allclose(np.hypot(outline[:, 0], outline[:, 1]), cfg.object.radius, rtol=1e-6)
+    # The 2σ ellipse: the unit circle under L with L Lᵀ = 4 P₂ (rotated with P's eigenvectors).
     cov = d[style.EST_COV]
     i = int(np.searchsorted(t_ns, cov["t"][-1]))
-    pts = np.array(cov["LineStrips2D:strips"][-1][0]) - X[i, [0, 2]]
+    M = np.array(cov["Transform3D:mat3x3"][-1][0]).reshape(3, 3).T     # stored column-major
     P2 = P[i][np.ix_([0, 2], [0, 2])]
-    np.testing.assert_allclose(np.einsum("ni,ij,nj->n", pts, np.linalg.inv(P2), pts), 4.0, rtol=1e-4)
+    np.testing.assert_allclose(M[:2, :2] @ M[:2, :2].T, 4 * P2, rtol=1e-5, atol=1e-6)
+    unit = np.array(d[style.EST_COV + "#static"]["LineStrips2D:strips"][0][0])
+    np.testing.assert_allclose(np.hypot(unit[:, 0], unit[:, 1]), 1.0, rtol=1e-6)
 
     # Events: the untimed ones take the board time around them; derived gain switches and gating.
     ev = d[style.EVENTS]

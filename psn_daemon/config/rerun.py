@@ -10,11 +10,13 @@ YAML (every key optional; an absent section leaves rerun off unless the command 
       server_memory_limit: 64MB     # history buffered for late viewers ("64MB", "1GiB", "10%")
       spawn_viewer: false           # start a native viewer attached to the server (needs a display)
       web_viewer_port: null         # also serve the web viewer over HTTP on this port
-      batch_period_ms: 40           # the feeder batches every this many ms (20-50 is sane)
+      batch_period_ms: 50           # the feeder batches every this many ms (20-50 is sane)
       geometry_rate_hz: 30          # how often the gripper view is redrawn (board time)
       trail_s: 1.5                  # length of the fading trail of past estimates, s
       plot_window_s: 10             # time window the plots show, s before the time cursor
       los_length: 160               # drawn length of each line of sight, mm
+      detail: true                  # per-sensor plots (counts, gain, signal vs h(x), innovation):
+                                    # the loop then takes the EKF's full-result path (slower)
 
 The command line (``psn-daemon run --rrd/--rerun-serve/--rerun-bind/--spawn-viewer/--web-viewer``)
 overrides these; see :func:`psn_daemon.sinks.rerun_sink.add_rerun_arguments`.
@@ -41,7 +43,7 @@ DEFAULT_MEMORY_LIMIT = "64MB"
 _MEMORY_RE = re.compile(r"^\s*(\d+(\.\d+)?)\s*(B|kB|KB|KiB|MB|MiB|GB|GiB|TB|TiB|%)\s*$")
 
 _KEYS = ("rrd", "serve", "port", "bind", "server_memory_limit", "spawn_viewer", "web_viewer_port",
-         "batch_period_ms", "geometry_rate_hz", "trail_s", "plot_window_s", "los_length")
+         "batch_period_ms", "geometry_rate_hz", "trail_s", "plot_window_s", "los_length", "detail")
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,8 @@ class RerunConfig:
     :param trail_s: length of the trail of past estimates in the gripper view, s.
     :param plot_window_s: visible window of the time-series plots, s.
     :param los_length: drawn length of each sensor's line of sight, mm.
+    :param detail: ask the loop for each step's per-sensor detail (StepDetail). It costs the loop
+        its fast EKF path (see docs/rerun.md, "Cost"); without it the sensor plots stay empty.
     """
 
     rrd: str | None = None
@@ -69,11 +73,12 @@ class RerunConfig:
     server_memory_limit: str = DEFAULT_MEMORY_LIMIT
     spawn_viewer: bool = False
     web_viewer_port: int | None = None
-    batch_period_ms: float = 40.0
+    batch_period_ms: float = 50.0
     geometry_rate_hz: float = 30.0
     trail_s: float = 1.5
     plot_window_s: float = 10.0
     los_length: float = 160.0
+    detail: bool = True
 
     @property
     def active(self) -> bool:
@@ -121,7 +126,7 @@ def parse_rerun(node: Node) -> RerunConfig:
     kw: dict[str, object] = {}
     if (n := f.opt("rrd")) is not None:
         kw["rrd"] = n.as_str()
-    for key in ("serve", "spawn_viewer"):
+    for key in ("serve", "spawn_viewer", "detail"):
         if key in f:
             kw[key] = f.get(key).as_bool()
     for key in ("port", "web_viewer_port"):

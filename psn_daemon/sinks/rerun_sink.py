@@ -1,7 +1,7 @@
 """The rerun sink: live inspection of the daemon in the rerun viewer, recorded to an .rrd file.
 
 Hot path: :meth:`RerunSink.on_estimate` and the other hooks only append to a deque (under a
-microsecond). A feeder thread drains the deque every ``batch_period_ms`` (40 ms by default),
+microsecond). A feeder thread drains the deque every ``batch_period_ms`` (50 ms by default),
 stacks the batch into numpy columns and ships it to the **rerun logger process**
 (:mod:`psn_daemon.viz.logger_proc`), which logs one ``send_columns`` per entity into the .rrd
 file and the gRPC server. rerun never runs in the daemon's process, so it can't hold the GIL the
@@ -99,6 +99,7 @@ class RerunSink(Sink):
                  threaded: bool = True, derive: frozenset[str] = frozenset({"gain", "gated"}),
                  announce: Callable[[str], None] | None = None) -> None:
         self.settings = settings
+        self.wants_detail = settings.detail
         self.problems: list[str] = []    # every setting that could not be honoured, in words
         self.info = OpenInfo()
         self._announce = announce or (lambda line: print(line, file=sys.stderr, flush=True))
@@ -254,7 +255,7 @@ class RerunSink(Sink):
                 log.exception("rerun: could not pack a batch of %d items; dropped", n)
                 continue
             if self._proc is not None:
-                self._proc.send(batch)
+                self._proc.send(batch, last=i + step >= n)
                 time.sleep(0)
             else:
                 self._rec.write(batch)

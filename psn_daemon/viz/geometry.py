@@ -39,6 +39,14 @@ def cov_ellipse_strip(mean: FloatArray, P2: FloatArray, n_sigma: float = 2.0,
     return (V @ (n_sigma * np.sqrt(w)[:, None] * unit)).T + mean
 
 
+def cov_ellipse_matrix(P2: FloatArray, n_sigma: float = 2.0) -> FloatArray:
+    """The 2×2 map ``L`` taking the unit circle onto the ``n_sigma`` ellipse of ``P2``:
+    ``L Lᵀ = n_sigma² P2`` (``L = V diag(n_sigma √w)``, rotated along P2's eigenvectors)."""
+    P2 = 0.5 * (P2 + P2.T)
+    w, V = np.linalg.eigh(P2)
+    return V * (n_sigma * np.sqrt(np.clip(w, 0.0, None)))[None, :]
+
+
 def los_segments(arr: SensorArray, length: float) -> FloatArray:
     """Each sensor's line of sight from its face centre, ``(m, 2, 2)`` in mm."""
     start = np.column_stack([arr.sx, arr.sy])
@@ -118,3 +126,10 @@ def magnification(offsets: FloatArray, min_size: float) -> int:
             if k > 1 and size * k >= min_size:
                 return k
     return 10 ** 7
+
+
+def magnification_of_matrix(L: FloatArray, min_size: float) -> int:
+    """:func:`magnification` for the image of the unit circle under ``L`` (largest semi-axis
+    = the largest singular value of L)."""
+    size = float(np.linalg.norm(L, 2)) if np.all(np.isfinite(L)) else 0.0
+    return magnification(np.array([[size, 0.0]]), min_size)

@@ -9,7 +9,7 @@ In its own process it has its own GIL; the daemon only pickles a batch and write
 (the write releases the GIL).
 
 Protocol: frames of an 8-byte little-endian length and a pickle, both ways, over two pipe fds
-passed on the command line. Parent → child: ``("batch", Batch)`` … ``("close",)``. Child →
+passed on the command line. Parent → child: ``("batch", Batch, last_slice)`` … ``("close",)``. Child →
 parent: ``("ready", OpenInfo)`` once, ``("problem", str)`` later, ``("closed", rows)`` at the end.
 The child ignores SIGINT/SIGTERM (the daemon decides when to stop) and finishes the file when
 its input ends, so even a daemon killed outright leaves a complete .rrd with its footer.
@@ -21,7 +21,6 @@ import contextlib
 import logging
 import os
 import pickle
-import select
 import signal
 import struct
 import subprocess
@@ -32,7 +31,7 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 _LEN = struct.Struct("<Q")
-#: at most this many waiting batches are merged into one write
+#: at most this many slices are merged into one write
 MAX_COALESCE = 64
 #: niceness added to the logger process (its gRPC server and web viewer included)
 NICE = 10
@@ -126,14 +125,15 @@ class LoggerProcess:
             self._ready.set()
             self.on_ready(None)
 
-    def send(self, batch: Any) -> bool:
+    def send(self, batch: Any, last: bool = True) -> bool:
         """Ship a batch (blocks only if the child is >64 KiB behind; the write releases the
-        GIL). False once the child has gone."""
+        GIL); ``last`` False means more slices of the same drain follow, to be written with it.
+        False once the child has gone."""
         if self.dead:
             return False
         try:
             with self._lock:
-                send_frame(self._w, ("batch", batch))
+                send_frame(self._w, ("batch", batch, last))
             return True
         except (BrokenPipeError, OSError) as exc:
             self.dead = True
@@ -177,17 +177,19 @@ def child_main(in_fd: int, out_fd: int, level: int) -> int:
     errors = 0
     closing = False
     while not closing:
-        msg = recv_frame(in_fd)
-        if msg is None or msg[0] == "close":
-            break
-        # Coalesce whatever else is already waiting: fewer, larger send_columns.
-        batches = [msg[1]]
-        while len(batches) < MAX_COALESCE and select.select([in_fd], [], [], 0)[0]:
-            more = recv_frame(in_fd)
-            if more is None or more[0] == "close":
+        # One drain of the daemon's queue arrives as several slices; write them as one batch
+        # (per-call overhead dominates rerun's cost), up to the slice marked last.
+        batches = []
+        while True:
+            msg = recv_frame(in_fd)
+            if msg is None or msg[0] == "close":
                 closing = True
                 break
-            batches.append(more[1])
+            batches.append(msg[1])
+            if msg[2] or len(batches) >= MAX_COALESCE:
+                break
+        if not batches:
+            break
         try:
             rec.write(merge(batches))
         except Exception:  # one bad batch must not end the recording

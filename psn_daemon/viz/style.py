@@ -23,13 +23,17 @@ SENSORS = f"{FRAME_G}/sensors"            #: sensor face centres (points, labell
 SENSOR_FACES = f"{FRAME_G}/sensors/faces"
 SENSOR_LOS = f"{FRAME_G}/sensors/los"     #: lines of sight
 SENSOR_HITS = f"{FRAME_G}/sensors/hits"   #: where each line of sight meets the estimated cylinder
-EST_OUTLINE = f"{FRAME_G}/estimate"       #: estimated cylinder outline
-EST_CENTRE = f"{FRAME_G}/estimate/centre"
-EST_COV = f"{FRAME_G}/estimate/cov_2sigma"  #: 2σ ellipse of (q1, q2) from P, rotated
-EST_COV_MAG = f"{FRAME_G}/estimate/cov_2sigma_magnified"  #: the same ×10^k when it is tiny
-EST_TRAIL = f"{FRAME_G}/estimate/trail"
-TRUTH_OUTLINE = f"{FRAME_G}/truth"        #: true cylinder (simulated board only)
-TRUTH_CENTRE = f"{FRAME_G}/truth/centre"
+# The estimate and the truth are placed by a Transform3D (translation to (q1, q2)) on their
+# entity; their outline and centre are static children, so a redraw costs one small row.
+EST = f"{FRAME_G}/estimate"               #: Transform3D: translation (q1, q2)
+EST_OUTLINE = f"{EST}/outline"            #: estimated cylinder outline (static, radius r)
+EST_CENTRE = f"{EST}/centre"
+EST_COV = f"{EST}/cov_2sigma"             #: 2σ ellipse: unit circle under mat3x3 L, L Lᵀ = 4 P₂
+EST_COV_MAG = f"{EST}/cov_2sigma_magnified"  #: the same × k (label "2σ ×k") while it is tiny
+EST_TRAIL = f"{FRAME_G}/trail"            #: past estimated centres, fading
+TRUTH = f"{FRAME_G}/truth"                #: true cylinder (simulated board only): Transform3D
+TRUTH_OUTLINE = f"{TRUTH}/outline"
+TRUTH_CENTRE = f"{TRUTH}/centre"
 
 STATE = "/state"                          #: /state/<name>: [value, +2σ, −2σ]
 

@@ -36,8 +36,18 @@ IntArray = NDArray[np.int64]
 ALL_DERIVED = frozenset({"gain", "gated", "reinit", "health"})
 #: At most this many derived events per kind and batch; the rest are summarised in one line.
 MAX_EVENTS_PER_BATCH = 20
+#: The truth's time series are written at this rate at most (the gripper view at its own).
+TRUTH_RATE_HZ = 200.0
+TRUTH_PERIOD_US = round(1e6 / TRUTH_RATE_HZ)
 #: A 2σ ellipse whose largest semi-axis is below this is also drawn magnified, mm.
 MIN_VISIBLE_MM = 4.0
+
+
+def _mat3(L: FloatArray) -> NDArray[np.float64]:
+    """A 2×2 linear map of the plane as rerun's 3×3 (z untouched)."""
+    m = np.eye(3)
+    m[:2, :2] = L
+    return m
 
 
 def _tc(t_us: IntArray) -> rr.TimeColumn:
@@ -67,7 +77,9 @@ class RerunWriter:
         self._trail: collections.deque[tuple[int, float, float]] = collections.deque()
         self._last_geom_k: int | None = None
         self._last_truth_k: int | None = None
-        self._mag_shown = False
+        self._last_truth_series_k: int | None = None
+        self._mag_k = 1
+        self._placed: set[str] = set()
         self._prev_gain: IntArray | None = None
         self._prev_gated: NDArray[np.bool_] | None = None
         self._prev_oom: NDArray[np.bool_] | None = None
@@ -175,19 +187,20 @@ class RerunWriter:
         as a green cylinder in the gripper view."""
         if len(t_us) == 0:
             return
-        tc = _tc(t_us)
-        for j, name in enumerate(STATE_NAMES):
-            self.rec.send_columns(style.truth_path(name), indexes=[tc],
-                                  columns=rr.Scalars.columns(scalars=x_true[:, j]))
-        kk = np.asarray(t_us, dtype=np.int64) // self._geom_period_us
+        t_us = np.asarray(t_us, dtype=np.int64)
+        # Truth is smooth: plotted at TRUTH_RATE_HZ at most (5 entities per batch saved for 4/5).
+        keep = self._decimate(t_us // TRUTH_PERIOD_US, "_last_truth_series_k")
+        if len(keep):
+            tc = _tc(t_us[keep])
+            for j, name in enumerate(STATE_NAMES):
+                self.rec.send_columns(style.truth_path(name), indexes=[tc],
+                                      columns=rr.Scalars.columns(scalars=x_true[keep, j]))
+        kk = t_us // self._geom_period_us
         for i in self._decimate(kk, "_last_truth_k"):
-            c = np.array([x_true[i, 0], x_true[i, 2]])
+            self._place(style.TRUTH, style.TRUTH_OUTLINE, style.TRUTH_CENTRE, style.TRUTH_RGB, 0.45,
+                        35.0)   # thin, over the estimate's outline, so both stay visible
             self._set_time(int(t_us[i]))
-            self.rec.log(style.TRUTH_OUTLINE, rr.LineStrips2D(
-                [geometry.circle_strip(c, self.arr.radius)], colors=[style.TRUTH_RGB], radii=0.45,
-                draw_order=35.0))   # thin, over the estimate's outline, so both stay visible
-            self.rec.log(style.TRUTH_CENTRE, rr.Points2D([c], colors=[style.TRUTH_RGB], radii=1.2,
-                                                         draw_order=45.0))
+            self.rec.log(style.TRUTH, rr.Transform3D(translation=[x_true[i, 0], x_true[i, 2], 0.0]))
 
     def write_events(self, t_us: list[int], levels: list[str], texts: list[str]) -> None:
         """Text-log events at board times (µs), one send_columns."""
@@ -208,6 +221,25 @@ class RerunWriter:
         setattr(self, attr, int(kk[-1]))
         return np.flatnonzero(kk != prev)
 
+    def _place(self, path: str, outline: str, centre: str, rgb: tuple[int, int, int], radius: float,
+               draw_order: float) -> None:
+        """The static outline (radius r) and centre of a cylinder placed by ``path``'s transform;
+        logged at first use, so nothing is drawn before the first estimate (or ever, for truth
+        without a simulator)."""
+        if path in self._placed:
+            return
+        self._placed.add(path)
+        self.rec.log(outline, rr.LineStrips2D([geometry.circle_strip(np.zeros(2), self.arr.radius)],
+                                              colors=[rgb], radii=radius, draw_order=draw_order),
+                     static=True)
+        self.rec.log(centre, rr.Points2D([[0.0, 0.0]], colors=[rgb], radii=max(1.2, 1.5 * radius),
+                                         draw_order=draw_order + 10), static=True)
+        if path == style.EST:
+            unit = geometry.circle_strip(np.zeros(2), 1.0)
+            # Widths in UI points (negative radii), so the ellipse's scale doesn't thicken them.
+            self.rec.log(style.EST_COV, rr.LineStrips2D([unit], colors=[style.COV_RGB], radii=-1.5,
+                                                        draw_order=38.0), static=True)
+
     def _write_geometry(self, est: EstimateColumns) -> None:
         rec, arr = self.rec, self.arr
         kk = est.t_us // self._geom_period_us
@@ -219,25 +251,23 @@ class RerunWriter:
             self._trail.append((t, float(c[0]), float(c[1])))
             while self._trail and self._trail[0][0] < t - self._trail_us:
                 self._trail.popleft()
+            self._place(style.EST, style.EST_OUTLINE, style.EST_CENTRE, style.EST_RGB, 1.0, 30.0)
             self._set_time(t)
-            rec.log(style.EST_OUTLINE, rr.LineStrips2D(
-                [geometry.circle_strip(c, arr.radius)], colors=[style.EST_RGB], radii=1.0, draw_order=30.0))
-            rec.log(style.EST_CENTRE, rr.Points2D([c], colors=[style.EST_RGB], radii=1.5, draw_order=40.0))
-            P2 = est.P[i][np.ix_([0, 2], [0, 2])]
-            strip = geometry.cov_ellipse_strip(c, P2)
-            rec.log(style.EST_COV, rr.LineStrips2D([strip], colors=[style.COV_RGB], radii=0.5,
-                                                   draw_order=38.0))
+            rec.log(style.EST, rr.Transform3D(translation=[c[0], c[1], 0.0]))
+            L = geometry.cov_ellipse_matrix(est.P[i][np.ix_([0, 2], [0, 2])])
+            rec.log(style.EST_COV, rr.Transform3D(mat3x3=_mat3(L)))
             # A well-converged 2σ ellipse is a fraction of a mm: invisible at the scale of the
             # gripper. Then also draw it magnified (1-2-5 steps), and say so in its label.
-            k = geometry.magnification(strip - c, MIN_VISIBLE_MM)
+            k = geometry.magnification_of_matrix(L, MIN_VISIBLE_MM)
             if k > 1:
-                rec.log(style.EST_COV_MAG, rr.LineStrips2D(
-                    [c + k * (strip - c)], colors=[style.COV_RGB], radii=0.35, draw_order=37.0,
-                    labels=[f"2σ ×{k}"], show_labels=True))
-                self._mag_shown = True
-            elif self._mag_shown:
+                if k != self._mag_k:
+                    rec.log(style.EST_COV_MAG, rr.LineStrips2D(
+                        [geometry.circle_strip(np.zeros(2), 1.0)], colors=[style.COV_RGB], radii=-1.0,
+                        draw_order=37.0, labels=[f"2σ ×{k}"], show_labels=True))
+                rec.log(style.EST_COV_MAG, rr.Transform3D(mat3x3=_mat3(k * L)))
+            elif self._mag_k > 1:
                 rec.log(style.EST_COV_MAG, rr.Clear(recursive=False))
-                self._mag_shown = False
+            self._mag_k = k
             pts = np.array([(p[1], p[2]) for p in self._trail])
             seg, alpha = geometry.trail_segments(pts)
             cols = np.column_stack([np.tile(style.EST_RGB, (len(alpha), 1)), alpha]).astype(np.uint8)
