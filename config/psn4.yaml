@@ -87,12 +87,24 @@ filter:
     lambda_psd: 0.001             # 1/s, random walk of the reflectance gain; the 0.2 -> 1 step
                                   # of Sec. 4.2 still reconverges in ~0.04 s
   x0: [0.0, 0.0, 80.0, 0.0, 1.0]  # q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda
-  # P0 is small on purpose, not because x0 is good. When H P H^T >> R the EKF update takes
-  # nearly the full Gauss-Newton step whatever P's size, and with h ~ 1/d^2 that step from an
-  # x0 20 mm off overshoots out of the model's domain (|u| >= r), where the filter stays lost.
-  # A small P0 keeps the first updates a fraction of that step; the large velocity variance
-  # lets the filter walk in through the velocity states (from 20-25 mm off: < 0.1 s at 1 kHz).
-  P0: [0.01, 100.0, 0.01, 100.0, 1.0e-6]
+  # P0 is honest: x0 is a guess, 20 mm (1 sigma) from the truth in each axis, the object may
+  # already move at ~20 mm/s, and its reflectance is unknown to ~50 % (sigma 0.5; 0.2 is black
+  # card, 1 white paper). With such a P0, H P H^T >> R, and the paper's single update, eq. (5),
+  # takes nearly the full linearised Gauss-Newton step; with h ~ 1/d^2 that step from 20 mm
+  # off overshoots out of the model's domain (|u| >= r for every sensor), where the plain EKF
+  # stays lost. The iterated update below relinearises h at each iterate and halves steps that
+  # raise the MAP cost or leave the domain (IEKF, Bell & Cathey 1993; docs/estimate.md), so the
+  # first frame already lands within ~1 mm of the truth (from 21/25 mm off in Sec. 4.1).
+  P0: [400.0, 400.0, 400.0, 400.0, 0.25]   # mm^2, (mm/s)^2, mm^2, (mm/s)^2, lambda^2
+  # Gauss-Newton iterations of each update (1 = the paper's EKF exactly), stopping once a step
+  # moves the position by < tol_mm. At rest 2 iterations are typical (tools/bench_ekf.py).
+  update:
+    iterations: 5
+    tol_mm: 1.0e-3
+  # Re-initialise from x0, P0 after this many consecutive estimates (0.2 s at 1 kHz) in which
+  # no sensor entered the update (all out of model, gated or rejected) while samples arrive:
+  # a filter that has lost the object does not find it again on its own. null disables.
+  reacquire_after: 200
   # No Mahalanobis gate: the legitimate large innovations (initial error, a reflectance step
   # of 0.2 -> 1, ~190 mV against S of ~2 mV^2) would be gated out and the filter locked out.
   gate_mahalanobis2: null

@@ -65,7 +65,9 @@ def test_calibrated_config_meets_the_4_1_bounds(calibrated) -> None:
     late = t >= dur / 2
     pos_err = np.hypot(est[:, 0] - truth[:, 0], est[:, 2] - truth[:, 2])
     lam_err = np.abs(est[:, 4] / truth[:, 4] - 1.0)
-    assert pos_err[0] > 20.0
+    # The run starts 20+ mm off (psn4's iterated update is within ~1 mm after the first frame,
+    # so the start is checked on x0, not on the first estimate).
+    assert np.hypot(X0[0] - truth[0, 0], X0[2] - truth[0, 2]) > 20.0
     assert pos_err[late].max() < 0.5, pos_err[late].max()
     assert lam_err[late].max() < 0.05, lam_err[late].max()
 

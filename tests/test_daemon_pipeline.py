@@ -260,3 +260,60 @@ def test_a_diverged_filter_is_reinitialised_and_counted() -> None:
     (e,) = p.feed(b.samples(1), 0)
     assert p.counters.diverged == 1 and e.flags & EstimateFlag.REINIT
     assert ("ERROR", "filter diverged: non-finite state or covariance") in sink.events
+
+
+def _with_filter(cfg, **kw):  # type: ignore[no-untyped-def]
+    return dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, **kw))
+
+
+def test_lost_filter_is_reacquired_from_x0() -> None:
+    """Knocked out of the model's domain (no sensor usable), the filter predicts without
+    updates; after ``reacquire_after`` such estimates it restarts from x0, P0 (REINIT, counted,
+    one WARN event) and, with the iterated update, finds the object again."""
+    cfg = psn4()
+    n = cfg.filter.reacquire_after
+    assert n == 200 and cfg.filter.update_iterations > 1
+    b = FakeBoard(cfg)
+    sink = Collect()
+    p = Pipeline(cfg, sinks=[sink])
+    p.feed(b.info_frame() + b.samples(300), 0)
+    assert p.counters.reacquisitions == 0 and p.counters.reinits == 1
+    p.ekf.reset(x0=np.array([200.0, 0.0, 80.0, 0.0, 1.0]))    # lost: every sensor |u| >= r
+    p.ekf.t = (b.t_us - b.period_us) * 1e-6
+    ests = p.feed(b.samples(n + 300), 0)
+    lost = [bool(e.flags & EstimateFlag.NO_UPDATE) for e in ests]
+    assert all(lost[:n]) and not any(e.flags & EstimateFlag.REINIT for e in ests[:n])
+    assert ests[n].flags & EstimateFlag.REINIT                  # the next sample restarts
+    assert not any(e.flags & EstimateFlag.REINIT for e in ests[n + 1:])
+    assert p.counters.reacquisitions == 1 and p.counters.reinits == 2
+    assert p.counters.no_update == n
+    x = ests[-1].x
+    assert abs(x[0] - X_TRUE[0]) < 0.5 and abs(x[2] - X_TRUE[2]) < 0.5 and ests[-1].n_used == 4
+    warns = [t for lv, t in sink.events if lv == "WARN"]
+    assert len(warns) == 1 and "re-acquisition" in warns[0]
+    assert not any("initialised: re-acquisition" in t for _, t in sink.events)
+
+
+def test_repeated_reacquisition_is_counted_and_logged_once() -> None:
+    """The paper's plain EKF with an honest P0 overshoots out of the domain from 21/25 mm off
+    at every restart: each restart is counted, only the first loss is logged."""
+    cfg = _with_filter(psn4(), update_iterations=1, reacquire_after=50,
+                       x0=(-16.0, 0.0, 95.0, 0.0, 0.6))
+    b = FakeBoard(cfg)
+    sink = Collect()
+    p = Pipeline(cfg, sinks=[sink])
+    ests = p.feed(b.info_frame() + b.samples(51 * 4), 0)
+    reinit_at = [i for i, e in enumerate(ests) if e.flags & EstimateFlag.REINIT]
+    assert reinit_at == [0, 51, 102, 153]
+    assert p.counters.reacquisitions == 4 and p.counters.reinits == 4
+    assert sum(lv == "WARN" for lv, _ in sink.events) == 1
+
+
+def test_reacquisition_disabled_by_null() -> None:
+    cfg = _with_filter(psn4(), update_iterations=1, reacquire_after=None,
+                       x0=(-16.0, 0.0, 95.0, 0.0, 0.6))
+    b = FakeBoard(cfg)
+    p = Pipeline(cfg)
+    ests = p.feed(b.info_frame() + b.samples(500), 0)
+    assert sum(bool(e.flags & EstimateFlag.REINIT) for e in ests) == 1
+    assert p.counters.reacquisitions == 0 and p.counters.no_update == 499

@@ -160,7 +160,8 @@ def _parse_sensor(f: Fields, name: str, cal: dict[str, float]) -> SensorConfig:
                         beta=(b1, b2, b3, b4), noise_var=noise_var)
 
 
-_FILTER_KEYS = ("preset", "rate_hz", "Q", "R", "x0", "P0", "gate_mahalanobis2", "max_gap_s")
+_FILTER_KEYS = ("preset", "rate_hz", "Q", "R", "x0", "P0", "gate_mahalanobis2", "max_gap_s",
+                "update", "reacquire_after")
 
 
 def _parse_filter(node: Node, sensor_names: tuple[str, ...]) -> FilterConfig:
@@ -193,8 +194,20 @@ def _parse_filter(node: Node, sensor_names: tuple[str, ...]) -> FilterConfig:
         gate = g.as_float(lo=0.0, lo_open=True)
     max_gap = f.get("max_gap_s").as_float(lo=0.0, lo_open=True, unit="s") if "max_gap_s" in f \
         else 0.5
+    iterations, tol_mm = 1, 1e-3
+    if (un := f.opt("update")) is not None:
+        uf = un.mapping(optional=("iterations", "tol_mm"))
+        if "iterations" in uf:
+            iterations = uf.get("iterations").as_int(lo=1, hi=50)
+        if "tol_mm" in uf:
+            tol_mm = uf.get("tol_mm").as_float(lo=0.0, lo_open=True, unit="mm")
+    reacquire = None
+    if (ra := f.opt("reacquire_after")) is not None:
+        reacquire = ra.as_int(lo=1)
     return FilterConfig(rate_hz=rate_hz, process_noise=q, r=r, x0=x0, p0=p0,  # type: ignore[arg-type]
-                        gate_mahalanobis2=gate, max_gap_s=max_gap, preset=preset)
+                        gate_mahalanobis2=gate, max_gap_s=max_gap, preset=preset,
+                        update_iterations=iterations, update_tol_mm=tol_mm,
+                        reacquire_after=reacquire)
 
 
 def _parse_q(node: Node) -> ProcessNoise:

@@ -93,6 +93,15 @@ class FilterConfig:
         ``nu_i² / S_ii`` exceeds this is gated out of the update; None disables gating.
     :param max_gap_s: a gap in board time longer than this re-initialises the filter, s.
     :param preset: the name of the preset the tuning came from (``paper`` or ``default``).
+    :param update_iterations: Gauss-Newton iterations of the measurement update (YAML
+        ``update.iterations``). 1 is the paper's EKF, eqs. (3)-(5), exactly; more makes it the
+        iterated EKF of Bell & Cathey (1993), relinearising h at each iterate with step halving
+        (:mod:`psn_daemon.estimation.iekf`).
+    :param update_tol_mm: the iteration stops when a step moves the position by less than
+        this, mm (YAML ``update.tol_mm``).
+    :param reacquire_after: the daemon re-initialises the filter from ``x0, P0`` after this
+        many consecutive estimates without any sensor used in the update (all out of model,
+        gated or rejected) while samples arrive; None disables it.
     """
 
     rate_hz: float
@@ -103,6 +112,9 @@ class FilterConfig:
     gate_mahalanobis2: float | None = None
     max_gap_s: float = 0.5
     preset: str = "default"
+    update_iterations: int = 1
+    update_tol_mm: float = 1e-3
+    reacquire_after: int | None = None
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,13 @@ Time and re-initialisation rules (board clock ``t_us`` is u32 µs, frame ``seq``
   restarts from the board's new clock.
 - A non-finite state or covariance (a diverged filter) is re-initialised the same way and
   counted in ``counters.diverged``.
+- Re-acquisition: when no sensor entered the update (all out of model, gated, missing or the
+  update rejected, flag ``NO_UPDATE``) for ``filter.reacquire_after`` consecutive estimates, the
+  filter has lost the object (e.g. a plain EKF step overshot out of the model's domain) and
+  cannot find it again by itself: it is re-initialised from x0, P0 the same way, counted in
+  ``counters.reacquisitions`` (and ``reinits``). One WARN event is logged when the object is
+  lost; further re-acquisitions are counted, not logged, until the filter has updated for
+  ``reacquire_after`` consecutive estimates again.
 
 Sinks receive ``on_raw`` for every delimited wire segment (good or not, so a recording keeps
 everything that arrived), ``on_estimate`` per SAMPLES frame, ``on_truth`` per SIM_TRUTH and
@@ -111,6 +118,14 @@ class Pipeline:
         self._t_us = 0
         self._reinit = True
         self._reinit_reason = "start"
+        #: the next re-initialisation publishes no event (a repeated re-acquisition)
+        self._reinit_quiet = False
+        #: consecutive estimates without any sensor in the update (for re-acquisition)
+        self._no_update_run = 0
+        #: a re-acquisition was logged and the filter has not updated for ``reacquire_after``
+        #: consecutive estimates since (the object is not found again yet)
+        self._lost = False
+        self._found_run = 0
         #: ``counters.estimates`` at the last re-initialisation
         self.estimates_at_reinit = 0
         self._gap = False
@@ -134,10 +149,12 @@ class Pipeline:
         self.converter = Converter(info, self.channels)
         self.request_reinit("board INFO received")
 
-    def request_reinit(self, reason: str) -> None:
-        """Re-initialise the filter at the next sample (and forget the time origin)."""
+    def request_reinit(self, reason: str, *, quiet: bool = False) -> None:
+        """Re-initialise the filter at the next sample (and forget the time origin); ``quiet``
+        leaves out the event (the caller has published one)."""
         self._reinit = True
         self._reinit_reason = reason
+        self._reinit_quiet = quiet
 
     def set_filter_config(self, cfg: PsnConfig) -> None:
         """Swap the filter tuning (SIGHUP) without losing the state: only ``cfg.filter`` is
@@ -309,7 +326,10 @@ class Pipeline:
             flags |= EstimateFlag.REINIT
             self._reinit = False
             self._gap = False
-            self._event("INFO", f"filter initialised: {self._reinit_reason}", self._t_us)
+            self._no_update_run = 0
+            if not self._reinit_quiet:
+                self._event("INFO", f"filter initialised: {self._reinit_reason}", self._t_us)
+            self._reinit_quiet = False
         elif self._gap:
             flags |= EstimateFlag.SEQ_GAP
             self._gap = False
@@ -361,13 +381,25 @@ class Pipeline:
         if n_used == 0:
             flags |= EstimateFlag.NO_UPDATE
             c.no_update += 1
-        elif c.estimates - self.estimates_at_reinit >= NIS_BURN_IN:
-            if c.nis_avg != c.nis_avg:  # NaN: first update after the burn-in
-                c.nis_avg = nis
-                c.dof_avg = float(n_used)
-            else:
-                c.nis_avg += NIS_ALPHA * (nis - c.nis_avg)
-                c.dof_avg += NIS_ALPHA * (n_used - c.dof_avg)
+            self._no_update_run += 1
+            ra = self.cfg.filter.reacquire_after
+            if ra is not None and self._no_update_run >= ra:
+                self._reacquire(ra)
+        else:
+            self._no_update_run = 0
+            if self._lost:
+                # Found again once it has updated for as long as it had to be lost.
+                self._found_run += 1
+                ra = self.cfg.filter.reacquire_after
+                if ra is None or self._found_run >= ra:
+                    self._lost = False
+            if c.estimates - self.estimates_at_reinit >= NIS_BURN_IN:
+                if c.nis_avg != c.nis_avg:  # NaN: first update after the burn-in
+                    c.nis_avg = nis
+                    c.dof_avg = float(n_used)
+                else:
+                    c.nis_avg += NIS_ALPHA * (nis - c.nis_avg)
+                    c.dof_avg += NIS_ALPHA * (n_used - c.dof_avg)
         est = Estimate(seq=seq, t_board_us=self._t_us, t_host_ns=t_host_ns, x=x, P=P,
                        nis=nis, n_used=n_used, health=self.health, flags=flags)
         c.estimates += 1
@@ -391,6 +423,19 @@ class Pipeline:
                     self._sink_failed(sk, "on_estimate", exc)
         self.latency.add(time.perf_counter_ns() - t0)
         return est
+
+    def _reacquire(self, n: int) -> None:
+        """No sensor in the update for ``n`` consecutive estimates: restart from x0, P0 at the
+        next sample (counted; one WARN event per loss of the object)."""
+        self.counters.reacquisitions += 1
+        self._found_run = 0
+        reason = f"re-acquisition: no sensor used in the update for {n} consecutive estimates"
+        if not self._lost:
+            self._lost = True
+            self._event("WARN", f"filter lost the object ({reason}); re-initialising from x0, "
+                                f"P0 (repeats are counted, not logged, until it tracks again)",
+                        self._t_us)
+        self.request_reinit(reason, quiet=True)
 
     # -- events and stats ---------------------------------------------------------------------
 

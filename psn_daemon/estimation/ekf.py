@@ -10,6 +10,11 @@ Per step, a sensor can be left out of the update for three reasons, each counted
   d + beta4 <= 0), so h and H are undefined there;
 - *gated*: its squared Mahalanobis distance ``nu_i² / S_ii`` exceeds the configured gate.
 
+With ``filter.update.iterations > 1`` the update is the iterated EKF of Bell & Cathey (1993)
+(:mod:`psn_daemon.estimation.iekf`): Gauss–Newton on the MAP cost, relinearising h at each
+iterate, with step halving; the sensors used are still chosen at the prior. With 1 (the
+default) it is eq. (5) exactly.
+
 Non-finite signals (NaN, ±inf) count as *missing*. No NaN or inf ever reaches ``x`` or ``P``:
 an update whose result would be non-finite (or have a non-positive variance), e.g. from a
 garbage signal of 1e300 mV, is *rejected* (the prior is kept, ``n_rejected`` counts it). A gap in
@@ -30,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from psn_daemon.config.types import PsnConfig
+from psn_daemon.estimation.iekf import MeasureFn, iterated_update
 from psn_daemon.estimation.tuning import process_noise, transition
 from psn_daemon.model.measurement import SensorArray, measure
 
@@ -47,6 +53,8 @@ class StepResult:
     ``reinit`` is True when the filter (re-)started from ``x0, P0`` at this sample (first
     sample, after :meth:`Ekf.reset` or after a gap longer than ``max_gap_s``); ``rejected`` is
     True when the update was discarded because it would have made x or P non-finite.
+    ``iterations`` is the number of linearisations of h the update used (1 for the plain EKF,
+    up to ``filter.update.iterations`` for the IEKF, 0 when no sensor was used).
     """
 
     t: float
@@ -65,6 +73,7 @@ class StepResult:
     gated: BoolArray
     reinit: bool = False
     rejected: bool = False
+    iterations: int = 0
 
     @property
     def n_used(self) -> int:
@@ -81,11 +90,12 @@ class StepOut:
 
     ``x`` (5,) and ``P`` (5, 5) are filled in place; ``status`` (m,) holds a code per sensor:
     ``USED``, ``MISSING``, ``OUT_OF_MODEL``, ``GATED`` or ``REJECTED``. Scalars as in
-    :class:`~.ekf.StepResult`; the ``n_*`` are this step's counts.
+    :class:`~.ekf.StepResult`; the ``n_*`` are this step's counts; ``iterations`` the update's
+    linearisations (as :attr:`StepResult.iterations`).
     """
 
-    __slots__ = ("P", "n_gated", "n_missing", "n_out_of_model", "n_used", "nis", "reinit",
-                 "rejected", "status", "t", "tau", "x")
+    __slots__ = ("P", "iterations", "n_gated", "n_missing", "n_out_of_model", "n_used", "nis",
+                 "reinit", "rejected", "status", "t", "tau", "x")
 
     def __init__(self, m: int) -> None:
         self.x = np.zeros(5)
@@ -96,6 +106,7 @@ class StepOut:
         self.nis = math.nan
         self.n_used = self.n_missing = self.n_out_of_model = self.n_gated = 0
         self.reinit = self.rejected = False
+        self.iterations = 0
 
 
 class EkfLike(Protocol):
@@ -141,6 +152,8 @@ class Ekf:
         self.m = self.sensors.m
         self.R_diag = cfg.r_diag()
         self.gate = cfg.filter.gate_mahalanobis2
+        self.iterations = cfg.filter.update_iterations
+        self.tol_mm = cfg.filter.update_tol_mm
         self.n_out_of_model = 0
         self.n_gated = 0
         self.n_steps = 0
@@ -171,7 +184,9 @@ class Ekf:
         """Eq. (5), update, over the sensors that have a sample and are in model and in gate.
 
         ``K = P H^T (H P H^T + R)^-1``, ``x += K (y - h(x))`` and the Joseph form
-        ``P = (I - K H) P (I - K H)^T + K R K^T``.
+        ``P = (I - K H) P (I - K H)^T + K R K^T``. With ``filter.update.iterations > 1``, the
+        iterated update of :func:`~psn_daemon.estimation.iekf.iterated_update` instead (same
+        sensors, same NIS at the prior; x and P from the relinearised Gauss–Newton iterates).
         """
         y = np.asarray(y, dtype=float).reshape(-1)
         if y.shape != (self.m,):
@@ -196,7 +211,9 @@ class Ekf:
         rejected = False
         S = np.zeros((0, 0))
         nis = math.nan
+        n_iter = 0
         if idx.size:
+            n_iter = 1
             H = meas.H[idx]
             nu = nu_all[idx]
             R = np.diag(self.R_diag[idx])
@@ -205,13 +222,19 @@ class Ekf:
                 S = H @ PHt + R
                 S = 0.5 * (S + S.T)
                 try:
-                    # K = P H^T S^-1, by solving S K^T = H P (S is symmetric) rather than inverting.
-                    K = np.linalg.solve(S, PHt.T).T
-                    x_new = self.x + K @ nu
-                    IKH = np.eye(5) - K @ H
-                    P = IKH @ self.P @ IKH.T + K @ R @ K.T
-                    P = 0.5 * (P + P.T)
-                    nis = float(nu @ np.linalg.solve(S, nu))
+                    if self.iterations > 1:
+                        x_new, P, nis, n_iter = iterated_update(
+                            self.x, self.P, y[idx], self.R_diag[idx], meas.h[idx], H,
+                            self._measure_fn(idx), self.iterations, self.tol_mm)
+                    else:
+                        # K = P H^T S^-1, by solving S K^T = H P (S is symmetric) rather than
+                        # inverting.
+                        K = np.linalg.solve(S, PHt.T).T
+                        x_new = self.x + K @ nu
+                        IKH = np.eye(5) - K @ H
+                        P = IKH @ self.P @ IKH.T + K @ R @ K.T
+                        P = 0.5 * (P + P.T)
+                        nis = float(nu @ np.linalg.solve(S, nu))
                 except np.linalg.LinAlgError:
                     x_new, P = self.x, np.full((5, 5), np.nan)
             if is_sane(x_new, P) and math.isfinite(nis):
@@ -222,11 +245,23 @@ class Ekf:
                 used = np.zeros(self.m, dtype=bool)
                 S = np.zeros((0, 0))
                 nis = math.nan
+                n_iter = 0
         innovation = np.where(used, nu_all, np.nan)
         return StepResult(t=t, tau=tau, x=self.x.copy(), P=self.P.copy(), x_prior=x_prior,
                           P_prior=P_prior, h_pred=np.where(meas.valid, meas.h, np.nan),
                           innovation=innovation, S=S, nis=nis, used=used, missing=missing,
-                          out_of_model=out_of_model, gated=gated, rejected=rejected)
+                          out_of_model=out_of_model, gated=gated, rejected=rejected,
+                          iterations=n_iter)
+
+    def _measure_fn(self, idx: NDArray[np.intp]) -> MeasureFn:
+        """h (mV) and H of eq. (4) over the sensors ``idx`` at a state; None if any is out of
+        model there (for the iterated update)."""
+        def meas(x: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+            mm = measure(x, self.sensors)
+            if not mm.valid[idx].all():
+                return None
+            return mm.h[idx], mm.H[idx]
+        return meas
 
     def step(self, t: float, y: FloatArray) -> StepResult:
         """One sample: predict from the previous sample's time to ``t`` (s), then update.
@@ -268,6 +303,7 @@ class Ekf:
         out.n_missing = int(r.missing.sum())
         out.n_out_of_model = int(r.out_of_model.sum())
         out.n_gated = int(r.gated.sum())
+        out.iterations = r.iterations
         return out
 
 

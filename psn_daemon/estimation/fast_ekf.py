@@ -17,6 +17,11 @@ Two implementations of one filter, chosen by the number of sensors m (:func:`mak
 
 - **vector** (large m): the batch update with numpy, using only H's three non-zero columns.
 
+With ``filter.update.iterations > 1`` both paths hand the sensors chosen at the prior to the
+iterated update of :mod:`~psn_daemon.estimation.iekf` (numpy, batch; h and H at the iterates
+from :meth:`~psn_daemon.estimation.fast_vec.VecCore.measure_used`), exactly as the reference
+:class:`~.ekf.Ekf` does. With 1 (the default) they run the plain eq. (5) code above.
+
 The batch innovation covariance S is built only by :meth:`FastEkf.step` (for its
 :class:`~.ekf.StepResult`); :meth:`FastEkf.step_into` skips S and all per-step allocations.
 """
@@ -41,7 +46,8 @@ from psn_daemon.estimation.ekf import (
     StepResult,
     _step_tau,
 )
-from psn_daemon.estimation.fast_vec import _FULL, _FULL33, _IU, VecCore
+from psn_daemon.estimation.fast_vec import _COLS, _FULL, _FULL33, _IU, VecCore
+from psn_daemon.estimation.iekf import iterated_update
 
 #: Up to this many sensors the scalar path is faster than the numpy one (measured crossover
 #: ~50 with tools/bench_ekf.py --m 32 48 64; pure Python also has the steadier p99).
@@ -90,6 +96,11 @@ class FastEkf:
         self._ql = pn.lambda_psd
         self._qd = tuple(v * pn.step_rate_hz for v in pn.per_step)
         self._vec = VecCore(cfg) if mode == "vector" else None
+        self._iters = f.update_iterations
+        self._tol_mm = f.update_tol_mm
+        #: h and H at the iterates of the scalar path's iterated update (numpy, batch)
+        self._ivec = VecCore(cfg, _scratch=True) if mode == "scalar" and self._iters > 1 else None
+        self._n_iter = 0
         self.n_out_of_model = 0
         self.n_gated = 0
         self.n_steps = 0
@@ -145,6 +156,7 @@ class FastEkf:
             self._x, self._p, rejected, self._nis, n_oom, n_gated = vec.update(
                 self._x, self._p, ya)
             self._status = vec.status
+            self._n_iter = vec.n_iter
         else:
             yl = y.tolist() if isinstance(y, np.ndarray) else list(y)
             if len(yl) != self.m:
@@ -165,6 +177,7 @@ class FastEkf:
         st = self._status
         out.status[:] = st
         out.t, out.tau, out.nis, out.reinit, out.rejected = t, tau, self._nis, reinit, rejected
+        out.iterations = self._n_iter
         if isinstance(st, list):
             out.n_used = st.count(USED)
             out.n_missing = st.count(MISSING)
@@ -209,7 +222,7 @@ class FastEkf:
                           P_prior=P_prior, h_pred=h_pred, innovation=innovation, S=S,
                           nis=self._nis, used=used, missing=st == MISSING,
                           out_of_model=st == OUT_OF_MODEL, gated=st == GATED,
-                          reinit=reinit, rejected=rejected)
+                          reinit=reinit, rejected=rejected, iterations=self._n_iter)
 
     # -- eq. (5), prediction --------------------------------------------------------------
 
@@ -331,7 +344,11 @@ class FastEkf:
         n_gated = status.count(GATED)
         if not cand:
             self._nis = math.nan
+            self._n_iter = 0
             return False, n_oom, n_gated
+        if self._ivec is not None:
+            return self._iterated(y, cand, n_oom, n_gated)
+        self._n_iter = 1
         # Pass 2: sequential scalar updates, each in Joseph form.
         x0, x1, x2, x3, x4 = xp
         (p00, p01, p02, p03, p04, p11, p12, p13, p14,
@@ -417,6 +434,40 @@ class FastEkf:
         for i in cand:
             status[i] = REJECTED
         self._nis = math.nan
+        self._n_iter = 0
+        return True, n_oom, n_gated
+
+    def _iterated(self, y: list[float], cand: list[int], n_oom: int, n_gated: int
+                  ) -> tuple[bool, int, int]:
+        """The iterated update (:func:`~.iekf.iterated_update`) over the sensors ``cand``,
+        batch-wise in numpy; the same guard and counters as the sequential update."""
+        iv = self._ivec
+        assert iv is not None
+        idx = np.array(cand, dtype=np.intp)
+        hrow = self._hrow
+        rows = np.array([hrow[i] for i in cand])           # (k, 4): h, dh/dq1, dh/dq2, dh/dlam
+        H0 = np.zeros((len(cand), 5))
+        H0[:, _COLS] = rows[:, 1:]
+        xp, pp = self._prior
+        with np.errstate(all="ignore"):
+            try:
+                x, P, nis, n_iter = iterated_update(
+                    np.array(xp), _unpack(pp), np.array(y)[idx], self.R_diag[idx], rows[:, 0],
+                    H0, iv.measure_used(idx), self._iters, self._tol_mm)
+                ok = (np.isfinite(x).all() and np.isfinite(P).all()
+                      and (np.diag(P) > 0.0).all() and math.isfinite(nis))
+            except np.linalg.LinAlgError:
+                ok = False
+        if ok:
+            self._x = tuple(x.tolist())
+            self._p = tuple(P[_IU].tolist())
+            self._nis = nis
+            self._n_iter = n_iter
+            return False, n_oom, n_gated
+        for i in cand:
+            self._status[i] = REJECTED
+        self._nis = math.nan
+        self._n_iter = 0
         return True, n_oom, n_gated
 
 

@@ -13,9 +13,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import NDArray
 
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.estimation.ekf import GATED, MISSING, OUT_OF_MODEL, REJECTED, USED, FloatArray
+from psn_daemon.estimation.iekf import MeasureFn, iterated_update
 
 _COLS = np.array([0, 2, 4])
 # Map from the 5×5 matrix to the 15-tuple of its upper triangle (row by row) and back.
@@ -34,7 +36,7 @@ _I5 = np.eye(5)
 class VecCore:
     """Vectorised h, H and batch Joseph update over all m sensors at once."""
 
-    def __init__(self, cfg: PsnConfig) -> None:
+    def __init__(self, cfg: PsnConfig, _scratch: bool = False) -> None:
         s = cfg.sensors
         self.m = len(s)
         self.sx = np.array([e.x for e in s], dtype=float)
@@ -47,6 +49,14 @@ class VecCore:
         self.r = cfg.object.radius
         self.R = cfg.r_diag()
         self.gate = cfg.filter.gate_mahalanobis2
+        self.iterations = cfg.filter.update_iterations
+        self.tol_mm = cfg.filter.update_tol_mm
+        #: h and H at the iterates of the iterated update (a second core, so that the prior's
+        #: h, H3 and valid above stay what step() reports)
+        self._ivec = VecCore(cfg, _scratch=True) if self.iterations > 1 and not _scratch \
+            else None
+        #: linearisations of h the last update used (0: no update, 1: plain eq. (5))
+        self.n_iter = 0
         # Detail of the last update, read by FastEkf.step().
         self.status = np.full(self.m, MISSING, dtype=np.int8)
         self.h = np.zeros(self.m)
@@ -88,6 +98,18 @@ class VecCore:
         self.h = np.where(valid, h, 0.0)
         self.valid = valid
 
+    def measure_used(self, idx: NDArray[np.intp]) -> MeasureFn:
+        """``meas(x) -> (h, H)`` over the sensors ``idx`` (H as (k, 5)), None when any of them is
+        out of model at ``x``: the measurement function of the iterated update."""
+        def meas(x: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+            self.measure(float(x[0]), float(x[2]), float(x[4]))
+            if not self.valid[idx].all():
+                return None
+            H = np.zeros((idx.size, 5))
+            H[:, _COLS] = self.H3[idx]
+            return self.h[idx], H
+        return meas
+
     def update(self, x: tuple[float, ...], p: tuple[float, ...], y: FloatArray
                ) -> tuple[tuple[float, ...], tuple[float, ...], bool, float, int, int]:
         """Eq. (5) update of ``(x, P)`` (P as its 15-entry upper triangle) with ``y`` (mV).
@@ -122,7 +144,11 @@ class VecCore:
         n_oom = int(np.count_nonzero(status == OUT_OF_MODEL))
         idx = np.flatnonzero(cand)
         if not idx.size:
+            self.n_iter = 0
             return x, p, False, math.nan, n_oom, n_gated
+        if self._ivec is not None:
+            return self._iterated(x, p, y, idx, n_oom, n_gated)
+        self.n_iter = 1
         # Only H's columns 0, 2, 4 are non-zero and R is diagonal:
         #   P H^T = Pc H3^T with Pc = P[:, (0, 2, 4)],  S = H3 P33 H3^T + R,  K R K^T = (K r) K^T.
         # One solve of S gives both K = P H^T S^-1 and S^-1 nu (for the NIS). (The 3×3
@@ -152,6 +178,28 @@ class VecCore:
                 and math.isfinite(nis):
             return tuple(xv.tolist()), tuple(Pn[_IU].tolist()), False, nis, n_oom, n_gated
         status[idx] = REJECTED
+        self.n_iter = 0
+        return x, p, True, math.nan, n_oom, n_gated
+
+    def _iterated(self, x: tuple[float, ...], p: tuple[float, ...], y: FloatArray,
+                  idx: NDArray[np.intp], n_oom: int, n_gated: int
+                  ) -> tuple[tuple[float, ...], tuple[float, ...], bool, float, int, int]:
+        """The iterated update (:func:`~.iekf.iterated_update`) over the sensors ``idx``."""
+        assert self._ivec is not None
+        H0 = np.zeros((idx.size, 5))
+        H0[:, _COLS] = self.H3[idx]
+        try:
+            xv, Pn, nis, n_iter = iterated_update(
+                np.asarray(x), np.asarray(p)[_FULL], y[idx], self.R[idx], self.h[idx], H0,
+                self._ivec.measure_used(idx), self.iterations, self.tol_mm)
+        except np.linalg.LinAlgError:
+            xv, Pn, nis, n_iter = np.asarray(x), np.full((5, 5), np.nan), math.nan, 0
+        if np.isfinite(xv).all() and np.isfinite(Pn).all() and (np.diag(Pn) > 0.0).all() \
+                and math.isfinite(nis):
+            self.n_iter = n_iter
+            return tuple(xv.tolist()), tuple(Pn[_IU].tolist()), False, nis, n_oom, n_gated
+        self.status[idx] = REJECTED
+        self.n_iter = 0
         return x, p, True, math.nan, n_oom, n_gated
 
 

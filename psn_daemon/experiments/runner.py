@@ -73,14 +73,15 @@ class RunResult:
 
 def with_tuning(cfg: PsnConfig, tuning: str) -> PsnConfig:
     """The config with its filter tuning: ``default`` (as configured) or ``paper`` (Sec. 3:
-    Q = diag(1, 2, 0.1, 0.5, 0.001) per step at 1 kHz, R = I mV², no gate; x0, P0 kept)."""
+    Q = diag(1, 2, 0.1, 0.5, 0.001) per step at 1 kHz, R = I mV², no gate, and the paper's
+    plain EKF update, eq. (5), i.e. ``update.iterations = 1``; x0, P0 kept)."""
     if tuning == "default":
         return cfg
     if tuning != "paper":
         raise ValueError(f"unknown tuning {tuning!r}; expected one of {', '.join(TUNINGS)}")
     q = ProcessNoise(model="per_step", per_step=PAPER_Q_PER_STEP, step_rate_hz=PAPER_STEP_RATE_HZ)
     filt = dataclasses.replace(cfg.filter, process_noise=q, r=(PAPER_R,) * len(cfg.sensors),
-                               gate_mahalanobis2=None, preset="paper")
+                               gate_mahalanobis2=None, preset="paper", update_iterations=1)
     return dataclasses.replace(cfg, filter=filt)
 
 

@@ -1,0 +1,116 @@
+"""The iterated measurement update (IEKF, Bell & Cathey 1993), shared by all three EKF paths.
+
+The paper's update, eq. (5), is one Gauss–Newton step on the MAP cost of prior and
+measurements,
+
+    J(x) = (x - x_p)^T P_p^-1 (x - x_p) + (y - h(x))^T R^-1 (y - h(x)),
+
+linearised at the prior ``x_p``. When ``H P H^T >> R`` (a large, honest P0) that step is nearly
+the full Gauss–Newton step, and with h ~ 1/d² (eq. (1)) it can jump from 20 mm off straight out
+of the model's domain (|u| >= r for every sensor), where the filter then stays lost.
+
+:func:`iterated_update` iterates instead: at iterate ``x_i`` (``x_0 = x_p``), with ``h_i, H_i``
+of eq. (4) evaluated there,
+
+    K_i = P_p H_i^T (H_i P_p H_i^T + R)^-1,
+    x_gn = x_p + K_i (y - h_i - H_i (x_p - x_i))          (Bell & Cathey's eq. for x_{i+1}),
+
+and takes ``x_{i+1} = x_i + alpha (x_gn - x_i)`` with ``alpha = 1, 1/2, 1/4, ...``: the first
+alpha at which every used sensor is still in the model's domain and ``J`` did not increase.
+It stops when a step moves the position (q1, q2) by less than ``tol_mm``, when no such alpha is
+left above that tolerance, or after ``iterations`` steps. The first step with ``alpha = 1`` is
+the plain EKF's ``x``. The covariance is the Joseph form of eq. (5) at the last linearisation
+point (the final iterate): ``P = (I - K H) P_p (I - K H)^T + K R K^T`` with ``K, H`` there.
+
+Callers pass the sensors already chosen at the prior (with a sample, in model, in gate); the
+set stays fixed over the iterations. ``iterations == 1`` is never routed here: the paths keep
+their plain eq. (5) code, so that setting is the paper's filter bit for bit.
+Units: mm, mm/s, dimensionless lambda; signals mV, R mV².
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: ``meas(x) -> (h, H)`` over the used sensors at state ``x`` (shape (5,)): h (k,) mV, H (k, 5);
+#: None when any of them is outside the model's domain there.
+MeasureFn = Callable[[FloatArray], "tuple[FloatArray, FloatArray] | None"]
+
+
+def iterated_update(x_p: FloatArray, P_p: FloatArray, y: FloatArray, r: FloatArray,
+                    h0: FloatArray, H0: FloatArray, meas: MeasureFn, iterations: int,
+                    tol_mm: float) -> tuple[FloatArray, FloatArray, float, int]:
+    """IEKF update of the prior ``(x_p, P_p)`` with the used sensors' signals ``y`` (mV).
+
+    :param r: their measurement variances (the diagonal of R), mV².
+    :param h0, H0: h and H (k, 5) at ``x_p`` (already computed by the caller).
+    :param meas: h and H at another state (see :data:`MeasureFn`).
+    :param iterations: the most Gauss–Newton steps (>= 1).
+    :param tol_mm: stop when a step moves (q1, q2) by less than this, mm.
+    :returns: ``(x, P, nis, n_iterations)``; ``nis`` is ``nu^T S^-1 nu`` at the prior, as in the
+        plain EKF. Any of them may be non-finite (the caller's guard rejects such an update).
+    :raises numpy.linalg.LinAlgError: when S or P_p is singular.
+    """
+    Pinv = np.linalg.inv(P_p)
+    rinv = 1.0 / r
+    nu0 = y - h0
+    x = x_p
+    h, H = h0, H0
+    e = y - h
+    J = float(e @ (rinv * e))           # the prior term is 0 at x_p
+    nis = math.nan
+    n = 0
+    while n < iterations:
+        PHt = P_p @ H.T
+        S = H @ PHt
+        S = 0.5 * (S + S.T)
+        S.flat[:: S.shape[0] + 1] += r
+        sol = np.linalg.solve(S, np.column_stack((PHt.T, nu0)) if n == 0 else PHt.T)
+        if n == 0:
+            nis = float(nu0 @ sol[:, 5])
+            K = sol[:, :5].T
+        else:
+            K = sol.T
+        x_gn = x_p + K @ (e - H @ (x_p - x))
+        dx = x_gn - x
+        n += 1
+        step = math.hypot(float(dx[0]), float(dx[2]))
+        if not math.isfinite(step) or not np.isfinite(dx).all():
+            break
+        alpha = 1.0
+        accepted = False
+        while True:
+            xt = x + alpha * dx
+            m = meas(xt)
+            if m is not None:
+                ht, Ht = m
+                et = y - ht
+                d = xt - x_p
+                Jt = float(d @ Pinv @ d + et @ (rinv * et))
+                if Jt <= J:
+                    accepted = True
+                    break
+            alpha *= 0.5
+            if alpha * step < tol_mm:
+                break
+        if not accepted:
+            break                        # no descent left above the tolerance: x is final
+        x, h, H, e, J = xt, ht, Ht, et, Jt
+        if alpha * step < tol_mm:
+            break
+    # Joseph form of eq. (5) at the last linearisation point (the final iterate).
+    PHt = P_p @ H.T
+    S = H @ PHt
+    S = 0.5 * (S + S.T)
+    S.flat[:: S.shape[0] + 1] += r
+    K = np.linalg.solve(S, PHt.T).T
+    IKH = np.eye(5) - K @ H
+    P = IKH @ P_p @ IKH.T + (K * r) @ K.T
+    P = 0.5 * (P + P.T)
+    return x, P, nis, n

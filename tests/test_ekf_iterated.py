@@ -1,0 +1,234 @@
+"""The iterated update (IEKF, Bell & Cathey 1993; ``filter.update``) in all three EKF paths.
+
+- ``iterations: 1`` (the default) is the paper's eq. (5) bit for bit.
+- The fast paths (scalar and vector) agree with the reference :class:`Ekf` to 1e-9 over long
+  messy runs, iteration counts and counters included.
+- From an honest P0 20-25 mm off, the plain EKF's first step leaves the model's domain; the
+  iterated one stays inside and lands near the truth, without raising the MAP cost.
+- At convergence the iterate is a stationary point of the MAP cost, and P is the Joseph form at
+  the final iterate.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_ekf_fast import _assert_same, _messy_run
+
+from psn_daemon.config import load_config
+from psn_daemon.config.loader import loads_config
+from psn_daemon.errors import ConfigError
+from psn_daemon.estimation.ekf import Ekf
+from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
+from psn_daemon.estimation.iekf import iterated_update
+from psn_daemon.model.layouts import fan_config, signals_for
+from psn_daemon.model.measurement import SensorArray, measure
+
+ROOT = Path(__file__).resolve().parent.parent
+PSN4 = load_config(ROOT / "config" / "psn4.yaml")
+TRUTH = np.array([5.0, 0.0, 70.0, 0.0, 1.0])
+X0_FAR = np.array([-16.0, 0.0, 95.0, 0.0, 0.6])           # Sec. 4.1's start: 21 and 25 mm off
+
+
+def _cfg(iterations: int, **over: object):  # type: ignore[no-untyped-def]
+    import dataclasses
+    f = dataclasses.replace(PSN4.filter, update_iterations=iterations, **over)
+    return dataclasses.replace(PSN4, filter=f)
+
+
+def _map_cost(x: np.ndarray, xp: np.ndarray, Pp: np.ndarray, y: np.ndarray,
+              arr: SensorArray) -> float:
+    mm = measure(x, arr)
+    assert mm.valid.all()
+    e = y - mm.h
+    d = x - xp
+    return float(d @ np.linalg.solve(Pp, d) + e @ e)     # R = I mV²
+
+
+def test_one_iteration_is_the_plain_ekf_bit_for_bit() -> None:
+    cfg, t, y = _messy_run(4, 800, seed=5, gate=9.0)
+    assert cfg.filter.update_iterations == 1                 # the default
+    import dataclasses
+    cfg1 = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, update_iterations=1,
+                                                               update_tol_mm=0.5))
+    for a, b in ((Ekf(cfg), Ekf(cfg1)), (FastEkf(cfg, "scalar"), FastEkf(cfg1, "scalar")),
+                 (FastEkf(cfg, "vector"), FastEkf(cfg1, "vector"))):
+        for k in range(len(t)):
+            ra, rb = a.step(float(t[k]), y[k]), b.step(float(t[k]), y[k])
+            assert np.array_equal(ra.x, rb.x) and np.array_equal(ra.P, rb.P)
+            assert rb.iterations == (1 if rb.n_used else 0)
+
+
+@pytest.mark.parametrize(("m", "mode", "gate"), [
+    (4, "scalar", None), (4, "scalar", 9.0), (7, "scalar", 16.0), (4, "vector", 9.0),
+    (40, "vector", None), (40, "scalar", 12.0),
+])
+def test_fast_iterated_matches_reference_step_by_step_over_messy_run(
+        m: int, mode: str, gate: float | None) -> None:
+    """Every kind of trouble (missing, inf, gaps, gating, out of model, lambda driven towards
+    0 by the excursion). The fast filter is re-synced to the reference's posterior after each
+    step, so each step's update is compared from the same prior: in the degenerate stretches
+    of this run (lambda ~ 1e-5, iterates at the domain's edge where dtheta/du -> inf) a
+    free-running comparison amplifies rounding past 1e-9 (see the next test for free runs)."""
+    seed = m + 7 + (0 if gate is None else 1)
+    over: dict[str, object] = {"max_gap_s": 0.05, "update": {"iterations": 5, "tol_mm": 1e-4}}
+    if gate is not None:
+        over["gate_mahalanobis2"] = gate
+    _, t, y = _messy_run(m, 1200, seed=seed, gate=gate)
+    cfg = fan_config(m, seed=seed, filter_overrides=over)
+    assert cfg.filter.update_iterations == 5
+    ref, fast = Ekf(cfg), FastEkf(cfg, mode=mode)  # type: ignore[arg-type]
+    hist = np.zeros(6, dtype=int)
+    out = StepOut(m)
+    twin = FastEkf(cfg, mode=mode)  # type: ignore[arg-type]
+    for k in range(len(t)):
+        a = ref.step(float(t[k]), y[k])
+        b = fast.step(float(t[k]), y[k])
+        _assert_same(b, a, k)
+        assert b.iterations == a.iterations, k
+        o = twin.step_into(float(t[k]), y[k], out)
+        assert np.array_equal(o.x, b.x) and np.array_equal(o.P, b.P)
+        assert o.iterations == b.iterations
+        hist[a.iterations] += 1
+        for f in (fast, twin):
+            f.reset(x0=a.x, P0=a.P)
+            f.t = ref.t
+    for name in ("n_out_of_model", "n_gated", "n_rejected"):
+        assert getattr(fast, name) == getattr(ref, name), name
+    assert hist[0] > 0 and hist[2:].sum() > 0             # no-update steps and real iterations
+    assert ref.n_out_of_model > 0 and ref.n_resets == 2
+
+
+@pytest.mark.parametrize("mode", ["scalar", "vector"])
+@pytest.mark.parametrize("key", ["4.1", "4.2", "4.3"])
+def test_fast_iterated_matches_reference_free_running_on_the_paper_experiments(
+        key: str, mode: str) -> None:
+    """psn4's default (iterated) filter over 1.5 s of each paper experiment, from its far
+    start (the big first iterated updates, then the steady state): x, P, NIS, S to 1e-9."""
+    from psn_daemon.experiments.paper import EXPERIMENTS, SCENARIO_DIR
+    from psn_daemon.sim import World, load_scenario
+
+    ex = EXPERIMENTS[key]
+    sc = load_scenario(SCENARIO_DIR / ex.scenario)
+    w = World(sc, PSN4)
+    t = np.arange(1500) * 1e-3
+    y = w.sample(t[:, None], np.random.default_rng(sc.seed))
+    ref, fast = Ekf(PSN4), FastEkf(PSN4, mode=mode)  # type: ignore[arg-type]
+    for f in (ref, fast):
+        f.reset(x0=np.array(ex.x0))
+    n_iter = 0
+    for k in range(t.size):
+        a = ref.step(float(t[k]), y[k])
+        b = fast.step(float(t[k]), y[k])
+        _assert_same(b, a, k)
+        assert b.iterations == a.iterations, k
+        n_iter += a.iterations
+    assert n_iter > 1.5 * t.size                          # it really iterated
+
+
+def test_first_update_from_20_mm_off_stays_in_the_domain() -> None:
+    arr = SensorArray.from_config(PSN4)
+    y = measure(TRUTH, arr).h
+    plain, it = Ekf(_cfg(1)), Ekf(_cfg(5))
+    for f in (plain, it):
+        f.reset(x0=X0_FAR)
+    assert np.diag(plain.P)[[0, 2]].tolist() == [400.0, 400.0]
+    rp = plain.step(0.0, y)
+    # The paper's single step overshoots out of the model's domain: lost from then on.
+    assert not measure(rp.x, arr).valid.any()
+    assert plain.step(0.001, y).n_used == 0
+    ri = it.step(0.0, y)
+    assert ri.n_used == 4 and 2 <= ri.iterations <= 5
+    assert math.hypot(ri.x[0] - TRUTH[0], ri.x[2] - TRUTH[2]) < 1.0
+    assert abs(ri.x[4] - 1.0) < 0.05
+    assert _map_cost(ri.x, X0_FAR, ri.P_prior, y, arr) < _map_cost(X0_FAR, X0_FAR, ri.P_prior, y, arr)
+    assert measure(ri.x, arr).valid.all() and it.step(0.001, y).n_used == 4
+
+
+def test_converged_iterate_is_the_map_point_and_P_is_joseph_there() -> None:
+    arr = SensorArray.from_config(PSN4)
+    rng = np.random.default_rng(1)
+    y = measure(TRUTH, arr).h + rng.standard_normal(4)
+    xp = np.array([2.0, 0.0, 76.0, 0.0, 0.9])
+    Pp = np.diag([400.0, 400.0, 400.0, 400.0, 0.25])
+    m0 = measure(xp, arr)
+    r = np.ones(4)
+
+    def meas(x: np.ndarray):  # type: ignore[no-untyped-def]
+        mm = measure(x, arr)
+        return (mm.h, mm.H) if mm.valid.all() else None
+
+    x, P, nis, n = iterated_update(xp, Pp, y, r, m0.h, m0.H, meas, 50, 1e-9)
+    assert n < 50
+    mx = measure(x, arr)
+    grad = np.linalg.solve(Pp, x - xp) - mx.H.T @ (y - mx.h)
+    assert np.abs(grad).max() < 1e-6 * np.abs(mx.H.T @ (y - mx.h)).max(initial=1.0)
+    H = mx.H
+    S = H @ Pp @ H.T + np.diag(r)
+    K = Pp @ H.T @ np.linalg.inv(S)
+    A = np.eye(5) - K @ H
+    np.testing.assert_allclose(P, A @ Pp @ A.T + K @ K.T, rtol=1e-9, atol=1e-12)
+    S0 = m0.H @ Pp @ m0.H.T + np.eye(4)
+    nu0 = y - m0.h
+    assert nis == pytest.approx(float(nu0 @ np.linalg.solve(S0, nu0)), rel=1e-12)
+
+
+def test_cost_never_increases_and_iterations_are_bounded() -> None:
+    """Over a noisy approach from far off, each iterated update lowers the MAP cost of its own
+    prior and measurements, within ``iterations`` linearisations."""
+    cfg = _cfg(4, update_tol_mm=1e-6)
+    arr = SensorArray.from_config(cfg)
+    f = Ekf(cfg)
+    f.reset(x0=X0_FAR)
+    rng = np.random.default_rng(3)
+    t = np.arange(300) * 1e-3
+    xs = np.tile(TRUTH, (t.size, 1))
+    ys = signals_for(cfg, xs, rng=rng)
+    for k in range(t.size):
+        r = f.step(float(t[k]), ys[k])
+        assert 1 <= r.iterations <= 4 and r.n_used == 4
+        assert (_map_cost(r.x, r.x_prior, r.P_prior, ys[k], arr)
+                <= _map_cost(r.x_prior, r.x_prior, r.P_prior, ys[k], arr))
+
+
+@pytest.mark.parametrize("mode", ["plain", "scalar", "vector"])
+def test_garbage_never_makes_nan_with_iterations(mode: str) -> None:
+    cfg = _cfg(5)
+    f = Ekf(cfg) if mode == "plain" else FastEkf(cfg, mode=mode)  # type: ignore[arg-type]
+    arr = SensorArray.from_config(cfg)
+    y = measure(TRUTH, arr).h
+    for k, bad in enumerate((1e300, -1e300, 1e-300, 0.0, 5e3, 1e308, -5.0)):
+        f.step(k * 1e-3, np.full(4, bad))
+        f.step(k * 1e-3 + 5e-4, y)
+        assert np.isfinite(f.x).all() and np.isfinite(f.P).all() and (np.diag(f.P) > 0).all()
+
+
+_BASE = (ROOT / "config" / "psn4.yaml").read_text()
+
+
+@pytest.mark.parametrize(("snippet", "key", "msg"), [
+    ("  update: {iterations: 0}\n", "filter.update.iterations", "integer >= 1"),
+    ("  update: {iterations: 2.5}\n", "filter.update.iterations", "expected an integer"),
+    ("  update: {tol_mm: -1}\n", "filter.update.tol_mm", "> 0.0"),
+    ("  update: {iterations: 3, tol: 1}\n", "filter.update.tol", "unknown key"),
+    ("  update: 5\n", "filter.update", "expected a mapping"),
+    ("  reacquire_after: 0\n", "filter.reacquire_after", "integer >= 1"),
+])
+def test_update_and_reacquire_keys_are_validated(snippet: str, key: str, msg: str) -> None:
+    text = _BASE.replace("  update:\n    iterations: 5\n    tol_mm: 1.0e-3\n", "")
+    text = text.replace("  reacquire_after: 200\n", "") + snippet
+    with pytest.raises(ConfigError) as ei:
+        loads_config(text, base_dir=ROOT / "config")
+    assert key in str(ei.value) and msg in str(ei.value)
+
+
+def test_update_defaults_and_null_reacquire() -> None:
+    text = _BASE.replace("  update:\n    iterations: 5\n    tol_mm: 1.0e-3\n", "")
+    text = text.replace("  reacquire_after: 200\n", "  reacquire_after: null\n")
+    f = loads_config(text, base_dir=ROOT / "config").filter
+    assert (f.update_iterations, f.update_tol_mm, f.reacquire_after) == (1, 1e-3, None)
+    assert (PSN4.filter.update_iterations, PSN4.filter.update_tol_mm,
+            PSN4.filter.reacquire_after) == (5, 1e-3, 200)
