@@ -33,8 +33,6 @@ log = logging.getLogger(__name__)
 _LEN = struct.Struct("<Q")
 #: at most this many slices are merged into one write
 MAX_COALESCE = 64
-#: niceness added to the logger process (its gRPC server and web viewer included)
-NICE = 10
 
 
 def send_frame(fd: int, obj: Any) -> None:
@@ -155,13 +153,23 @@ class LoggerProcess:
         os.close(self._r)
 
 
+def _background() -> None:
+    """Make this process (and the threads rerun starts later, which inherit it) background
+    work: SCHED_IDLE runs it only on otherwise idle CPU time, so on a busy machine the daemon's
+    loop never waits for the logger (the logger lags instead; its backlog is bounded and
+    counted). Falls back to nice +19 where SCHED_IDLE is not available."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # type: ignore[attr-defined]
+    except (AttributeError, OSError):
+        with contextlib.suppress(OSError):
+            os.nice(19)
+
+
 def child_main(in_fd: int, out_fd: int, level: int) -> int:
     """The logger process: open the recording, write batches until ``close`` or end of input."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
-    # Background work: on a busy machine the scheduler should favour the daemon's loop.
-    with contextlib.suppress(OSError):
-        os.nice(NICE)
+    _background()
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from psn_daemon.viz.batch import merge
     from psn_daemon.viz.recording import Recording
