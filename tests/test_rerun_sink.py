@@ -303,3 +303,46 @@ def test_magnification_steps() -> None:
     assert geometry.magnification(ring * 0.3, 4.0) == 20
     assert geometry.magnification(ring * 0.5, 4.0) == 10
     assert geometry.magnification(ring * 0.0, 4.0) == 1
+
+
+def test_web_viewer_is_served_on_loopback(cfg: PsnConfig) -> None:
+    import urllib.request
+
+    web = _free_port()
+    lines: list[str] = []
+    sink = RerunSink(RerunConfig(port=0, web_viewer_port=web), cfg, announce=lines.append)
+    try:
+        sink.wait_ready()
+        assert sink.web_url is not None and sink.web_url.startswith(f"http://127.0.0.1:{web}/?url=")
+        assert any(f"web viewer at {sink.web_url}" in s for s in lines)
+        body = b""
+        end = time.monotonic() + 20
+        while time.monotonic() < end and not body:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=2) as r:
+                    body = r.read()
+            except OSError:
+                time.sleep(0.2)
+        assert b"<html" in body.lower() or b"<!doctype" in body.lower()
+        with socket.socket() as s:                                   # loopback only
+            s.settimeout(1)
+            other = [a for a in socket.gethostbyname_ex(socket.gethostname())[2] if not a.startswith("127.")]
+            if other:
+                assert s.connect_ex((other[0], web)) != 0
+    finally:
+        sink.close()
+    with socket.socket() as s:                                       # stopped with the sink
+        assert s.connect_ex(("127.0.0.1", web)) != 0
+
+
+def test_busy_web_port_keeps_the_rest(tmp_path: Path, cfg: PsnConfig) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        sink = RerunSink(RerunConfig(rrd=str(tmp_path / "w.rrd"), port=0,
+                                     web_viewer_port=busy.getsockname()[1]), cfg, announce=lambda s: None)
+        sink.wait_ready()
+        assert sink.url is not None and sink.web_url is None
+        assert any("web viewer" in p for p in sink.problems)
+        feed(sink, make_run(cfg, 10))
+        sink.close()

@@ -72,7 +72,15 @@ def free_port(bind: str) -> int:
 
 
 def rerun_binary() -> str:
-    """Path of the ``rerun`` CLI: next to this Python (the venv) first, then on PATH."""
+    """Path of the ``rerun`` viewer binary: the one inside the rerun-sdk wheel (``rerun_cli``)
+    first, since the venv's ``bin/rerun`` is a Python wrapper that starts it as a child (a
+    signal to the wrapper would leave the viewer running); then ``rerun`` on PATH."""
+    with contextlib.suppress(ImportError):
+        import rerun_cli
+
+        cand = Path(rerun_cli.__file__).parent / "rerun"
+        if cand.is_file() and os.access(cand, os.X_OK):
+            return str(cand)
     cand = Path(sys.executable).parent / "rerun"
     if cand.is_file() and os.access(cand, os.X_OK):
         return str(cand)
@@ -88,6 +96,13 @@ def has_display(env: dict[str, str] | None = None) -> bool:
     return any(e.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
 
 
+def _normal_priority(cmd: list[str]) -> list[str]:
+    """The logger process runs SCHED_IDLE (background work); a viewer someone looks at should
+    not inherit that: start it through util-linux's ``chrt --other 0`` where available."""
+    chrt = shutil.which("chrt")
+    return [chrt, "--other", "0", *cmd] if chrt else cmd
+
+
 def spawn_native_viewer(url: str) -> subprocess.Popen[bytes]:
     """Start a native viewer attached to the server at ``url``; returns at once.
 
@@ -97,7 +112,7 @@ def spawn_native_viewer(url: str) -> subprocess.Popen[bytes]:
     if not has_display():
         raise ViewerUnavailableError("no display (neither DISPLAY nor WAYLAND_DISPLAY is set)")
     exe = rerun_binary()
-    return subprocess.Popen([exe, "--connect", url], stdin=subprocess.DEVNULL,
+    return subprocess.Popen(_normal_priority([exe, "--connect", url]), stdin=subprocess.DEVNULL,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
 
@@ -111,7 +126,8 @@ def serve_web_viewer(bind: str, web_port: int, url: str) -> subprocess.Popen[byt
     check_port_free(bind, web_port)
     exe = rerun_binary()
     env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")}
-    return subprocess.Popen([exe, "--serve-web", "--bind", bind, "--web-viewer-port", str(web_port), url],
+    return subprocess.Popen(_normal_priority([exe, "--serve-web", "--bind", bind, "--web-viewer-port",
+                                              str(web_port), url]),
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, env=env, start_new_session=True)
 
