@@ -151,3 +151,22 @@ def test_psn4_layout_is_observable_over_the_working_range() -> None:
                            * np.array([1, 1, 0.01]), compute_uv=False)[-1]
              for q2 in np.arange(120.0, 130.0, 0.25))
     assert sv < 0.002
+
+
+def test_default_p0_is_honest_and_paper_tuning_is_the_plain_ekf() -> None:
+    """psn4's P0 states a 20 mm sigma on position (the experiments start 20-25 mm off) and
+    the default update iterates; the paper preset stays the paper's single eq. (5) update."""
+    f = CFG.filter
+    assert f.p0[0] >= 400.0 and f.p0[2] >= 400.0 and f.p0[4] == pytest.approx(0.25)
+    assert f.update_iterations > 1
+    assert with_tuning(CFG, "paper").filter.update_iterations == 1
+
+
+def test_plain_ekf_from_the_honest_p0_is_lost_and_the_iterated_one_is_not() -> None:
+    """Why the default iterates: from 4.1's start with P0 = 400 mm², the paper's single update
+    overshoots out of the model's domain at the first sample and never updates again."""
+    plain = run_experiment("4.1", cfg=CFG, tuning="paper", duration_s=0.2)
+    assert (plain.run.n_used[1:] == 0).all()
+    assert plain.run.position_error[-1] > 20.0
+    it = run_experiment("4.1", cfg=CFG, duration_s=0.2)
+    assert (it.run.n_used == 4).all() and it.run.position_error[0] < 1.0

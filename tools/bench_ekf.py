@@ -8,7 +8,11 @@ uses (``psn_daemon.model.measurement.measure``), and per step the same tau-depen
 The implementations take turns in rounds over the data so that machine noise hits all alike.
 
 Prints median and p99 per step (µs) and the ratios filterpy / psn. Targets: fast >= 5x filterpy
-at m = 4, never slower at m = 64.
+at m = 4, never slower at m = 64. The ``IEKF(5)`` rows are the same filters with the iterated
+update (``filter.update: {iterations: 5, tol_mm: 1e-3}``, psn4's default) on the same data, in
+its steady state (the first 10 % of the steps, including the convergence from x0, are
+dropped as warm-up, as for every row); the mean number of linearisations per step is printed
+below the table.
 
     .venv/bin/python tools/bench_ekf.py [--steps 2000] [--rounds 5] [--m 4 16 64]
     .venv/bin/python tools/bench_ekf.py --soak 1000000      # P symmetric and PD after 1e6 steps
@@ -73,23 +77,42 @@ def _filterpy(cfg: PsnConfig) -> Stepper:
     return step
 
 
-def _steppers(cfg: PsnConfig) -> dict[str, Stepper]:
+#: the iterated update of psn4's default filter
+IEKF_UPDATE = {"iterations": 5, "tol_mm": 1e-3}
+
+
+def _steppers(cfg: PsnConfig, cfg_it: PsnConfig, iters: list[int]) -> dict[str, Stepper]:
     plain = Ekf(cfg)
     fast = FastEkf(cfg)
     fast_full = FastEkf(cfg)
     out = StepOut(len(cfg.sensors))
+    plain_it = Ekf(cfg_it)
+    fast_it = FastEkf(cfg_it)
+    out_it = StepOut(len(cfg.sensors))
+
+    def fast_iterated(t: float, y: np.ndarray) -> object:
+        fast_it.step_into(t, y, out_it)
+        iters.append(out_it.iterations)
+        return out_it
+
     return {
         "filterpy": _filterpy(cfg),
         "plain": plain.step,
         f"fast[{fast.mode}].step_into": lambda t, y: fast.step_into(t, y, out),
         f"fast[{fast.mode}].step": fast_full.step,
+        "plain IEKF(5)": plain_it.step,
+        f"fast[{fast.mode}] IEKF(5).step_into": fast_iterated,
     }
 
 
-def bench(m: int, steps: int, rounds: int) -> dict[str, np.ndarray]:
+def bench(m: int, steps: int, rounds: int) -> tuple[dict[str, np.ndarray], float]:
+    """Per-step times (µs, warm) of every implementation, and the IEKF's mean linearisations
+    per step over the same warm steps."""
     cfg = fan_config(m)
+    cfg_it = fan_config(m, filter_overrides={"update": IEKF_UPDATE})
     t, y, _ = synthetic_signals(cfg, steps * rounds, seed=m)
-    steppers = _steppers(cfg)
+    iters: list[int] = []
+    steppers = _steppers(cfg, cfg_it, iters)
     times: dict[str, list[float]] = {k: [] for k in steppers}
     clock = time.perf_counter_ns
     for r in range(rounds):
@@ -101,7 +124,8 @@ def bench(m: int, steps: int, rounds: int) -> dict[str, np.ndarray]:
                 t0 = clock()
                 step(tk, yk)
                 acc.append(clock() - t0)
-    return {k: np.asarray(v[steps // 10:]) * 1e-3 for k, v in times.items()}   # µs, warm
+    mean_it = float(np.mean(iters[steps // 10:]))
+    return {k: np.asarray(v[steps // 10:]) * 1e-3 for k, v in times.items()}, mean_it   # µs
 
 
 def soak(n: int, m: int = 4) -> int:
@@ -144,16 +168,17 @@ def main(argv: list[str] | None = None) -> int:
     # p99 is sensitive to other processes on the machine (the medians much less): show the load.
     print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; "
           f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
-    print(f"{'m':>3} {'implementation':<26} {'median µs':>10} {'p99 µs':>9} "
+    print(f"{'m':>3} {'implementation':<32} {'median µs':>10} {'p99 µs':>9} "
           f"{'filterpy/this (median)':>23} {'(p99)':>7}")
     for m in a.m:
-        res = bench(m, a.steps, a.rounds)
+        res, mean_it = bench(m, a.steps, a.rounds)
         fp = res["filterpy"]
         fp_med, fp_p99 = float(np.median(fp)), float(np.percentile(fp, 99))
         for name, v in res.items():
             med, p99 = float(np.median(v)), float(np.percentile(v, 99))
-            print(f"{m:>3} {name:<26} {med:>10.1f} {p99:>9.1f} {fp_med / med:>22.2f}x "
+            print(f"{m:>3} {name:<32} {med:>10.1f} {p99:>9.1f} {fp_med / med:>22.2f}x "
                   f"{fp_p99 / p99:>6.2f}x")
+        print(f"{m:>3} IEKF(5): {mean_it:.2f} linearisations of h per step on average")
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
     return 0
 

@@ -47,7 +47,7 @@ from psn_daemon.estimation.ekf import (
     _step_tau,
 )
 from psn_daemon.estimation.fast_vec import _COLS, _FULL, _FULL33, _IU, VecCore
-from psn_daemon.estimation.iekf import iterated_update
+from psn_daemon.estimation.iekf import MeasureFn, iterated_update
 
 #: Up to this many sensors the scalar path is faster than the numpy one (measured crossover
 #: ~50 with tools/bench_ekf.py --m 32 48 64; pure Python also has the steadier p99).
@@ -98,8 +98,8 @@ class FastEkf:
         self._vec = VecCore(cfg) if mode == "vector" else None
         self._iters = f.update_iterations
         self._tol_mm = f.update_tol_mm
-        #: h and H at the iterates of the scalar path's iterated update (numpy, batch)
-        self._ivec = VecCore(cfg, _scratch=True) if mode == "scalar" and self._iters > 1 else None
+        #: the scalar path runs the iterated update (numpy, batch) when more than 1 iteration
+        self._ivec: bool = mode == "scalar" and self._iters > 1
         self._n_iter = 0
         self.n_out_of_model = 0
         self.n_gated = 0
@@ -346,7 +346,7 @@ class FastEkf:
             self._nis = math.nan
             self._n_iter = 0
             return False, n_oom, n_gated
-        if self._ivec is not None:
+        if self._ivec:
             return self._iterated(y, cand, n_oom, n_gated)
         self._n_iter = 1
         # Pass 2: sequential scalar updates, each in Joseph form.
@@ -437,12 +437,55 @@ class FastEkf:
         self._n_iter = 0
         return True, n_oom, n_gated
 
+    def _measure_used(self, cand: list[int]) -> MeasureFn:
+        """``meas(x) -> (h, H)`` of eq. (4) over the sensors ``cand`` (the same arithmetic as
+        pass 1 of :meth:`_update`, in Python floats), None when any is out of model at ``x``."""
+        r = self._r
+        rr = r * r
+        sens = [self._sensors[i] for i in cand]
+        k = len(cand)
+
+        def meas(x: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+            X0, X2, X4 = float(x[0]), float(x[2]), float(x[4])
+            hs: list[float] = []
+            rows: list[tuple[float, float, float, float, float]] = []
+            for sx, sy, ca, sa, b1, b2, b3, b4, _rv in sens:
+                dx = X0 - sx
+                dy = X2 - sy
+                u = -sa * dx + ca * dy
+                w = ca * dx + sa * dy
+                if not (-r < u < r and -_INF < w < _INF):
+                    return None
+                root2 = rr - u * u
+                if not root2 > 0.0:
+                    return None
+                root = math.sqrt(root2)
+                base = w - root + b4
+                if not base > 0.0:
+                    return None
+                try:
+                    g = b1 * base ** (-b2)
+                except OverflowError:
+                    return None
+                bt = b3 * math.asin(u / r)
+                c = math.cos(bt)
+                hh = X4 * g * c
+                dh_dd = -b2 * hh / base
+                dh_du = (-X4 * g * b3 * math.sin(bt)) * (1.0 / root) + dh_dd * (u / root)
+                H0 = dh_du * -sa + dh_dd * ca
+                H2 = dh_du * ca + dh_dd * sa
+                H4 = g * c
+                if not abs(hh) + abs(H0) + abs(H2) + abs(H4) < _INF:
+                    return None
+                hs.append(hh)
+                rows.append((H0, 0.0, H2, 0.0, H4))
+            return np.array(hs), np.array(rows).reshape(k, 5)
+        return meas
+
     def _iterated(self, y: list[float], cand: list[int], n_oom: int, n_gated: int
                   ) -> tuple[bool, int, int]:
         """The iterated update (:func:`~.iekf.iterated_update`) over the sensors ``cand``,
         batch-wise in numpy; the same guard and counters as the sequential update."""
-        iv = self._ivec
-        assert iv is not None
         idx = np.array(cand, dtype=np.intp)
         hrow = self._hrow
         rows = np.array([hrow[i] for i in cand])           # (k, 4): h, dh/dq1, dh/dq2, dh/dlam
@@ -453,7 +496,7 @@ class FastEkf:
             try:
                 x, P, nis, n_iter = iterated_update(
                     np.array(xp), _unpack(pp), np.array(y)[idx], self.R_diag[idx], rows[:, 0],
-                    H0, iv.measure_used(idx), self._iters, self._tol_mm)
+                    H0, self._measure_used(cand), self._iters, self._tol_mm)
                 ok = (np.isfinite(x).all() and np.isfinite(P).all()
                       and (np.diag(P) > 0.0).all() and math.isfinite(nis))
             except np.linalg.LinAlgError:

@@ -17,10 +17,13 @@ of eq. (4) evaluated there,
 
 and takes ``x_{i+1} = x_i + alpha (x_gn - x_i)`` with ``alpha = 1, 1/2, 1/4, ...``: the first
 alpha at which every used sensor is still in the model's domain and ``J`` did not increase.
-It stops when a step moves the position (q1, q2) by less than ``tol_mm``, when no such alpha is
-left above that tolerance, or after ``iterations`` steps. The first step with ``alpha = 1`` is
-the plain EKF's ``x``. The covariance is the Joseph form of eq. (5) at the last linearisation
-point (the final iterate): ``P = (I - K H) P_p (I - K H)^T + K R K^T`` with ``K, H`` there.
+It stops when the Gauss–Newton step from ``x_i`` would move the position (q1, q2) by less than
+``tol_mm`` (``x_i`` is then the estimate; the sub-tolerance step is not taken), when no alpha
+is left above that tolerance, or after ``iterations`` linearisations. The first step with
+``alpha = 1`` is the plain EKF's ``x``. The covariance is the Joseph form of eq. (5) with the
+gain of the last linearisation point ``x_j`` (Bell & Cathey): ``P = (I - K_j H_j) P_p
+(I - K_j H_j)^T + K_j R K_j^T``. On convergence ``x_j`` is the estimate itself; with one
+linearisation this is exactly eq. (5).
 
 Callers pass the sensors already chosen at the prior (with a sample, in model, in gate); the
 set stays fixed over the iterations. ``iterations == 1`` is never routed here: the paths keep
@@ -66,23 +69,24 @@ def iterated_update(x_p: FloatArray, P_p: FloatArray, y: FloatArray, r: FloatArr
     J = float(e @ (rinv * e))           # the prior term is 0 at x_p
     nis = math.nan
     n = 0
-    while n < iterations:
+    while True:
+        # Gauss-Newton step linearised at x (Bell & Cathey): K at x, then x_gn.
         PHt = P_p @ H.T
         S = H @ PHt
         S = 0.5 * (S + S.T)
         S.flat[:: S.shape[0] + 1] += r
-        sol = np.linalg.solve(S, np.column_stack((PHt.T, nu0)) if n == 0 else PHt.T)
         if n == 0:
+            sol = np.linalg.solve(S, np.column_stack((PHt.T, nu0)))
             nis = float(nu0 @ sol[:, 5])
             K = sol[:, :5].T
         else:
-            K = sol.T
-        x_gn = x_p + K @ (e - H @ (x_p - x))
-        dx = x_gn - x
+            K = np.linalg.solve(S, PHt.T).T
+        H_lin = H
         n += 1
+        dx = x_p + K @ (e - H @ (x_p - x)) - x
         step = math.hypot(float(dx[0]), float(dx[2]))
-        if not math.isfinite(step) or not np.isfinite(dx).all():
-            break
+        if not step >= tol_mm or not np.isfinite(dx).all():
+            break                        # converged (or garbage, for the caller's guard)
         alpha = 1.0
         accepted = False
         while True:
@@ -102,15 +106,10 @@ def iterated_update(x_p: FloatArray, P_p: FloatArray, y: FloatArray, r: FloatArr
         if not accepted:
             break                        # no descent left above the tolerance: x is final
         x, h, H, e, J = xt, ht, Ht, et, Jt
-        if alpha * step < tol_mm:
+        if n >= iterations:
             break
-    # Joseph form of eq. (5) at the last linearisation point (the final iterate).
-    PHt = P_p @ H.T
-    S = H @ PHt
-    S = 0.5 * (S + S.T)
-    S.flat[:: S.shape[0] + 1] += r
-    K = np.linalg.solve(S, PHt.T).T
-    IKH = np.eye(5) - K @ H
+    # Joseph form of eq. (5) with the gain of the last linearisation (at H_lin).
+    IKH = np.eye(5) - K @ H_lin
     P = IKH @ P_p @ IKH.T + (K * r) @ K.T
     P = 0.5 * (P + P.T)
     return x, P, nis, n
