@@ -21,6 +21,7 @@ frame. Faults and what the loop does:
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
@@ -51,6 +52,22 @@ log = logging.getLogger(__name__)
 TICK_S = 0.1
 #: period of the ``on_status`` callback (the CLI's live status line), s
 STATUS_PERIOD_S = 0.5
+
+
+def freeze_heap() -> None:
+    """Collect once, then exempt everything alive from future garbage collections.
+
+    By the time the loop starts, the heap holds every imported module (numpy, scipy, yaml, the
+    sinks' libraries), the config and the sinks: some 40 000 container objects that live as long
+    as the process. Python's cyclic collector would still walk all of them in each full
+    (generation 2) collection, about 8 ms on the 2-core reference host, landing on whichever
+    frame triggered it: a latency spike and, at 1 kHz, a backlog of frames. After
+    :func:`gc.freeze` they sit in the permanent generation and a full collection walks only what
+    the loop allocated since (microseconds). Reference counting, which frees almost everything
+    the loop creates, is unaffected.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 class _Cancelled(Exception):  # noqa: N818 - control flow inside the loop, never escapes
@@ -141,6 +158,7 @@ class Daemon:
                     self._server = StatusServer(self.status_socket, self.snapshot)
                 except OSError as exc:
                     raise PsnError(f"cannot serve status at {self.status_socket}: {exc}") from exc
+            freeze_heap()
             while not self._stop:
                 try:
                     self._session()
@@ -163,6 +181,7 @@ class Daemon:
             raise
         finally:
             self.link_state = "stopped"
+            gc.unfreeze()  # an embedding process gets its heap back under normal collection
             self.notifier.notify(STOPPING=1, STATUS="stopping")
             if self._server is not None:
                 self._server.close()
