@@ -271,3 +271,42 @@ def test_sighup_reload_applies_filter_tuning_without_dropping_the_link(tmp_path:
     assert d.n_connects == 1 and d.n_handshakes == 1
     assert sum(1 for f in tap.flags if f & EstimateFlag.REINIT) == 1  # state carried over
     nothing_lost(d)
+
+
+def test_the_loop_runs_on_a_frozen_heap_and_gives_it_back_on_exit() -> None:
+    import gc
+
+    frozen: list[int] = []
+    with SimBoard(scenario(), fast=True) as board, \
+            running(make_config(), board.port) as (d, tap, out):
+        d.on_status = lambda doc: frozen.append(gc.get_freeze_count())
+        assert wait_for(lambda: len(tap.flags) > 200 and bool(frozen))
+    assert out.get("rc") == 0
+    # Everything alive at start-up (modules, config, sinks) was exempt from collections...
+    assert min(frozen) > 10_000
+    # ...and is under normal collection again once run() returned.
+    assert gc.get_freeze_count() == 0
+
+
+def test_run_command_limits_blas_to_one_thread() -> None:
+    """`psn-daemon run` switches every loaded OpenBLAS to one thread (numpy is imported while
+    the CLI builds its parser, before the command is known), and sets the variables for
+    libraries loaded later, unless the user chose a value."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = ("import json, os, numpy, scipy.linalg\n"
+            "from psn_daemon.cli.run import single_thread_blas\n"
+            "print(json.dumps([single_thread_blas(), os.environ['OMP_NUM_THREADS'],"
+            " os.environ['MKL_NUM_THREADS']]))\n")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    env["MKL_NUM_THREADS"] = "3"  # a user's choice is kept
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120, check=True)
+    libs, omp, mkl = json.loads(res.stdout)
+    assert libs and all(n == 1 for n in libs.values()), libs  # numpy's (and scipy's) copy
+    assert any("numpy" in p for p in libs)
+    assert omp == "1" and mkl == "3"

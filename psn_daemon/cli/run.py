@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import logging
 import math
+import os
 import signal
 import sys
 import time
@@ -29,6 +31,59 @@ HELP = "run the daemon: read the board, estimate, publish to the sinks (or --sim
 
 #: without a TTY, one status line per this many seconds
 PLAIN_STATUS_PERIOD_S = 5.0
+
+#: environment variables that size the native thread pools of BLAS/OpenMP libraries
+THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+#: (getter, setter) symbol pairs of OpenBLAS builds: numpy's and scipy's wheels each bundle one
+_OPENBLAS_SYMBOLS = (
+    ("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+    ("scipy_openblas_get_num_threads", "scipy_openblas_set_num_threads"),
+    ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+    ("openblas_get_num_threads", "openblas_set_num_threads"),
+)
+
+
+def single_thread_blas() -> dict[str, int]:
+    """Run BLAS/OpenMP on the calling thread only, for this process; returns, per OpenBLAS
+    library loaded, its thread count afterwards.
+
+    Why: the loop's numpy calls are tiny (5×5 covariances; at most 64×64 for the 64-sensor
+    filter) and cannot gain from threads; a BLAS that handed them to worker threads would make
+    each call wait for a worker to be scheduled, on a 2-core host whose other core is busy with
+    the board, the controller or other jobs, and spinning workers cost CPU. One thread makes
+    every call run to completion where it was made (docs/daemon.md, "Process settings").
+
+    The environment variables (:data:`THREAD_ENV`, unless the user set them) reach libraries
+    loaded from now on and child processes; the OpenBLAS copies already loaded (the CLI imports
+    numpy while it builds its parser, before ``run`` is known to be the command) are switched
+    through their ``*_set_num_threads`` entry points, to ``OPENBLAS_NUM_THREADS``.
+    """
+    for var in THREAD_ENV:
+        os.environ.setdefault(var, "1")
+    env = os.environ["OPENBLAS_NUM_THREADS"].strip()
+    want = int(env) if env.isdigit() and int(env) > 0 else 1
+    out: dict[str, int] = {}
+    try:
+        with open("/proc/self/maps") as f:
+            fields = [line.split() for line in f]
+    except OSError:  # not Linux: the environment variables are all we can do
+        return out
+    paths = sorted({fl[5] for fl in fields if len(fl) >= 6 and "openblas" in fl[5].lower()})
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get, put in _OPENBLAS_SYMBOLS:
+            getter, setter = getattr(lib, get, None), getattr(lib, put, None)
+            if getter is not None and setter is not None:
+                setter.argtypes = (ctypes.c_int,)
+                setter(want)
+                out[path] = int(getter())
+                break
+    if out:
+        log.debug("BLAS threads: %s", out)
+    return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -119,6 +174,7 @@ class StatusPrinter:
 
 
 def run(args: argparse.Namespace) -> int:
+    single_thread_blas()  # before any numpy work of the daemon; see its docstring
     from psn_daemon.config import load_config
     from psn_daemon.config.board import board_config
     from psn_daemon.daemon.runner import Daemon
