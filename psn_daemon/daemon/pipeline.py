@@ -71,6 +71,12 @@ NIS_ALPHA = 1.0 / 200.0
 NIS_BURN_IN = 500
 
 
+def _implements(sink: object, hook: str) -> bool:
+    """Whether ``sink`` has its own ``hook`` (not :class:`Sink`'s no-op)."""
+    f = getattr(sink, hook, None)
+    return f is not None and getattr(f, "__func__", f) is not getattr(Sink, hook)
+
+
 def _make_ekf(cfg: PsnConfig) -> Any:
     """The fast drop-in EKF (scalar path for few sensors, numpy for many)."""
     return make_ekf(cfg, fast=True)
@@ -101,6 +107,9 @@ class Pipeline:
         self.latency = LatencyRing()
         self.sinks: tuple[Sink, ...] = tuple(sinks)
         self._detail_sinks = tuple(s for s in self.sinks if s.wants_detail)
+        #: sinks that implement on_raw / on_truth: the base class's no-op is not called per frame
+        self._raw_sinks = tuple(s for s in self.sinks if _implements(s, "on_raw"))
+        self._truth_sinks = tuple(s for s in self.sinks if _implements(s, "on_truth"))
         #: health stamped on each estimate; the live loop's monitor sets it
         self.health = Health.OK
         self.info: Info | None = None
@@ -226,7 +235,7 @@ class Pipeline:
         return out
 
     def _frame(self, wire: bytes, t_host_ns: int, out: list[Estimate]) -> None:
-        for s in self.sinks:
+        for s in self._raw_sinks:
             try:
                 s.on_raw(wire, t_host_ns)
             except Exception as exc:
@@ -255,10 +264,10 @@ class Pipeline:
                 out.append(est)
         elif type(msg) is SimTruth:
             c.truth += 1
-            if self.sinks:
+            if self._truth_sinks:
                 x = np.array((msg.q1, msg.q1_dot, msg.q2, msg.q2_dot, msg.lam))
                 t_us = self._unwrap_other(msg.t_us)
-                for s in self.sinks:
+                for s in self._truth_sinks:
                     try:
                         s.on_truth(t_us, x)
                     except Exception as exc:

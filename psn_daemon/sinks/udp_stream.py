@@ -18,6 +18,7 @@ import logging
 import socket
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -35,21 +36,30 @@ _U64 = 0xFFFFFFFFFFFFFFFF
 
 
 class DatagramPacker:
-    """Packs estimates into one reusable 288-byte buffer (not thread-safe; one per sender)."""
+    """Packs estimates into one reusable 288-byte buffer (not thread-safe; one per sender).
+
+    The header is one ``struct.pack_into``; x, P and nis are three copies into a float64 view of
+    the buffer's tail (cheaper than passing 31 floats through ``struct``). ``flags`` and
+    ``health`` go through ``int()`` before masking: ``&`` on an ``IntFlag`` builds a new flag
+    member, ten times the cost of the int operation.
+    """
 
     def __init__(self) -> None:
         self.buf = bytearray(DATAGRAM.size)
         self._floats = np.frombuffer(self.buf, dtype="<f8", count=N_FLOATS, offset=FLOATS_OFFSET)
+        self._x = self._floats[0:5]
+        self._p = self._floats[5:30].reshape(5, 5)
+        self._head = partial(HEADER.pack_into, self.buf, 0, MAGIC, VERSION, DATAGRAM.size)
 
     def pack(self, est: Estimate, t_send_ns: int) -> bytearray:
         """Fill the buffer from ``est``; returns the buffer itself (valid until the next call)."""
-        HEADER.pack_into(self.buf, 0, MAGIC, VERSION, DATAGRAM.size, est.seq & _U32,
-                         int(est.flags) & 0xFFFF, int(est.health) & 0xFF, min(est.n_used, 255),
-                         est.t_board_us & _U64, est.t_host_ns & _U64, t_send_ns & _U64)
-        f = self._floats
-        f[0:5] = est.x
-        f[5:30] = est.P.reshape(25)
-        f[30] = est.nis
+        n_used = est.n_used
+        self._head(est.seq & _U32, int(est.flags) & 0xFFFF, int(est.health) & 0xFF,
+                   n_used if n_used < 255 else 255, est.t_board_us & _U64, est.t_host_ns & _U64,
+                   t_send_ns & _U64)
+        self._x[:] = est.x
+        self._p[:] = est.P
+        self._floats[30] = est.nis
         return self.buf
 
 
