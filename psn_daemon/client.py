@@ -21,7 +21,6 @@ This module is also the single definition of the datagram layout: the daemon's s
 from __future__ import annotations
 
 import logging
-import select
 import socket
 import struct
 import time
@@ -30,11 +29,10 @@ from dataclasses import dataclass
 from types import TracebackType
 
 import numpy as np
-from numpy.typing import NDArray
 
 from psn_daemon.config.stream import DEFAULT_STREAM_HOST, DEFAULT_STREAM_PORT
 from psn_daemon.errors import PsnError
-from psn_daemon.messages import EstimateFlag, Health
+from psn_daemon.messages import Estimate, EstimateFlag, Health
 
 log = logging.getLogger(__name__)
 
@@ -79,40 +77,20 @@ class StreamTimeoutError(PsnError, TimeoutError):
 
 
 @dataclass(frozen=True, eq=False)
-class StreamEstimate:
-    """One decoded datagram. Arrays are read-only.
+class StreamEstimate(Estimate):
+    """One decoded datagram: the daemon's :class:`~psn_daemon.messages.Estimate` (same fields,
+    units and ``t_board_s``; ``seq`` is the u32 on the wire; arrays are read-only), plus the
+    stream's own times and version.
 
-    :param seq: board sequence number of the frame (u32).
-    :param t_board_us: board time of the frame, µs.
-    :param t_host_ns: daemon's receive time of the frame, ns, ``time.monotonic_ns()`` clock.
-    :param t_send_ns: daemon's send time of this datagram, ns, same clock.
+    :param t_send_ns: daemon's send time of this datagram, ns, ``time.monotonic_ns()`` clock
+        (the clock of ``t_host_ns``).
     :param t_recv_ns: this client's receive time, ns, same clock (0 if not known).
-    :param x: state ``[q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]``, shape (5,).
-    :param P: covariance, shape (5, 5), in the squares of those units.
-    :param nis: normalised innovation squared (NaN when no sensor was used).
-    :param n_used: sensors used in the update.
-    :param health: daemon health.
-    :param flags: :class:`EstimateFlag` bits.
     :param version: format version of the datagram.
     """
 
-    seq: int
-    t_board_us: int
-    t_host_ns: int
     t_send_ns: int
     t_recv_ns: int
-    x: NDArray[np.float64]
-    P: NDArray[np.float64]
-    nis: float
-    n_used: int
-    health: Health
-    flags: EstimateFlag
     version: int = VERSION
-
-    @property
-    def t_board_s(self) -> float:
-        """Board time, s."""
-        return self.t_board_us * 1e-6
 
 
 def decode(data: bytes | bytearray | memoryview, t_recv_ns: int = 0) -> StreamEstimate:
@@ -163,6 +141,7 @@ class EstimateClient:
             self._sock.close()
             raise
         self._sock.setblocking(False)
+        self._timeout: float | None = 0.0  # the socket's timeout as last set (0: non-blocking)
         self._buf = bytearray(65536)
         self.port: int = self._sock.getsockname()[1]
         self.n_received = 0
@@ -194,16 +173,17 @@ class EstimateClient:
                 return
 
     def _recv_into(self, timeout_s: float | None) -> int | None:
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while True:
-            try:
-                return self._sock.recv_into(self._buf)
-            except BlockingIOError:
-                pass
-            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
-            ready, _, _ = select.select([self._sock], [], [], wait)
-            if not ready and deadline is not None and time.monotonic() >= deadline:
-                return None
+        # The wait happens inside the socket call: with a timeout set, CPython polls and
+        # receives in C (retrying EINTR with the time left), so no Python runs between the
+        # datagram's arrival and its receive, and a datagram already queued costs no exception.
+        t = None if timeout_s is None else max(0.0, timeout_s)
+        if t != self._timeout:
+            self._sock.settimeout(t)  # one ioctl, so only when it changes
+            self._timeout = t
+        try:
+            return self._sock.recv_into(self._buf)
+        except (TimeoutError, BlockingIOError):  # BlockingIOError: timeout 0, nothing queued
+            return None
 
     # -- lifecycle ----------------------------------------------------------------------------
 

@@ -81,3 +81,23 @@ def test_port_in_use_is_an_os_error_and_close_is_idempotent() -> None:
         with pytest.raises(OSError):
             EstimateClient(port=a.port)
         a.close()
+
+
+def test_timeout_zero_polls_none_waits_and_a_stream_estimate_is_an_estimate() -> None:
+    with EstimateClient(port=0) as c:
+        t0 = time.monotonic()
+        with pytest.raises(StreamTimeoutError):
+            c.recv(timeout_s=0)             # nothing queued: at once, not a BlockingIOError
+        with pytest.raises(StreamTimeoutError):
+            c.recv(timeout_s=-1.0)          # a deadline already past is the same
+        assert time.monotonic() - t0 < 0.1
+        _send(c.port, _datagram(7))
+        e = c.recv(timeout_s=None)          # blocking until it arrives
+        assert e.seq == 7
+        _send(c.port, _datagram(8))
+        time.sleep(0.05)
+        assert c.recv(timeout_s=0).seq == 8  # timeout 0 with a datagram queued returns it
+        # The decoded datagram is the daemon's Estimate plus the stream's own fields.
+        assert isinstance(e, Estimate)
+        assert e.t_board_s == 5 * 1e-6 and e.t_host_ns == 6 and e.version == 1
+        assert e.P.shape == (5, 5) and not e.P.flags.writeable
