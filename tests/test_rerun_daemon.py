@@ -4,6 +4,7 @@ leave a readable file; replay and experiments write the same view offline."""
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -153,3 +154,25 @@ def test_experiments_write_an_rrd_per_run(tmp_path: Path) -> None:
     assert n > 1000 and len(d[style.truth_path("q1")]["t"]) >= n // 5
     assert len(d[style.sensor_path("s1")]["t"]) == n and n_blueprints(files[0]) == 1
     assert any("offline run" in t[0] for t in d[style.EVENTS]["TextLog:text"])
+
+
+def test_bad_rerun_settings_never_stop_the_estimator(tmp_path: Path) -> None:
+    import socket
+
+    client = EstimateClient(port=0)
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = busy.getsockname()[1]
+        env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+        d = _daemon(["--config", str(_config(tmp_path, client.port)), "--sim", str(SCENARIO),
+                     "--duration", "2", "--rrd", str(blocker / "x.rrd"), "--rerun-serve", str(port),
+                     "--spawn-viewer"], env=env)
+        got = list(client.iter(timeout_s=5.0))
+        _, err = d.communicate(timeout=60)
+    assert d.returncode == 0, err[-3000:]
+    assert len(got) > 500                                          # the estimates flowed
+    assert "cannot record to" in err and f"cannot listen on 127.0.0.1:{port}" in err
+    assert "runs without rerun" in err
