@@ -18,9 +18,11 @@ Two implementations of one filter, chosen by the number of sensors m (:func:`mak
 - **vector** (large m): the batch update with numpy, using only H's three non-zero columns.
 
 With ``filter.update.iterations > 1`` both paths hand the sensors chosen at the prior to the
-iterated update of :mod:`~psn_daemon.estimation.iekf` (numpy, batch; h and H at the iterates
-from :meth:`~psn_daemon.estimation.fast_vec.VecCore.measure_used`), exactly as the reference
-:class:`~.ekf.Ekf` does. With 1 (the default) they run the plain eq. (5) code above.
+iterated update of :mod:`~psn_daemon.estimation.iekf` (numpy, batch), exactly as the reference
+:class:`~.ekf.Ekf` does; h and H at the iterates come from pass 1's arithmetic in Python floats
+(scalar, :meth:`FastEkf._measure_used`) or from a second
+:class:`~psn_daemon.estimation.fast_vec.VecCore` (vector). With 1 (the default) they run the
+plain eq. (5) code above.
 
 The batch innovation covariance S is built only by :meth:`FastEkf.step` (for its
 :class:`~.ekf.StepResult`); :meth:`FastEkf.step_into` skips S and all per-step allocations.
