@@ -27,6 +27,7 @@ Usage::
     tools/bench_e2e.py --duration 10 --big     # 500 Hz, 64 sensors
     tools/bench_e2e.py --duration 20 --all     # both modes
     tools/bench_e2e.py --duration 20 --rerun   # rerun sink off, then on
+    tools/bench_e2e.py --config my.yaml        # another 4-sensor config (e.g. another filter)
 """
 
 from __future__ import annotations
@@ -170,10 +171,11 @@ class Tap:
 # -- setup --------------------------------------------------------------------------------------
 
 def write_config(tmp: Path, sensors: int, rate_hz: int, stream_port: int,
-                 extra_yaml: str = "") -> Path:
-    """A config for ``sensors`` sensors (psn4.yaml for 4, a fan layout otherwise)."""
+                 extra_yaml: str = "", base: Path | None = None) -> Path:
+    """A config for ``sensors`` sensors (``base``, default psn4.yaml, for 4; a fan layout
+    otherwise)."""
     if sensors == 4:
-        text = (ROOT / "config" / "psn4.yaml").read_text()
+        text = (base or ROOT / "config" / "psn4.yaml").read_text()
     else:
         from psn_daemon.model.layouts import fan_config
         text = fan_config(sensors, filter_overrides={"rate_hz": float(rate_hz)}).text
@@ -295,7 +297,8 @@ def set_rt(pid: int, prio: int) -> None:
 
 
 def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Path,
-             extra_yaml: str = "", verbose: bool = False, rt: int = 0) -> Result:
+             extra_yaml: str = "", verbose: bool = False, rt: int = 0,
+             base_config: Path | None = None) -> Result:
     from psn_daemon.sim.board import SimBoard
 
     me = [sys.executable, str(Path(__file__).resolve())]
@@ -312,7 +315,7 @@ def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Pat
         set_rt(client.pid, rt)
         assert client.stdout is not None
         port = int(client.stdout.readline())
-        cfg = write_config(tmp, sensors, rate_hz, port, extra_yaml)
+        cfg = write_config(tmp, sensors, rate_hz, port, extra_yaml, base_config)
         scen = write_scenario(tmp, cfg, duration_s + WARMUP_S + 30.0, sensors, rate_hz)
         master, slave = pty.openpty()
         tty.setraw(slave)
@@ -418,6 +421,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="run the board, daemon, client and baseline reader SCHED_FIFO at PRIO "
                          "(needs root or CAP_SYS_NICE): shields the measurement from other load "
                          "on the host, equally for the daemon and the baseline")
+    ap.add_argument("--config", type=Path, default=None,
+                    help="the 4-sensor config to run (default config/psn4.yaml; without "
+                         "board: and stream: sections, which the bench adds)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     ap.add_argument("-v", "--verbose", action="store_true", help="show the daemon's log")
     ap.add_argument("--_role", help=argparse.SUPPRESS)
@@ -449,7 +455,8 @@ def main(argv: list[str] | None = None) -> int:
                                f"record:\n  enabled: true\n  path: {tmp}/{m}x{r}-{{index}}.mcap\n"))
             mode_results = []
             for label, extra in phases:
-                res = run_once(label, m, r, a.duration, tmp, extra, a.verbose, a.rt)
+                res = run_once(label, m, r, a.duration, tmp, extra, a.verbose, a.rt,
+                               a.config.resolve() if a.config else None)
                 mode_results.append(res)
                 print("\n".join(res.lines()), flush=True)
             base = mode_results[0]
