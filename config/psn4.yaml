@@ -97,10 +97,13 @@ filter:
   # first frame already lands within ~1 mm of the truth (from 21/25 mm off in Sec. 4.1).
   P0: [400.0, 400.0, 400.0, 400.0, 0.25]   # mm^2, (mm/s)^2, mm^2, (mm/s)^2, lambda^2
   # Gauss-Newton iterations of each update (1 = the paper's EKF exactly), stopping once a step
-  # moves the position by < tol_mm. At rest 2 iterations are typical (tools/bench_ekf.py).
+  # moves the position by < tol_mm. Only updates whose plain eq. (5) step moves the position by
+  # >= iterate_above_mm are iterated (acquisition, re-acquisition); smaller ones (the steady
+  # state's tens of µm) are the plain EKF's, at its cost (docs/estimate.md).
   update:
     iterations: 5
     tol_mm: 1.0e-3
+    iterate_above_mm: 0.5
   # Re-initialise from x0, P0 after this many consecutive estimates (0.2 s at 1 kHz) in which
   # no sensor entered the update (all out of model, gated or rejected) while samples arrive:
   # a filter that has lost the object does not find it again on its own. null disables.

@@ -100,11 +100,16 @@ def test_fast_matches_reference_over_long_messy_run(m: int, mode: str, gate: flo
         assert kinds["gated"] > 0
 
 
-@pytest.mark.parametrize("impl", ["fast", "plain"])
-def test_step_into_matches_step(impl: str) -> None:
+@pytest.mark.parametrize("detail", [False, True])
+@pytest.mark.parametrize("impl", ["scalar", "vector", "plain"])
+def test_step_into_matches_step(impl: str, detail: bool) -> None:
+    """``step_into`` gives ``step``'s numbers; with ``StepOut(m, detail=True)`` also its h_pred
+    and innovation (bit for bit, NaN where ``step`` has NaN)."""
     cfg, t, y = _messy_run(4, 600, seed=3, gate=9.0)
-    a, b = (FastEkf(cfg), FastEkf(cfg)) if impl == "fast" else (Ekf(cfg), Ekf(cfg))
-    out = StepOut(cfg_m := len(cfg.sensors))
+    a, b = ((FastEkf(cfg, impl), FastEkf(cfg, impl)) if impl != "plain"  # type: ignore[arg-type]
+            else (Ekf(cfg), Ekf(cfg)))
+    out = StepOut(cfg_m := len(cfg.sensors), detail=detail)
+    assert (out.h_pred is None) == (out.innovation is None) == (not detail)
     for k in range(len(t)):
         r = a.step(float(t[k]), y[k])
         o = b.step_into(float(t[k]), y[k], out)
@@ -118,6 +123,10 @@ def test_step_into_matches_step(impl: str) -> None:
         assert (o.n_used, o.n_out_of_model, o.n_gated) == (
             r.n_used, int(r.out_of_model.sum()), int(r.gated.sum()))
         assert o.reinit == r.reinit and o.tau == r.tau
+        if detail:
+            assert np.array_equal(o.h_pred, r.h_pred, equal_nan=True), k
+            assert np.array_equal(o.innovation, r.innovation, equal_nan=True), k
+            assert np.isnan(o.innovation[o.status != USED]).all()
     assert out.status.shape == (cfg_m,)
 
 

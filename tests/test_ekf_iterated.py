@@ -20,6 +20,7 @@ from test_ekf_fast import _assert_same, _messy_run
 
 from psn_daemon.config import load_config
 from psn_daemon.config.loader import loads_config
+from psn_daemon.config.types import DEFAULT_ITERATE_ABOVE_MM
 from psn_daemon.errors import ConfigError
 from psn_daemon.estimation.ekf import Ekf
 from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
@@ -131,14 +132,85 @@ def test_fast_iterated_matches_reference_free_running_on_the_paper_experiments(
     ref, fast = Ekf(PSN4), FastEkf(PSN4, mode=mode)  # type: ignore[arg-type]
     for f in (ref, fast):
         f.reset(x0=np.array(ex.x0))
-    n_iter = 0
+    iters = np.zeros(t.size, dtype=int)
     for k in range(t.size):
         a = ref.step(float(t[k]), y[k])
         b = fast.step(float(t[k]), y[k])
         _assert_same(b, a, k)
         assert b.iterations == a.iterations, k
-        n_iter += a.iterations
-    assert n_iter > 1.5 * t.size                          # it really iterated
+        iters[k] = a.iterations
+    # It really iterated the acquisition's big steps; the steady state's plain steps (tens of
+    # µm, below iterate_above_mm) are the plain EKF's.
+    assert iters[0] >= 2
+    assert (iters[500:] == 1).all()
+
+
+@pytest.mark.parametrize("mode", ["plain", "scalar", "vector"])
+def test_small_plain_steps_are_the_plain_ekf_bit_for_bit(mode: str) -> None:
+    """With iterations 5, every update whose plain step moves (q1, q2) by less than
+    iterate_above_mm is the plain EKF's from the same prior, bit for bit (x, P, NIS, one
+    linearisation); larger ones are iterated. Over a far start and then tracking."""
+    from psn_daemon.experiments.paper import EXPERIMENTS, SCENARIO_DIR
+    from psn_daemon.sim import World, load_scenario
+
+    ex = EXPERIMENTS["4.3"]
+    sc = load_scenario(SCENARIO_DIR / ex.scenario)
+    t = np.arange(800) * 1e-3
+    y = World(sc, PSN4).sample(t[:, None], np.random.default_rng(sc.seed))
+    thr = PSN4.filter.update_iterate_above_mm
+    assert PSN4.filter.update_iterations == 5 and thr > 0.0
+
+    def make(cfg):  # type: ignore[no-untyped-def]
+        return Ekf(cfg) if mode == "plain" else FastEkf(cfg, mode=mode)  # type: ignore[arg-type]
+    it, plain = make(PSN4), make(_cfg(1))
+    it.reset(x0=np.array(ex.x0))
+    n_plain = n_iter = 0
+    for k in range(t.size):
+        a = it.step(float(t[k]), y[k])
+        plain.reset(x0=a.x_prior, P0=a.P_prior)
+        plain.t = None if k == 0 else float(t[k])
+        b = plain.step(float(t[k]), y[k])
+        assert np.array_equal(b.x_prior, a.x_prior) and np.array_equal(b.P_prior, a.P_prior)
+        step = math.hypot(b.x[0] - a.x_prior[0], b.x[2] - a.x_prior[2])
+        if step < thr:
+            assert np.array_equal(a.x, b.x) and np.array_equal(a.P, b.P), k
+            assert a.nis == b.nis and a.iterations == 1, k
+            n_plain += 1
+        else:
+            assert a.iterations >= 2, k
+            n_iter += 1
+    assert n_iter >= 1 and n_plain > 0.95 * t.size
+
+
+def test_iterated_update_always_takes_the_first_step() -> None:
+    """A plain step far below tol_mm still moves x exactly as the plain EKF (eq. (5)) does,
+    and P is its Joseph form (the bug was: x stayed at the prior while P was updated)."""
+    arr = SensorArray.from_config(PSN4)
+    rng = np.random.default_rng(7)
+    xp = TRUTH.copy()
+    Pp = np.diag([0.01, 1.0, 0.01, 1.0, 1e-4])
+    y = measure(TRUTH, arr).h + 0.01 * rng.standard_normal(4)
+    m0 = measure(xp, arr)
+    r = np.ones(4)
+
+    def meas(x: np.ndarray):  # type: ignore[no-untyped-def]
+        mm = measure(x, arr)
+        return (mm.h, mm.H) if mm.valid.all() else None
+
+    S = m0.H @ Pp @ m0.H.T + np.diag(r)
+    K = Pp @ m0.H.T @ np.linalg.inv(S)
+    x_plain = xp + K @ (y - m0.h)
+    step = math.hypot(*(x_plain - xp)[[0, 2]])
+    assert 0.0 < step < 1e-3
+    x, P, _, n = iterated_update(xp, Pp, y, r, m0.h, m0.H, meas, 5, 1.0)   # tol 1 mm >> step
+    # The first step taken; the second linearisation (at it) finds the next step sub-tolerance.
+    assert n == 2 and not np.array_equal(x, xp)
+    np.testing.assert_allclose(x, x_plain, rtol=1e-12, atol=1e-15)
+    # P: the Joseph form with the gain at that last linearisation point (x itself).
+    H1 = measure(x, arr).H
+    K1 = Pp @ H1.T @ np.linalg.inv(H1 @ Pp @ H1.T + np.diag(r))
+    A = np.eye(5) - K1 @ H1
+    np.testing.assert_allclose(P, A @ Pp @ A.T + K1 @ K1.T, rtol=1e-9, atol=1e-15)
 
 
 def test_first_update_from_20_mm_off_stays_in_the_domain() -> None:
@@ -219,6 +291,7 @@ def test_garbage_never_makes_nan_with_iterations(mode: str) -> None:
 
 
 _BASE = (ROOT / "config" / "psn4.yaml").read_text()
+_UPDATE = "  update:\n    iterations: 5\n    tol_mm: 1.0e-3\n    iterate_above_mm: 0.5\n"
 
 
 @pytest.mark.parametrize(("snippet", "key", "msg"), [
@@ -227,10 +300,14 @@ _BASE = (ROOT / "config" / "psn4.yaml").read_text()
     ("  update: {tol_mm: -1}\n", "filter.update.tol_mm", "> 0.0"),
     ("  update: {iterations: 3, tol: 1}\n", "filter.update.tol", "unknown key"),
     ("  update: 5\n", "filter.update", "expected a mapping"),
+    ("  update: {iterate_above_mm: -0.1}\n", "filter.update.iterate_above_mm", ">= 0.0"),
+    ("  update: {iterate_above_mm: big}\n", "filter.update.iterate_above_mm",
+     "expected a number"),
     ("  reacquire_after: 0\n", "filter.reacquire_after", "integer >= 1"),
 ])
 def test_update_and_reacquire_keys_are_validated(snippet: str, key: str, msg: str) -> None:
-    text = _BASE.replace("  update:\n    iterations: 5\n    tol_mm: 1.0e-3\n", "")
+    assert _UPDATE in _BASE
+    text = _BASE.replace(_UPDATE, "")
     text = text.replace("  reacquire_after: 200\n", "") + snippet
     with pytest.raises(ConfigError) as ei:
         loads_config(text, base_dir=ROOT / "config")
@@ -238,9 +315,10 @@ def test_update_and_reacquire_keys_are_validated(snippet: str, key: str, msg: st
 
 
 def test_update_defaults_and_null_reacquire() -> None:
-    text = _BASE.replace("  update:\n    iterations: 5\n    tol_mm: 1.0e-3\n", "")
+    text = _BASE.replace(_UPDATE, "")
     text = text.replace("  reacquire_after: 200\n", "  reacquire_after: null\n")
     f = loads_config(text, base_dir=ROOT / "config").filter
     assert (f.update_iterations, f.update_tol_mm, f.reacquire_after) == (1, 1e-3, None)
+    assert f.update_iterate_above_mm == DEFAULT_ITERATE_ABOVE_MM == 0.5
     assert (PSN4.filter.update_iterations, PSN4.filter.update_tol_mm,
             PSN4.filter.reacquire_after) == (5, 1e-3, 200)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from psn_daemon.config.types import (
+    DEFAULT_ITERATE_ABOVE_MM,
     N_STATE,
     CylinderConfig,
     FilterConfig,
@@ -194,19 +195,22 @@ def _parse_filter(node: Node, sensor_names: tuple[str, ...]) -> FilterConfig:
         gate = g.as_float(lo=0.0, lo_open=True)
     max_gap = f.get("max_gap_s").as_float(lo=0.0, lo_open=True, unit="s") if "max_gap_s" in f \
         else 0.5
-    iterations, tol_mm = 1, 1e-3
+    iterations, tol_mm, iterate_above = 1, 1e-3, DEFAULT_ITERATE_ABOVE_MM
     if (un := f.opt("update")) is not None:
-        uf = un.mapping(optional=("iterations", "tol_mm"))
+        uf = un.mapping(optional=("iterations", "tol_mm", "iterate_above_mm"))
         if "iterations" in uf:
             iterations = uf.get("iterations").as_int(lo=1, hi=50)
         if "tol_mm" in uf:
             tol_mm = uf.get("tol_mm").as_float(lo=0.0, lo_open=True, unit="mm")
+        if "iterate_above_mm" in uf:
+            iterate_above = uf.get("iterate_above_mm").as_float(lo=0.0, unit="mm")
     reacquire = None
     if (ra := f.opt("reacquire_after")) is not None:
         reacquire = ra.as_int(lo=1)
     return FilterConfig(rate_hz=rate_hz, process_noise=q, r=r, x0=x0, p0=p0,  # type: ignore[arg-type]
                         gate_mahalanobis2=gate, max_gap_s=max_gap, preset=preset,
                         update_iterations=iterations, update_tol_mm=tol_mm,
+                        update_iterate_above_mm=iterate_above,
                         reacquire_after=reacquire)
 
 

@@ -18,6 +18,9 @@ import numpy as np
 #: Names of the state vector ``x = [q1, q1_dot, q2, q2_dot, lambda]`` (paper, eq. (3)).
 STATE_NAMES: tuple[str, ...] = ("q1", "q1_dot", "q2", "q2_dot", "lambda")
 N_STATE = 5
+#: default ``filter.update.iterate_above_mm``: plain update steps that move (q1, q2) by less
+#: than this are not iterated (measured in docs/estimate.md)
+DEFAULT_ITERATE_ABOVE_MM = 0.5
 
 
 @dataclass(frozen=True)
@@ -99,6 +102,9 @@ class FilterConfig:
         (:mod:`psn_daemon.estimation.iekf`).
     :param update_tol_mm: the iteration stops when a step moves the position by less than
         this, mm (YAML ``update.tol_mm``).
+    :param update_iterate_above_mm: with ``update_iterations > 1``, the plain eq. (5) step is
+        the answer when it moves (q1, q2) by less than this, mm (YAML
+        ``update.iterate_above_mm``); only larger steps are iterated (docs/estimate.md).
     :param reacquire_after: the daemon re-initialises the filter from ``x0, P0`` after this
         many consecutive estimates without any sensor used in the update (all out of model,
         gated or rejected) while samples arrive; None disables it.
@@ -114,6 +120,7 @@ class FilterConfig:
     preset: str = "default"
     update_iterations: int = 1
     update_tol_mm: float = 1e-3
+    update_iterate_above_mm: float = DEFAULT_ITERATE_ABOVE_MM
     reacquire_after: int | None = None
 
 

@@ -12,8 +12,9 @@ Per step, a sensor can be left out of the update for three reasons, each counted
 
 With ``filter.update.iterations > 1`` the update is the iterated EKF of Bell & Cathey (1993)
 (:mod:`psn_daemon.estimation.iekf`): Gauss–Newton on the MAP cost, relinearising h at each
-iterate, with step halving; the sensors used are still chosen at the prior. With 1 (the
-default) it is eq. (5) exactly.
+iterate, with step halving; the sensors used are still chosen at the prior. It runs only when
+the plain eq. (5) step moves (q1, q2) by at least ``filter.update.iterate_above_mm``; smaller
+steps (steady state) are eq. (5) exactly, as with 1 (the default).
 
 Non-finite signals (NaN, ±inf) count as *missing*. No NaN or inf ever reaches ``x`` or ``P``:
 an update whose result would be non-finite (or have a non-positive variance), e.g. from a
@@ -35,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from psn_daemon.config.types import PsnConfig
-from psn_daemon.estimation.iekf import MeasureFn, iterated_update
+from psn_daemon.estimation.iekf import MeasureFn, iterated_update, wants_iteration
 from psn_daemon.estimation.tuning import process_noise, transition
 from psn_daemon.model.measurement import SensorArray, measure
 
@@ -92,12 +93,20 @@ class StepOut:
     ``USED``, ``MISSING``, ``OUT_OF_MODEL``, ``GATED`` or ``REJECTED``. Scalars as in
     :class:`~.ekf.StepResult`; the ``n_*`` are this step's counts; ``iterations`` the update's
     linearisations (as :attr:`StepResult.iterations`).
+
+    With ``detail=True`` ``step_into`` also fills, per sensor (m,), ``h_pred``: the predicted
+    measurement h at the prior, mV (NaN where out of model), and ``innovation``: ``y - h`` at
+    the prior, mV, for the used sensors (NaN elsewhere), as in :class:`StepResult`; without it
+    both are None and cost nothing.
     """
 
-    __slots__ = ("P", "iterations", "n_gated", "n_missing", "n_out_of_model", "n_used", "nis",
-                 "reinit", "rejected", "status", "t", "tau", "x")
+    __slots__ = ("P", "h_pred", "innovation", "iterations", "n_gated", "n_missing",
+                 "n_out_of_model", "n_used", "nis", "reinit", "rejected", "status", "t", "tau",
+                 "x")
 
-    def __init__(self, m: int) -> None:
+    def __init__(self, m: int, detail: bool = False) -> None:
+        self.h_pred: FloatArray | None = np.full(m, math.nan) if detail else None
+        self.innovation: FloatArray | None = np.full(m, math.nan) if detail else None
         self.x = np.zeros(5)
         self.P = np.zeros((5, 5))
         self.status = np.zeros(m, dtype=np.int8)
@@ -154,6 +163,7 @@ class Ekf:
         self.gate = cfg.filter.gate_mahalanobis2
         self.iterations = cfg.filter.update_iterations
         self.tol_mm = cfg.filter.update_tol_mm
+        self.iterate_above_mm = cfg.filter.update_iterate_above_mm
         self.n_out_of_model = 0
         self.n_gated = 0
         self.n_steps = 0
@@ -184,8 +194,9 @@ class Ekf:
         """Eq. (5), update, over the sensors that have a sample and are in model and in gate.
 
         ``K = P H^T (H P H^T + R)^-1``, ``x += K (y - h(x))`` and the Joseph form
-        ``P = (I - K H) P (I - K H)^T + K R K^T``. With ``filter.update.iterations > 1``, the
-        iterated update of :func:`~psn_daemon.estimation.iekf.iterated_update` instead (same
+        ``P = (I - K H) P (I - K H)^T + K R K^T``. With ``filter.update.iterations > 1`` and a
+        step that moves (q1, q2) by at least ``update_iterate_above_mm``, the iterated update
+        of :func:`~psn_daemon.estimation.iekf.iterated_update` from the prior instead (same
         sensors, same NIS at the prior; x and P from the relinearised Gauss–Newton iterates).
         """
         y = np.asarray(y, dtype=float).reshape(-1)
@@ -222,19 +233,21 @@ class Ekf:
                 S = H @ PHt + R
                 S = 0.5 * (S + S.T)
                 try:
-                    if self.iterations > 1:
+                    # K = P H^T S^-1, by solving S K^T = H P (S is symmetric) rather than
+                    # inverting.
+                    K = np.linalg.solve(S, PHt.T).T
+                    dx = K @ nu
+                    x_new = self.x + dx
+                    IKH = np.eye(5) - K @ H
+                    P = IKH @ self.P @ IKH.T + K @ R @ K.T
+                    P = 0.5 * (P + P.T)
+                    nis = float(nu @ np.linalg.solve(S, nu))
+                    if self.iterations > 1 and wants_iteration(
+                            float(dx[0]), float(dx[2]), self.iterate_above_mm):
+                        # A large plain step: iterate, from the prior again.
                         x_new, P, nis, n_iter = iterated_update(
                             self.x, self.P, y[idx], self.R_diag[idx], meas.h[idx], H,
                             self._measure_fn(idx), self.iterations, self.tol_mm)
-                    else:
-                        # K = P H^T S^-1, by solving S K^T = H P (S is symmetric) rather than
-                        # inverting.
-                        K = np.linalg.solve(S, PHt.T).T
-                        x_new = self.x + K @ nu
-                        IKH = np.eye(5) - K @ H
-                        P = IKH @ self.P @ IKH.T + K @ R @ K.T
-                        P = 0.5 * (P + P.T)
-                        nis = float(nu @ np.linalg.solve(S, nu))
                 except np.linalg.LinAlgError:
                     x_new, P = self.x, np.full((5, 5), np.nan)
             if is_sane(x_new, P) and math.isfinite(nis):
@@ -304,6 +317,10 @@ class Ekf:
         out.n_out_of_model = int(r.out_of_model.sum())
         out.n_gated = int(r.gated.sum())
         out.iterations = r.iterations
+        if out.h_pred is not None:
+            out.h_pred[:] = r.h_pred
+        if out.innovation is not None:
+            out.innovation[:] = r.innovation
         return out
 
 

@@ -17,11 +17,13 @@ Two implementations of one filter, chosen by the number of sensors m (:func:`mak
 
 - **vector** (large m): the batch update with numpy, using only H's three non-zero columns.
 
-With ``filter.update.iterations > 1`` both paths hand the sensors chosen at the prior to the
-iterated update of :mod:`~psn_daemon.estimation.iekf` (numpy, batch), exactly as the reference
-:class:`~.ekf.Ekf` does; h and H at the iterates come from pass 1's arithmetic in Python floats
-(scalar, :meth:`FastEkf._measure_used`) or from a second
-:class:`~psn_daemon.estimation.fast_vec.VecCore` (vector). With 1 (the default) they run the
+With ``filter.update.iterations > 1`` both paths first run the plain update above; only when
+its step moves (q1, q2) by at least ``filter.update.iterate_above_mm`` do they hand the sensors
+chosen at the prior to the iterated update of :mod:`~psn_daemon.estimation.iekf` (numpy,
+batch, from the saved prior), exactly as the reference :class:`~.ekf.Ekf` does; h and H at
+the iterates come from pass 1's arithmetic in Python floats (scalar,
+:meth:`FastEkf._measure_used`) or from a second :class:`~psn_daemon.estimation.fast_vec.VecCore`
+(vector). With 1 (the default) they run the
 plain eq. (5) code above.
 
 The batch innovation covariance S is built only by :meth:`FastEkf.step` (for its
@@ -100,6 +102,7 @@ class FastEkf:
         self._vec = VecCore(cfg) if mode == "vector" else None
         self._iters = f.update_iterations
         self._tol_mm = f.update_tol_mm
+        self._iter_above = f.update_iterate_above_mm
         #: the scalar path runs the iterated update (numpy, batch) when more than 1 iteration
         self._ivec: bool = mode == "scalar" and self._iters > 1
         self._n_iter = 0
@@ -172,7 +175,8 @@ class FastEkf:
 
     def step_into(self, t: float, y: FloatArray, out: StepOut) -> StepOut:
         """Like :meth:`step` but writes into ``out`` and returns it: no StepResult, no S, no
-        per-sensor arrays allocated (the fast path the daemon uses when no sink wants detail)."""
+        per-sensor arrays allocated (the daemon's path). ``out.h_pred`` and ``out.innovation``
+        are filled too when ``out`` was made with ``detail=True``."""
         tau, reinit, rejected = self._advance(t, y)
         out.x[:] = self._x
         out.P[:] = np.asarray(self._p)[_FULL]
@@ -188,7 +192,23 @@ class FastEkf:
         else:
             counts = np.bincount(st, minlength=5)
             out.n_used, out.n_missing, out.n_out_of_model, out.n_gated = counts[:4].tolist()
+        if out.h_pred is not None:
+            self._detail_into(out)
         return out
+
+    def _detail_into(self, out: StepOut) -> None:
+        """Fill ``out.h_pred`` (h at the prior, NaN out of model) and ``out.innovation``
+        (``y - h`` at the prior for the used sensors, NaN elsewhere), mV, as :meth:`step`."""
+        st = self._status
+        vec = self._vec
+        if vec is not None:
+            np.copyto(out.h_pred, np.where(vec.valid, vec.h, math.nan))
+            np.copyto(out.innovation, np.where(st == USED, vec.nu, math.nan))
+            return
+        nan = math.nan
+        nus = self._nu
+        out.h_pred[:] = [nan if row is None else row[0] for row in self._hrow]
+        out.innovation[:] = [nus[i] if c == USED else nan for i, c in enumerate(st)]
 
     def step(self, t: float, y: FloatArray) -> StepResult:
         """One sample, as :meth:`.ekf.Ekf.step`: predict over ``tau = t - t_prev`` (s), update
@@ -348,8 +368,6 @@ class FastEkf:
             self._nis = math.nan
             self._n_iter = 0
             return False, n_oom, n_gated
-        if self._ivec:
-            return self._iterated(y, cand, n_oom, n_gated)
         self._n_iter = 1
         # Pass 2: sequential scalar updates, each in Joseph form.
         x0, x1, x2, x3, x4 = xp
@@ -423,6 +441,9 @@ class FastEkf:
             p33 = m33 + e3 * k3
             p34 = m34 + e3 * k4
             p44 = m44 + e4 * k4
+        if self._ivec and math.hypot(x0 - X0, x2 - X2) >= self._iter_above:
+            # A large plain step (acquisition): the iterated update, from the saved prior.
+            return self._iterated(y, cand, n_oom, n_gated)
         # Guard: no NaN or inf may reach the state, and variances stay positive.
         tot = (x0 + x1 + x2 + x3 + x4 + p00 + p01 + p02 + p03 + p04 + p11 + p12 + p13 + p14
                + p22 + p23 + p24 + p33 + p34 + p44 + nis)

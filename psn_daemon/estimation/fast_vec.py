@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.estimation.ekf import GATED, MISSING, OUT_OF_MODEL, REJECTED, USED, FloatArray
-from psn_daemon.estimation.iekf import MeasureFn, iterated_update
+from psn_daemon.estimation.iekf import MeasureFn, iterated_update, wants_iteration
 
 _COLS = np.array([0, 2, 4])
 # Map from the 5×5 matrix to the 15-tuple of its upper triangle (row by row) and back.
@@ -51,6 +51,7 @@ class VecCore:
         self.gate = cfg.filter.gate_mahalanobis2
         self.iterations = cfg.filter.update_iterations
         self.tol_mm = cfg.filter.update_tol_mm
+        self.iterate_above_mm = cfg.filter.update_iterate_above_mm
         #: h and H at the iterates of the iterated update (a second core, so that the prior's
         #: h, H3 and valid above stay what step() reports)
         self._ivec = VecCore(cfg, _scratch=True) if self.iterations > 1 and not _scratch \
@@ -146,8 +147,6 @@ class VecCore:
         if not idx.size:
             self.n_iter = 0
             return x, p, False, math.nan, n_oom, n_gated
-        if self._ivec is not None:
-            return self._iterated(x, p, y, idx, n_oom, n_gated)
         self.n_iter = 1
         # Only H's columns 0, 2, 4 are non-zero and R is diagonal:
         #   P H^T = Pc H3^T with Pc = P[:, (0, 2, 4)],  S = H3 P33 H3^T + R,  K R K^T = (K r) K^T.
@@ -169,7 +168,12 @@ class VecCore:
             sol = np.full((idx.size, 6), np.nan)
         K = sol[:, :5].T                                    # (5, k)
         nis = float(nuu @ sol[:, 5])
-        xv = np.asarray(x) + K @ nuu
+        dx = K @ nuu
+        xv = np.asarray(x) + dx
+        if self._ivec is not None and wants_iteration(float(dx[0]), float(dx[2]),
+                                                      self.iterate_above_mm):
+            # A large plain step: the iterated update, from the prior again.
+            return self._iterated(x, p, y, idx, n_oom, n_gated)
         IKH = _I5.copy()
         IKH[:, _COLS] -= K @ H3u
         Pn = IKH @ P @ IKH.T + (K * ru) @ K.T

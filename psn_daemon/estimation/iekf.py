@@ -17,17 +17,22 @@ of eq. (4) evaluated there,
 
 and takes ``x_{i+1} = x_i + alpha (x_gn - x_i)`` with ``alpha = 1, 1/2, 1/4, ...``: the first
 alpha at which every used sensor is still in the model's domain and ``J`` did not increase.
-It stops when the Gauss–Newton step from ``x_i`` would move the position (q1, q2) by less than
-``tol_mm`` (``x_i`` is then the estimate; the sub-tolerance step is not taken), when no alpha
-is left above that tolerance, or after ``iterations`` linearisations. The first step with
-``alpha = 1`` is the plain EKF's ``x``. The covariance is the Joseph form of eq. (5) with the
-gain of the last linearisation point ``x_j`` (Bell & Cathey): ``P = (I - K_j H_j) P_p
-(I - K_j H_j)^T + K_j R K_j^T``. On convergence ``x_j`` is the estimate itself; with one
-linearisation this is exactly eq. (5).
+The first step (from ``x_0 = x_p``, the plain EKF's step of eq. (5) at ``alpha = 1``) is
+always tried, however small; after it, the iteration stops when the Gauss–Newton step from
+``x_i`` would move the position (q1, q2) by less than ``tol_mm`` (``x_i`` is then the estimate;
+the sub-tolerance step is not taken), when no alpha is left above that tolerance, or after
+``iterations`` linearisations. The first step with ``alpha = 1`` is the plain EKF's ``x``.
+The covariance is the Joseph form of eq. (5) with the gain of the last linearisation point
+``x_j`` (Bell & Cathey): ``P = (I - K_j H_j) P_p (I - K_j H_j)^T + K_j R K_j^T``. On
+convergence ``x_j`` is the estimate itself; with one linearisation this is exactly eq. (5).
 
 Callers pass the sensors already chosen at the prior (with a sample, in model, in gate); the
 set stays fixed over the iterations. ``iterations == 1`` is never routed here: the paths keep
-their plain eq. (5) code, so that setting is the paper's filter bit for bit.
+their plain eq. (5) code, so that setting is the paper's filter bit for bit. With more, every
+path first runs that plain code and calls :func:`iterated_update` (from the prior again) only
+when the plain step moves (q1, q2) by at least ``filter.update.iterate_above_mm``
+(:func:`wants_iteration`): in steady state, where the step is a few µm, the iterated filter
+costs what the plain one does and gives its result bit for bit.
 Units: mm, mm/s, dimensionless lambda; signals mV, R mV².
 """
 
@@ -46,6 +51,13 @@ FloatArray = NDArray[np.float64]
 MeasureFn = Callable[[FloatArray], "tuple[FloatArray, FloatArray] | None"]
 
 
+def wants_iteration(dq1: float, dq2: float, iterate_above_mm: float) -> bool:
+    """Whether a plain update step that moved the position by ``(dq1, dq2)`` (mm) is to be
+    iterated: at least ``iterate_above_mm`` long (a non-finite step is not: the caller's guard
+    rejects the update, as the iterated update's would)."""
+    return math.hypot(dq1, dq2) >= iterate_above_mm
+
+
 def iterated_update(x_p: FloatArray, P_p: FloatArray, y: FloatArray, r: FloatArray,
                     h0: FloatArray, H0: FloatArray, meas: MeasureFn, iterations: int,
                     tol_mm: float) -> tuple[FloatArray, FloatArray, float, int]:
@@ -55,7 +67,7 @@ def iterated_update(x_p: FloatArray, P_p: FloatArray, y: FloatArray, r: FloatArr
     :param h0, H0: h and H (k, 5) at ``x_p`` (already computed by the caller).
     :param meas: h and H at another state (see :data:`MeasureFn`).
     :param iterations: the most Gauss–Newton steps (>= 1).
-    :param tol_mm: stop when a step moves (q1, q2) by less than this, mm.
+    :param tol_mm: after the first step, stop when a step moves (q1, q2) by less than this, mm.
     :returns: ``(x, P, nis, n_iterations)``; ``nis`` is ``nu^T S^-1 nu`` at the prior, as in the
         plain EKF. Any of them may be non-finite (the caller's guard rejects such an update).
     :raises numpy.linalg.LinAlgError: when S or P_p is singular.
@@ -85,8 +97,10 @@ def iterated_update(x_p: FloatArray, P_p: FloatArray, y: FloatArray, r: FloatArr
         n += 1
         dx = x_p + K @ (e - H @ (x_p - x)) - x
         step = math.hypot(float(dx[0]), float(dx[2]))
-        if not step >= tol_mm or not np.isfinite(dx).all():
-            break                        # converged (or garbage, for the caller's guard)
+        if not np.isfinite(dx).all():
+            break                        # garbage, for the caller's guard
+        if n > 1 and not step >= tol_mm:
+            break                        # converged; the first (plain) step is always tried
         alpha = 1.0
         accepted = False
         while True:
