@@ -109,6 +109,33 @@ def test_detail_sinks_get_step_detail() -> None:
     assert plain.details[-1] is None
 
 
+def test_step_detail_is_the_ekf_steps_detail_and_leaves_estimates_unchanged() -> None:
+    """The detail built from ``step_into`` (no StepResult) is what ``step`` reports on the same
+    signals: h_pred and innovation bit for bit, the masks equal; each detail owns its arrays;
+    the estimates are those of a pipeline without detail sinks, bit for bit."""
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    wire = b.info_frame() + b.samples(300)
+    sink = Collect(detail=True)
+    p = Pipeline(cfg, sinks=[sink])
+    assert p._out is not None and p._out.h_pred is not None       # the step_into path
+    live = p.feed(wire, 0)
+    plain = Pipeline(cfg).feed(wire, 0)
+    assert len(live) == len(plain) == 300
+    for a, c in zip(live, plain, strict=True):
+        assert np.array_equal(a.x, c.x) and np.array_equal(a.P, c.P) and a.nis == c.nis
+    ref = make_ekf(cfg)
+    for est, d in zip(sink.est, sink.details, strict=True):
+        r = ref.step(est.t_board_us * 1e-6, d.signal)  # type: ignore[union-attr]
+        assert np.array_equal(r.x, est.x)  # type: ignore[union-attr]
+        assert np.array_equal(d.h_pred, r.h_pred, equal_nan=True)  # type: ignore[union-attr]
+        assert np.array_equal(d.innovation, r.innovation, equal_nan=True)  # type: ignore[union-attr]
+        for name in ("used", "out_of_model", "gated"):
+            assert np.array_equal(getattr(d, name), getattr(r, name)), name
+    d0, d1 = sink.details[0], sink.details[1]
+    assert d0.h_pred is not d1.h_pred and not np.array_equal(d0.h_pred, d1.h_pred)  # type: ignore[union-attr]
+
+
 def test_sequence_gap_is_a_longer_prediction() -> None:
     cfg = psn4()
     b = FakeBoard(cfg)

@@ -9,10 +9,11 @@ The implementations take turns in rounds over the data so that machine noise hit
 
 Prints median and p99 per step (µs) and the ratios filterpy / psn. Targets: fast >= 5x filterpy
 at m = 4, never slower at m = 64. The ``IEKF(5)`` rows are the same filters with the iterated
-update (``filter.update: {iterations: 5, tol_mm: 1e-3}``, psn4's default) on the same data, in
-its steady state (the first 10 % of the steps, including the convergence from x0, are
-dropped as warm-up, as for every row); the mean number of linearisations per step is printed
-below the table.
+update (``filter.update: {iterations: 5, tol_mm: 1e-3, iterate_above_mm: 0.5}``, psn4's
+default) on the same data, in its steady state (the first 10 % of the steps, including the
+convergence from x0, are dropped as warm-up, as for every row): there the plain steps are
+below ``iterate_above_mm`` and the IEKF costs what the plain filter does. The mean number of
+linearisations per step and the share of iterated steps are printed below the table.
 
     .venv/bin/python tools/bench_ekf.py [--steps 2000] [--rounds 5] [--m 4 16 64]
     .venv/bin/python tools/bench_ekf.py --soak 1000000      # P symmetric and PD after 1e6 steps
@@ -78,7 +79,7 @@ def _filterpy(cfg: PsnConfig) -> Stepper:
 
 
 #: the iterated update of psn4's default filter
-IEKF_UPDATE = {"iterations": 5, "tol_mm": 1e-3}
+IEKF_UPDATE = {"iterations": 5, "tol_mm": 1e-3, "iterate_above_mm": 0.5}
 
 
 def _steppers(cfg: PsnConfig, cfg_it: PsnConfig, iters: list[int]) -> dict[str, Stepper]:
@@ -105,9 +106,9 @@ def _steppers(cfg: PsnConfig, cfg_it: PsnConfig, iters: list[int]) -> dict[str, 
     }
 
 
-def bench(m: int, steps: int, rounds: int) -> tuple[dict[str, np.ndarray], float]:
-    """Per-step times (µs, warm) of every implementation, and the IEKF's mean linearisations
-    per step over the same warm steps."""
+def bench(m: int, steps: int, rounds: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per-step times (µs, warm) of every implementation, and the IEKF's linearisations per
+    step over the same warm steps."""
     cfg = fan_config(m)
     cfg_it = fan_config(m, filter_overrides={"update": IEKF_UPDATE})
     t, y, _ = synthetic_signals(cfg, steps * rounds, seed=m)
@@ -124,8 +125,8 @@ def bench(m: int, steps: int, rounds: int) -> tuple[dict[str, np.ndarray], float
                 t0 = clock()
                 step(tk, yk)
                 acc.append(clock() - t0)
-    mean_it = float(np.mean(iters[steps // 10:]))
-    return {k: np.asarray(v[steps // 10:]) * 1e-3 for k, v in times.items()}, mean_it   # µs
+    its = np.asarray(iters[steps // 10:])
+    return {k: np.asarray(v[steps // 10:]) * 1e-3 for k, v in times.items()}, its   # µs
 
 
 def soak(n: int, m: int = 4) -> int:
@@ -171,14 +172,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'m':>3} {'implementation':<32} {'median µs':>10} {'p99 µs':>9} "
           f"{'filterpy/this (median)':>23} {'(p99)':>7}")
     for m in a.m:
-        res, mean_it = bench(m, a.steps, a.rounds)
+        res, its = bench(m, a.steps, a.rounds)
         fp = res["filterpy"]
         fp_med, fp_p99 = float(np.median(fp)), float(np.percentile(fp, 99))
         for name, v in res.items():
             med, p99 = float(np.median(v)), float(np.percentile(v, 99))
             print(f"{m:>3} {name:<32} {med:>10.1f} {p99:>9.1f} {fp_med / med:>22.2f}x "
                   f"{fp_p99 / p99:>6.2f}x")
-        print(f"{m:>3} IEKF(5): {mean_it:.2f} linearisations of h per step on average")
+        print(f"{m:>3} IEKF(5): {its.mean():.2f} linearisations of h per step on average, "
+              f"{np.mean(its > 1) * 100:.2f} % of the steps iterated")
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
     return 0
 

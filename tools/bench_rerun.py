@@ -8,13 +8,15 @@ of them alike:
 
 - ``off``: no sink;
 - ``rerun``: the rerun sink (.rrd file and gRPC server, its logger process) without StepDetail;
-- ``detail-only``: a null sink that asks for StepDetail (the pipeline's full-result EKF path,
-  no rerun at all: what asking for detail costs by itself);
+- ``detail-only``: a null sink that asks for StepDetail (``step_into`` filling h_pred and the
+  innovation, the StepDetail built from it; no rerun at all: what asking for detail costs by
+  itself);
 - ``rerun+detail``: the rerun sink with StepDetail (the default view).
 
 Prints per variant the median over rounds of the per-frame median and p99 (µs), and the ratios
 against ``off`` (and ``rerun+detail`` against ``detail-only``). The target (issue 8): the rerun
-sink moves the loop's p99 by at most 10 %.
+sink moves the loop's p99 by at most 10 %, with and without StepDetail (the default view has
+it).
 
 Usage::
 
@@ -108,9 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     off, rr_, det, full = (med[v][1] for v in VARIANTS)
     print(f"p99 ratios: rerun/off {rr_ / off:.3f}; detail-only/off {det / off:.3f}; "
           f"rerun+detail/off {full / off:.3f}; rerun+detail/detail-only {full / det:.3f}")
-    ok = rr_ / off <= 1.10
-    print(f"target: the rerun sink (no detail) within 10 % of off at p99: {'ok' if ok else 'MISSED'}")
-    return 0 if ok else 1
+    ok_plain, ok_full = rr_ / off <= 1.10, full / off <= 1.10
+    print(f"target: the rerun sink within 10 % of off at p99: without detail "
+          f"{'ok' if ok_plain else 'MISSED'}, with detail {'ok' if ok_full else 'MISSED'}")
+    return 0 if ok_plain and ok_full else 1
 
 
 if __name__ == "__main__":

@@ -52,7 +52,7 @@ from psn_daemon.daemon.convert import Converter, check_info, sensor_channels
 from psn_daemon.daemon.counters import FRAME_ERROR_KEYS, PipelineCounters, stats_dict
 from psn_daemon.daemon.timing import LatencyRing
 from psn_daemon.errors import HandshakeError
-from psn_daemon.estimation.fast_ekf import StepOut, make_ekf
+from psn_daemon.estimation.fast_ekf import GATED, OUT_OF_MODEL, USED, StepOut, make_ekf
 from psn_daemon.messages import Estimate, EstimateFlag, Health
 from psn_daemon.sinks.base import Sink, StepDetail
 
@@ -69,6 +69,10 @@ NIS_ALPHA = 1.0 / 200.0
 #: estimates after each re-initialisation left out of the NIS average: the convergence from x0
 #: gives NIS values thousands of times the steady state, which would read as inconsistency
 NIS_BURN_IN = 500
+#: StepDetail's masks (rows: used, out_of_model, gated) by StepOut's status code (columns:
+#: USED, MISSING, OUT_OF_MODEL, GATED, REJECTED)
+_STATUS_MASKS = np.zeros((3, 5), dtype=bool)
+_STATUS_MASKS[0, USED] = _STATUS_MASKS[1, OUT_OF_MODEL] = _STATUS_MASKS[2, GATED] = True
 
 
 def _implements(sink: object, hook: str) -> bool:
@@ -100,13 +104,15 @@ class Pipeline:
         self.channels = sensor_channels(cfg, self.board)
         self.m = len(cfg.sensors)
         self.ekf = _make_ekf(cfg)
-        #: reused step output of the fast EKF (no per-frame allocation when no sink wants detail)
-        self._out = StepOut(self.m) if hasattr(self.ekf, "step_into") else None
+        self.sinks: tuple[Sink, ...] = tuple(sinks)
+        self._detail_sinks = tuple(s for s in self.sinks if s.wants_detail)
+        #: reused step output of the EKF's ``step_into`` (with h_pred and innovation when a sink
+        #: wants detail)
+        self._out = StepOut(self.m, detail=bool(self._detail_sinks)) \
+            if hasattr(self.ekf, "step_into") else None
         self.max_gap_us = cfg.filter.max_gap_s * 1e6
         self.counters = PipelineCounters()
         self.latency = LatencyRing()
-        self.sinks: tuple[Sink, ...] = tuple(sinks)
-        self._detail_sinks = tuple(s for s in self.sinks if s.wants_detail)
         #: sinks that implement on_raw / on_truth: the base class's no-op is not called per frame
         self._raw_sinks = tuple(s for s in self.sinks if _implements(s, "on_raw"))
         self._truth_sinks = tuple(s for s in self.sinks if _implements(s, "on_truth"))
@@ -179,7 +185,8 @@ class Pipeline:
                 setattr(new, name, getattr(old, name))
         self.cfg = merged
         self.ekf = new
-        self._out = StepOut(self.m) if hasattr(new, "step_into") else None
+        self._out = StepOut(self.m, detail=bool(self._detail_sinks)) \
+            if hasattr(new, "step_into") else None
         self.max_gap_us = merged.filter.max_gap_s * 1e6
 
     def resync(self, t_host_ns: int | None = None) -> None:
@@ -355,7 +362,7 @@ class Pipeline:
         t_s = self._t_us * 1e-6
         res = None
         o = self._out
-        if o is not None and not detail_sinks:
+        if o is not None:
             self.ekf.step_into(t_s, sig, o)
             x, P = o.x.copy(), o.P.copy()
             nis, n_used, n_oom, n_gated = o.nis, o.n_used, o.n_out_of_model, o.n_gated
@@ -414,11 +421,21 @@ class Pipeline:
         c.estimates += 1
         self.last_estimate = est
         t1 = time.perf_counter_ns()
-        if res is not None and detail_sinks:
-            detail = StepDetail(counts=cv.counts, gain_idx=cv.gain_idx, signal=cv.signal,
-                                h_pred=res.h_pred, innovation=res.innovation, used=res.used,
-                                out_of_model=res.out_of_model, gated=res.gated,
-                                loop_us=(t1 - t0) * 1e-3)
+        if detail_sinks:
+            if res is not None:
+                detail = StepDetail(counts=cv.counts, gain_idx=cv.gain_idx, signal=cv.signal,
+                                    h_pred=res.h_pred, innovation=res.innovation,
+                                    used=res.used, out_of_model=res.out_of_model,
+                                    gated=res.gated, loop_us=(t1 - t0) * 1e-3)
+            else:
+                # From step_into's reused output: copies, the sinks keep them (queued). The
+                # three masks are columns of one lookup of the status codes (one allocation).
+                assert o is not None and o.h_pred is not None and o.innovation is not None
+                masks = _STATUS_MASKS[:, o.status]
+                detail = StepDetail(counts=cv.counts, gain_idx=cv.gain_idx, signal=cv.signal,
+                                    h_pred=o.h_pred.copy(), innovation=o.innovation.copy(),
+                                    used=masks[0], out_of_model=masks[1], gated=masks[2],
+                                    loop_us=(t1 - t0) * 1e-3)
             for sk in self.sinks:
                 try:
                     sk.on_estimate(est, detail if sk.wants_detail else None)
