@@ -1,4 +1,4 @@
-"""Reader of the controller stream: one UDP datagram per estimate (format in docs/stream.md).
+"""Reader of the controller stream: one UDP datagram per estimate (format in README.md § Controller stream).
 
 Usage::
 

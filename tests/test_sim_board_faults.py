@@ -1,4 +1,4 @@
-"""Every fault kind of the simulated board shows on the wire as docs/simulator.md describes.
+"""Every fault kind of the simulated board shows on the wire as README.md § The simulated board describes.
 
 The shipped ``config/scenarios/faults_*.yaml`` are driven over a real pty with pyserial and
 decoded with the protocol's StreamDecoder; its counters and the sequence numbers are the proof.

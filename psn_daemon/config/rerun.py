@@ -62,8 +62,9 @@ class RerunConfig:
     :param trail_s: length of the trail of past estimates in the gripper view, s.
     :param plot_window_s: visible window of the time-series plots, s.
     :param los_length: drawn length of each sensor's line of sight, mm.
-    :param detail: ask the loop for each step's per-sensor detail (StepDetail). It costs the loop
-        its fast EKF path (see docs/rerun.md, "Cost"); without it the sensor plots stay empty.
+    :param detail: ask the loop for each step's per-sensor detail (StepDetail: counts, gains,
+        signals, h(x), innovations); without it the sensor plots stay empty. Its cost to the loop
+        is measured in README.md § Live inspection in rerun.
     """
 
     rrd: str | None = None

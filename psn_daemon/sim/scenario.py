@@ -2,8 +2,9 @@
 
 A scenario is the truth the simulated board and the offline experiments use: the object's
 trajectory and reflectance against time, the true sensor response and the PSN config whose
-layout the world has. The format is documented in ``docs/experiments.md`` and shown by
-``config/scenarios/*.yaml``. Like pyvisa-sim's device files it is versioned by a ``spec:`` key:
+layout the world has. The format is documented in README.md § Simulated world and the paper's
+experiments and shown by ``config/scenarios/*.yaml``. Like pyvisa-sim's device files it is
+versioned by a ``spec:`` key:
 a missing or malformed spec, another major version or a newer minor version is rejected. Every
 error is a :class:`~psn_daemon.errors.ConfigError` naming the file, the key path and the
 expectation (via :mod:`psn_daemon.config.validate`).

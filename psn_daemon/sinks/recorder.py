@@ -1,12 +1,13 @@
 """Raw log: every received byte chunk, every estimate and the config, written to MCAP files.
 
-Layout of a file (details in docs/recording.md)::
+Layout of a file (details in README.md § Recording and replay)::
 
     metadata   "psn.recording"  session id, file index, clock offset, versions
     metadata   "psn.config"     {"yaml": <PsnConfig.text>, "source": <path>}
     attachment "config.yaml"    the same YAML text
     channel    /psn/raw         wire bytes exactly as the daemon received them (per read)
-    channel    /psn/estimate    the controller-stream datagram of each estimate (docs/stream.md)
+    channel    /psn/estimate    the controller-stream datagram of each estimate (README.md § Controller
+                                     stream)
     channel    /psn/event       JSON {"t_board_us", "level", "text"}
     channel    /psn/truth       simulator truth: u64 t_board_us + 5 f64 (SIM_TRUTH only)
     channel    /psn/resync      empty message: the loop reset the pipeline (a new connection)
@@ -285,7 +286,7 @@ class McapRecorder(Sink):
                          media_type="application/yaml", data=self._config_text.encode("utf-8"))
         s_raw = w.register_schema("psn.WireBytes", "", b"")
         s_est = w.register_schema("psn.StreamDatagram", "x-struct",
-                                  f"{DATAGRAM.format} (docs/stream.md, version {VERSION})".encode())
+                                  f"{DATAGRAM.format} (psn controller stream, version {VERSION})".encode())
         s_evt = w.register_schema("psn.Event", "jsonschema", json.dumps({
             "type": "object", "properties": {"t_board_us": {"type": ["integer", "null"]},
                                              "level": {"type": "string"},
