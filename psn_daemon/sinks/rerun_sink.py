@@ -1,10 +1,14 @@
 """The rerun sink: live inspection of the daemon in the rerun viewer, recorded to an .rrd file.
 
-Hot path: :meth:`RerunSink.on_estimate` and the other hooks only append to a deque (under a
-microsecond). A feeder thread drains the deque every ``batch_period_ms`` (50 ms by default),
-stacks the batch into numpy columns and ships it to the **rerun logger process**
-(:mod:`psn_daemon.viz.logger_proc`), which logs one ``send_columns`` per entity into the .rrd
-file and the gRPC server. rerun never runs in the daemon's process, so it can't hold the GIL the
+Hot path: :meth:`RerunSink.on_estimate` packs the estimate (and its step detail) into one
+fixed-size row of a preallocated buffer with a precompiled ``struct.Struct.pack_into`` (~2 µs;
+truth likewise, events into a list). A feeder thread wakes every ``batch_period_ms`` (50 ms by
+default) and does only O(1) Python work: it takes the filled rows as one ``bytes`` copy and
+writes them with one pipe write to the **rerun logger process**
+(:mod:`psn_daemon.viz.logger_proc`), which reads them back as columns (``np.frombuffer``) and
+logs one ``send_columns`` per entity into the .rrd file and the gRPC server. No per-estimate
+Python loop runs outside the hook, so the feeder never holds the GIL the loop needs for more
+than a few µs. rerun never runs in the daemon's process, so it can't hold the GIL the
 1 kHz loop needs. :meth:`close` drains the deque completely and waits for the file's footer.
 
 Outputs (see :class:`psn_daemon.config.rerun.RerunConfig` and docs/rerun.md):
@@ -30,6 +34,7 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
+import struct
 import sys
 import threading
 import time
@@ -47,17 +52,20 @@ from psn_daemon.messages import Estimate
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.sinks.base import Sink, StepDetail
 from psn_daemon.viz.batch import (
+    TRUTH_FORMAT,
     Batch,
     DetailColumns,
     EstimateColumns,
     OpenInfo,
     RrdWriteError,
     ViewScales,
+    row_format,
 )
 
 log = logging.getLogger(__name__)
 
-#: Backlog the deque holds before the oldest items are dropped (and counted), in items.
+#: Backlog the deque (offline) or the row buffers (live) hold, in items; beyond it, live items
+#: are dropped (and counted).
 MAX_BACKLOG = 20_000
 #: The feeder packs at most this many queued items at a time (then yields the GIL).
 SLICE = 12
@@ -114,6 +122,7 @@ class RerunSink(Sink):
         self._closed = False
         self._thread: threading.Thread | None = None
         self.arr = SensorArray.from_config(cfg)
+        self._lock = threading.Lock()
         rid = recording_id or str(uuid.uuid4())
         scales = ViewScales.from_config(cfg.filter.rate_hz, cfg.r_diag())
         self._proc: Any = None
@@ -136,6 +145,7 @@ class RerunSink(Sink):
                 self._proc = None
                 self._ready.set()
                 return
+            self._init_rows()
             self._stop = threading.Event()
             self._thread = threading.Thread(target=self._run, name="rerun-feeder", daemon=True)
             self._thread.start()
@@ -144,6 +154,25 @@ class RerunSink(Sink):
 
             self._rec = Recording(settings, self.arr, recording_id=rid, derive=derive, scales=scales)
             self._on_ready(self._rec.info)
+
+    def _init_rows(self) -> None:
+        """The live path's preallocated row buffers (see the module docstring)."""
+        m = self.arr.m
+        self._detail = bool(self.wants_detail)
+        self._row = struct.Struct(row_format(m, self._detail))
+        self._pack = self._row.pack_into
+        self._ebuf = bytearray(self._row.size * MAX_BACKLOG)
+        self._emv = memoryview(self._ebuf)
+        self._ne = 0
+        self._trow = struct.Struct(TRUTH_FORMAT)
+        self._tbuf = bytearray(self._trow.size * MAX_BACKLOG)
+        self._tmv = memoryview(self._tbuf)
+        self._nt = 0
+        self._ev: tuple[list[int], list[str], list[str]] = ([], [], [])
+        self._dropped = 0
+        # Filler for an estimate without detail in a detail row (flag False: the block's detail
+        # columns are then left out, as before).
+        self._no_detail = (False, 0.0, *([0] * (2 * m)), *([0.0] * (3 * m)), *([False] * (3 * m)))
 
     def _on_ready(self, info: OpenInfo | None) -> None:
         """The outputs are open (or not): announce them. Runs once, in whatever thread."""
@@ -196,8 +225,43 @@ class RerunSink(Sink):
     # -- hooks (real-time loop thread: enqueue only) -------------------------------------------
 
     def on_estimate(self, est: Estimate, detail: StepDetail | None = None) -> None:
-        """Enqueue; the Estimate and StepDetail are frozen with owned arrays, so no copy."""
+        """Live: pack one row (a few µs). Offline: enqueue (the Estimate and StepDetail are
+        frozen with owned arrays, so no copy)."""
         if self._closed:
+            return
+        if self._threaded:
+            t = int(est.t_board_us)
+            with self._lock:
+                n = self._ne
+                if n >= MAX_BACKLOG:
+                    self._dropped += 1
+                    return
+                if self._detail:
+                    if detail is not None:
+                        self._pack(self._ebuf, n * self._row.size, t, est.nis, est.n_used,
+                                   est.health, est.flags, *est.x.tolist(), *est.P.ravel().tolist(),
+                                   True, detail.loop_us, *detail.counts.tolist(),
+                                   *detail.gain_idx.tolist(), *detail.signal.tolist(),
+                                   *detail.h_pred.tolist(), *detail.innovation.tolist(),
+                                   *detail.used.tolist(), *detail.out_of_model.tolist(),
+                                   *detail.gated.tolist())
+                    else:
+                        self._pack(self._ebuf, n * self._row.size, t, est.nis, est.n_used,
+                                   est.health, est.flags, *est.x.tolist(), *est.P.ravel().tolist(),
+                                   *self._no_detail)
+                else:
+                    self._pack(self._ebuf, n * self._row.size, t, est.nis, est.n_used,
+                               est.health, est.flags, *est.x.tolist(), *est.P.ravel().tolist())
+                self._ne = n + 1
+                self._last_t_us = t
+                if self._pending_events:       # connect/handshake before any board time
+                    ev_t, ev_l, ev_x = self._ev
+                    for lv, tx in self._pending_events:
+                        ev_t.append(t)
+                        ev_l.append(_level(lv))
+                        ev_x.append(tx)
+                    self._pending_events = []
+            self._n_in += 1
             return
         self._q.append(("e", est, detail))
         self._n_in += 1
@@ -207,11 +271,34 @@ class RerunSink(Sink):
     def on_event(self, t_board_us: int | None, level: str, text: str) -> None:
         if self._closed:
             return
+        if self._threaded:
+            with self._lock:
+                t = t_board_us if t_board_us is not None else self._last_t_us
+                if t is None:
+                    self._pending_events.append((level, text))
+                else:
+                    ev_t, ev_l, ev_x = self._ev
+                    ev_t.append(int(t))
+                    ev_l.append(_level(level))
+                    ev_x.append(text)
+            self._n_in += 1
+            return
         self._q.append(("v", t_board_us, level, text))
         self._n_in += 1
 
     def on_truth(self, t_board_us: int, x_true: NDArray[np.float64]) -> None:
         if self._closed:
+            return
+        if self._threaded:
+            with self._lock:
+                n = self._nt
+                if n >= MAX_BACKLOG:
+                    self._dropped += 1
+                    return
+                self._trow.pack_into(self._tbuf, n * self._trow.size, int(t_board_us),
+                                     *np.asarray(x_true, dtype=float).ravel()[:5].tolist())
+                self._nt = n + 1
+            self._n_in += 1
             return
         self._q.append(("t", int(t_board_us), x_true))
         self._n_in += 1
@@ -227,9 +314,30 @@ class RerunSink(Sink):
             return
         while True:
             stopping = self._stop.wait(period)   # read BEFORE draining: the last drain is complete
-            self._drain()
+            self._ship()
             if stopping:
                 break
+
+    def _ship(self) -> None:
+        """Live: hand the filled rows to the logger process: one copy under the lock, one pipe
+        write (which releases the GIL); no per-row Python work here."""
+        with self._lock:
+            ne, nt = self._ne, self._nt
+            est = self._emv[:ne * self._row.size].tobytes() if ne else b""
+            truth = self._tmv[:nt * self._trow.size].tobytes() if nt else b""
+            ev = self._ev
+            self._ne = self._nt = 0
+            if ev[0]:
+                self._ev = ([], [], [])
+            dropped = self._dropped
+        if dropped > self._n_dropped_reported:
+            log.warning("rerun: the logger fell behind; %d items dropped (%d in all)",
+                        dropped - self._n_dropped_reported, dropped)
+            self._n_dropped_reported = dropped
+        if not (ne or nt or ev[0]) or not self.active or self._proc is None:
+            return
+        self._n_out += ne + nt + len(ev[0])
+        self._proc.send_rows(self._detail, est, truth, *ev)
 
     def _drain(self) -> None:
         if not self.active:
@@ -239,7 +347,7 @@ class RerunSink(Sink):
         items = [self._q.popleft() for _ in range(n)]
         self._n_out += n
         dropped = self._n_in - self._n_out - len(self._q)
-        if dropped > self._n_dropped_reported:
+        if not self._threaded and dropped > self._n_dropped_reported:
             log.warning("rerun: the logger fell behind; %d queued items dropped (%d in all)",
                         dropped - self._n_dropped_reported, dropped)
             self._n_dropped_reported = dropped
@@ -302,6 +410,8 @@ class RerunSink(Sink):
 
     @property
     def queued(self) -> int:
+        if self._threaded and self._thread is not None:
+            return self._ne + self._nt + len(self._ev[0])
         return len(self._q)
 
     def close(self) -> None:
@@ -321,6 +431,7 @@ class RerunSink(Sink):
             self._thread.join(timeout=30.0)
             if self._thread.is_alive():
                 log.error("rerun: feeder thread did not finish within 30 s")
+            self._ship()     # anything left by a stuck thread
         self._drain()        # offline mode, or anything left by a stuck thread
         if self._pending_events:
             ev, self._pending_events = self._pending_events, []

@@ -127,3 +127,55 @@ def merge(batches: list[Batch]) -> Batch:
                  ev_t_us=[t for b in batches for t in b.ev_t_us],
                  ev_level=[lv for b in batches for lv in b.ev_level],
                  ev_text=[tx_ for b in batches for tx_ in b.ev_text])
+
+
+# -- packed rows: the live sink's hot path ------------------------------------------------------
+# The sink's hooks pack each estimate (and its step detail) into one fixed-size little-endian row
+# of a preallocated buffer (``struct.Struct.pack_into``); whole blocks of rows go to the logger
+# process as bytes, which reads them back as columns with ``np.frombuffer`` (no per-row Python).
+
+TRUTH_FORMAT = "<q5d"
+
+
+def row_format(m: int, detail: bool) -> str:
+    """``struct`` format of one estimate row (m sensors; with or without the step detail)."""
+    f = "<qdqqq5d25d"
+    if detail:
+        f += f"?d{m}q{m}q{m}d{m}d{m}d{m}?{m}?{m}?"
+    return f
+
+
+def row_dtype(m: int, detail: bool) -> np.dtype[Any]:
+    """The numpy view of :func:`row_format` (same bytes, packed)."""
+    fields: list[Any] = [("t_us", "<i8"), ("nis", "<f8"), ("n_used", "<i8"), ("health", "<i8"),
+                         ("flags", "<i8"), ("x", "<f8", (5,)), ("P", "<f8", (25,))]
+    if detail:
+        fields += [("has_detail", "?"), ("loop_us", "<f8"), ("counts", "<i8", (m,)),
+                   ("gain_idx", "<i8", (m,)), ("signal", "<f8", (m,)), ("h_pred", "<f8", (m,)),
+                   ("innovation", "<f8", (m,)), ("used", "?", (m,)), ("out_of_model", "?", (m,)),
+                   ("gated", "?", (m,))]
+    return np.dtype(fields)
+
+
+TRUTH_DTYPE = np.dtype([("t_us", "<i8"), ("x", "<f8", (5,))])
+
+
+def decode_rows(m: int, detail: bool, est: bytes, truth: bytes, ev_t_us: list[int],
+                ev_level: list[str], ev_text: list[str]) -> Batch:
+    """A :class:`Batch` from packed estimate and truth rows (and the events as lists)."""
+    cols = dcols = None
+    if est:
+        a = np.frombuffer(est, dtype=row_dtype(m, detail))
+        n = len(a)
+        cols = EstimateColumns(t_us=a["t_us"].copy(), x=a["x"].copy(),
+                               P=a["P"].reshape(n, 5, 5).copy(), nis=a["nis"].copy(),
+                               n_used=a["n_used"].copy(), health=a["health"].copy(),
+                               flags=a["flags"].copy())
+        if detail and bool(a["has_detail"].all()):
+            dcols = DetailColumns(**{f: a[f].copy() for f in DetailColumns.__dataclass_fields__})
+    tt = tx = None
+    if truth:
+        b = np.frombuffer(truth, dtype=TRUTH_DTYPE)
+        tt, tx = b["t_us"].copy(), b["x"].copy()
+    return Batch(est=cols, det=dcols, truth_t_us=tt, truth_x=tx, ev_t_us=list(ev_t_us),
+                 ev_level=list(ev_level), ev_text=list(ev_text))

@@ -5,11 +5,13 @@ through a pipe.
 Why a process: rerun's Python-side work (building arrow arrays for ~25 entities every 25 ms)
 holds the GIL for milliseconds at a time, and a thread in the daemon would make the 1 kHz loop
 wait for it (measured with tools/bench_e2e.py: e2e median 0.6 → 6 ms with a logger thread).
-In its own process it has its own GIL; the daemon only pickles a batch and writes it to a pipe
-(the write releases the GIL).
+In its own process it has its own GIL; the daemon only writes blocks of packed rows (bytes) to a
+pipe (the write releases the GIL), and this process turns them into columns.
 
 Protocol: frames of an 8-byte little-endian length and a pickle, both ways, over two pipe fds
-passed on the command line. Parent → child: ``("batch", Batch, last_slice)`` … ``("close",)``. Child →
+passed on the command line. Parent → child: ``("rows", detail, est_rows, truth_rows, ev_t,
+ev_level, ev_text)`` (one block of packed rows, see :func:`psn_daemon.viz.batch.decode_rows`) or
+``("batch", Batch, last_slice)`` … ``("close",)``. Child →
 parent: ``("ready", OpenInfo)`` once, ``("problem", str)`` later, ``("closed", rows)`` at the end.
 The child ignores SIGINT/SIGTERM (the daemon decides when to stop) and finishes the file when
 its input ends, so even a daemon killed outright leaves a complete .rrd with its footer.
@@ -138,6 +140,20 @@ class LoggerProcess:
             log.error("rerun: the logger process has gone (%s); rerun output stops here", exc)
             return False
 
+    def send_rows(self, detail: bool, est: bytes, truth: bytes, ev_t: list[int],
+                  ev_level: list[str], ev_text: list[str]) -> bool:
+        """Ship one block of packed rows (see :meth:`send`)."""
+        if self.dead:
+            return False
+        try:
+            with self._lock:
+                send_frame(self._w, ("rows", detail, est, truth, ev_t, ev_level, ev_text))
+            return True
+        except (BrokenPipeError, OSError) as exc:
+            self.dead = True
+            log.error("rerun: the logger process has gone (%s); rerun output stops here", exc)
+            return False
+
     def close(self, timeout_s: float = 60.0) -> None:
         if not self.dead:
             with contextlib.suppress(OSError), self._lock:
@@ -171,7 +187,7 @@ def child_main(in_fd: int, out_fd: int, level: int) -> int:
         signal.signal(sig, signal.SIG_IGN)
     _background()
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from psn_daemon.viz.batch import merge
+    from psn_daemon.viz.batch import decode_rows, merge
     from psn_daemon.viz.recording import Recording
 
     msg = recv_frame(in_fd)
@@ -192,6 +208,12 @@ def child_main(in_fd: int, out_fd: int, level: int) -> int:
             msg = recv_frame(in_fd)
             if msg is None or msg[0] == "close":
                 closing = True
+                break
+            if msg[0] == "rows":        # ("rows", detail, est bytes, truth bytes, ev_t, ev_l, ev_x)
+                try:
+                    batches.append(decode_rows(arr.m, *msg[1:]))
+                except Exception:
+                    log.exception("rerun: could not decode a block of rows; dropped")
                 break
             batches.append(msg[1])
             if msg[2] or len(batches) >= MAX_COALESCE:
