@@ -11,7 +11,7 @@ Python loop runs outside the hook, so the feeder never holds the GIL the loop ne
 than a few µs. rerun never runs in the daemon's process, so it can't hold the GIL the
 1 kHz loop needs. :meth:`close` drains the deque completely and waits for the file's footer.
 
-Outputs (see :class:`psn_daemon.config.rerun.RerunConfig` and docs/rerun.md):
+Outputs (see :class:`psn_daemon.config.rerun.RerunConfig` and README.md § Live inspection in rerun):
 - an .rrd file (``--rrd PATH``);
 - a gRPC server a viewer can attach to at any time, receiving the buffered history
   (``--rerun-serve [PORT]``, loopback unless ``--rerun-bind`` says otherwise), bounded by
