@@ -304,44 +304,13 @@ class FastEkf:
         cand: list[int] = []
         # Pass 1: h and H at the prior for every sensor (eqs. (1), (2) through ^Si T_G).
         for i, (sx, sy, ca, sa, b1, b2, b3, b4, _rv) in enumerate(self._sensors):
-            dx = X0 - sx
-            dy = X2 - sy
-            u = -sa * dx + ca * dy
-            w = ca * dx + sa * dy
+            row = _sensor_row(X0, X2, X4, sx, sy, ca, sa, b1, b2, b3, b4, r, rr)
+            hrow[i] = row
             yi = y[i]
-            if not (-r < u < r and -_INF < w < _INF):
-                hrow[i] = None
+            if row is None:
                 status[i] = MISSING if not -_INF < yi < _INF else OUT_OF_MODEL
                 continue
-            root2 = rr - u * u
-            if not root2 > 0.0:
-                hrow[i] = None
-                status[i] = MISSING if not -_INF < yi < _INF else OUT_OF_MODEL
-                continue
-            root = math.sqrt(root2)
-            base = w - root + b4
-            if not base > 0.0:
-                hrow[i] = None
-                status[i] = MISSING if not -_INF < yi < _INF else OUT_OF_MODEL
-                continue
-            theta = math.asin(u / r)
-            try:
-                g = b1 * base ** (-b2)
-            except OverflowError:          # Python's pow raises where numpy gives inf
-                g = _INF
-            bt = b3 * theta
-            c = math.cos(bt)
-            hh = X4 * g * c
-            dh_dd = -b2 * hh / base
-            dh_du = (-X4 * g * b3 * math.sin(bt)) * (1.0 / root) + dh_dd * (u / root)
-            H0 = dh_du * -sa + dh_dd * ca
-            H2 = dh_du * ca + dh_dd * sa
-            H4 = g * c
-            if not abs(hh) + abs(H0) + abs(H2) + abs(H4) < _INF:
-                hrow[i] = None
-                status[i] = MISSING if not -_INF < yi < _INF else OUT_OF_MODEL
-                continue
-            hrow[i] = (hh, H0, H2, H4)
+            hh = row[0]
             if not -_INF < yi < _INF:
                 status[i] = MISSING
                 continue
@@ -473,35 +442,11 @@ class FastEkf:
             hs: list[float] = []
             rows: list[tuple[float, float, float, float, float]] = []
             for sx, sy, ca, sa, b1, b2, b3, b4, _rv in sens:
-                dx = X0 - sx
-                dy = X2 - sy
-                u = -sa * dx + ca * dy
-                w = ca * dx + sa * dy
-                if not (-r < u < r and -_INF < w < _INF):
+                row = _sensor_row(X0, X2, X4, sx, sy, ca, sa, b1, b2, b3, b4, r, rr)
+                if row is None:
                     return None
-                root2 = rr - u * u
-                if not root2 > 0.0:
-                    return None
-                root = math.sqrt(root2)
-                base = w - root + b4
-                if not base > 0.0:
-                    return None
-                try:
-                    g = b1 * base ** (-b2)
-                except OverflowError:
-                    return None
-                bt = b3 * math.asin(u / r)
-                c = math.cos(bt)
-                hh = X4 * g * c
-                dh_dd = -b2 * hh / base
-                dh_du = (-X4 * g * b3 * math.sin(bt)) * (1.0 / root) + dh_dd * (u / root)
-                H0 = dh_du * -sa + dh_dd * ca
-                H2 = dh_du * ca + dh_dd * sa
-                H4 = g * c
-                if not abs(hh) + abs(H0) + abs(H2) + abs(H4) < _INF:
-                    return None
-                hs.append(hh)
-                rows.append((H0, 0.0, H2, 0.0, H4))
+                hs.append(row[0])
+                rows.append((row[1], 0.0, row[2], 0.0, row[3]))
             return np.array(hs), np.array(rows).reshape(k, 5)
         return meas
 
@@ -547,3 +492,43 @@ def make_ekf(cfg: PsnConfig, fast: bool = True) -> FastEkf | Ekf:
 
 __all__ = ["GATED", "MISSING", "OUT_OF_MODEL", "REJECTED", "SCALAR_MAX_M", "USED", "FastEkf",
            "StepOut", "make_ekf"]
+
+
+def _sensor_row(X0: float, X2: float, X4: float, sx: float, sy: float, ca: float, sa: float,
+                b1: float, b2: float, b3: float, b4: float, r: float,
+                rr: float) -> tuple[float, float, float, float] | None:
+    """One sensor's h (mV) and its non-zero partials ``∂h/∂q1, ∂h/∂q2, ∂h/∂lambda`` at the state
+    ``(q1, q2, lambda) = (X0, X2, X4)``: eqs. (1) and (2) through ^Si T_G, in Python floats (the
+    scalar path's hot loop and the iterated update's relinearisations share it). ``rr = r²``.
+
+    :returns: None where the sensor is out of the model's domain (|u| >= r, d + beta4 <= 0) or
+        any value is not finite.
+    """
+    dx = X0 - sx
+    dy = X2 - sy
+    u = -sa * dx + ca * dy
+    w = ca * dx + sa * dy
+    if not (-r < u < r and -_INF < w < _INF):
+        return None
+    root2 = rr - u * u
+    if not root2 > 0.0:
+        return None
+    root = math.sqrt(root2)
+    base = w - root + b4
+    if not base > 0.0:
+        return None
+    try:
+        g = b1 * base ** (-b2)
+    except OverflowError:              # Python's pow raises where numpy gives inf
+        return None
+    bt = b3 * math.asin(u / r)
+    c = math.cos(bt)
+    hh = X4 * g * c
+    dh_dd = -b2 * hh / base
+    dh_du = (-X4 * g * b3 * math.sin(bt)) * (1.0 / root) + dh_dd * (u / root)
+    H0 = dh_du * -sa + dh_dd * ca
+    H2 = dh_du * ca + dh_dd * sa
+    H4 = g * c
+    if not abs(hh) + abs(H0) + abs(H2) + abs(H4) < _INF:
+        return None
+    return (hh, H0, H2, H4)
