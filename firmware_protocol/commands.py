@@ -35,11 +35,11 @@ def _empty(payload: bytes, msg_type: MsgType) -> None:
         raise MalformedError(f"{msg_type.name} takes no payload, got {len(payload)} bytes", int(msg_type))
 
 
-@dataclass(frozen=True, slots=True)
-class GetInfo:
-    """GET_INFO (0x81): ask for INFO. Empty payload. Reply: INFO, then ACK."""
+class _EmptyCommand:
+    """A command with an empty payload (GET_INFO, STOP): one encode/decode for both."""
 
-    TYPE: ClassVar[MsgType] = MsgType.GET_INFO
+    __slots__ = ()
+    TYPE: ClassVar[MsgType]
 
     def encode(self) -> bytes:
         """Empty payload."""
@@ -50,6 +50,13 @@ class GetInfo:
         """Parse; raises :class:`MalformedError` on a non-empty payload."""
         _empty(payload, cls.TYPE)
         return cls()
+
+
+@dataclass(frozen=True, slots=True)
+class GetInfo(_EmptyCommand):
+    """GET_INFO (0x81): ask for INFO. Empty payload. Reply: INFO, then ACK."""
+
+    TYPE: ClassVar[MsgType] = MsgType.GET_INFO
 
 
 _START = struct.Struct("<HQBB")
@@ -100,20 +107,10 @@ class Start:
 
 
 @dataclass(frozen=True, slots=True)
-class Stop:
+class Stop(_EmptyCommand):
     """STOP (0x83): stop streaming. Empty payload. ACKed also when already idle."""
 
     TYPE: ClassVar[MsgType] = MsgType.STOP
-
-    def encode(self) -> bytes:
-        """Empty payload."""
-        return b""
-
-    @classmethod
-    def decode(cls, payload: bytes) -> Self:
-        """Parse; raises :class:`MalformedError` on a non-empty payload."""
-        _empty(payload, cls.TYPE)
-        return cls()
 
 
 _SET_GAIN = struct.Struct("<BB")
