@@ -59,15 +59,14 @@ def test_dropped_frames_are_sequence_gaps() -> None:
     assert len(host.samples()) == 2000 - dropped
 
 
-def test_stalls_are_silences_with_missed_or_buffered_sweeps() -> None:
+def test_stalls_miss_or_buffer_sweeps() -> None:
     with SimBoard(SCEN / "faults_stall.yaml", fast=True) as board:
         host = Host(board.port)
         _start(host)
         _wait_idle(host)
         host.close()
-    rx = [(t, f.seq, f.msg) for t, f in host.frames if isinstance(f.msg, fp.Samples)]
-    t_host = np.array([r[0] for r in rx])
-    t_us = np.array([r[2].t_us for r in rx], dtype=np.int64)
+    rx = [f.msg for _, f in host.frames if isinstance(f.msg, fp.Samples)]
+    t_us = np.array([s.t_us for s in rx], dtype=np.int64)
     # The hang: one jump of ~300 ms in board time, no sequence gap, overruns reported.
     dt = np.diff(t_us)
     jumps = np.flatnonzero(dt > 1001)
@@ -75,12 +74,27 @@ def test_stalls_are_silences_with_missed_or_buffered_sweeps() -> None:
     assert host.dec.stats.lost_frames == 0
     overruns = max(s.overruns for s in host.of(fp.Status))
     assert 290 <= overruns <= 320
-    # Both stalls are silences on the host's clock (even in fast mode).
-    silences = np.sort(np.diff(t_host))[-2:]
-    assert silences[0] > 0.15 and silences[1] > 0.25
     # The buffered stall lost nothing: 3 s of sweeps minus the hang's.
     assert len(rx) == 3000 - overruns
     assert any("stall" in m.text for m in host.of(fp.Log))
+
+
+def test_stalls_are_silences_on_the_host_clock() -> None:
+    # Real-time pacing: in fast mode the board keeps the pty full, so during a stall the host is
+    # still draining that backlog and sees a silence shorter than the stall by the drain time
+    # (~100 ms on a loaded CI machine). In real time the host keeps up: the silence is the stall.
+    scen = make_scenario(1.2, extra="faults: {stalls: [{at_s: 0.3, duration_ms: 300, buffered: false},"
+                                    " {at_s: 0.8, duration_ms: 200, buffered: true}]}\n")
+    with SimBoard(scen, fast=False) as board:
+        host = Host(board.port)
+        _start(host)
+        _wait_idle(host)
+        host.close()
+    t_host = np.array([t for t, f in host.frames if isinstance(f.msg, fp.Samples)])
+    silences = np.sort(np.diff(t_host))[-2:]
+    assert silences[0] > 0.15 and silences[1] > 0.25
+    # Everything else arrives at the sweep rate: no third silence of stall length.
+    assert np.sort(np.diff(t_host))[-3] < 0.1
 
 
 def test_unplug_raises_in_pyserial_and_replug_appears_at_the_link(tmp_path: Path) -> None:
