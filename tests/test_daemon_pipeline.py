@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from test_daemon_fakes import X_TRUE, FakeBoard, make_info, psn4
 
-from firmware_protocol import encode_frame
+from firmware_protocol import StreamDecoder, encode_frame
+from firmware_protocol.messages import Samples
 from psn_daemon.config.board import BoardConfig
 from psn_daemon.daemon.pipeline import NIS_BURN_IN, Pipeline
 from psn_daemon.errors import ConfigError, HandshakeError
@@ -104,21 +105,21 @@ def test_detail_sinks_get_step_detail() -> None:
     sink, plain = Collect(detail=True), Collect()
     Pipeline(cfg, sinks=[sink, plain]).feed(b.info_frame() + b.samples(5), 0)
     d = sink.details[-1]
-    assert d is not None and d.signal.shape == (4,) and np.all(d.used)
+    assert d is not None and len(d.signal) == len(d.counts) == len(d.status) == 4 and np.all(d.used)
     assert np.all(np.isfinite(d.innovation)) and d.loop_us > 0
     assert plain.details[-1] is None
 
 
 def test_step_detail_is_the_ekf_steps_detail_and_leaves_estimates_unchanged() -> None:
-    """The detail built from ``step_into`` (no StepResult) is what ``step`` reports on the same
-    signals: h_pred and innovation bit for bit, the masks equal; each detail owns its arrays;
-    the estimates are those of a pipeline without detail sinks, bit for bit."""
+    """The detail built after ``step_into`` (no StepResult, no numpy) is what ``step`` reports
+    on the same signals: h_pred and innovation bit for bit, the masks equal, counts and gains
+    those on the wire; each detail owns its values; the estimates are those of a pipeline
+    without detail sinks, bit for bit."""
     cfg = psn4()
     b = FakeBoard(cfg)
     wire = b.info_frame() + b.samples(300)
     sink = Collect(detail=True)
     p = Pipeline(cfg, sinks=[sink])
-    assert p._out is not None and p._out.h_pred is not None       # the step_into path
     live = p.feed(wire, 0)
     plain = Pipeline(cfg).feed(wire, 0)
     assert len(live) == len(plain) == 300
@@ -134,6 +135,10 @@ def test_step_detail_is_the_ekf_steps_detail_and_leaves_estimates_unchanged() ->
             assert np.array_equal(getattr(d, name), getattr(r, name)), name
     d0, d1 = sink.details[0], sink.details[1]
     assert d0.h_pred is not d1.h_pred and not np.array_equal(d0.h_pred, d1.h_pred)  # type: ignore[union-attr]
+    assert d0.status is not d1.status and d0.signal is not d1.signal  # type: ignore[union-attr]
+    wire_samples = [f.msg for f in StreamDecoder().feed(wire) if isinstance(f.msg, Samples)]
+    assert [list(d.counts) for d in sink.details] == [list(s.counts) for s in wire_samples]  # type: ignore[union-attr]
+    assert [list(d.gain_idx) for d in sink.details] == [list(s.gain_idx) for s in wire_samples]  # type: ignore[union-attr]
 
 
 def test_sequence_gap_is_a_longer_prediction() -> None:
@@ -252,8 +257,20 @@ def test_channel_mapping_reorders_and_is_checked() -> None:
     cfg = psn4()
     board = BoardConfig(channels=(("s1", 3), ("s2", 2), ("s3", 1), ("s4", 0)))
     cfg2 = dataclasses.replace(cfg, sections={**cfg.sections, "board": board})
-    p = Pipeline(cfg2, make_info())
+    sink = Collect(detail=True)
+    p = Pipeline(cfg2, make_info(), sinks=[sink])
     assert p.converter is not None and p.converter.channels == (3, 2, 1, 0)
+    # Counts, gains and signals reach the sinks in sensor order; a channel absent from the
+    # sweep is a zero count and a NaN signal.
+    full = Samples(t_us=1000, channels=(0, 1, 2, 3), offsets_us=(0, 1, 2, 3),
+                   counts=(100, 200, 300, 400), gain_idx=(0, 1, 0, 1), flags=(0, 0, 0, 0))
+    part = Samples(t_us=2000, channels=(0, 2), offsets_us=(0, 1), counts=(11, 33),
+                   gain_idx=(1, 0), flags=(0, 0))
+    p.feed(encode_frame(full, 0) + encode_frame(part, 1), 0)
+    d0, d1 = sink.details
+    assert tuple(d0.counts) == (400, 300, 200, 100) and tuple(d0.gain_idx) == (1, 0, 1, 0)
+    assert tuple(d1.counts) == (0, 33, 0, 11) and tuple(d1.gain_idx) == (0, 0, 0, 1)
+    assert np.isnan(d1.signal[0]) and np.isnan(d1.signal[2]) and d1.signal[3] > 0
     bad = BoardConfig(channels=(("s1", 0), ("nope", 1)))
     with pytest.raises(ConfigError, match=r"board\.channels"):
         Pipeline(dataclasses.replace(cfg, sections={"board": bad}))

@@ -16,9 +16,10 @@ import pytest
 import rerun as rr
 
 from psn_daemon.config.loader import load_config, loads_config
-from psn_daemon.config.rerun import RerunConfig, add_rerun_arguments, settings_from
+from psn_daemon.config.rerun import RerunConfig, add_rerun_arguments, logger_cpu_set, settings_from
 from psn_daemon.config.types import STATE_NAMES, PsnConfig
 from psn_daemon.errors import ConfigError
+from psn_daemon.estimation.ekf import GATED, OUT_OF_MODEL, USED
 from psn_daemon.messages import Estimate, EstimateFlag, Health
 from psn_daemon.model.measurement import SensorArray, measure
 from psn_daemon.sinks import rerun_sink
@@ -63,9 +64,10 @@ def make_run(cfg: PsnConfig, n: int, seed: int = 1):
         est = Estimate(seq=k, t_board_us=T0_US + 1000 * k, t_host_ns=k, x=x, P=P,
                        nis=float(rng.chisquare(4)), n_used=4 - int(gated.sum()), health=Health.OK,
                        flags=EstimateFlag.REINIT if k == 0 else EstimateFlag.NONE)
-        det = StepDetail(counts=(y * 40).astype(np.int64), gain_idx=gain, signal=y, h_pred=m.h,
-                         innovation=y - m.h, used=~gated, out_of_model=~m.valid, gated=gated,
-                         loop_us=float(20 + k % 7))
+        status = np.where(gated, GATED, np.where(m.valid, USED, OUT_OF_MODEL))
+        det = StepDetail(counts=(y * 40).astype(np.int64).tolist(), gain_idx=gain.tolist(),
+                         signal=y.tolist(), h_pred=m.h.tolist(), innovation=(y - m.h).tolist(),
+                         status=status.tolist(), loop_us=float(20 + k % 7))
         out.append((est, det, xt))
     return out
 
@@ -286,6 +288,24 @@ def test_cli_overrides_and_config_section(cfg: PsnConfig) -> None:
                      ("  port: 70000\n", "65535"), ("  sreve: true\n", "did you mean 'serve'")):
         with pytest.raises(ConfigError, match=msg):
             loads_config(CONFIG.read_text() + "\nrerun:\n" + bad)
+
+
+def test_logger_cpus_setting_pins_the_logger_off_the_loop() -> None:
+    """auto: the last CPU when there are two or more; all: unpinned; a list must be usable."""
+    assert logger_cpu_set("auto", {0, 1, 2, 3}) == {3}
+    assert logger_cpu_set("auto", {5}) is None
+    assert logger_cpu_set("all", {0, 1}) is None
+    assert logger_cpu_set((0, 2), {0, 1, 2}) == {0, 2}
+    with pytest.raises(ValueError, match="CPU 7 is not available"):
+        logger_cpu_set((1, 7), {0, 1})
+    text = CONFIG.read_text() + "\nrerun:\n  rrd: out.rrd\n"
+    assert loads_config(text).sections["rerun"].logger_cpus == "auto"
+    assert loads_config(text + "  logger_cpus: [1, 2]\n").sections["rerun"].logger_cpus == (1, 2)
+    assert loads_config(text + "  logger_cpus: 3\n").sections["rerun"].logger_cpus == (3,)
+    for bad, msg in (("  logger_cpus: some\n", "auto, all"), ("  logger_cpus: [1, 1]\n", "distinct"),
+                     ("  logger_cpus: [-1]\n", "0"), ("  logger_cpus: []\n", "at least 1")):
+        with pytest.raises(ConfigError, match=msg):
+            loads_config(text + bad)
 
 
 def test_geometry_helpers(cfg: PsnConfig) -> None:

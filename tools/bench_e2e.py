@@ -27,14 +27,17 @@ Usage::
     tools/bench_e2e.py --duration 10 --big     # 500 Hz, 64 sensors
     tools/bench_e2e.py --duration 20 --all     # both modes
     tools/bench_e2e.py --duration 20 --rerun   # rerun sink off, then on
+    tools/bench_e2e.py --duration 4 --rounds 8 --rerun   # off/on alternated, medians compared
     tools/bench_e2e.py --config my.yaml        # another 4-sensor config (e.g. another filter)
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
+import math
 import os
 import pty
 import signal
@@ -59,6 +62,8 @@ log = logging.getLogger("bench_e2e")
 #: issue 6's targets
 TARGET_ADDED_US = 150.0
 TARGET_CPU = 0.20
+#: issue 8's: a sink (rerun) moves the loop's p99 by at most 10 %
+TARGET_SINK_P99 = 1.10
 #: seconds of streaming before the measurement window opens (imports, handshake, caches)
 WARMUP_S = 2.0
 #: seconds after the window for the last estimates to arrive
@@ -288,6 +293,23 @@ class Result:
         return out
 
 
+def median_result(rs: list[Result]) -> Result:
+    """Field-wise median of the rounds of one phase (counts summed)."""
+    if len(rs) == 1:
+        return rs[0]
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(Result):
+        vals = [getattr(r, f.name) for r in rs]
+        if f.name in ("label", "sensors", "rate_hz"):
+            out[f.name] = vals[0]
+        elif f.name in ("window_s", "written", "received", "dropped", "board_dropped_tx"):
+            out[f.name] = sum(vals)
+        else:
+            vv = [v for v in vals if v is not None]
+            out[f.name] = float(np.median(vv)) if vv else None
+    return Result(**out)
+
+
 # -- one run ----------------------------------------------------------------------------------
 
 def set_rt(pid: int, prio: int) -> None:
@@ -415,6 +437,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="add a run with the rerun sink on (records an .rrd), and compare")
     ap.add_argument("--rerun-yaml", default="rerun:\n  rrd: {tmp}/bench.rrd\n",
                     help="config section that turns the rerun sink on ({tmp}: the work dir)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="repeat the phases this often in rotating order and compare medians "
+                         "(the loop's p99 comes from the status socket's last 4096 frames, so "
+                         "use --duration 4 with --rounds)")
     ap.add_argument("--record", action="store_true",
                     help="add a run with the MCAP recorder on, and compare")
     ap.add_argument("--rt", type=int, default=0, metavar="PRIO",
@@ -442,6 +468,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.rate or a.sensors:
         modes = [(a.sensors or m, a.rate or r) for m, r in modes[:1]]
     results: list[Result] = []
+    sinks_ok = True
     with tempfile.TemporaryDirectory(prefix="psn-bench-") as td:
         tmp = Path(td)
         for m, r in modes:
@@ -453,16 +480,27 @@ def main(argv: list[str] | None = None) -> int:
             if a.record:
                 phases.append((f"{m}x{r}Hz+record",
                                f"record:\n  enabled: true\n  path: {tmp}/{m}x{r}-{{index}}.mcap\n"))
-            mode_results = []
-            for label, extra in phases:
-                res = run_once(label, m, r, a.duration, tmp, extra, a.verbose, a.rt,
-                               a.config.resolve() if a.config else None)
-                mode_results.append(res)
-                print("\n".join(res.lines()), flush=True)
+            runs: dict[str, list[Result]] = {label: [] for label, _ in phases}
+            for k in range(a.rounds):
+                # Rotating order (A B, B A, ...): a drift in the machine's load hits all alike.
+                for label, extra in phases[k % len(phases):] + phases[:k % len(phases)]:
+                    res = run_once(label, m, r, a.duration, tmp, extra, a.verbose, a.rt,
+                                   a.config.resolve() if a.config else None)
+                    runs[label].append(res)
+                    if a.rounds > 1:
+                        res = dataclasses.replace(res, label=f"{label} round {k + 1}/{a.rounds}")
+                    print("\n".join(res.lines()), flush=True)
+            mode_results = [median_result(rs) for rs in runs.values()]
             base = mode_results[0]
+            if a.rounds > 1:
+                print(f"\nmedians over {a.rounds} rounds of {a.duration:g} s:")
             for other in mode_results[1:]:
-                print(f"{other.label} vs {base.label}: daemon loop p99 {other.loop_p99_us} vs "
-                      f"{base.loop_p99_us} µs (p50 {other.loop_p50_us} vs {base.loop_p50_us}); "
+                ratio = (other.loop_p99_us or math.nan) / (base.loop_p99_us or math.nan)
+                sinks_ok = sinks_ok and ratio <= TARGET_SINK_P99
+                print(f"{other.label} vs {base.label}: daemon loop p99 {other.loop_p99_us:.1f} vs "
+                      f"{base.loop_p99_us:.1f} µs (ratio {ratio:.3f}; target <= "
+                      f"{TARGET_SINK_P99:.2f}: {'ok' if ratio <= TARGET_SINK_P99 else 'MISSED'}), "
+                      f"p50 {other.loop_p50_us:.1f} vs {base.loop_p50_us:.1f} µs; "
                       f"e2e median {other.lat_med_us:.1f} vs {base.lat_med_us:.1f} µs, p99 "
                       f"{other.lat_p99_us:.1f} vs {base.lat_p99_us:.1f} µs; CPU "
                       f"{100 * other.cpu:.1f} vs {100 * base.cpu:.1f} %", flush=True)
@@ -475,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
         a.json.write_text(json.dumps([r.__dict__ for r in results], indent=2))
     ok = all(r.dropped == 0 and r.added_med_us <= TARGET_ADDED_US and r.cpu <= TARGET_CPU
              for r in results if r.sensors == 4 and "+" not in r.label)
-    return 0 if ok else 1
+    return 0 if ok and sinks_ok else 1
 
 
 if __name__ == "__main__":

@@ -15,8 +15,10 @@ YAML (every key optional; an absent section leaves rerun off unless the command 
       trail_s: 1.5                  # length of the fading trail of past estimates, s
       plot_window_s: 10             # time window the plots show, s before the time cursor
       los_length: 160               # drawn length of each line of sight, mm
-      detail: true                  # per-sensor plots (counts, gain, signal vs h(x), innovation):
-                                    # the loop then takes the EKF's full-result path (slower)
+      detail: true                  # per-sensor plots (counts, gain, signal vs h(x), innovation)
+      logger_cpus: auto             # CPUs the rerun logger process may use: auto (the last CPU
+                                    # this process may use, when it may use two or more), all
+                                    # (no pinning), or a list such as [3]
 
 The command line (``psn-daemon run --rrd/--rerun-serve/--rerun-bind/--spawn-viewer/--web-viewer``)
 overrides these; see :func:`psn_daemon.sinks.rerun_sink.add_rerun_arguments`.
@@ -43,7 +45,8 @@ DEFAULT_MEMORY_LIMIT = "64MB"
 _MEMORY_RE = re.compile(r"^\s*(\d+(\.\d+)?)\s*(B|kB|KB|KiB|MB|MiB|GB|GiB|TB|TiB|%)\s*$")
 
 _KEYS = ("rrd", "serve", "port", "bind", "server_memory_limit", "spawn_viewer", "web_viewer_port",
-         "batch_period_ms", "geometry_rate_hz", "trail_s", "plot_window_s", "los_length", "detail")
+         "batch_period_ms", "geometry_rate_hz", "trail_s", "plot_window_s", "los_length", "detail",
+         "logger_cpus")
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,10 @@ class RerunConfig:
     :param detail: ask the loop for each step's per-sensor detail (StepDetail: counts, gains,
         signals, h(x), innovations); without it the sensor plots stay empty. Its cost to the loop
         is measured in README.md § Live inspection in rerun.
+    :param logger_cpus: CPUs the logger process is pinned to: ``"auto"`` (the last CPU the
+        daemon may use, if it may use two or more; else not pinned), ``"all"`` (not pinned) or
+        a tuple of CPU numbers. Pinned, rerun's threads stay off the other cores, where the loop
+        runs (the loop's p99 moves by 40 % unpinned on 2 cores, by < 10 % pinned).
     """
 
     rrd: str | None = None
@@ -80,6 +87,7 @@ class RerunConfig:
     plot_window_s: float = 10.0
     los_length: float = 160.0
     detail: bool = True
+    logger_cpus: str | tuple[int, ...] = "auto"
 
     @property
     def active(self) -> bool:
@@ -153,10 +161,34 @@ def parse_rerun(node: Node) -> RerunConfig:
         kw["plot_window_s"] = n.as_float(lo=0.1, lo_open=False, hi=3600.0, unit="s")
     if (n := f.opt("los_length")) is not None:
         kw["los_length"] = n.as_float(lo=1.0, hi=2000.0, unit="mm")
+    if (n := f.opt("logger_cpus")) is not None:
+        if isinstance(n.value, int) and not isinstance(n.value, bool):
+            kw["logger_cpus"] = (n.as_int(lo=0, hi=4095),)
+        elif isinstance(n.value, list):
+            cpus = tuple(c.as_int(lo=0, hi=4095) for c in n.sequence(min_len=1))
+            if len(set(cpus)) != len(cpus):
+                raise n.error(f"expected distinct CPU numbers, got {list(cpus)}")
+            kw["logger_cpus"] = cpus
+        else:
+            kw["logger_cpus"] = n.as_str(choices=("auto", "all"))
     cfg = RerunConfig(**{**d.__dict__, **kw})  # type: ignore[arg-type]
     if cfg.web_viewer_port is not None and cfg.web_viewer_port == cfg.port:
         raise f.get("web_viewer_port").error(f"the web viewer and the gRPC server both use port {cfg.port}")
     return cfg
+
+
+def logger_cpu_set(setting: str | tuple[int, ...], allowed: set[int]) -> set[int] | None:
+    """The CPUs to pin the logger process to (None: leave it unpinned), from the setting and
+    the CPUs this process may use. Raises ValueError for CPUs outside ``allowed``."""
+    if setting == "all":
+        return None
+    if setting == "auto":
+        return {max(allowed)} if len(allowed) >= 2 else None
+    bad = sorted(set(setting) - allowed)
+    if bad:
+        raise ValueError(f"logger_cpus {list(setting)}: CPU {', '.join(map(str, bad))} is not "
+                         f"available to this process (it may use {sorted(allowed)})")
+    return set(setting)
 
 
 def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:

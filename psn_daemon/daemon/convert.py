@@ -147,10 +147,18 @@ class Converter:
                     saturated = True
         return sig, saturated
 
+    def raw(self, s: Samples) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """The raw counts and gain indices per sensor, in sensor order (0 where the sensor's
+        channel is absent from the sweep): the frame's own tuples in the usual case."""
+        if s.channels == self.channels:
+            return s.counts, s.gain_idx
+        pos = self._positions(s.channels)
+        return (tuple(0 if p < 0 else s.counts[p] for p in pos),
+                tuple(0 if p < 0 else s.gain_idx[p] for p in pos))
+
     def convert(self, s: Samples) -> Converted:
         """:meth:`signals` plus the counts and gain indices per sensor, as arrays."""
         sig, saturated = self.signals(s)
-        pos = self._positions(s.channels)
-        counts = np.array([0 if p < 0 else s.counts[p] for p in pos], dtype=np.int64)
-        gidx = np.array([0 if p < 0 else s.gain_idx[p] for p in pos], dtype=np.int64)
-        return Converted(counts=counts, gain_idx=gidx, signal=np.array(sig), saturated=saturated)
+        counts, gidx = self.raw(s)
+        return Converted(counts=np.array(counts, dtype=np.int64), gain_idx=np.array(gidx, dtype=np.int64),
+                         signal=np.array(sig), saturated=saturated)

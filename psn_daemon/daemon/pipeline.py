@@ -40,7 +40,6 @@ import math
 import time
 from collections import deque
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 
@@ -52,7 +51,7 @@ from psn_daemon.daemon.convert import Converter, check_info, sensor_channels
 from psn_daemon.daemon.counters import FRAME_ERROR_KEYS, PipelineCounters, stats_dict
 from psn_daemon.daemon.timing import LatencyRing
 from psn_daemon.errors import HandshakeError
-from psn_daemon.estimation.fast_ekf import GATED, OUT_OF_MODEL, USED, StepOut, make_ekf
+from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
 from psn_daemon.messages import Estimate, EstimateFlag, Health
 from psn_daemon.sinks.base import Sink, StepDetail
 
@@ -69,10 +68,6 @@ NIS_ALPHA = 1.0 / 200.0
 #: estimates after each re-initialisation left out of the NIS average: the convergence from x0
 #: gives NIS values thousands of times the steady state, which would read as inconsistency
 NIS_BURN_IN = 500
-#: StepDetail's masks (rows: used, out_of_model, gated) by StepOut's status code (columns:
-#: USED, MISSING, OUT_OF_MODEL, GATED, REJECTED)
-_STATUS_MASKS = np.zeros((3, 5), dtype=bool)
-_STATUS_MASKS[0, USED] = _STATUS_MASKS[1, OUT_OF_MODEL] = _STATUS_MASKS[2, GATED] = True
 
 
 def _implements(sink: object, hook: str) -> bool:
@@ -81,9 +76,9 @@ def _implements(sink: object, hook: str) -> bool:
     return f is not None and getattr(f, "__func__", f) is not getattr(Sink, hook)
 
 
-def _make_ekf(cfg: PsnConfig) -> Any:
+def _make_ekf(cfg: PsnConfig) -> FastEkf:
     """The fast drop-in EKF (scalar path for few sensors, numpy for many)."""
-    return make_ekf(cfg, fast=True)
+    return FastEkf(cfg)
 
 
 class Pipeline:
@@ -106,10 +101,9 @@ class Pipeline:
         self.ekf = _make_ekf(cfg)
         self.sinks: tuple[Sink, ...] = tuple(sinks)
         self._detail_sinks = tuple(s for s in self.sinks if s.wants_detail)
-        #: reused step output of the EKF's ``step_into`` (with h_pred and innovation when a sink
-        #: wants detail)
-        self._out = StepOut(self.m, detail=bool(self._detail_sinks)) \
-            if hasattr(self.ekf, "step_into") else None
+        #: reused step output of the EKF's ``step_into`` (detail, when a sink wants it, comes
+        #: from ``detail_lists``: plain Python lists, no numpy per frame)
+        self._out = StepOut(self.m)
         self.max_gap_us = cfg.filter.max_gap_s * 1e6
         self.counters = PipelineCounters()
         self.latency = LatencyRing()
@@ -185,8 +179,7 @@ class Pipeline:
                 setattr(new, name, getattr(old, name))
         self.cfg = merged
         self.ekf = new
-        self._out = StepOut(self.m, detail=bool(self._detail_sinks)) \
-            if hasattr(new, "step_into") else None
+        self._out = StepOut(self.m)
         self.max_gap_us = merged.filter.max_gap_s * 1e6
 
     def resync(self, t_host_ns: int | None = None) -> None:
@@ -349,30 +342,15 @@ class Pipeline:
         elif self._gap:
             flags |= EstimateFlag.SEQ_GAP
             self._gap = False
-        detail_sinks = self._detail_sinks
-        if detail_sinks:
-            cv = conv.convert(s)
-            sig: Any = cv.signal
-            saturated = cv.saturated
-        else:
-            sig, saturated = conv.signals(s)
+        sig, saturated = conv.signals(s)
         if saturated:
             flags |= EstimateFlag.SATURATED
             c.saturated += 1
-        t_s = self._t_us * 1e-6
-        res = None
         o = self._out
-        if o is not None:
-            self.ekf.step_into(t_s, sig, o)
-            x, P = o.x.copy(), o.P.copy()
-            nis, n_used, n_oom, n_gated = o.nis, o.n_used, o.n_out_of_model, o.n_gated
-            reinit, rejected = o.reinit, o.rejected
-        else:
-            res = self.ekf.step(t_s, np.asarray(sig, dtype=float))
-            x, P, nis = res.x, res.P, res.nis
-            n_used, n_oom, n_gated = int(res.used.sum()), int(res.out_of_model.sum()), \
-                int(res.gated.sum())
-            reinit, rejected = res.reinit, res.rejected
+        self.ekf.step_into(self._t_us * 1e-6, sig, o)
+        x, P = o.x.copy(), o.P.copy()
+        nis, n_used, n_oom, n_gated = o.nis, o.n_used, o.n_out_of_model, o.n_gated
+        reinit, rejected = o.reinit, o.rejected
         if not math.isfinite(sum(x.tolist()) + sum(P.ravel().tolist())):  # any NaN/inf entry
             # A diverged filter publishes nothing numeric; restart it from the prior.
             c.diverged += 1
@@ -420,22 +398,14 @@ class Pipeline:
                        nis=nis, n_used=n_used, health=self.health, flags=flags)
         c.estimates += 1
         self.last_estimate = est
-        t1 = time.perf_counter_ns()
-        if detail_sinks:
-            if res is not None:
-                detail = StepDetail(counts=cv.counts, gain_idx=cv.gain_idx, signal=cv.signal,
-                                    h_pred=res.h_pred, innovation=res.innovation,
-                                    used=res.used, out_of_model=res.out_of_model,
-                                    gated=res.gated, loop_us=(t1 - t0) * 1e-3)
-            else:
-                # From step_into's reused output: copies, the sinks keep them (queued). The
-                # three masks are columns of one lookup of the status codes (one allocation).
-                assert o is not None and o.h_pred is not None and o.innovation is not None
-                masks = _STATUS_MASKS[:, o.status]
-                detail = StepDetail(counts=cv.counts, gain_idx=cv.gain_idx, signal=cv.signal,
-                                    h_pred=o.h_pred.copy(), innovation=o.innovation.copy(),
-                                    used=masks[0], out_of_model=masks[1], gated=masks[2],
-                                    loop_us=(t1 - t0) * 1e-3)
+        if self._detail_sinks:
+            # Plain lists and the frame's own tuples: ~2 µs per frame, where numpy arrays cost
+            # ~10 µs (what moved the loop's p99 with rerun on; README.md § Live inspection).
+            counts, gains = conv.raw(s)
+            h_pred, nu, status = self.ekf.detail_lists()
+            detail = StepDetail(counts=counts, gain_idx=gains, signal=sig, h_pred=h_pred,
+                                innovation=nu, status=status,
+                                loop_us=(time.perf_counter_ns() - t0) * 1e-3)
             for sk in self.sinks:
                 try:
                     sk.on_estimate(est, detail if sk.wants_detail else None)

@@ -197,18 +197,25 @@ class FastEkf:
         return out
 
     def _detail_into(self, out: StepOut) -> None:
-        """Fill ``out.h_pred`` (h at the prior, NaN out of model) and ``out.innovation``
-        (``y - h`` at the prior for the used sensors, NaN elsewhere), mV, as :meth:`step`."""
+        """Fill ``out.h_pred`` and ``out.innovation`` (see :meth:`detail_lists`)."""
+        h, nu, _ = self.detail_lists()
+        out.h_pred[:] = h
+        out.innovation[:] = nu
+
+    def detail_lists(self) -> tuple[list[float], list[float], list[int]]:
+        """The last step's per-sensor detail as new Python lists (m,), as :meth:`step` reports
+        it: h at the prior, mV (NaN out of model); ``y - h`` at the prior for the used sensors,
+        mV (NaN elsewhere); the status code per sensor. No numpy on the scalar path, so a
+        1 kHz loop can hand it to inspection sinks for ~1 µs."""
         st = self._status
         vec = self._vec
         if vec is not None:
-            np.copyto(out.h_pred, np.where(vec.valid, vec.h, math.nan))
-            np.copyto(out.innovation, np.where(st == USED, vec.nu, math.nan))
-            return
+            return (np.where(vec.valid, vec.h, math.nan).tolist(),
+                    np.where(st == USED, vec.nu, math.nan).tolist(), st.tolist())
         nan = math.nan
         nus = self._nu
-        out.h_pred[:] = [nan if row is None else row[0] for row in self._hrow]
-        out.innovation[:] = [nus[i] if c == USED else nan for i, c in enumerate(st)]
+        return ([nan if row is None else row[0] for row in self._hrow],
+                [nus[i] if c == USED else nan for i, c in enumerate(st)], list(st))
 
     def step(self, t: float, y: FloatArray) -> StepResult:
         """One sample, as :meth:`.ekf.Ekf.step`: predict over ``tau = t - t_prev`` (s), update

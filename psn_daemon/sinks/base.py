@@ -7,35 +7,55 @@ the sink's own thread. ``close()`` drains everything queued and is safe to call 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from psn_daemon.estimation.ekf import GATED, OUT_OF_MODEL, USED
 from psn_daemon.messages import Estimate
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, slots=True)
 class StepDetail:
-    """Per-sensor detail of one step, for inspection sinks (rerun). Shapes (m,).
+    """Per-sensor detail of one step, for inspection sinks (rerun). Each field is a sequence of
+    m plain Python numbers in the config's sensor order, built fresh for this step (a sink may
+    keep it): the loop builds it without numpy because it runs at 1 kHz (README.md § Live
+    inspection in rerun, "Cost, measured").
 
-    :param counts: raw ADC counts; :param gain_idx: gain index per channel;
+    :param counts: raw ADC counts (0 where the channel is absent from the sweep);
+    :param gain_idx: gain index per channel;
     :param signal: calibrated signal, mV (NaN where no sample);
     :param h_pred: predicted measurement h(x) at the prior, mV (NaN where out of model);
     :param innovation: y - h(x), mV (NaN where not used);
-    :param used, out_of_model, gated: masks from the EKF step;
+    :param status: the EKF's code per sensor (``USED``, ``MISSING``, ``OUT_OF_MODEL``,
+        ``GATED``, ``REJECTED`` of :mod:`psn_daemon.estimation.ekf`);
     :param loop_us: processing time of this frame in the loop, µs.
     """
 
-    counts: NDArray[np.int64]
-    gain_idx: NDArray[np.int64]
-    signal: NDArray[np.float64]
-    h_pred: NDArray[np.float64]
-    innovation: NDArray[np.float64]
-    used: NDArray[np.bool_]
-    out_of_model: NDArray[np.bool_]
-    gated: NDArray[np.bool_]
+    counts: Sequence[int]
+    gain_idx: Sequence[int]
+    signal: Sequence[float]
+    h_pred: Sequence[float]
+    innovation: Sequence[float]
+    status: Sequence[int]
     loop_us: float
+
+    @property
+    def used(self) -> NDArray[np.bool_]:
+        """Mask (m,) of the sensors that entered the update."""
+        return np.asarray(self.status) == USED
+
+    @property
+    def out_of_model(self) -> NDArray[np.bool_]:
+        """Mask (m,) of the sensors outside the model's domain at the prior."""
+        return np.asarray(self.status) == OUT_OF_MODEL
+
+    @property
+    def gated(self) -> NDArray[np.bool_]:
+        """Mask (m,) of the sensors rejected by the Mahalanobis gate."""
+        return np.asarray(self.status) == GATED
 
 
 class Sink:
@@ -65,6 +85,11 @@ class Sink:
         YAML). A recorder marks the point so that replay swaps the tuning there too."""
 
     wants_detail = False
+
+    @property
+    def reserved_cpus(self) -> set[int]:
+        """CPUs this sink's background work is pinned to (the rerun logger process)."""
+        return set()
 
     def close(self) -> None:
         """Flush and release; idempotent."""

@@ -172,7 +172,7 @@ class RerunSink(Sink):
         self._dropped = 0
         # Filler for an estimate without detail in a detail row (flag False: the block's detail
         # columns are then left out, as before).
-        self._no_detail = (False, 0.0, *([0] * (2 * m)), *([0.0] * (3 * m)), *([False] * (3 * m)))
+        self._no_detail = (False, 0.0, *([0] * (2 * m)), *([0.0] * (3 * m)), *([0] * m))
 
     def _on_ready(self, info: OpenInfo | None) -> None:
         """The outputs are open (or not): announce them. Runs once, in whatever thread."""
@@ -209,6 +209,12 @@ class RerunSink(Sink):
     # -- what the start-up achieved ------------------------------------------------------------
 
     @property
+    def reserved_cpus(self) -> set[int]:
+        """The CPUs the logger process is pinned to (empty: not pinned)."""
+        cpus = self._proc.cpus if self._proc is not None else None
+        return set(cpus or ())
+
+    @property
     def url(self) -> str | None:
         """The gRPC URL a viewer connects to (None without a server)."""
         return self.wait_ready().url
@@ -240,11 +246,9 @@ class RerunSink(Sink):
                     if detail is not None:
                         self._pack(self._ebuf, n * self._row.size, t, est.nis, est.n_used,
                                    est.health, est.flags, *est.x.tolist(), *est.P.ravel().tolist(),
-                                   True, detail.loop_us, *detail.counts.tolist(),
-                                   *detail.gain_idx.tolist(), *detail.signal.tolist(),
-                                   *detail.h_pred.tolist(), *detail.innovation.tolist(),
-                                   *detail.used.tolist(), *detail.out_of_model.tolist(),
-                                   *detail.gated.tolist())
+                                   True, detail.loop_us, *detail.counts, *detail.gain_idx,
+                                   *detail.signal, *detail.h_pred, *detail.innovation,
+                                   *detail.status)
                     else:
                         self._pack(self._ebuf, n * self._row.size, t, est.nis, est.n_used,
                                    est.health, est.flags, *est.x.tolist(), *est.P.ravel().tolist(),
@@ -474,10 +478,8 @@ def _columns(ests: list[tuple[Estimate, StepDetail | None]]
     d = [x for _, x in ests if x is not None]
     if len(d) != n:
         return cols, None
-    det = DetailColumns(
-        counts=np.stack([x.counts for x in d]), gain_idx=np.stack([x.gain_idx for x in d]),
-        signal=np.stack([x.signal for x in d]), h_pred=np.stack([x.h_pred for x in d]),
-        innovation=np.stack([x.innovation for x in d]), used=np.stack([x.used for x in d]),
-        out_of_model=np.stack([x.out_of_model for x in d]), gated=np.stack([x.gated for x in d]),
-        loop_us=np.fromiter((x.loop_us for x in d), dtype=float, count=n))
+    det = DetailColumns.from_status(
+        [x.counts for x in d], [x.gain_idx for x in d], [x.signal for x in d],
+        [x.h_pred for x in d], [x.innovation for x in d], [x.status for x in d],
+        [x.loop_us for x in d])
     return cols, det

@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from psn_daemon.errors import PsnError
+from psn_daemon.estimation.ekf import GATED, OUT_OF_MODEL, USED
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -52,6 +53,19 @@ class DetailColumns:
     out_of_model: NDArray[np.bool_]
     gated: NDArray[np.bool_]
     loop_us: FloatArray
+
+    @classmethod
+    def from_status(cls, counts: Any, gain_idx: Any, signal: Any, h_pred: Any, innovation: Any,
+                    status: Any, loop_us: Any) -> DetailColumns:
+        """Columns from (N, m) arrays (or nested sequences) with the EKF's status code per
+        sensor (``USED``...) in place of the three masks."""
+        st = np.asarray(status)
+        return cls(counts=np.asarray(counts, dtype=np.int64),
+                   gain_idx=np.asarray(gain_idx, dtype=np.int64),
+                   signal=np.asarray(signal, dtype=float), h_pred=np.asarray(h_pred, dtype=float),
+                   innovation=np.asarray(innovation, dtype=float), used=st == USED,
+                   out_of_model=st == OUT_OF_MODEL, gated=st == GATED,
+                   loop_us=np.asarray(loop_us, dtype=float))
 
 
 
@@ -141,7 +155,7 @@ def row_format(m: int, detail: bool) -> str:
     """``struct`` format of one estimate row (m sensors; with or without the step detail)."""
     f = "<qdqqq5d25d"
     if detail:
-        f += f"?d{m}q{m}q{m}d{m}d{m}d{m}?{m}?{m}?"
+        f += f"?d{m}q{m}q{m}d{m}d{m}d{m}b"
     return f
 
 
@@ -152,11 +166,12 @@ def row_dtype(m: int, detail: bool) -> np.dtype[Any]:
     if detail:
         fields += [("has_detail", "?"), ("loop_us", "<f8"), ("counts", "<i8", (m,)),
                    ("gain_idx", "<i8", (m,)), ("signal", "<f8", (m,)), ("h_pred", "<f8", (m,)),
-                   ("innovation", "<f8", (m,)), ("used", "?", (m,)), ("out_of_model", "?", (m,)),
-                   ("gated", "?", (m,))]
+                   ("innovation", "<f8", (m,)), ("status", "i1", (m,))]
     return np.dtype(fields)
 
 
+#: the detail fields of a row, in :meth:`DetailColumns.from_status` order
+_DETAIL_FIELDS = ("counts", "gain_idx", "signal", "h_pred", "innovation", "status", "loop_us")
 TRUTH_DTYPE = np.dtype([("t_us", "<i8"), ("x", "<f8", (5,))])
 
 
@@ -172,7 +187,7 @@ def decode_rows(m: int, detail: bool, est: bytes, truth: bytes, ev_t_us: list[in
                                n_used=a["n_used"].copy(), health=a["health"].copy(),
                                flags=a["flags"].copy())
         if detail and bool(a["has_detail"].all()):
-            dcols = DetailColumns(**{f: a[f].copy() for f in DetailColumns.__dataclass_fields__})
+            dcols = DetailColumns.from_status(*(a[f].copy() for f in _DETAIL_FIELDS))
     tt = tx = None
     if truth:
         b = np.frombuffer(truth, dtype=TRUTH_DTYPE)

@@ -82,14 +82,18 @@ class LoggerProcess:
         self._ready = threading.Event()
         self.on_problem: Any = lambda text: None
         self.on_ready: Any = lambda info: None
+        #: the CPUs the child is pinned to (set by :meth:`start`; None: not pinned)
+        self.cpus: set[int] | None = None
 
     def start(self) -> None:
         c_in_r, p_out_w = os.pipe()      # parent -> child
         p_in_r, c_out_w = os.pipe()      # child -> parent
         env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")}
+        cpus = self.cpus = self._cpus()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "psn_daemon.viz.logger_proc", str(c_in_r), str(c_out_w),
-             str(logging.getLogger().getEffectiveLevel())],
+             str(logging.getLogger().getEffectiveLevel()),
+             ",".join(map(str, sorted(cpus))) if cpus else "-"],
             pass_fds=(c_in_r, c_out_w), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
             env=env)
         os.close(c_in_r)
@@ -99,6 +103,26 @@ class LoggerProcess:
         self._reader = threading.Thread(target=self._read_replies, name="rerun-logger-replies",
                                         daemon=True)
         self._reader.start()
+
+    def _cpus(self) -> set[int] | None:
+        """The CPUs to pin the child to (``settings.logger_cpus``), None for no pinning."""
+        # Imported here: the child runs this module and must pin itself before numpy loads.
+        from psn_daemon.config.rerun import logger_cpu_set
+
+        setting = self._args[0].logger_cpus
+        try:
+            cpus = logger_cpu_set(setting, os.sched_getaffinity(0))
+        except ValueError as exc:
+            log.error("rerun: %s; the logger process is not pinned", exc)
+            self.on_problem(str(exc))
+            return None
+        except (AttributeError, OSError):      # no affinity API on this platform
+            return None
+        if cpus:
+            log.info("rerun: logger process pinned to CPU %s (rerun.logger_cpus: %s), off the "
+                     "loop's cores", ",".join(map(str, sorted(cpus))),
+                     setting if isinstance(setting, str) else list(setting))
+        return cpus
 
     def wait_ready(self, timeout_s: float = 60.0) -> Any:
         """The child's :class:`~psn_daemon.viz.batch.OpenInfo` (None if it never came)."""
@@ -169,24 +193,35 @@ class LoggerProcess:
         os.close(self._r)
 
 
-def _background() -> None:
-    """Make this process (and the threads rerun starts later, which inherit it) background
-    work: SCHED_IDLE runs it only on otherwise idle CPU time, so on a busy machine the daemon's
-    loop never waits for the logger (the logger lags instead; its backlog is bounded and
-    counted). Falls back to nice +19 where SCHED_IDLE is not available."""
+def _background(cpus: set[int] | None) -> str | None:
+    """Make this process (and the threads numpy and rerun start later, which inherit both)
+    background work, before anything is imported: pinned to ``cpus`` (see
+    :func:`psn_daemon.config.rerun.logger_cpu_set`) its threads stay off the cores the loop runs
+    on; SCHED_IDLE runs it only on otherwise idle CPU time, so on a busy machine the loop never
+    waits for the logger (the logger lags instead; its backlog is bounded and counted). Falls
+    back to nice +19 where SCHED_IDLE is not available. Returns a problem to log, or None."""
+    problem = None
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus)
+        except (AttributeError, OSError) as exc:
+            problem = f"cannot pin the logger process to CPU {sorted(cpus)}: {exc}"
     try:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # type: ignore[attr-defined]
     except (AttributeError, OSError):
         with contextlib.suppress(OSError):
             os.nice(19)
+    return problem
 
 
-def child_main(in_fd: int, out_fd: int, level: int) -> int:
+def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None) -> int:
     """The logger process: open the recording, write batches until ``close`` or end of input."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
-    _background()
+    problem = _background(cpus)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if problem:
+        log.warning("rerun: %s; it runs unpinned", problem)
     from psn_daemon.viz.batch import decode_rows, merge
     from psn_daemon.viz.recording import Recording
 
@@ -235,4 +270,5 @@ def child_main(in_fd: int, out_fd: int, level: int) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(child_main(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])))
+    sys.exit(child_main(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]),
+                        None if sys.argv[4] == "-" else {int(c) for c in sys.argv[4].split(",")}))

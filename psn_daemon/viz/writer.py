@@ -1,8 +1,9 @@
 """Turn batches of estimates into rerun rows: the one logging code behind the live sink, replay
 and the offline experiment writer.
 
-Input is columnar (numpy arrays of N samples), so a batch costs one ``send_columns`` per entity
-(rerun's fixed per-call overhead dominates, so entities are few and wide). The gripper view is
+Input is columnar (numpy arrays of N samples): a batch's scalar entities go out in one
+``send_record_batch`` per time index (:class:`~psn_daemon.viz.scalar_columns.ScalarColumns`;
+rerun's fixed per-call overhead dominates), one chunk per entity. The gripper view is
 redrawn at ``geometry_rate_hz`` of *board* time, not per sample. All times are board time, µs,
 stored on the ``board_time`` duration timeline (ns, exact). Lengths mm, signals mV; the state
 is ``[q1, q1_dot, q2, q2_dot, lambda]`` in the gripper frame G.
@@ -25,6 +26,7 @@ from psn_daemon.messages import EstimateFlag, Health
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.viz import geometry, style
 from psn_daemon.viz.batch import DetailColumns, EstimateColumns
+from psn_daemon.viz.scalar_columns import ScalarColumns
 
 log = logging.getLogger(__name__)
 
@@ -139,32 +141,25 @@ class RerunWriter:
         if n == 0:
             return
         rec = self.rec
-        tc = _tc(est.t_us)
+        cols = ScalarColumns(style.TIMELINE)
         x, P = est.x, est.P
         sig2 = 2.0 * np.sqrt(np.clip(np.diagonal(P, axis1=1, axis2=2), 0.0, None))  # (N, 5)
         for j, name in enumerate(STATE_NAMES):
-            v = np.column_stack([x[:, j], x[:, j] + sig2[:, j], x[:, j] - sig2[:, j]])
-            rec.send_columns(style.state_path(name), indexes=[tc], columns=rr.Scalars.columns(scalars=v))
+            cols.add(style.state_path(name),
+                     np.column_stack([x[:, j], x[:, j] + sig2[:, j], x[:, j] - sig2[:, j]]))
         k = np.clip(est.n_used, 0, self.arr.m)
-        nis = np.column_stack([est.nis, self._chi2[k]])
-        rec.send_columns(style.NIS, indexes=[tc], columns=rr.Scalars.columns(scalars=nis))
-        rec.send_columns(style.TRACE_P, indexes=[tc], columns=rr.Scalars.columns(
-            scalars=np.trace(P, axis1=1, axis2=2)))
-        rec.send_columns(style.N_USED, indexes=[tc], columns=rr.Scalars.columns(
-            scalars=est.n_used.astype(float)))
-        rec.send_columns(style.HEALTH, indexes=[tc], columns=rr.Scalars.columns(
-            scalars=est.health.astype(float)))
+        cols.add(style.NIS, np.column_stack([est.nis, self._chi2[k]]))
+        cols.add(style.TRACE_P, np.trace(P, axis1=1, axis2=2))
+        cols.add(style.N_USED, est.n_used)
+        cols.add(style.HEALTH, est.health)
         if det is not None:
             for i, name in enumerate(self.arr.names):
-                v = np.column_stack([det.signal[:, i], det.h_pred[:, i]])
-                rec.send_columns(style.sensor_path(name), indexes=[tc], columns=rr.Scalars.columns(scalars=v))
-            rec.send_columns(style.COUNTS, indexes=[tc], columns=rr.Scalars.columns(
-                scalars=det.counts.astype(float)))
-            rec.send_columns(style.GAIN, indexes=[tc], columns=rr.Scalars.columns(
-                scalars=det.gain_idx.astype(float)))
-            rec.send_columns(style.INNOVATION, indexes=[tc], columns=rr.Scalars.columns(
-                scalars=det.innovation))
-            rec.send_columns(style.LOOP_US, indexes=[tc], columns=rr.Scalars.columns(scalars=det.loop_us))
+                cols.add(style.sensor_path(name), np.column_stack([det.signal[:, i], det.h_pred[:, i]]))
+            cols.add(style.COUNTS, det.counts)
+            cols.add(style.GAIN, det.gain_idx)
+            cols.add(style.INNOVATION, det.innovation)
+            cols.add(style.LOOP_US, det.loop_us)
+        cols.send(rec, est.t_us)
         self._derive_events(est, det)
         self._write_geometry(est)
         self.last_t_us = int(est.t_us[-1])
@@ -175,12 +170,11 @@ class RerunWriter:
         Also logs the innovations y − h."""
         if len(t_us) == 0:
             return
-        tc = _tc(t_us)
+        cols = ScalarColumns(style.TIMELINE)
         for i, name in enumerate(self.arr.names):
-            self.rec.send_columns(style.sensor_path(name), indexes=[tc], columns=rr.Scalars.columns(
-                scalars=np.column_stack([y[:, i], h_pred[:, i]])))
-        self.rec.send_columns(style.INNOVATION, indexes=[tc], columns=rr.Scalars.columns(
-            scalars=y - h_pred))
+            cols.add(style.sensor_path(name), np.column_stack([y[:, i], h_pred[:, i]]))
+        cols.add(style.INNOVATION, y - h_pred)
+        cols.send(self.rec, t_us)
 
     def write_truth(self, t_us: IntArray, x_true: FloatArray) -> None:
         """Simulator truth: (N,) board µs and (N, 5) states, plotted beside each state and drawn
@@ -191,10 +185,10 @@ class RerunWriter:
         # Truth is smooth: plotted at TRUTH_RATE_HZ at most (5 entities per batch saved for 4/5).
         keep = self._decimate(t_us // TRUTH_PERIOD_US, "_last_truth_series_k")
         if len(keep):
-            tc = _tc(t_us[keep])
+            cols = ScalarColumns(style.TIMELINE)
             for j, name in enumerate(STATE_NAMES):
-                self.rec.send_columns(style.truth_path(name), indexes=[tc],
-                                      columns=rr.Scalars.columns(scalars=x_true[keep, j]))
+                cols.add(style.truth_path(name), x_true[keep, j])
+            cols.send(self.rec, t_us[keep])
         kk = t_us // self._geom_period_us
         for i in self._decimate(kk, "_last_truth_k"):
             self._place(style.TRUTH, style.TRUTH_OUTLINE, style.TRUTH_CENTRE, style.TRUTH_RGB, 0.45,
