@@ -4,10 +4,14 @@ bad settings. The daemon-level tests (sim board, SIGTERM) are in test_rerun_daem
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -260,10 +264,40 @@ def test_spawn_without_display_fails_fast(tmp_path: Path, cfg: PsnConfig, monkey
     assert len(read_rrd(tmp_path / "s.rrd")[style.state_path("q1")]["t"]) == 20
 
 
+def test_a_stalled_logger_never_blocks_the_loop_and_drops_are_counted(tmp_path: Path,
+                                                                     cfg: PsnConfig) -> None:
+    """The hooks write into a non-blocking pipe: with the logger process frozen (SIGSTOP), they
+    still return at once; once the pipe is full, rows are dropped and counted, and what was
+    written before reaches the file intact."""
+    path = tmp_path / "stalled.rrd"
+    sink = RerunSink(RerunConfig(rrd=str(path)), cfg, announce=lambda s: None)
+    sink.wait_ready()
+    pid = sink._proc.proc.pid
+    run = make_run(cfg, 500)
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        worst = 0.0
+        n = 0
+        while sink.dropped < 100 and n < 200_000:      # ~2 s of rows fill the 1 MiB pipe
+            est, det, _ = run[n % len(run)]
+            est = dataclasses.replace(est, seq=n, t_board_us=T0_US + 1000 * n)
+            t0 = time.perf_counter()
+            sink.on_estimate(est, det)
+            worst = max(worst, time.perf_counter() - t0)
+            n += 1
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    assert sink.dropped >= 100 and worst < 0.05     # never waited for the frozen logger
+    sink.close()
+    t = read_rrd(path)[style.state_path("q1")]["t"]
+    assert len(t) == n - sink.dropped and np.all(np.diff(t) > 0)
+
+
 def test_offline_sink_writes_in_the_callers_thread(tmp_path: Path, cfg: PsnConfig) -> None:
     path = tmp_path / "replay.rrd"
+    before = threading.active_count()
     sink = RerunSink.offline(path, cfg)
-    assert sink._thread is None
+    assert sink._proc is None and threading.active_count() == before   # no process, no thread
     feed(sink, make_run(cfg, 450))
     sink.close()
     assert len(read_rrd(path)[style.state_path("lambda")]["t"]) == 450

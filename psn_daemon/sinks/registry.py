@@ -108,4 +108,3 @@ def close_sinks(sinks: Iterable[Sink]) -> None:
             s.close()
         except Exception:
             log.exception("sink %s failed to close", getattr(s, "name", type(s).__name__))
-

@@ -1,15 +1,15 @@
 """The rerun sink: live inspection of the daemon in the rerun viewer, recorded to an .rrd file.
 
 Hot path: :meth:`RerunSink.on_estimate` packs the estimate (and its step detail) into one
-fixed-size row of a preallocated buffer with a precompiled ``struct.Struct.pack_into`` (~2 µs;
-truth likewise, events into a list). A feeder thread wakes every ``batch_period_ms`` (50 ms by
-default) and does only O(1) Python work: it takes the filled rows as one ``bytes`` copy and
-writes them with one pipe write to the **rerun logger process**
-(:mod:`psn_daemon.viz.logger_proc`), which reads them back as columns (``np.frombuffer``) and
-logs one ``send_columns`` per entity into the .rrd file and the gRPC server. No per-estimate
-Python loop runs outside the hook, so the feeder never holds the GIL the loop needs for more
-than a few µs. rerun never runs in the daemon's process, so it can't hold the GIL the
-1 kHz loop needs. :meth:`close` drains the deque completely and waits for the file's footer.
+fixed-size row with a precompiled ``struct.Struct.pack_into`` and writes it straight into the
+pipe of the **rerun logger process** (:mod:`psn_daemon.viz.logger_proc`): one non-blocking
+``os.write`` of < ``PIPE_BUF`` bytes, atomic, ~2-4 µs; truth and events likewise. There is no
+thread in the daemon's process: the batching (every ``batch_period_ms``, 50 ms by default) and
+every rerun call happen in the logger process, which reads the rows back as columns
+(``np.frombuffer``) and logs each batch in a few calls into the .rrd file and the gRPC server.
+So nothing of rerun ever holds the GIL the 1 kHz loop needs. A full pipe (the logger more than
+~2 s behind) drops the row, counted and logged. :meth:`close` sends what is left and waits for
+the file's footer.
 
 Outputs (see :class:`psn_daemon.config.rerun.RerunConfig` and README.md § Live inspection in rerun):
 - an .rrd file (``--rrd PATH``);
@@ -34,10 +34,10 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
+import os
 import struct
 import sys
 import threading
-import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -61,14 +61,10 @@ from psn_daemon.viz.batch import (
     ViewScales,
     row_format,
 )
+from psn_daemon.viz.logger_proc import EST, HEAD, TRUTH, event_record
 
 log = logging.getLogger(__name__)
 
-#: Backlog the deque (offline) or the row buffers (live) hold, in items; beyond it, live items
-#: are dropped (and counted).
-MAX_BACKLOG = 20_000
-#: The feeder packs at most this many queued items at a time (then yields the GIL).
-SLICE = 12
 #: Offline mode writes every this many estimates.
 OFFLINE_BATCH = 200
 
@@ -112,17 +108,14 @@ class RerunSink(Sink):
         self.info = OpenInfo()
         self._announce = announce or (lambda line: print(line, file=sys.stderr, flush=True))
         self._threaded = threaded
-        self._q: collections.deque[tuple[Any, ...]] = collections.deque(
-            maxlen=MAX_BACKLOG if threaded else None)
+        self._q: collections.deque[tuple[Any, ...]] = collections.deque()   # offline mode
         self._n_in = 0
         self._n_out = 0
-        self._n_dropped_reported = 0
+        self._dropped = 0
         self._last_t_us: int | None = None
         self._pending_events: list[tuple[str, str]] = []   # events before the first board time
         self._closed = False
-        self._thread: threading.Thread | None = None
         self.arr = SensorArray.from_config(cfg)
-        self._lock = threading.Lock()
         rid = recording_id or str(uuid.uuid4())
         scales = ViewScales.from_config(cfg.filter.rate_hz, cfg.r_diag())
         self._proc: Any = None
@@ -146,9 +139,6 @@ class RerunSink(Sink):
                 self._ready.set()
                 return
             self._init_rows()
-            self._stop = threading.Event()
-            self._thread = threading.Thread(target=self._run, name="rerun-feeder", daemon=True)
-            self._thread.start()
         else:
             from psn_daemon.viz.recording import Recording
 
@@ -156,23 +146,42 @@ class RerunSink(Sink):
             self._on_ready(self._rec.info)
 
     def _init_rows(self) -> None:
-        """The live path's preallocated row buffers (see the module docstring)."""
-        m = self.arr.m
+        """The live path's preallocated records: the header is constant, rows are packed after
+        it (see the module docstring)."""
+        self._fd = self._proc.fd
         self._detail = bool(self.wants_detail)
-        self._row = struct.Struct(row_format(m, self._detail))
+        self._row = struct.Struct(row_format(self.arr.m, self._detail))
         self._pack = self._row.pack_into
-        self._ebuf = bytearray(self._row.size * MAX_BACKLOG)
-        self._emv = memoryview(self._ebuf)
-        self._ne = 0
+        self._ebuf = bytearray(HEAD.pack(EST, self._row.size) + bytes(self._row.size))
         self._trow = struct.Struct(TRUTH_FORMAT)
-        self._tbuf = bytearray(self._trow.size * MAX_BACKLOG)
-        self._tmv = memoryview(self._tbuf)
-        self._nt = 0
-        self._ev: tuple[list[int], list[str], list[str]] = ([], [], [])
+        self._tbuf = bytearray(HEAD.pack(TRUTH, self._trow.size) + bytes(self._trow.size))
+        self._off = HEAD.size
         self._dropped = 0
-        # Filler for an estimate without detail in a detail row (flag False: the block's detail
-        # columns are then left out, as before).
+        self._events_lock = threading.Lock()   # events may come from other threads
+        # Filler for an estimate without detail in a detail row.
+        m = self.arr.m
         self._no_detail = (False, 0.0, *([0] * (2 * m)), *([0.0] * (3 * m)), *([0] * m))
+
+    def _write(self, buf: bytearray) -> None:
+        """One record into the pipe; a full pipe drops it (counted; logged at 1, 10, 100...)."""
+        try:
+            os.write(self._fd, buf)
+            self._n_out += 1
+        except BlockingIOError:
+            self._dropped += 1
+            d = self._dropped
+            if d & (d - 1) == 0 or d % 1000 == 0:     # 1, 2, 4, ... then every 1000th
+                log.warning("rerun: the logger process is behind (pipe full); %d items dropped "
+                            "so far", d)
+        except OSError as exc:                  # the logger process has gone
+            self._closed = True
+            if self._proc is not None:
+                self._proc.gone(exc)
+
+    @property
+    def dropped(self) -> int:
+        """Live items dropped because the logger process fell behind."""
+        return self._dropped if self._threaded else 0
 
     def _on_ready(self, info: OpenInfo | None) -> None:
         """The outputs are open (or not): announce them. Runs once, in whatever thread."""
@@ -182,6 +191,7 @@ class RerunSink(Sink):
         self.problems.extend(info.problems)
         if not info.active:
             self.active = False
+            self._closed = self._closed or self._threaded   # nothing to write to: stop packing
             log.error("rerun: no output could be opened (%s); the daemon runs without rerun",
                       "; ".join(self.problems) or "nothing configured")
         for line in info.announce:
@@ -237,35 +247,23 @@ class RerunSink(Sink):
             return
         if self._threaded:
             t = int(est.t_board_us)
-            with self._lock:
-                n = self._ne
-                if n >= MAX_BACKLOG:
-                    self._dropped += 1
-                    return
-                if self._detail:
-                    if detail is not None:
-                        self._pack(self._ebuf, n * self._row.size, t, est.nis, est.n_used,
-                                   est.health, est.flags, *est.x.tolist(), *est.P.ravel().tolist(),
-                                   True, detail.loop_us, *detail.counts, *detail.gain_idx,
-                                   *detail.signal, *detail.h_pred, *detail.innovation,
-                                   *detail.status)
-                    else:
-                        self._pack(self._ebuf, n * self._row.size, t, est.nis, est.n_used,
-                                   est.health, est.flags, *est.x.tolist(), *est.P.ravel().tolist(),
-                                   *self._no_detail)
-                else:
-                    self._pack(self._ebuf, n * self._row.size, t, est.nis, est.n_used,
-                               est.health, est.flags, *est.x.tolist(), *est.P.ravel().tolist())
-                self._ne = n + 1
-                self._last_t_us = t
-                if self._pending_events:       # connect/handshake before any board time
-                    ev_t, ev_l, ev_x = self._ev
-                    for lv, tx in self._pending_events:
-                        ev_t.append(t)
-                        ev_l.append(_level(lv))
-                        ev_x.append(tx)
-                    self._pending_events = []
+            buf, off = self._ebuf, self._off
+            if not self._detail:
+                self._pack(buf, off, t, est.nis, est.n_used, est.health, est.flags,
+                           *est.x.tolist(), *est.P.ravel().tolist())
+            elif detail is not None:
+                self._pack(buf, off, t, est.nis, est.n_used, est.health, est.flags,
+                           *est.x.tolist(), *est.P.ravel().tolist(), True, detail.loop_us,
+                           *detail.counts, *detail.gain_idx, *detail.signal, *detail.h_pred,
+                           *detail.innovation, *detail.status)
+            else:
+                self._pack(buf, off, t, est.nis, est.n_used, est.health, est.flags,
+                           *est.x.tolist(), *est.P.ravel().tolist(), *self._no_detail)
             self._n_in += 1
+            self._write(buf)
+            self._last_t_us = t
+            if self._pending_events:       # connect/handshake before any board time
+                self._flush_pending(t)
             return
         self._q.append(("e", est, detail))
         self._n_in += 1
@@ -276,16 +274,13 @@ class RerunSink(Sink):
         if self._closed:
             return
         if self._threaded:
-            with self._lock:
+            with self._events_lock:
                 t = t_board_us if t_board_us is not None else self._last_t_us
                 if t is None:
                     self._pending_events.append((level, text))
-                else:
-                    ev_t, ev_l, ev_x = self._ev
-                    ev_t.append(int(t))
-                    ev_l.append(_level(level))
-                    ev_x.append(text)
+                    return
             self._n_in += 1
+            self._write(bytearray(event_record(int(t), _level(level), text)))
             return
         self._q.append(("v", t_board_us, level, text))
         self._n_in += 1
@@ -294,83 +289,39 @@ class RerunSink(Sink):
         if self._closed:
             return
         if self._threaded:
-            with self._lock:
-                n = self._nt
-                if n >= MAX_BACKLOG:
-                    self._dropped += 1
-                    return
-                self._trow.pack_into(self._tbuf, n * self._trow.size, int(t_board_us),
-                                     *np.asarray(x_true, dtype=float).ravel()[:5].tolist())
-                self._nt = n + 1
+            self._trow.pack_into(self._tbuf, self._off, int(t_board_us), *x_true[:5])
             self._n_in += 1
+            self._write(self._tbuf)
             return
         self._q.append(("t", int(t_board_us), x_true))
         self._n_in += 1
 
-    # -- feeder --------------------------------------------------------------------------------
+    def _flush_pending(self, t: int) -> None:
+        """Events logged before any board time get the first one."""
+        with self._events_lock:
+            ev, self._pending_events = self._pending_events, []
+        for lv, tx in ev:
+            self._n_in += 1
+            self._write(bytearray(event_record(t, _level(lv), tx)))
 
-    def _run(self) -> None:
-        period = self.settings.batch_period_ms * 1e-3
-        self._ready.wait()
-        if not self.active:        # nothing to write to: stop queueing
-            self._closed = True
-            self._q.clear()
-            return
-        while True:
-            stopping = self._stop.wait(period)   # read BEFORE draining: the last drain is complete
-            self._ship()
-            if stopping:
-                break
-
-    def _ship(self) -> None:
-        """Live: hand the filled rows to the logger process: one copy under the lock, one pipe
-        write (which releases the GIL); no per-row Python work here."""
-        with self._lock:
-            ne, nt = self._ne, self._nt
-            est = self._emv[:ne * self._row.size].tobytes() if ne else b""
-            truth = self._tmv[:nt * self._trow.size].tobytes() if nt else b""
-            ev = self._ev
-            self._ne = self._nt = 0
-            if ev[0]:
-                self._ev = ([], [], [])
-            dropped = self._dropped
-        if dropped > self._n_dropped_reported:
-            log.warning("rerun: the logger fell behind; %d items dropped (%d in all)",
-                        dropped - self._n_dropped_reported, dropped)
-            self._n_dropped_reported = dropped
-        if not (ne or nt or ev[0]) or not self.active or self._proc is None:
-            return
-        self._n_out += ne + nt + len(ev[0])
-        self._proc.send_rows(self._detail, est, truth, *ev)
+    # -- offline -------------------------------------------------------------------------------
 
     def _drain(self) -> None:
-        if not self.active:
+        """Offline: write everything queued, in the caller's thread."""
+        if not self.active or self._rec is None:
             self._q.clear()
             return
         n = len(self._q)
         items = [self._q.popleft() for _ in range(n)]
         self._n_out += n
-        dropped = self._n_in - self._n_out - len(self._q)
-        if not self._threaded and dropped > self._n_dropped_reported:
-            log.warning("rerun: the logger fell behind; %d queued items dropped (%d in all)",
-                        dropped - self._n_dropped_reported, dropped)
-            self._n_dropped_reported = dropped
         if not items:
             return
-        # Pack and ship in slices, letting go of the GIL between them (sleep(0)), so the loop
-        # never waits on the feeder for more than one slice (~50 µs).
-        step = SLICE if self._proc is not None else n
-        for i in range(0, n, step):
-            try:
-                batch = self._batch(items[i:i + step])
-            except Exception:  # malformed input must never take the daemon down
-                log.exception("rerun: could not pack a batch of %d items; dropped", n)
-                continue
-            if self._proc is not None:
-                self._proc.send(batch, last=i + step >= n)
-                time.sleep(0)
-            else:
-                self._rec.write(batch)
+        try:
+            batch = self._batch(items)
+        except Exception:  # malformed input must never take the caller down
+            log.exception("rerun: could not pack a batch of %d items; dropped", n)
+            return
+        self._rec.write(batch)
 
     def _batch(self, items: list[tuple[Any, ...]]) -> Batch:
         """Columns of one drain, in order, so an untimed event gets the board time before it."""
@@ -414,45 +365,40 @@ class RerunSink(Sink):
 
     @property
     def queued(self) -> int:
-        if self._threaded and self._thread is not None:
-            return self._ne + self._nt + len(self._ev[0])
+        """Offline: items not written yet (live items are in the pipe at once)."""
         return len(self._q)
 
     def close(self) -> None:
-        """Drain everything queued, then finish the file (footer) and stop server and viewers."""
-        if self._closed and self._thread is None and self._proc is None and self._rec is None:
+        """Send what is left, then finish the file (footer) and stop server and viewers."""
+        if self._proc is None and self._rec is None:
+            self._closed = True
             return
         self._closed = True
         if not self.active:
             if self._proc is not None:
                 self._proc.close()
                 self._proc = None
-            self._thread = None
             self._rec = None
             return
-        if self._thread is not None:
-            self._stop.set()
-            self._thread.join(timeout=30.0)
-            if self._thread.is_alive():
-                log.error("rerun: feeder thread did not finish within 30 s")
-            self._ship()     # anything left by a stuck thread
-        self._drain()        # offline mode, or anything left by a stuck thread
+        self._drain()        # offline mode
         if self._pending_events:
             ev, self._pending_events = self._pending_events, []
             t = self._last_t_us or 0
             b = Batch(ev_t_us=[t] * len(ev), ev_level=[_level(lv) for lv, _ in ev],
                       ev_text=[tx for _, tx in ev])
             if self._proc is not None:
-                self._proc.send(b)
+                self._proc.send(("batch", b))
             else:
                 self._rec.write(b)
         if self._proc is not None:
             self._proc.close()
             rows = self._proc.rows_written
+            if self._dropped:
+                log.warning("rerun: %d items were dropped in all (the logger process fell "
+                            "behind)", self._dropped)
         else:
             rows = self._rec.close()
         self._proc = self._rec = None
-        self._thread = None
         log.info("rerun: closed after %d estimates", rows)
 
 

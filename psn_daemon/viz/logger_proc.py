@@ -1,18 +1,26 @@
 """The rerun logger process: owns the :class:`~psn_daemon.viz.recording.Recording` (file, gRPC
-server, viewers) on behalf of the daemon, fed with :class:`~psn_daemon.viz.recording.Batch` es
-through a pipe.
+server, viewers) on behalf of the daemon, fed through a pipe.
 
-Why a process: rerun's Python-side work (building arrow arrays for ~25 entities every 25 ms)
+Why a process: rerun's Python-side work (building arrow arrays for ~20 entities every 50 ms)
 holds the GIL for milliseconds at a time, and a thread in the daemon would make the 1 kHz loop
 wait for it (measured with tools/bench_e2e.py: e2e median 0.6 → 6 ms with a logger thread).
-In its own process it has its own GIL; the daemon only writes blocks of packed rows (bytes) to a
-pipe (the write releases the GIL), and this process turns them into columns.
+In its own process it has its own GIL.
 
-Protocol: frames of an 8-byte little-endian length and a pickle, both ways, over two pipe fds
-passed on the command line. Parent → child: ``("rows", detail, est_rows, truth_rows, ev_t,
-ev_level, ev_text)`` (one block of packed rows, see :func:`psn_daemon.viz.batch.decode_rows`) or
-``("batch", Batch, last_slice)`` … ``("close",)``. Child →
-parent: ``("ready", OpenInfo)`` once, ``("problem", str)`` later, ``("closed", rows)`` at the end.
+Why no feeder thread in the daemon: the loop's hook writes each packed row straight into the
+pipe (one non-blocking ``os.write`` of < ``PIPE_BUF`` bytes: atomic, ~2 µs, never blocks; a
+full pipe drops the row and counts it). A feeder thread that shipped blocks every 50 ms held the
+GIL for tens of µs each time, and when the OS preempted it there, the loop waited for it: the
+loop's p99 rose by 10-20 % (README.md § Live inspection in rerun, "Cost, measured"). The
+batching happens here instead: a reader thread collects the records, and every
+``batch_period_ms`` the main thread turns what arrived into columns
+(:func:`psn_daemon.viz.batch.decode_rows`) and logs them in a few calls.
+
+Parent → child, records of a 5-byte header ``<BI`` (kind, payload length) and the payload:
+``EST`` (one packed estimate row, :func:`psn_daemon.viz.batch.row_format`), ``TRUTH`` (one
+:data:`~psn_daemon.viz.batch.TRUTH_FORMAT` row), ``EVENT`` (``<qB`` board µs and level index,
+then UTF-8 text) and ``OBJ`` (a pickle: ``("open", ...)`` first, ``("batch", Batch)``,
+``("close",)`` last). Child → parent: frames of an 8-byte little-endian length and a pickle:
+``("ready", OpenInfo)`` once, ``("problem", str)`` later, ``("closed", rows)`` at the end.
 The child ignores SIGINT/SIGTERM (the daemon decides when to stop) and finishes the file when
 its input ends, so even a daemon killed outright leaves a complete .rrd with its footer.
 """
@@ -20,24 +28,40 @@ its input ends, so even a daemon killed outright leaves a complete .rrd with its
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import logging
 import os
 import pickle
+import select
 import signal
 import struct
 import subprocess
 import sys
 import threading
+import time
 from typing import Any
 
 log = logging.getLogger(__name__)
 
 _LEN = struct.Struct("<Q")
-#: at most this many slices are merged into one write
-MAX_COALESCE = 64
+#: parent → child record header: kind, payload length
+HEAD = struct.Struct("<BI")
+EST, TRUTH, EVENT, OBJ = 1, 2, 3, 4
+#: event record: board time µs, index into LEVELS; then the text
+EVENT_HEAD = struct.Struct("<qB")
+LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
+#: longest event text sent (bytes of UTF-8), so that an event record stays one atomic write
+MAX_EVENT_TEXT = 3000
+#: pipe capacity asked for (Linux caps unprivileged processes at /proc/sys/fs/pipe-max-size,
+#: 1 MiB by default): ~2 s of rows at 1 kHz while the child starts up or lags
+PIPE_SIZE = 1 << 20
+_F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
+#: the child's reader thread sleeps this long after each read, s
+READ_PAUSE_S = 0.01
 
 
 def send_frame(fd: int, obj: Any) -> None:
+    """Child → parent: one length-prefixed pickle (blocking fd)."""
     data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
     buf = memoryview(_LEN.pack(len(data)) + data)
     while buf:
@@ -67,10 +91,35 @@ def _read_exact(fd: int, n: int) -> bytes | None:
     return b"".join(parts)
 
 
+def _write_all(fd: int, data: bytes, timeout_s: float) -> None:
+    """Write everything to a non-blocking fd, waiting for room; raises TimeoutError."""
+    buf = memoryview(data)
+    end = time.monotonic() + timeout_s
+    while buf:
+        try:
+            buf = buf[os.write(fd, buf):]
+        except BlockingIOError:
+            left = end - time.monotonic()
+            if left <= 0:
+                raise TimeoutError("the rerun logger process does not read its input") from None
+            select.select([], [fd], [], min(left, 0.1))
+
+
+def record(kind: int, payload: bytes) -> bytes:
+    return HEAD.pack(kind, len(payload)) + payload
+
+
+def event_record(t_us: int, level: str, text: str) -> bytes:
+    """One EVENT record (the level must be one of :data:`LEVELS`)."""
+    raw = text.encode("utf-8", "replace")[:MAX_EVENT_TEXT]
+    return record(EVENT, EVENT_HEAD.pack(int(t_us), LEVELS.index(level)) + raw)
+
+
 class LoggerProcess:
     """The parent's handle on a logger child. :meth:`start` returns at once; the child needs
     ~1-2 s (Python, numpy, rerun imports) before it has opened its outputs and reports
-    ``ready`` (:meth:`wait_ready`). Batches sent before that wait in the pipe."""
+    ``ready`` (:meth:`wait_ready`). What is written before that waits in the pipe (the child
+    reads it from its first moment)."""
 
     def __init__(self, settings: Any, arr: Any, recording_id: str, derive: frozenset[str],
                  scales: Any = None) -> None:
@@ -78,16 +127,20 @@ class LoggerProcess:
         self.info: Any = None
         self.rows_written = 0
         self.dead = False
-        self._lock = threading.Lock()
         self._ready = threading.Event()
         self.on_problem: Any = lambda text: None
         self.on_ready: Any = lambda info: None
         #: the CPUs the child is pinned to (set by :meth:`start`; None: not pinned)
         self.cpus: set[int] | None = None
+        #: the non-blocking write end the hooks write rows to (after :meth:`start`)
+        self.fd = -1
 
     def start(self) -> None:
         c_in_r, p_out_w = os.pipe()      # parent -> child
         p_in_r, c_out_w = os.pipe()      # child -> parent
+        with contextlib.suppress(OSError):
+            fcntl.fcntl(p_out_w, _F_SETPIPE_SZ, PIPE_SIZE)
+        os.set_blocking(p_out_w, False)
         env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")}
         cpus = self.cpus = self._cpus()
         self.proc = subprocess.Popen(
@@ -98,8 +151,8 @@ class LoggerProcess:
             env=env)
         os.close(c_in_r)
         os.close(c_out_w)
-        self._w, self._r = p_out_w, p_in_r
-        send_frame(self._w, ("open", *self._args))
+        self.fd, self._r = p_out_w, p_in_r
+        self.send(("open", *self._args))
         self._reader = threading.Thread(target=self._read_replies, name="rerun-logger-replies",
                                         daemon=True)
         self._reader.start()
@@ -149,40 +202,29 @@ class LoggerProcess:
             self._ready.set()
             self.on_ready(None)
 
-    def send(self, batch: Any, last: bool = True) -> bool:
-        """Ship a batch (blocks only if the child is >64 KiB behind; the write releases the
-        GIL); ``last`` False means more slices of the same drain follow, to be written with it.
-        False once the child has gone."""
-        if self.dead:
-            return False
-        try:
-            with self._lock:
-                send_frame(self._w, ("batch", batch, last))
-            return True
-        except (BrokenPipeError, OSError) as exc:
+    def gone(self, exc: OSError) -> None:
+        """The pipe broke: the child has exited. Logged once."""
+        if not self.dead:
             self.dead = True
             log.error("rerun: the logger process has gone (%s); rerun output stops here", exc)
-            return False
 
-    def send_rows(self, detail: bool, est: bytes, truth: bytes, ev_t: list[int],
-                  ev_level: list[str], ev_text: list[str]) -> bool:
-        """Ship one block of packed rows (see :meth:`send`)."""
+    def send(self, obj: Any, timeout_s: float = 30.0) -> bool:
+        """Ship an object (open, a Batch, close), waiting for room in the pipe (not for the
+        loop's use: start-up and shutdown). False once the child has gone."""
         if self.dead:
             return False
         try:
-            with self._lock:
-                send_frame(self._w, ("rows", detail, est, truth, ev_t, ev_level, ev_text))
+            _write_all(self.fd, record(OBJ, pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)),
+                       timeout_s)
             return True
-        except (BrokenPipeError, OSError) as exc:
-            self.dead = True
-            log.error("rerun: the logger process has gone (%s); rerun output stops here", exc)
+        except (OSError, TimeoutError) as exc:
+            self.gone(exc if isinstance(exc, OSError) else OSError(str(exc)))
             return False
 
     def close(self, timeout_s: float = 60.0) -> None:
         if not self.dead:
-            with contextlib.suppress(OSError), self._lock:
-                send_frame(self._w, ("close",))
-        os.close(self._w)
+            self.send(("close",))
+        os.close(self.fd)
         try:
             self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -191,6 +233,86 @@ class LoggerProcess:
             self.proc.wait()
         self._reader.join(timeout=5.0)
         os.close(self._r)
+
+
+class _Inbox:
+    """The child's reader thread: splits the input into records and collects them until the
+    main thread takes them (:meth:`take`)."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.lock = threading.Lock()
+        self.arrived = threading.Condition(self.lock)
+        self.objects: list[Any] = []
+        self.ended = False
+        self._est = bytearray()
+        self._truth = bytearray()
+        self._ev: tuple[list[int], list[str], list[str]] = ([], [], [])
+        self.bad_records = 0
+        self.thread = threading.Thread(target=self._run, name="rerun-inbox", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        buf = bytearray()
+        hs = HEAD.size
+        while True:
+            try:
+                chunk = os.read(self.fd, 1 << 20)
+            except OSError:
+                chunk = b""
+            if not chunk:
+                break
+            buf += chunk
+            pos = 0
+            with self.lock:
+                while len(buf) - pos >= hs:
+                    kind, n = HEAD.unpack_from(buf, pos)
+                    if len(buf) - pos - hs < n:
+                        break
+                    body = bytes(buf[pos + hs:pos + hs + n])
+                    pos += hs + n
+                    self._add(kind, body)
+                self.arrived.notify_all()
+            del buf[:pos]
+            # Read in bursts: rows wait in the pipe meanwhile, and a reader blocked in read()
+            # would be woken by each of the loop's writes (2000 wake-ups a second, each also
+            # costing the loop's write a wake-up).
+            time.sleep(READ_PAUSE_S)
+        with self.lock:
+            self.ended = True
+            self.arrived.notify_all()
+
+    def _add(self, kind: int, body: bytes) -> None:
+        if kind == EST:
+            self._est += body
+        elif kind == TRUTH:
+            self._truth += body
+        elif kind == EVENT and len(body) >= EVENT_HEAD.size:
+            t, lv = EVENT_HEAD.unpack_from(body)
+            self._ev[0].append(t)
+            self._ev[1].append(LEVELS[lv] if lv < len(LEVELS) else "INFO")
+            self._ev[2].append(body[EVENT_HEAD.size:].decode("utf-8", "replace"))
+        elif kind == OBJ:
+            self.objects.append(pickle.loads(body))  # our own parent over a private pipe
+        else:
+            self.bad_records += 1
+
+    def wait_object(self) -> Any:
+        """The first object (the ``open`` message), or None if the input ended first."""
+        with self.lock:
+            while not self.objects and not self.ended:
+                self.arrived.wait()
+            return self.objects.pop(0) if self.objects else None
+
+    def take(self) -> tuple[bytes, bytes, tuple[list[int], list[str], list[str]], list[Any], bool]:
+        """Everything collected since the last call: estimate rows, truth rows, events,
+        objects, and whether the input has ended (or ``close`` came)."""
+        with self.lock:
+            est, truth, ev, objs = bytes(self._est), bytes(self._truth), self._ev, self.objects
+            self._est.clear()
+            self._truth.clear()
+            self._ev, self.objects = ([], [], []), []
+            return est, truth, ev, objs, self.ended
 
 
 def _background(cpus: set[int] | None) -> str | None:
@@ -215,17 +337,19 @@ def _background(cpus: set[int] | None) -> str | None:
 
 
 def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None) -> int:
-    """The logger process: open the recording, write batches until ``close`` or end of input."""
+    """The logger process: open the recording; every batch period, log what arrived; finish the
+    file at ``close`` or at the end of input."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
     problem = _background(cpus)
+    inbox = _Inbox(in_fd)       # reading from the first moment: the pipe never fills at start-up
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if problem:
         log.warning("rerun: %s; it runs unpinned", problem)
-    from psn_daemon.viz.batch import decode_rows, merge
+    from psn_daemon.viz.batch import Batch, decode_rows, merge
     from psn_daemon.viz.recording import Recording
 
-    msg = recv_frame(in_fd)
+    msg = inbox.wait_object()
     if msg is None or msg[0] != "open":
         return 2
     _, settings, arr, recording_id, derive, scales = msg
@@ -233,34 +357,36 @@ def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None
     send_frame(out_fd, ("ready", rec.info))
     if not rec.info.active:
         return 0
+    period = settings.batch_period_ms * 1e-3
     errors = 0
     closing = False
     while not closing:
-        # One drain of the daemon's queue arrives as several slices; write them as one batch
-        # (per-call overhead dominates rerun's cost), up to the slice marked last.
-        batches = []
-        while True:
-            msg = recv_frame(in_fd)
-            if msg is None or msg[0] == "close":
-                closing = True
-                break
-            if msg[0] == "rows":        # ("rows", detail, est bytes, truth bytes, ev_t, ev_l, ev_x)
-                try:
-                    batches.append(decode_rows(arr.m, *msg[1:]))
-                except Exception:
-                    log.exception("rerun: could not decode a block of rows; dropped")
-                break
-            batches.append(msg[1])
-            if msg[2] or len(batches) >= MAX_COALESCE:
-                break
-        if not batches:
-            break
-        try:
-            rec.write(merge(batches))
-        except Exception:  # one bad batch must not end the recording
-            errors += 1
-            if errors <= 5 or errors % 1000 == 0:
-                log.exception("rerun: writing a batch failed (%d failures)", errors)
+        t_next = time.monotonic() + period
+        with inbox.lock:
+            while not inbox.ended and not any(o[0] == "close" for o in inbox.objects):
+                left = t_next - time.monotonic()
+                if left <= 0:
+                    break
+                inbox.arrived.wait(left)
+        est, truth, ev, objs, ended = inbox.take()
+        closing = ended or any(o[0] == "close" for o in objs)
+        batches: list[Batch] = []
+        if est or truth or ev[0]:
+            try:
+                batches.append(decode_rows(arr.m, settings.detail, est, truth, *ev))
+            except Exception:
+                log.exception("rerun: could not decode a block of rows; dropped")
+        batches += [o[1] for o in objs if o[0] == "batch"]
+        if inbox.bad_records:
+            log.error("rerun: %d malformed records in the input; dropped", inbox.bad_records)
+            inbox.bad_records = 0
+        if batches:
+            try:
+                rec.write(merge(batches))
+            except Exception:  # one bad batch must not end the recording
+                errors += 1
+                if errors <= 5 or errors % 1000 == 0:
+                    log.exception("rerun: writing a batch failed (%d failures)", errors)
         for p in rec.check_processes():
             send_frame(out_fd, ("problem", p))
     rows = rec.close()

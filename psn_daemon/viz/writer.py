@@ -190,11 +190,12 @@ class RerunWriter:
                 cols.add(style.truth_path(name), x_true[keep, j])
             cols.send(self.rec, t_us[keep])
         kk = t_us // self._geom_period_us
-        for i in self._decimate(kk, "_last_truth_k"):
+        idx = self._decimate(kk, "_last_truth_k")
+        if len(idx):
             self._place(style.TRUTH, style.TRUTH_OUTLINE, style.TRUTH_CENTRE, style.TRUTH_RGB, 0.45,
                         35.0)   # thin, over the estimate's outline, so both stay visible
-            self._set_time(int(t_us[i]))
-            self.rec.log(style.TRUTH, rr.Transform3D(translation=[x_true[i, 0], x_true[i, 2], 0.0]))
+            self.rec.send_columns(style.TRUTH, indexes=[_tc(t_us[idx])], columns=rr.Transform3D.columns(
+                translation=np.column_stack([x_true[idx, 0], x_true[idx, 2], np.zeros(len(idx))])))
 
     def write_events(self, t_us: list[int], levels: list[str], texts: list[str]) -> None:
         """Text-log events at board times (µs), one send_columns."""
@@ -235,39 +236,74 @@ class RerunWriter:
                                                         draw_order=38.0), static=True)
 
     def _write_geometry(self, est: EstimateColumns) -> None:
+        """The gripper view at ``geometry_rate_hz`` of board time: for all of a batch's redraws
+        one ``send_columns`` per entity (a ``log`` per entity and redraw cost ~5x the CPU in
+        the logger process, which competes with the loop)."""
         rec, arr = self.rec, self.arr
         kk = est.t_us // self._geom_period_us
-        for i in self._decimate(kk, "_last_geom_k"):
-            t = int(est.t_us[i])
-            c = np.array([est.x[i, 0], est.x[i, 2]])
+        idx = self._decimate(kk, "_last_geom_k")
+        if not len(idx):
+            return
+        self._place(style.EST, style.EST_OUTLINE, style.EST_CENTRE, style.EST_RGB, 1.0, 30.0)
+        n = len(idx)
+        t = est.t_us[idx]
+        centres = est.x[idx][:, [0, 2]]
+        mats = np.empty((n, 3, 3))
+        mag_rows: list[int] = []
+        mag_mats: list[FloatArray] = []
+        strips: list[FloatArray] = []           # per redraw, (k, 2, 2) segments
+        strip_alpha: list[NDArray[np.uint8]] = []
+        n_strips = np.zeros(n, dtype=np.int64)
+        hits_all: list[FloatArray] = []
+        n_hits = np.zeros(n, dtype=np.int64)
+        for r, i in enumerate(idx):
+            ti = int(est.t_us[i])
+            cx, cy = float(centres[r, 0]), float(centres[r, 1])
             if est.flags[i] & EstimateFlag.REINIT:
                 self._trail.clear()             # don't draw a line across a re-initialisation
-            self._trail.append((t, float(c[0]), float(c[1])))
-            while self._trail and self._trail[0][0] < t - self._trail_us:
+            self._trail.append((ti, cx, cy))
+            while self._trail and self._trail[0][0] < ti - self._trail_us:
                 self._trail.popleft()
-            self._place(style.EST, style.EST_OUTLINE, style.EST_CENTRE, style.EST_RGB, 1.0, 30.0)
-            self._set_time(t)
-            rec.log(style.EST, rr.Transform3D(translation=[c[0], c[1], 0.0]))
             L = geometry.cov_ellipse_matrix(est.P[i][np.ix_([0, 2], [0, 2])])
-            rec.log(style.EST_COV, rr.Transform3D(mat3x3=_mat3(L)))
+            mats[r] = _mat3(L)
             # A well-converged 2σ ellipse is a fraction of a mm: invisible at the scale of the
             # gripper. Then also draw it magnified (1-2-5 steps), and say so in its label.
             k = geometry.magnification_of_matrix(L, MIN_VISIBLE_MM)
-            if k > 1:
-                if k != self._mag_k:
+            if k != self._mag_k:                # rare: the label (or the clear) at this time
+                self._set_time(ti)
+                if k > 1:
                     rec.log(style.EST_COV_MAG, rr.LineStrips2D(
                         [geometry.circle_strip(np.zeros(2), 1.0)], colors=[style.COV_RGB], radii=-1.0,
                         draw_order=37.0, labels=[f"2σ ×{k}"], show_labels=True))
-                rec.log(style.EST_COV_MAG, rr.Transform3D(mat3x3=_mat3(k * L)))
-            elif self._mag_k > 1:
-                rec.log(style.EST_COV_MAG, rr.Clear(recursive=False))
-            self._mag_k = k
-            pts = np.array([(p[1], p[2]) for p in self._trail])
-            seg, alpha = geometry.trail_segments(pts)
-            cols = np.column_stack([np.tile(style.EST_RGB, (len(alpha), 1)), alpha]).astype(np.uint8)
-            rec.log(style.EST_TRAIL, rr.LineStrips2D(seg, colors=cols, radii=0.5))
-            hits, ok = geometry.los_hits(arr, c)
-            rec.log(style.SENSOR_HITS, rr.Points2D(hits[ok], colors=[style.SENSOR_RGB], radii=1.2))
+                else:
+                    rec.log(style.EST_COV_MAG, rr.Clear(recursive=False))
+                self._mag_k = k
+            if k > 1:
+                mag_rows.append(r)
+                mag_mats.append(_mat3(k * L))
+            seg, alpha = geometry.trail_segments(np.array([(p[1], p[2]) for p in self._trail]))
+            strips.append(seg)
+            strip_alpha.append(alpha)
+            n_strips[r] = len(seg)
+            hits, ok = geometry.los_hits(arr, centres[r])
+            hits_all.append(hits[ok])
+            n_hits[r] = int(ok.sum())
+        tc = _tc(t)
+        rec.send_columns(style.EST, indexes=[tc], columns=rr.Transform3D.columns(
+            translation=np.column_stack([centres, np.zeros(n)])))
+        rec.send_columns(style.EST_COV, indexes=[tc], columns=rr.Transform3D.columns(mat3x3=mats))
+        if mag_rows:
+            rec.send_columns(style.EST_COV_MAG, indexes=[_tc(t[mag_rows])],
+                             columns=rr.Transform3D.columns(mat3x3=np.stack(mag_mats)))
+        alpha_all = np.concatenate(strip_alpha)
+        segs = np.concatenate(strips)            # (S, 2, 2): one array, rerun's fast path
+        cols = np.column_stack([np.tile(style.EST_RGB, (len(alpha_all), 1)), alpha_all]).astype(np.uint8)
+        rec.send_columns(style.EST_TRAIL, indexes=[tc], columns=rr.LineStrips2D.columns(
+            strips=segs, colors=cols, radii=np.full(len(segs), 0.5)).partition(n_strips))
+        pts = np.concatenate(hits_all) if hits_all else np.zeros((0, 2))
+        rec.send_columns(style.SENSOR_HITS, indexes=[tc], columns=rr.Points2D.columns(
+            positions=pts, colors=np.tile(style.SENSOR_RGB, (len(pts), 1)),
+            radii=np.full(len(pts), 1.2)).partition(n_hits))
 
     def _derive_events(self, est: EstimateColumns, det: DetailColumns | None) -> None:
         ts: list[int] = []
