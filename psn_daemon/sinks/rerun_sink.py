@@ -53,6 +53,7 @@ from psn_daemon.model.measurement import SensorArray
 from psn_daemon.sinks.base import Sink, StepDetail
 from psn_daemon.viz.batch import (
     TRUTH_FORMAT,
+    TRUTH_PERIOD_US,
     Batch,
     DetailColumns,
     EstimateColumns,
@@ -156,6 +157,8 @@ class RerunSink(Sink):
         self._trow = struct.Struct(TRUTH_FORMAT)
         self._tbuf = bytearray(HEAD.pack(TRUTH, self._trow.size) + bytes(self._trow.size))
         self._off = HEAD.size
+        self._geom_period_us = max(1, round(1e6 / self.settings.geometry_rate_hz))
+        self._last_truth_kk: tuple[int, int] | None = None
         self._dropped = 0
         self._events_lock = threading.Lock()   # events may come from other threads
         # Filler for an estimate without detail in a detail row.
@@ -289,7 +292,14 @@ class RerunSink(Sink):
         if self._closed:
             return
         if self._threaded:
-            self._trow.pack_into(self._tbuf, self._off, int(t_board_us), *x_true[:5])
+            # Only the rows the writer draws: the first of each truth-series period and of each
+            # gripper-view redraw (it decimates the same way); truth comes with every sweep.
+            t = int(t_board_us)
+            kk = (t // TRUTH_PERIOD_US, t // self._geom_period_us)
+            if kk == self._last_truth_kk:
+                return
+            self._last_truth_kk = kk
+            self._trow.pack_into(self._tbuf, self._off, t, *x_true[:5])
             self._n_in += 1
             self._write(self._tbuf)
             return

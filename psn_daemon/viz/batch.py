@@ -149,6 +149,9 @@ def merge(batches: list[Batch]) -> Batch:
 # process as bytes, which reads them back as columns with ``np.frombuffer`` (no per-row Python).
 
 TRUTH_FORMAT = "<q5d"
+#: The truth's time series are written at this rate at most (the gripper view at its own).
+TRUTH_RATE_HZ = 200.0
+TRUTH_PERIOD_US = round(1e6 / TRUTH_RATE_HZ)
 
 
 def row_format(m: int, detail: bool) -> str:

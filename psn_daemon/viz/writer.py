@@ -25,7 +25,7 @@ from psn_daemon.config.types import STATE_NAMES
 from psn_daemon.messages import EstimateFlag, Health
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.viz import geometry, style
-from psn_daemon.viz.batch import DetailColumns, EstimateColumns
+from psn_daemon.viz.batch import TRUTH_PERIOD_US, DetailColumns, EstimateColumns
 from psn_daemon.viz.scalar_columns import ScalarColumns
 
 log = logging.getLogger(__name__)
@@ -38,9 +38,6 @@ IntArray = NDArray[np.int64]
 ALL_DERIVED = frozenset({"gain", "gated", "reinit", "health"})
 #: At most this many derived events per kind and batch; the rest are summarised in one line.
 MAX_EVENTS_PER_BATCH = 20
-#: The truth's time series are written at this rate at most (the gripper view at its own).
-TRUTH_RATE_HZ = 200.0
-TRUTH_PERIOD_US = round(1e6 / TRUTH_RATE_HZ)
 #: A 2σ ellipse whose largest semi-axis is below this is also drawn magnified, mm.
 MIN_VISIBLE_MM = 4.0
 
