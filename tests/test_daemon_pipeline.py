@@ -110,6 +110,36 @@ def test_detail_sinks_get_step_detail() -> None:
     assert plain.details[-1] is None
 
 
+def test_detail_at_the_sinks_rate_and_on_every_notable_step() -> None:
+    """A sink asking for 200 Hz at a 1 kHz board gets a full detail every 5 ms of board time,
+    at the re-initialisation and the step after it, and at a gain switch and the step after;
+    the other steps carry the loop time only. A sink asking for every step gets all full."""
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    rated, every = Collect(detail=True), Collect(detail=True)
+    rated.detail_rate_hz = 200.0
+    p = Pipeline(cfg, sinks=[rated])
+    wire = b.info_frame() + b.samples(100)
+    switched = Samples(t_us=b.t_us, channels=(0, 1, 2, 3), offsets_us=(0, 10, 20, 30),
+                       counts=b.counts(), gain_idx=(1, 0, 0, 0), flags=(0, 0, 0, 0))
+    wire += b.frame(switched)
+    b.t_us += b.period_us
+    wire += b.samples(20)
+    p.feed(wire, 0)
+    full = [d.full for d in rated.details]
+    assert len(full) == 121 and full[0] and full[1]            # re-init and the step after
+    assert full[100] and full[101] and full[102]               # the gain switch, after, back
+    t = [e.t_board_us for e in rated.est]
+    k = [u // 5000 for u in t]
+    for i in range(2, 100):
+        assert full[i] == (k[i] != k[i - 1]), i                 # else one per 5 ms
+    assert sum(full) < 40
+    light = [d for d in rated.details if not d.full]
+    assert all(d.loop_us > 0 and not d.counts and not d.signal for d in light)
+    Pipeline(cfg, sinks=[every]).feed(wire, 0)
+    assert all(d.full for d in every.details) and len(every.details) == 121
+
+
 def test_step_detail_is_the_ekf_steps_detail_and_leaves_estimates_unchanged() -> None:
     """The detail built after ``step_into`` (no StepResult, no numpy) is what ``step`` reports
     on the same signals: h_pred and innovation bit for bit, the masks equal, counts and gains

@@ -16,6 +16,8 @@ YAML (every key optional; an absent section leaves rerun off unless the command 
       plot_window_s: 10             # time window the plots show, s before the time cursor
       los_length: 160               # drawn length of each line of sight, mm
       detail: true                  # per-sensor plots (counts, gain, signal vs h(x), innovation)
+      detail_rate_hz: 200           # their rate (board time), plus every notable step (re-init,
+                                    # out of model, gated, saturated, no update, gain switch)
       logger_cpus: auto             # CPUs the rerun logger process may use: auto (the last CPU
                                     # this process may use, when it may use two or more), all
                                     # (no pinning), or a list such as [3]
@@ -46,7 +48,7 @@ _MEMORY_RE = re.compile(r"^\s*(\d+(\.\d+)?)\s*(B|kB|KB|KiB|MB|MiB|GB|GiB|TB|TiB|
 
 _KEYS = ("rrd", "serve", "port", "bind", "server_memory_limit", "spawn_viewer", "web_viewer_port",
          "batch_period_ms", "geometry_rate_hz", "trail_s", "plot_window_s", "los_length", "detail",
-         "logger_cpus")
+         "detail_rate_hz", "logger_cpus")
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,8 @@ class RerunConfig:
     :param detail: ask the loop for each step's per-sensor detail (StepDetail: counts, gains,
         signals, h(x), innovations); without it the sensor plots stay empty. Its cost to the loop
         is measured in README.md § Live inspection in rerun.
+    :param detail_rate_hz: the rate of the per-sensor detail, Hz of board time (every notable
+        step also has it; every estimate is logged at full rate regardless).
     :param logger_cpus: CPUs the logger process is pinned to: ``"auto"`` (the last CPU the
         daemon may use, if it may use two or more; else not pinned), ``"all"`` (not pinned) or
         a tuple of CPU numbers. Pinned, rerun's threads stay off the other cores, where the loop
@@ -87,6 +91,7 @@ class RerunConfig:
     plot_window_s: float = 10.0
     los_length: float = 160.0
     detail: bool = True
+    detail_rate_hz: float = 200.0
     logger_cpus: str | tuple[int, ...] = "auto"
 
     @property
@@ -159,6 +164,8 @@ def parse_rerun(node: Node) -> RerunConfig:
         kw["trail_s"] = n.as_float(lo=0.0, hi=60.0, unit="s")
     if (n := f.opt("plot_window_s")) is not None:
         kw["plot_window_s"] = n.as_float(lo=0.1, lo_open=False, hi=3600.0, unit="s")
+    if (n := f.opt("detail_rate_hz")) is not None:
+        kw["detail_rate_hz"] = n.as_float(lo=1.0, hi=100_000.0, unit="Hz")
     if (n := f.opt("los_length")) is not None:
         kw["los_length"] = n.as_float(lo=1.0, hi=2000.0, unit="mm")
     if (n := f.opt("logger_cpus")) is not None:

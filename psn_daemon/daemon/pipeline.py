@@ -59,6 +59,9 @@ log = logging.getLogger(__name__)
 board_log = logging.getLogger("psn_daemon.board")
 
 _U32 = 1 << 32
+#: estimates that always get a full StepDetail (see ``Sink.detail_rate_hz``)
+_NOTABLE = int(EstimateFlag.REINIT | EstimateFlag.OUT_OF_MODEL | EstimateFlag.GATED
+               | EstimateFlag.SATURATED | EstimateFlag.NO_UPDATE)
 _HALF = 1 << 31
 #: longest run of bytes without a 0x00 delimiter held back; a longer run cannot be a frame and
 #: goes to the decoder (which counts it as oversize garbage) and to ``on_raw`` at once.
@@ -101,6 +104,13 @@ class Pipeline:
         self.ekf = _make_ekf(cfg)
         self.sinks: tuple[Sink, ...] = tuple(sinks)
         self._detail_sinks = tuple(s for s in self.sinks if s.wants_detail)
+        #: full detail every this many µs of board time (0: every step); the fastest asker wins
+        rates = [s.detail_rate_hz for s in self._detail_sinks]
+        self._detail_period_us = 0 if any(r is None for r in rates) or not rates \
+            else round(1e6 / max(r for r in rates if r is not None))
+        self._detail_k: int | None = None
+        self._last_gains: tuple[int, ...] | None = None
+        self._was_notable = False
         #: reused step output of the EKF's ``step_into`` (detail, when a sink wants it, comes
         #: from ``detail_lists``: plain Python lists, no numpy per frame)
         self._out = StepOut(self.m)
@@ -400,12 +410,24 @@ class Pipeline:
         self.last_estimate = est
         if self._detail_sinks:
             # Plain lists and the frame's own tuples: ~2 µs per frame, where numpy arrays cost
-            # ~10 µs (what moved the loop's p99 with rerun on; README.md § Live inspection).
+            # ~10 µs; and full only at the sinks' rate or when something happened (the rest
+            # carry the loop time alone): what moved the loop's p99 with rerun on (README.md
+            # § Live inspection in rerun, "Cost, measured").
             counts, gains = conv.raw(s)
-            h_pred, nu, status = self.ekf.detail_lists()
-            detail = StepDetail(counts=counts, gain_idx=gains, signal=sig, h_pred=h_pred,
-                                innovation=nu, status=status,
-                                loop_us=(time.perf_counter_ns() - t0) * 1e-3)
+            period = self._detail_period_us
+            k = self._t_us // period if period else None
+            notable = int(flags) & _NOTABLE or gains != self._last_gains
+            # The step after a notable one is full too, so that its end shows (edges in events).
+            if k is None or k != self._detail_k or notable or self._was_notable:
+                self._detail_k = k
+                h_pred, nu, status = self.ekf.detail_lists()
+                detail = StepDetail(counts=counts, gain_idx=gains, signal=sig, h_pred=h_pred,
+                                    innovation=nu, status=status,
+                                    loop_us=(time.perf_counter_ns() - t0) * 1e-3)
+            else:
+                detail = StepDetail((), (), (), (), (), (), (time.perf_counter_ns() - t0) * 1e-3)
+            self._last_gains = gains
+            self._was_notable = bool(notable)
             for sk in self.sinks:
                 try:
                     sk.on_estimate(est, detail if sk.wants_detail else None)

@@ -24,6 +24,11 @@ class StepDetail:
     keep it): the loop builds it without numpy because it runs at 1 kHz (README.md § Live
     inspection in rerun, "Cost, measured").
 
+    A sink that asks for detail at ``detail_rate_hz`` gets a full detail at that rate of board
+    time and on every notable step (re-initialisation, a sensor out of model, gated or
+    saturated, no update, a gain switch), and on the others a light one: empty sequences
+    (``full`` False) and only ``loop_us``.
+
     :param counts: raw ADC counts (0 where the channel is absent from the sweep);
     :param gain_idx: gain index per channel;
     :param signal: calibrated signal, mV (NaN where no sample);
@@ -41,6 +46,11 @@ class StepDetail:
     innovation: Sequence[float]
     status: Sequence[int]
     loop_us: float
+
+    @property
+    def full(self) -> bool:
+        """Whether the per-sensor fields are filled (see the class docstring)."""
+        return bool(self.status)
 
     @property
     def used(self) -> NDArray[np.bool_]:
@@ -85,6 +95,9 @@ class Sink:
         YAML). A recorder marks the point so that replay swaps the tuning there too."""
 
     wants_detail = False
+    #: with ``wants_detail``: full detail at this rate of board time (and on notable steps),
+    #: Hz; None: on every step
+    detail_rate_hz: float | None = None
 
     @property
     def reserved_cpus(self) -> set[int]:

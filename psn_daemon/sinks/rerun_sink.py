@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
+import math
 import os
 import struct
 import sys
@@ -105,6 +106,7 @@ class RerunSink(Sink):
                  announce: Callable[[str], None] | None = None) -> None:
         self.settings = settings
         self.wants_detail = settings.detail
+        self.detail_rate_hz = settings.detail_rate_hz
         self.problems: list[str] = []    # every setting that could not be honoured, in words
         self.info = OpenInfo()
         self._announce = announce or (lambda line: print(line, file=sys.stderr, flush=True))
@@ -161,9 +163,9 @@ class RerunSink(Sink):
         self._last_truth_kk: tuple[int, int] | None = None
         self._dropped = 0
         self._events_lock = threading.Lock()   # events may come from other threads
-        # Filler for an estimate without detail in a detail row.
+        # Filler for the per-sensor part of a row with a light (or no) detail.
         m = self.arr.m
-        self._no_detail = (False, 0.0, *([0] * (2 * m)), *([0.0] * (3 * m)), *([0] * m))
+        self._no_detail = (*([0] * (2 * m)), *([math.nan] * (3 * m)), *([0] * m))
 
     def _write(self, buf: bytearray) -> None:
         """One record into the pipe; a full pipe drops it (counted; logged at 1, 10, 100...)."""
@@ -254,14 +256,15 @@ class RerunSink(Sink):
             if not self._detail:
                 self._pack(buf, off, t, est.nis, est.n_used, est.health, est.flags,
                            *est.x.tolist(), *est.P.ravel().tolist())
-            elif detail is not None:
+            elif detail is not None and detail.status:        # full
                 self._pack(buf, off, t, est.nis, est.n_used, est.health, est.flags,
                            *est.x.tolist(), *est.P.ravel().tolist(), True, detail.loop_us,
                            *detail.counts, *detail.gain_idx, *detail.signal, *detail.h_pred,
                            *detail.innovation, *detail.status)
-            else:
+            else:                                              # light: the loop time only
                 self._pack(buf, off, t, est.nis, est.n_used, est.health, est.flags,
-                           *est.x.tolist(), *est.P.ravel().tolist(), *self._no_detail)
+                           *est.x.tolist(), *est.P.ravel().tolist(), False,
+                           math.nan if detail is None else detail.loop_us, *self._no_detail)
             self._n_in += 1
             self._write(buf)
             self._last_t_us = t
@@ -434,8 +437,15 @@ def _columns(ests: list[tuple[Estimate, StepDetail | None]]
     d = [x for _, x in ests if x is not None]
     if len(d) != n:
         return cols, None
+    m = next((len(x.status) for x in d if x.status), 0)
+    nan, zero = [math.nan] * m, [0] * m
+    full = [bool(x.status) for x in d]
     det = DetailColumns.from_status(
-        [x.counts for x in d], [x.gain_idx for x in d], [x.signal for x in d],
-        [x.h_pred for x in d], [x.innovation for x in d], [x.status for x in d],
-        [x.loop_us for x in d])
+        [x.counts if f else zero for x, f in zip(d, full, strict=True)],
+        [x.gain_idx if f else zero for x, f in zip(d, full, strict=True)],
+        [x.signal if f else nan for x, f in zip(d, full, strict=True)],
+        [x.h_pred if f else nan for x, f in zip(d, full, strict=True)],
+        [x.innovation if f else nan for x, f in zip(d, full, strict=True)],
+        [x.status if f else zero for x, f in zip(d, full, strict=True)],
+        [x.loop_us for x in d], full=full)
     return cols, det

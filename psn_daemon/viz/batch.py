@@ -53,19 +53,23 @@ class DetailColumns:
     out_of_model: NDArray[np.bool_]
     gated: NDArray[np.bool_]
     loop_us: FloatArray
+    #: (N,) rows whose per-sensor fields are filled (the others carry only ``loop_us``)
+    full: NDArray[np.bool_]
 
     @classmethod
     def from_status(cls, counts: Any, gain_idx: Any, signal: Any, h_pred: Any, innovation: Any,
-                    status: Any, loop_us: Any) -> DetailColumns:
+                    status: Any, loop_us: Any, full: Any = None) -> DetailColumns:
         """Columns from (N, m) arrays (or nested sequences) with the EKF's status code per
-        sensor (``USED``...) in place of the three masks."""
+        sensor (``USED``...) in place of the three masks; ``full`` (N,) default all True."""
         st = np.asarray(status)
-        return cls(counts=np.asarray(counts, dtype=np.int64),
+        lu = np.asarray(loop_us, dtype=float)
+        return cls(full=np.ones(len(lu), dtype=bool) if full is None else np.asarray(full, dtype=bool),
+                   counts=np.asarray(counts, dtype=np.int64),
                    gain_idx=np.asarray(gain_idx, dtype=np.int64),
                    signal=np.asarray(signal, dtype=float), h_pred=np.asarray(h_pred, dtype=float),
                    innovation=np.asarray(innovation, dtype=float), used=st == USED,
                    out_of_model=st == OUT_OF_MODEL, gated=st == GATED,
-                   loop_us=np.asarray(loop_us, dtype=float))
+                   loop_us=lu)
 
 
 
@@ -189,8 +193,9 @@ def decode_rows(m: int, detail: bool, est: bytes, truth: bytes, ev_t_us: list[in
                                P=a["P"].reshape(n, 5, 5).copy(), nis=a["nis"].copy(),
                                n_used=a["n_used"].copy(), health=a["health"].copy(),
                                flags=a["flags"].copy())
-        if detail and bool(a["has_detail"].all()):
-            dcols = DetailColumns.from_status(*(a[f].copy() for f in _DETAIL_FIELDS))
+        if detail:
+            dcols = DetailColumns.from_status(*(a[f].copy() for f in _DETAIL_FIELDS),
+                                              full=a["has_detail"].copy())
     tt = tx = None
     if truth:
         b = np.frombuffer(truth, dtype=TRUTH_DTYPE)

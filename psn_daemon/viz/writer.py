@@ -150,13 +150,18 @@ class RerunWriter:
         cols.add(style.N_USED, est.n_used)
         cols.add(style.HEALTH, est.health)
         if det is not None:
-            for i, name in enumerate(self.arr.names):
-                cols.add(style.sensor_path(name), np.column_stack([det.signal[:, i], det.h_pred[:, i]]))
-            cols.add(style.COUNTS, det.counts)
-            cols.add(style.GAIN, det.gain_idx)
-            cols.add(style.INNOVATION, det.innovation)
             cols.add(style.LOOP_US, det.loop_us)
         cols.send(rec, est.t_us)
+        if det is not None and det.full.any():
+            # The per-sensor plots at the rows with full detail (detail_rate_hz + notable steps).
+            f = det.full
+            sc = ScalarColumns(style.TIMELINE)
+            for i, name in enumerate(self.arr.names):
+                sc.add(style.sensor_path(name), np.column_stack([det.signal[f, i], det.h_pred[f, i]]))
+            sc.add(style.COUNTS, det.counts[f])
+            sc.add(style.GAIN, det.gain_idx[f])
+            sc.add(style.INNOVATION, det.innovation[f])
+            sc.send(rec, est.t_us[f])
         self._derive_events(est, det)
         self._write_geometry(est)
         self.last_t_us = int(est.t_us[-1])
@@ -318,22 +323,23 @@ class RerunWriter:
                 lv.append("DEBUG")
                 tx.append(f"... and {len(rows) - MAX_EVENTS_PER_BATCH} more {kind} events")
 
-        if det is not None and "gain" in self.derive:
-            g = det.gain_idx
+        tf = est.t_us if det is None else est.t_us[det.full]     # the rows with full detail
+        if det is not None and "gain" in self.derive and det.full.any():
+            g = det.gain_idx[det.full]
             prev = np.vstack([g[:1] if self._prev_gain is None else self._prev_gain[None], g[:-1]])
             rows = []
             changed = g != prev
             for i in np.flatnonzero(changed.any(axis=1)):   # one line per sample
                 sw = ", ".join(f"{names[s]} {prev[i, s]} → {g[i, s]}" for s in np.flatnonzero(changed[i]))
-                rows.append((int(est.t_us[i]), "INFO", f"gain switch {sw}"))
+                rows.append((int(tf[i]), "INFO", f"gain switch {sw}"))
             add("gain", rows)
             self._prev_gain = g[-1].copy()
-        if det is not None and "gated" in self.derive:
-            for mask, attr, what in ((det.gated, "_prev_gated", "gated out (Mahalanobis gate)"),
-                                     (det.out_of_model, "_prev_oom", "out of the model's domain")):
+        if det is not None and "gated" in self.derive and det.full.any():
+            for mask, attr, what in ((det.gated[det.full], "_prev_gated", "gated out (Mahalanobis gate)"),
+                                     (det.out_of_model[det.full], "_prev_oom", "out of the model's domain")):
                 last = getattr(self, attr)
                 prev = np.vstack([np.zeros_like(mask[:1]) if last is None else last[None], mask[:-1]])
-                rows = [(int(est.t_us[i]), "WARN", f"{names[s]} {what}")
+                rows = [(int(tf[i]), "WARN", f"{names[s]} {what}")
                         for i, s in zip(*np.nonzero(mask & ~prev), strict=True)]
                 add(what.split()[0], rows)
                 setattr(self, attr, mask[-1].copy())
