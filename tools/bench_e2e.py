@@ -28,6 +28,8 @@ Usage::
     tools/bench_e2e.py --duration 20 --all     # both modes
     tools/bench_e2e.py --duration 20 --rerun   # rerun sink off, then on
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun   # off/on alternated, medians compared
+    tools/bench_e2e.py --duration 4 --rounds 8 --rerun --rt 50   # the same at SCHED_FIFO, as
+                                               # config/psn-daemon.service runs the daemon
     tools/bench_e2e.py --config my.yaml        # another 4-sensor config (e.g. another filter)
 """
 

@@ -10,7 +10,7 @@ YAML (every key optional; an absent section leaves rerun off unless the command 
       server_memory_limit: 64MB     # history buffered for late viewers ("64MB", "1GiB", "10%")
       spawn_viewer: false           # start a native viewer attached to the server (needs a display)
       web_viewer_port: null         # also serve the web viewer over HTTP on this port
-      batch_period_ms: 50           # the feeder batches every this many ms (20-50 is sane)
+      batch_period_ms: 50           # the logger process batches every this many ms (20-50 is sane)
       geometry_rate_hz: 30          # how often the gripper view is redrawn (board time)
       trail_s: 1.5                  # length of the fading trail of past estimates, s
       plot_window_s: 10             # time window the plots show, s before the time cursor
@@ -62,7 +62,7 @@ class RerunConfig:
     :param server_memory_limit: size of the server's history buffer (oldest data dropped first).
     :param spawn_viewer: start a native viewer process attached to the server.
     :param web_viewer_port: serve the web viewer on this HTTP port (None: don't).
-    :param batch_period_ms: the feeder thread's batching period, ms.
+    :param batch_period_ms: the logger process's batching period, ms.
     :param geometry_rate_hz: redraw rate of the gripper view, Hz of board time.
     :param trail_s: length of the trail of past estimates in the gripper view, s.
     :param plot_window_s: visible window of the time-series plots, s.

@@ -9,9 +9,9 @@ In its own process it has its own GIL.
 Why no feeder thread in the daemon: the loop's hook writes each packed row straight into the
 pipe (one non-blocking ``os.write`` of < ``PIPE_BUF`` bytes: atomic, ~2 µs, never blocks; a
 full pipe drops the row and counts it). A feeder thread that shipped blocks every 50 ms held the
-GIL for tens of µs each time, and when the OS preempted it there, the loop waited for it: the
-loop's p99 rose by 10-20 % (README.md § Live inspection in rerun, "Cost, measured"). The
-batching happens here instead: a reader thread collects the records, and every
+GIL for tens of µs each time, and whenever the OS preempted it there, the loop waited for it
+(README.md § Live inspection in rerun, "How it stays off the hot path"). The batching happens
+here instead: a reader thread collects the records, and every
 ``batch_period_ms`` the main thread turns what arrived into columns
 (:func:`psn_daemon.viz.batch.decode_rows`) and logs them in a few calls.
 
