@@ -266,25 +266,42 @@ def test_spawn_without_display_fails_fast(tmp_path: Path, cfg: PsnConfig, monkey
 
 def test_a_stalled_logger_never_blocks_the_loop_and_drops_are_counted(tmp_path: Path,
                                                                      cfg: PsnConfig) -> None:
-    """The hooks write into a non-blocking pipe: with the logger process frozen (SIGSTOP), they
-    still return at once; once the pipe is full, rows are dropped and counted, and what was
-    written before reaches the file intact."""
+    """The hooks write into a non-blocking pipe: with the logger process frozen (SIGSTOP) they
+    still return at once. A stall of a few seconds loses nothing (the rows wait in memory and
+    are delivered when the logger resumes); a longer one drops rows beyond the backlog, counted,
+    and everything not dropped reaches the file intact and in order."""
     path = tmp_path / "stalled.rrd"
     sink = RerunSink(RerunConfig(rrd=str(path)), cfg, announce=lambda s: None)
     sink.wait_ready()
     pid = sink._proc.proc.pid
     run = make_run(cfg, 500)
+    worst = 0.0
+    n = 0
+
+    def feed_one() -> None:
+        nonlocal worst, n
+        est, det, _ = run[n % len(run)]
+        est = dataclasses.replace(est, seq=n, t_board_us=T0_US + 1000 * n)
+        t0 = time.perf_counter()
+        sink.on_estimate(est, det)
+        worst = max(worst, time.perf_counter() - t0)
+        n += 1
+
     os.kill(pid, signal.SIGSTOP)
     try:
-        worst = 0.0
-        n = 0
-        while sink.dropped < 100 and n < 200_000:      # ~2 s of rows fill the 1 MiB pipe
-            est, det, _ = run[n % len(run)]
-            est = dataclasses.replace(est, seq=n, t_board_us=T0_US + 1000 * n)
-            t0 = time.perf_counter()
-            sink.on_estimate(est, det)
-            worst = max(worst, time.perf_counter() - t0)
-            n += 1
+        for _ in range(8000):                 # ~8 s at 1 kHz: more than the pipe holds
+            feed_one()
+        assert len(sink._backlog) > 1000 and sink.dropped == 0
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    while sink._backlog and n < 200_000:      # the backlog moves on while rows keep coming
+        feed_one()
+        time.sleep(0.0002)
+    assert not sink._backlog and sink.dropped == 0
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        while sink.dropped < 100 and n < 400_000:
+            feed_one()
     finally:
         os.kill(pid, signal.SIGCONT)
     assert sink.dropped >= 100 and worst < 0.05     # never waited for the frozen logger

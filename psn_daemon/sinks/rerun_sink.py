@@ -39,6 +39,7 @@ import os
 import struct
 import sys
 import threading
+import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
@@ -69,6 +70,11 @@ log = logging.getLogger(__name__)
 
 #: Offline mode writes every this many estimates.
 OFFLINE_BATCH = 200
+#: Live: records held in memory while the logger's pipe is full (with the 1 MiB pipe about 12 s
+#: at 1 kHz); beyond it they are dropped and counted.
+MAX_BACKLOG = 20_000
+#: Live: queued records moved on per hook call (a few µs), faster than they arrive.
+FLUSH_PER_CALL = 32
 
 __all__ = ["RerunSink", "add_rerun_arguments", "add_rrd_argument", "create", "settings_from"]
 
@@ -163,25 +169,78 @@ class RerunSink(Sink):
         self._last_truth_kk: tuple[int, int] | None = None
         self._dropped = 0
         self._events_lock = threading.Lock()   # events may come from other threads
+        self._wlock = threading.Lock()          # ... so writes and the backlog are serialised
+        self._backlog: collections.deque[bytes] = collections.deque()
         # Filler for the per-sensor part of a row with a light (or no) detail.
         m = self.arr.m
         self._no_detail = (*([0] * (2 * m)), *([math.nan] * (3 * m)), *([0] * m))
 
     def _write(self, buf: bytearray) -> None:
-        """One record into the pipe; a full pipe drops it (counted; logged at 1, 10, 100...)."""
-        try:
-            os.write(self._fd, buf)
+        """One record into the pipe (the hooks' only I/O). When the pipe is full (the logger
+        process starved or slow), records queue in memory, up to :data:`MAX_BACKLOG`, and each
+        later call moves at most :data:`FLUSH_PER_CALL` of them on; beyond it they are dropped
+        (counted; logged at the 1st, 2nd, 4th, ... and every 1000th)."""
+        with self._wlock:
+            q = self._backlog
+            if q:
+                if len(q) >= MAX_BACKLOG:
+                    self._dropped += 1
+                    d = self._dropped
+                    if d & (d - 1) == 0 or d % 1000 == 0:
+                        log.warning("rerun: the logger process is behind (%d items queued); %d "
+                                    "items dropped so far", len(q), d)
+                    return
+                q.append(bytes(buf))
+                self._flush_backlog(FLUSH_PER_CALL)
+                return
+            try:
+                os.write(self._fd, buf)         # < PIPE_BUF bytes: all or nothing
+                self._n_out += 1
+            except BlockingIOError:
+                q.append(bytes(buf))
+            except OSError as exc:              # the logger process has gone
+                self._gone(exc)
+
+    def _flush_backlog(self, most: int) -> bool:
+        """Move up to ``most`` queued records into the pipe (under ``_wlock``); True when the
+        queue is empty."""
+        q = self._backlog
+        for _ in range(most):
+            if not q:
+                return True
+            head = q[0]
+            try:
+                n = os.write(self._fd, head)
+            except BlockingIOError:
+                return False
+            except OSError as exc:
+                self._gone(exc)
+                q.clear()
+                return True
+            if n < len(head):                   # a long record cut by a full pipe: the rest next
+                q[0] = head[n:]
+                return False
+            q.popleft()
             self._n_out += 1
-        except BlockingIOError:
-            self._dropped += 1
-            d = self._dropped
-            if d & (d - 1) == 0 or d % 1000 == 0:     # 1, 2, 4, ... then every 1000th
-                log.warning("rerun: the logger process is behind (pipe full); %d items dropped "
-                            "so far", d)
-        except OSError as exc:                  # the logger process has gone
-            self._closed = True
-            if self._proc is not None:
-                self._proc.gone(exc)
+        return not q
+
+    def _gone(self, exc: OSError) -> None:
+        self._closed = True
+        if self._proc is not None:
+            self._proc.gone(exc)
+
+    def _drain_backlog(self, timeout_s: float = 5.0) -> None:
+        """At close: wait until every queued record is in the pipe (the child is reading)."""
+        end = time.monotonic() + timeout_s
+        while True:
+            with self._wlock:
+                if self._flush_backlog(10_000):
+                    return
+            if time.monotonic() > end:
+                log.error("rerun: %d queued items not delivered at close (the logger process "
+                          "does not read)", len(self._backlog))
+                return
+            time.sleep(0.01)
 
     @property
     def dropped(self) -> int:
@@ -394,6 +453,8 @@ class RerunSink(Sink):
             self._rec = None
             return
         self._drain()        # offline mode
+        if self._proc is not None and self._backlog:
+            self._drain_backlog()   # before anything else goes into the pipe
         if self._pending_events:
             ev, self._pending_events = self._pending_events, []
             t = self._last_t_us or 0

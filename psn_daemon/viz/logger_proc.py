@@ -221,16 +221,20 @@ class LoggerProcess:
             self.gone(exc if isinstance(exc, OSError) else OSError(str(exc)))
             return False
 
-    def close(self, timeout_s: float = 60.0) -> None:
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Send ``close`` and wait up to ``timeout_s`` for the child to finish the file. A child
+        still busy then (starved of CPU at its idle priority) is left to finish on its own: it
+        writes the footer when its input ends, and the daemon's shutdown stays bounded (systemd
+        stops it after 10 s)."""
         if not self.dead:
-            self.send(("close",))
+            self.send(("close",), timeout_s=5.0)
         os.close(self.fd)
         try:
             self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            log.error("rerun: the logger process did not finish in %g s; killing it", timeout_s)
-            self.proc.kill()
-            self.proc.wait()
+            log.warning("rerun: the logger process is still writing after %g s; it finishes the "
+                        "file on its own (pid %d)", timeout_s, self.proc.pid)
+            return
         self._reader.join(timeout=5.0)
         os.close(self._r)
 
