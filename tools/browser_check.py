@@ -24,6 +24,7 @@ import logging
 import os
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -38,6 +39,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from psn_daemon.viz import style  # noqa: E402
+from psn_daemon.viz import viewer as viewer_mod  # noqa: E402
 
 log = logging.getLogger("browser_check")
 
@@ -147,11 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         if orange < 2000:
             failures.append(f"no data on screen ({orange} pixels of the estimate's colour)")
     finally:
-        daemon.terminate()
-        try:
-            daemon.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            daemon.kill()
+        viewer_mod.stop_process(daemon, timeout_s=20, sig=signal.SIGTERM)
         shutil.rmtree(tmp, ignore_errors=True)
     for f in failures:
         log.error("FAIL: %s", f)

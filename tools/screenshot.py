@@ -20,6 +20,7 @@ import contextlib
 import logging
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -29,6 +30,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from psn_daemon.viz import viewer as viewer_mod  # noqa: E402
 
 log = logging.getLogger("screenshot")
 
@@ -111,11 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         if viewer is not None:
             with contextlib.suppress(Exception):
                 viewer.quit(timeout=5.0)
-        daemon.terminate()
-        try:
-            daemon.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            daemon.kill()
+        viewer_mod.stop_process(daemon, timeout_s=15, sig=signal.SIGTERM)
         shutil.rmtree(tmp, ignore_errors=True)
     return 0
 

@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from firmware_protocol.messages import PROTOCOL_VERSION, ChannelFlag, Info, Samples
 from psn_daemon.config.board import BoardConfig
@@ -82,17 +80,6 @@ def check_info(cfg: PsnConfig, board: BoardConfig, info: Info) -> None:
             f"allows at most {info.max_rate_hz} Hz")
 
 
-@dataclass(frozen=True, eq=False)
-class Converted:
-    """One sweep in sensor order, shapes (m,): counts, gain indices, signals (mV, NaN where
-    unusable) and whether any sensor's channel was saturated or overloaded."""
-
-    counts: NDArray[np.int64]
-    gain_idx: NDArray[np.int64]
-    signal: NDArray[np.float64]
-    saturated: bool
-
-
 class Converter:
     """Turns :class:`Samples` into signals in mV, in the config's sensor order.
 
@@ -101,8 +88,8 @@ class Converter:
 
     :meth:`signals` is the per-frame path: plain Python floats, because for the handful of
     values in a sweep that is several times faster than building numpy arrays (and the scalar
-    EKF takes a list). :meth:`convert` adds the raw counts and gains as arrays, for sinks that
-    inspect each step.
+    EKF takes a list). :meth:`raw` gives the counts and gain indices in sensor order, for sinks
+    that inspect each step.
     """
 
     def __init__(self, info: Info, channels: tuple[int, ...]) -> None:
@@ -113,7 +100,6 @@ class Converter:
         scale = [math.nan] * 16
         for i, g in enumerate(info.gains):
             scale[i] = info.full_scale_mv / float(1 << info.adc_bits) / g
-        self.scale = np.array(scale)
         self._scale = scale
         self._pos_cache: dict[tuple[int, ...], tuple[int, ...]] = {}
 
@@ -156,9 +142,3 @@ class Converter:
         return (tuple(0 if p < 0 else s.counts[p] for p in pos),
                 tuple(0 if p < 0 else s.gain_idx[p] for p in pos))
 
-    def convert(self, s: Samples) -> Converted:
-        """:meth:`signals` plus the counts and gain indices per sensor, as arrays."""
-        sig, saturated = self.signals(s)
-        counts, gidx = self.raw(s)
-        return Converted(counts=np.array(counts, dtype=np.int64), gain_idx=np.array(gidx, dtype=np.int64),
-                         signal=np.array(sig), saturated=saturated)

@@ -99,10 +99,5 @@ class Sink:
     #: Hz; None: on every step
     detail_rate_hz: float | None = None
 
-    @property
-    def reserved_cpus(self) -> set[int]:
-        """CPUs this sink's background work is pinned to (the rerun logger process)."""
-        return set()
-
     def close(self) -> None:
         """Flush and release; idempotent."""

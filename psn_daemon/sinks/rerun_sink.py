@@ -7,9 +7,9 @@ pipe of the **rerun logger process** (:mod:`psn_daemon.viz.logger_proc`): one no
 thread in the daemon's process: the batching (every ``batch_period_ms``, 50 ms by default) and
 every rerun call happen in the logger process, which reads the rows back as columns
 (``np.frombuffer``) and logs each batch in a few calls into the .rrd file and the gRPC server.
-So nothing of rerun ever holds the GIL the 1 kHz loop needs. A full pipe (the logger more than
-~2 s behind) drops the row, counted and logged. :meth:`close` sends what is left and waits for
-the file's footer.
+So nothing of rerun ever holds the GIL the 1 kHz loop needs. While the pipe is full (the logger
+more than ~2 s behind) records wait in memory, up to :data:`MAX_BACKLOG`; beyond that they are
+dropped, counted and logged. :meth:`close` sends what is left and waits for the file's footer.
 
 Outputs (see :class:`psn_daemon.config.rerun.RerunConfig` and README.md § Live inspection in rerun):
 - an .rrd file (``--rrd PATH``);
@@ -64,7 +64,7 @@ from psn_daemon.viz.batch import (
     ViewScales,
     row_format,
 )
-from psn_daemon.viz.logger_proc import EST, HEAD, TRUTH, event_record
+from psn_daemon.viz.logger_proc import EST, HEAD, LEVELS, TRUTH, event_record
 
 log = logging.getLogger(__name__)
 
@@ -118,8 +118,6 @@ class RerunSink(Sink):
         self._announce = announce or (lambda line: print(line, file=sys.stderr, flush=True))
         self._threaded = threaded
         self._q: collections.deque[tuple[Any, ...]] = collections.deque()   # offline mode
-        self._n_in = 0
-        self._n_out = 0
         self._dropped = 0
         self._last_t_us: int | None = None
         self._pending_events: list[tuple[str, str]] = []   # events before the first board time
@@ -167,7 +165,6 @@ class RerunSink(Sink):
         self._off = HEAD.size
         self._geom_period_us = max(1, round(1e6 / self.settings.geometry_rate_hz))
         self._last_truth_kk: tuple[int, int] | None = None
-        self._dropped = 0
         self._events_lock = threading.Lock()   # events may come from other threads
         self._wlock = threading.Lock()          # ... so writes and the backlog are serialised
         self._backlog: collections.deque[bytes] = collections.deque()
@@ -195,7 +192,6 @@ class RerunSink(Sink):
                 return
             try:
                 os.write(self._fd, buf)         # < PIPE_BUF bytes: all or nothing
-                self._n_out += 1
             except BlockingIOError:
                 q.append(bytes(buf))
             except OSError as exc:              # the logger process has gone
@@ -221,7 +217,6 @@ class RerunSink(Sink):
                 q[0] = head[n:]
                 return False
             q.popleft()
-            self._n_out += 1
         return not q
 
     def _gone(self, exc: OSError) -> None:
@@ -283,12 +278,6 @@ class RerunSink(Sink):
     # -- what the start-up achieved ------------------------------------------------------------
 
     @property
-    def reserved_cpus(self) -> set[int]:
-        """The CPUs the logger process is pinned to (empty: not pinned)."""
-        cpus = self._proc.cpus if self._proc is not None else None
-        return set(cpus or ())
-
-    @property
     def url(self) -> str | None:
         """The gRPC URL a viewer connects to (None without a server)."""
         return self.wait_ready().url
@@ -324,14 +313,12 @@ class RerunSink(Sink):
                 self._pack(buf, off, t, est.nis, est.n_used, est.health, est.flags,
                            *est.x.tolist(), *est.P.ravel().tolist(), False,
                            math.nan if detail is None else detail.loop_us, *self._no_detail)
-            self._n_in += 1
             self._write(buf)
             self._last_t_us = t
             if self._pending_events:       # connect/handshake before any board time
                 self._flush_pending(t)
             return
         self._q.append(("e", est, detail))
-        self._n_in += 1
         if not self._threaded and len(self._q) >= OFFLINE_BATCH:
             self._drain()
 
@@ -344,11 +331,9 @@ class RerunSink(Sink):
                 if t is None:
                     self._pending_events.append((level, text))
                     return
-            self._n_in += 1
             self._write(bytearray(event_record(int(t), _level(level), text)))
             return
         self._q.append(("v", t_board_us, level, text))
-        self._n_in += 1
 
     def on_truth(self, t_board_us: int, x_true: NDArray[np.float64]) -> None:
         if self._closed:
@@ -362,18 +347,15 @@ class RerunSink(Sink):
                 return
             self._last_truth_kk = kk
             self._trow.pack_into(self._tbuf, self._off, t, *x_true[:5])
-            self._n_in += 1
             self._write(self._tbuf)
             return
         self._q.append(("t", int(t_board_us), x_true))
-        self._n_in += 1
 
     def _flush_pending(self, t: int) -> None:
         """Events logged before any board time get the first one."""
         with self._events_lock:
             ev, self._pending_events = self._pending_events, []
         for lv, tx in ev:
-            self._n_in += 1
             self._write(bytearray(event_record(t, _level(lv), tx)))
 
     # -- offline -------------------------------------------------------------------------------
@@ -385,7 +367,6 @@ class RerunSink(Sink):
             return
         n = len(self._q)
         items = [self._q.popleft() for _ in range(n)]
-        self._n_out += n
         if not items:
             return
         try:
@@ -480,7 +461,7 @@ def _level(level: str) -> str:
     lv = level.upper()
     if lv == "WARNING":
         return "WARN"
-    return lv if lv in ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL") else "INFO"
+    return lv if lv in LEVELS else "INFO"
 
 
 def _columns(ests: list[tuple[Estimate, StepDetail | None]]

@@ -130,8 +130,6 @@ class LoggerProcess:
         self._ready = threading.Event()
         self.on_problem: Any = lambda text: None
         self.on_ready: Any = lambda info: None
-        #: the CPUs the child is pinned to (set by :meth:`start`; None: not pinned)
-        self.cpus: set[int] | None = None
         #: the non-blocking write end the hooks write rows to (after :meth:`start`)
         self.fd = -1
 
@@ -142,7 +140,7 @@ class LoggerProcess:
             fcntl.fcntl(p_out_w, _F_SETPIPE_SZ, PIPE_SIZE)
         os.set_blocking(p_out_w, False)
         env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")}
-        cpus = self.cpus = self._cpus()
+        cpus = self._cpus()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "psn_daemon.viz.logger_proc", str(c_in_r), str(c_out_w),
              str(logging.getLogger().getEffectiveLevel()),

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import urllib.parse
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -132,12 +133,14 @@ def serve_web_viewer(bind: str, web_port: int, url: str) -> subprocess.Popen[byt
                             stderr=subprocess.DEVNULL, env=env, start_new_session=True)
 
 
-def stop_process(proc: subprocess.Popen[bytes] | None, timeout_s: float = 3.0) -> None:
-    """Stop a viewer process we started: SIGINT (rerun ignores SIGTERM for a while), then kill."""
+def stop_process(proc: subprocess.Popen[Any] | None, timeout_s: float = 3.0,
+                 sig: int = signal.SIGINT) -> None:
+    """Stop a process we started: ``sig`` (default SIGINT, as rerun ignores SIGTERM for a
+    while; the daemon stops cleanly on SIGTERM), then kill after ``timeout_s``."""
     if proc is None or proc.poll() is not None:
         return
     with contextlib.suppress(ProcessLookupError):
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
     try:
         proc.wait(timeout=timeout_s)
     except subprocess.TimeoutExpired:
