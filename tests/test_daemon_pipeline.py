@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -106,14 +107,15 @@ def test_detail_sinks_get_step_detail() -> None:
     Pipeline(cfg, sinks=[sink, plain]).feed(b.info_frame() + b.samples(5), 0)
     d = sink.details[-1]
     assert d is not None and len(d.signal) == len(d.counts) == len(d.status) == 4 and np.all(d.used)
-    assert np.all(np.isfinite(d.innovation)) and d.loop_us > 0
+    assert np.all(np.isfinite(d.innovation)) and d.loop_us > 0     # the step before's
     assert plain.details[-1] is None
 
 
 def test_detail_at_the_sinks_rate_and_on_every_notable_step() -> None:
-    """A sink asking for 200 Hz at a 1 kHz board gets a full detail every 5 ms of board time,
-    at the re-initialisation and the step after it, and at a gain switch and the step after;
-    the other steps carry the loop time only. A sink asking for every step gets all full."""
+    """A sink asking for 200 Hz at a 1 kHz board gets a detail every 5 ms of board time, at the
+    re-initialisation and the step after it, and at a gain switch and the step after; None on
+    the other steps. Each detail's loop time is the longest step since the previous detail (so
+    no spike is skipped). A sink asking for every step gets one at every step."""
     cfg = psn4()
     b = FakeBoard(cfg)
     rated, every = Collect(detail=True), Collect(detail=True)
@@ -126,7 +128,7 @@ def test_detail_at_the_sinks_rate_and_on_every_notable_step() -> None:
     b.t_us += b.period_us
     wire += b.samples(20)
     p.feed(wire, 0)
-    full = [d.full for d in rated.details]
+    full = [d is not None for d in rated.details]
     assert len(full) == 121 and full[0] and full[1]            # re-init and the step after
     assert full[100] and full[101] and full[102]               # the gain switch, after, back
     t = [e.t_board_us for e in rated.est]
@@ -134,10 +136,13 @@ def test_detail_at_the_sinks_rate_and_on_every_notable_step() -> None:
     for i in range(2, 100):
         assert full[i] == (k[i] != k[i - 1]), i                 # else one per 5 ms
     assert sum(full) < 40
-    light = [d for d in rated.details if not d.full]
-    assert all(d.loop_us > 0 and not d.counts and not d.signal for d in light)
+    steps_us = p.latency._buf[:121] * 1e-3                  # every step's loop time, in order
+    at = [i for i, f in enumerate(full) if f]
+    assert math.isnan(rated.details[0].loop_us)
+    for prev, i in itertools.pairwise(at):
+        assert rated.details[i].loop_us == pytest.approx(steps_us[prev:i].max()), i
     Pipeline(cfg, sinks=[every]).feed(wire, 0)
-    assert all(d.full for d in every.details) and len(every.details) == 121
+    assert all(d is not None for d in every.details) and len(every.details) == 121
 
 
 def test_step_detail_is_the_ekf_steps_detail_and_leaves_estimates_unchanged() -> None:

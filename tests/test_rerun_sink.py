@@ -154,6 +154,34 @@ def test_file_holds_every_estimate_exactly(tmp_path: Path, cfg: PsnConfig) -> No
     assert [r[0] for r in ev["TextLog:level"]][texts.index("board re-handshake")] == "WARN"
 
 
+@pytest.mark.parametrize("live", [True, False], ids=["live", "offline"])
+def test_steps_without_detail_keep_every_estimate(tmp_path: Path, cfg: PsnConfig, live: bool) -> None:
+    """At the default detail rate most steps come without a StepDetail (None): every estimate
+    is still in the file, the per-sensor plots and the loop time only at the steps with one,
+    with their values; live (packed rows) and offline (replay) alike."""
+    path = tmp_path / "sparse.rrd"
+    run = make_run(cfg, 400)
+    with_detail = [k % 5 == 0 or k == 133 for k in range(len(run))]
+    sink = (RerunSink(RerunConfig(rrd=str(path)), cfg, announce=lambda s: None) if live
+            else RerunSink.offline(path, cfg))
+    for (est, det, xt), keep in zip(run, with_detail, strict=True):
+        sink.on_estimate(est, det if keep else None)
+        sink.on_truth(est.t_board_us, xt)
+    sink.close()
+    d = read_rrd(path)
+    t_ns = np.array([e.t_board_us for e, _, _ in run], dtype=np.int64) * 1000
+    np.testing.assert_array_equal(d[style.state_path("q2")]["t"], t_ns)
+    np.testing.assert_array_equal(np.array(d[style.state_path("q2")]["Scalars:scalars"])[:, 0],
+                                  [e.x[2] for e, _, _ in run])
+    kept = [det for (_, det, _), keep in zip(run, with_detail, strict=True) if keep]
+    for path_ in (style.sensor_path("s3"), style.COUNTS, style.INNOVATION, style.LOOP_US):
+        np.testing.assert_array_equal(d[path_]["t"], t_ns[with_detail])
+    np.testing.assert_array_equal(np.array(d[style.sensor_path("s3")]["Scalars:scalars"])[:, 0],
+                                  [det.signal[2] for det in kept])
+    np.testing.assert_array_equal(np.array(d[style.LOOP_US]["Scalars:scalars"])[:, 0],
+                                  [det.loop_us for det in kept])
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -291,7 +319,7 @@ def test_a_stalled_logger_never_blocks_the_loop_and_drops_are_counted(tmp_path: 
     try:
         for _ in range(8000):                 # ~8 s at 1 kHz: more than the pipe holds
             feed_one()
-        assert len(sink._backlog) > 1000 and sink.dropped == 0
+        assert sink._backlog_n > 1000 and sink.dropped == 0   # records waiting in memory
     finally:
         os.kill(pid, signal.SIGCONT)
     while sink._backlog and n < 200_000:      # the backlog moves on while rows keep coming

@@ -111,6 +111,8 @@ class Pipeline:
         self._detail_k: int | None = None
         self._last_gains: tuple[int, ...] | None = None
         self._was_notable = False
+        #: the longest step (ns) since the last StepDetail, which reports it (``loop_us``)
+        self._loop_max_ns = 0
         #: reused step output of the EKF's ``step_into`` (detail, when a sink wants it, comes
         #: from ``detail_lists``: plain Python lists, no numpy per frame)
         self._out = StepOut(self.m)
@@ -409,24 +411,25 @@ class Pipeline:
         c.estimates += 1
         self.last_estimate = est
         if self._detail_sinks:
-            # Plain lists and the frame's own tuples: ~2 µs per frame, where numpy arrays cost
-            # ~10 µs; and full only at the sinks' rate or when something happened (the rest
-            # carry the loop time alone): what moved the loop's p99 with rerun on (README.md
-            # § Live inspection in rerun, "Cost, measured").
+            # Plain lists and the frame's own tuples, ~2 µs where numpy arrays cost ~10; and only
+            # at the sinks' rate or when something happened, the other steps pass None: what
+            # moved the loop's p99 with rerun on (README.md § Live inspection in rerun, "Cost,
+            # measured").
             counts, gains = conv.raw(s)
             period = self._detail_period_us
             k = self._t_us // period if period else None
             notable = int(flags) & _NOTABLE or gains != self._last_gains
-            # The step after a notable one is full too, so that its end shows (edges in events).
+            self._last_gains = gains
+            # The step after a notable one gets detail too, so that its end shows (edges in events).
             if k is None or k != self._detail_k or notable or self._was_notable:
                 self._detail_k = k
                 h_pred, nu, status = self.ekf.detail_lists()
-                detail = StepDetail(counts=counts, gain_idx=gains, signal=sig, h_pred=h_pred,
-                                    innovation=nu, status=status,
-                                    loop_us=(time.perf_counter_ns() - t0) * 1e-3)
+                lm, self._loop_max_ns = self._loop_max_ns, 0
+                detail: StepDetail | None = StepDetail(
+                    counts=counts, gain_idx=gains, signal=sig, h_pred=h_pred, innovation=nu,
+                    status=status, loop_us=lm * 1e-3 if lm else math.nan)
             else:
-                detail = StepDetail((), (), (), (), (), (), (time.perf_counter_ns() - t0) * 1e-3)
-            self._last_gains = gains
+                detail = None
             self._was_notable = bool(notable)
             for sk in self.sinks:
                 try:
@@ -439,7 +442,10 @@ class Pipeline:
                     sk.on_estimate(est)
                 except Exception as exc:
                     self._sink_failed(sk, "on_estimate", exc)
-        self.latency.add(time.perf_counter_ns() - t0)
+        dt = time.perf_counter_ns() - t0
+        self.latency.add(dt)
+        if dt > self._loop_max_ns:
+            self._loop_max_ns = dt
         return est
 
     def _reacquire(self, n: int) -> None:

@@ -24,10 +24,9 @@ class StepDetail:
     keep it): the loop builds it without numpy because it runs at 1 kHz (README.md § Live
     inspection in rerun, "Cost, measured").
 
-    A sink that asks for detail at ``detail_rate_hz`` gets a full detail at that rate of board
-    time and on every notable step (re-initialisation, a sensor out of model, gated or
-    saturated, no update, a gain switch), and on the others a light one: empty sequences
-    (``full`` False) and only ``loop_us``.
+    A sink that asks for detail at ``detail_rate_hz`` gets one at that rate of board time and on
+    every notable step (re-initialisation, a sensor out of model, gated or saturated, no update,
+    a gain switch) and the step after it; on the other steps its ``detail`` is None.
 
     :param counts: raw ADC counts (0 where the channel is absent from the sweep);
     :param gain_idx: gain index per channel;
@@ -36,7 +35,9 @@ class StepDetail:
     :param innovation: y - h(x), mV (NaN where not used);
     :param status: the EKF's code per sensor (``USED``, ``MISSING``, ``OUT_OF_MODEL``,
         ``GATED``, ``REJECTED`` of :mod:`psn_daemon.estimation.ekf`);
-    :param loop_us: processing time of this frame in the loop, µs.
+    :param loop_us: the longest loop time (decode through every sink's hook) of the steps since
+        the previous detail, µs; NaN on the first. A step's own time is only known after its
+        hooks, and the maximum over the gap means a spike is never skipped.
     """
 
     counts: Sequence[int]
@@ -46,11 +47,6 @@ class StepDetail:
     innovation: Sequence[float]
     status: Sequence[int]
     loop_us: float
-
-    @property
-    def full(self) -> bool:
-        """Whether the per-sensor fields are filled (see the class docstring)."""
-        return bool(self.status)
 
     @property
     def used(self) -> NDArray[np.bool_]:
@@ -95,8 +91,8 @@ class Sink:
         YAML). A recorder marks the point so that replay swaps the tuning there too."""
 
     wants_detail = False
-    #: with ``wants_detail``: full detail at this rate of board time (and on notable steps),
-    #: Hz; None: on every step
+    #: with ``wants_detail``: detail at this rate of board time (and on notable steps), Hz;
+    #: None: on every step
     detail_rate_hz: float | None = None
 
     def close(self) -> None:

@@ -54,6 +54,11 @@ from psn_daemon.messages import Estimate
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.sinks.base import Sink, StepDetail
 from psn_daemon.viz.batch import (
+    ROW_DETAIL_OFFSET,
+    ROW_P_OFFSET,
+    ROW_SCALARS_FORMAT,
+    ROW_SCALARS_OFFSET,
+    ROW_X_OFFSET,
     TRUTH_FORMAT,
     TRUTH_PERIOD_US,
     Batch,
@@ -62,6 +67,7 @@ from psn_daemon.viz.batch import (
     OpenInfo,
     RrdWriteError,
     ViewScales,
+    detail_format,
     row_format,
 )
 from psn_daemon.viz.logger_proc import EST, HEAD, LEVELS, TRUTH, event_record
@@ -73,8 +79,13 @@ OFFLINE_BATCH = 200
 #: Live: records held in memory while the logger's pipe is full (with the 1 MiB pipe about 12 s
 #: at 1 kHz); beyond it they are dropped and counted.
 MAX_BACKLOG = 20_000
-#: Live: queued records moved on per hook call (a few µs), faster than they arrive.
+#: Live: queued writes moved on per write (a few µs each), faster than they arrive.
 FLUSH_PER_CALL = 32
+#: Live: records are collected into one write of at most this many bytes (POSIX's PIPE_BUF: a
+#: write this small goes into the pipe whole or not at all) ...
+WRITE_BYTES = 4096
+#: ... or of the rows of this much board time, µs (the logger batches every 20-50 ms anyway).
+WRITE_PERIOD_US = 10_000
 
 __all__ = ["RerunSink", "add_rerun_arguments", "add_rrd_argument", "create", "settings_from"]
 
@@ -153,70 +164,111 @@ class RerunSink(Sink):
             self._on_ready(self._rec.info)
 
     def _init_rows(self) -> None:
-        """The live path's preallocated records: the header is constant, rows are packed after
-        it (see the module docstring)."""
+        """The live path's preallocated records (see the module docstring): a record is the
+        header and a row, and a light row's detail part (no detail this step) is filled once."""
         self._fd = self._proc.fd
         self._detail = bool(self.wants_detail)
-        self._row = struct.Struct(row_format(self.arr.m, self._detail))
-        self._pack = self._row.pack_into
-        self._ebuf = bytearray(HEAD.pack(EST, self._row.size) + bytes(self._row.size))
+        m = self.arr.m
+        row = struct.Struct(row_format(m, self._detail))
+        light = bytearray(HEAD.pack(EST, row.size) + bytes(row.size))
+        base = HEAD.size
+        if self._detail:
+            struct.pack_into(detail_format(m), light, base + ROW_DETAIL_OFFSET, False, math.nan,
+                             *([0] * (2 * m)), *([math.nan] * (3 * m)), *([0] * m))
+        self._light, self._full = light, bytearray(light)
+        self._pins = (memoryview(self._light), memoryview(self._full))   # fixed sizes
+        self._rec_size = len(light)
+        self._x_at, self._p_at = base + ROW_X_OFFSET, base + ROW_P_OFFSET
+        self._s_at, self._d_at = base + ROW_SCALARS_OFFSET, base + ROW_DETAIL_OFFSET
+        self._pack_scalars = struct.Struct(ROW_SCALARS_FORMAT).pack_into
+        self._pack_detail = struct.Struct(detail_format(m)).pack_into
         self._trow = struct.Struct(TRUTH_FORMAT)
         self._tbuf = bytearray(HEAD.pack(TRUTH, self._trow.size) + bytes(self._trow.size))
         self._off = HEAD.size
         self._geom_period_us = max(1, round(1e6 / self.settings.geometry_rate_hz))
         self._last_truth_kk: tuple[int, int] | None = None
+        # Records of the loop thread wait here for one write (WRITE_BYTES, WRITE_PERIOD_US).
+        self._chunk = bytearray()
+        self._chunk_n = 0
+        self._chunk_t0 = 0
+        self._chunk_room = max(0, WRITE_BYTES - self._rec_size)
         self._events_lock = threading.Lock()   # events may come from other threads
         self._wlock = threading.Lock()          # ... so writes and the backlog are serialised
-        self._backlog: collections.deque[bytes] = collections.deque()
-        # Filler for the per-sensor part of a row with a light (or no) detail.
-        m = self.arr.m
-        self._no_detail = (*([0] * (2 * m)), *([math.nan] * (3 * m)), *([0] * m))
+        self._backlog: collections.deque[tuple[bytes, int]] = collections.deque()  # (data, records)
+        self._backlog_n = 0                     # records in the backlog
+        # The hook ends the loop's step: counting it lets the logger work in the gap after it.
+        self._step = self._proc.steps.step if self._proc.steps is not None else None
 
-    def _write(self, buf: bytearray) -> None:
-        """One record into the pipe (the hooks' only I/O). When the pipe is full (the logger
-        process starved or slow), records queue in memory, up to :data:`MAX_BACKLOG`, and each
-        later call moves at most :data:`FLUSH_PER_CALL` of them on; beyond it they are dropped
-        (counted; logged at the 1st, 2nd, 4th, ... and every 1000th)."""
+    def _add(self, rec: bytearray, t: int) -> None:
+        """A record of the loop thread into the current write (sent when full or old)."""
+        ch = self._chunk
+        if not ch:
+            self._chunk_t0 = t
+        ch += rec
+        self._chunk_n += 1
+        if len(ch) > self._chunk_room or t - self._chunk_t0 >= WRITE_PERIOD_US:
+            self._send_chunk()
+
+    def _send_chunk(self) -> None:
+        if self._chunk:
+            data, n = bytes(self._chunk), self._chunk_n
+            self._chunk.clear()
+            self._chunk_n = 0
+            self._write(data, n)
+
+    def _write(self, data: bytes, n: int = 1) -> None:
+        """``n`` whole records into the pipe (the hooks' only I/O). When the pipe is full (the
+        logger process starved or slow), they queue in memory, up to :data:`MAX_BACKLOG`
+        records, and each later write moves at most :data:`FLUSH_PER_CALL` queued writes on;
+        beyond it they are dropped (counted; logged at the 1st, 2nd, 4th, ... and every 1000th)."""
         with self._wlock:
             q = self._backlog
             if q:
-                if len(q) >= MAX_BACKLOG:
-                    self._dropped += 1
-                    d = self._dropped
-                    if d & (d - 1) == 0 or d % 1000 == 0:
-                        log.warning("rerun: the logger process is behind (%d items queued); %d "
-                                    "items dropped so far", len(q), d)
+                if self._backlog_n + n > MAX_BACKLOG:
+                    d0 = self._dropped
+                    self._dropped += n
+                    if (self._dropped).bit_length() > d0.bit_length() or \
+                            self._dropped // 1000 > d0 // 1000:
+                        log.warning("rerun: the logger process is behind (%d records queued); %d "
+                                    "records dropped so far", self._backlog_n, self._dropped)
                     return
-                q.append(bytes(buf))
+                q.append((data, n))
+                self._backlog_n += n
                 self._flush_backlog(FLUSH_PER_CALL)
                 return
             try:
-                os.write(self._fd, buf)         # < PIPE_BUF bytes: all or nothing
+                k = os.write(self._fd, data)    # <= PIPE_BUF bytes: all or nothing
             except BlockingIOError:
-                q.append(bytes(buf))
+                k = 0
             except OSError as exc:              # the logger process has gone
                 self._gone(exc)
+                return
+            if k < len(data):                   # (only a long event can be cut)
+                q.append((data[k:], n))
+                self._backlog_n += n
 
     def _flush_backlog(self, most: int) -> bool:
-        """Move up to ``most`` queued records into the pipe (under ``_wlock``); True when the
+        """Move up to ``most`` queued writes into the pipe (under ``_wlock``); True when the
         queue is empty."""
         q = self._backlog
         for _ in range(most):
             if not q:
                 return True
-            head = q[0]
+            head, n = q[0]
             try:
-                n = os.write(self._fd, head)
+                k = os.write(self._fd, head)
             except BlockingIOError:
                 return False
             except OSError as exc:
                 self._gone(exc)
                 q.clear()
+                self._backlog_n = 0
                 return True
-            if n < len(head):                   # a long record cut by a full pipe: the rest next
-                q[0] = head[n:]
+            if k < len(head):                   # a long record cut by a full pipe: the rest next
+                q[0] = (head[k:], n)
                 return False
             q.popleft()
+            self._backlog_n -= n
         return not q
 
     def _gone(self, exc: OSError) -> None:
@@ -232,14 +284,14 @@ class RerunSink(Sink):
                 if self._flush_backlog(10_000):
                     return
             if time.monotonic() > end:
-                log.error("rerun: %d queued items not delivered at close (the logger process "
-                          "does not read)", len(self._backlog))
+                log.error("rerun: %d queued records not delivered at close (the logger process "
+                          "does not read)", self._backlog_n)
                 return
             time.sleep(0.01)
 
     @property
     def dropped(self) -> int:
-        """Live items dropped because the logger process fell behind."""
+        """Live records dropped because the logger process fell behind."""
         return self._dropped if self._threaded else 0
 
     def _on_ready(self, info: OpenInfo | None) -> None:
@@ -299,24 +351,30 @@ class RerunSink(Sink):
         if self._closed:
             return
         if self._threaded:
-            t = int(est.t_board_us)
-            buf, off = self._ebuf, self._off
-            if not self._detail:
-                self._pack(buf, off, t, est.nis, est.n_used, est.health, est.flags,
-                           *est.x.tolist(), *est.P.ravel().tolist())
-            elif detail is not None and detail.status:        # full
-                self._pack(buf, off, t, est.nis, est.n_used, est.health, est.flags,
-                           *est.x.tolist(), *est.P.ravel().tolist(), True, detail.loop_us,
-                           *detail.counts, *detail.gain_idx, *detail.signal, *detail.h_pred,
-                           *detail.innovation, *detail.status)
-            else:                                              # light: the loop time only
-                self._pack(buf, off, t, est.nis, est.n_used, est.health, est.flags,
-                           *est.x.tolist(), *est.P.ravel().tolist(), False,
-                           math.nan if detail is None else detail.loop_us, *self._no_detail)
-            self._write(buf)
+            t = est.t_board_us
+            if detail is None or not self._detail:
+                buf = self._light
+            else:
+                buf = self._full
+                self._pack_detail(buf, self._d_at, True, detail.loop_us, *detail.counts,
+                                  *detail.gain_idx, *detail.signal, *detail.h_pred,
+                                  *detail.innovation, *detail.status)
+            try:
+                # The arrays' own bytes (float64: the Estimate's contract), no tolist(); the
+                # buffers are pinned (memoryviews held), so a wrong size raises, never resizes.
+                buf[self._x_at:self._p_at] = est.x.data
+                buf[self._p_at:self._s_at] = est.P.data
+            except BufferError:
+                raise ValueError(f"rerun: an estimate with x {est.x.dtype}{est.x.shape} and P "
+                                 f"{est.P.dtype}{est.P.shape}; expected float64 (5,) and (5, 5)"
+                                 ) from None
+            self._pack_scalars(buf, self._s_at, t, est.nis, est.n_used, est.health, est.flags)
+            self._add(buf, t)
             self._last_t_us = t
             if self._pending_events:       # connect/handshake before any board time
                 self._flush_pending(t)
+            if self._step is not None:
+                self._step()
             return
         self._q.append(("e", est, detail))
         if not self._threaded and len(self._q) >= OFFLINE_BATCH:
@@ -331,7 +389,7 @@ class RerunSink(Sink):
                 if t is None:
                     self._pending_events.append((level, text))
                     return
-            self._write(bytearray(event_record(int(t), _level(level), text)))
+            self._write(event_record(int(t), _level(level), text))
             return
         self._q.append(("v", t_board_us, level, text))
 
@@ -347,7 +405,7 @@ class RerunSink(Sink):
                 return
             self._last_truth_kk = kk
             self._trow.pack_into(self._tbuf, self._off, t, *x_true[:5])
-            self._write(self._tbuf)
+            self._add(self._tbuf, t)
             return
         self._q.append(("t", int(t_board_us), x_true))
 
@@ -356,7 +414,7 @@ class RerunSink(Sink):
         with self._events_lock:
             ev, self._pending_events = self._pending_events, []
         for lv, tx in ev:
-            self._write(bytearray(event_record(t, _level(lv), tx)))
+            self._write(event_record(t, _level(lv), tx))
 
     # -- offline -------------------------------------------------------------------------------
 
@@ -434,6 +492,8 @@ class RerunSink(Sink):
             self._rec = None
             return
         self._drain()        # offline mode
+        if self._proc is not None:
+            self._send_chunk()
         if self._proc is not None and self._backlog:
             self._drain_backlog()   # before anything else goes into the pipe
         if self._pending_events:
@@ -466,7 +526,8 @@ def _level(level: str) -> str:
 
 def _columns(ests: list[tuple[Estimate, StepDetail | None]]
              ) -> tuple[EstimateColumns, DetailColumns | None]:
-    """Stack a batch of Estimates (and their details, if all have one) into columns."""
+    """Stack a batch of Estimates and their details into columns (None: no detail at that
+    step; no detail columns when no step has one)."""
     e = [a for a, _ in ests]
     n = len(e)
     cols = EstimateColumns(
@@ -476,18 +537,18 @@ def _columns(ests: list[tuple[Estimate, StepDetail | None]]
         n_used=np.fromiter((a.n_used for a in e), dtype=np.int64, count=n),
         health=np.fromiter((int(a.health) for a in e), dtype=np.int64, count=n),
         flags=np.fromiter((int(a.flags) for a in e), dtype=np.int64, count=n))
-    d = [x for _, x in ests if x is not None]
-    if len(d) != n:
+    d = [x for _, x in ests]
+    if all(x is None for x in d):         # a sink without detail
         return cols, None
-    m = next((len(x.status) for x in d if x.status), 0)
+    m = next(len(x.status) for x in d if x is not None)
     nan, zero = [math.nan] * m, [0] * m
-    full = [bool(x.status) for x in d]
+    full = [x is not None for x in d]
     det = DetailColumns.from_status(
-        [x.counts if f else zero for x, f in zip(d, full, strict=True)],
-        [x.gain_idx if f else zero for x, f in zip(d, full, strict=True)],
-        [x.signal if f else nan for x, f in zip(d, full, strict=True)],
-        [x.h_pred if f else nan for x, f in zip(d, full, strict=True)],
-        [x.innovation if f else nan for x, f in zip(d, full, strict=True)],
-        [x.status if f else zero for x, f in zip(d, full, strict=True)],
-        [x.loop_us for x in d], full=full)
+        [zero if x is None else x.counts for x in d],
+        [zero if x is None else x.gain_idx for x in d],
+        [nan if x is None else x.signal for x in d],
+        [nan if x is None else x.h_pred for x in d],
+        [nan if x is None else x.innovation for x in d],
+        [zero if x is None else x.status for x in d],
+        [math.nan if x is None else x.loop_us for x in d], full=full)
     return cols, det

@@ -158,18 +158,32 @@ TRUTH_RATE_HZ = 200.0
 TRUTH_PERIOD_US = round(1e6 / TRUTH_RATE_HZ)
 
 
+#: An estimate row: the state and covariance first (copied in as the arrays' own bytes), then
+#: the scalars, then (with detail) the has-detail flag, the loop time and the per-sensor fields.
+ROW_X_OFFSET = 0
+ROW_P_OFFSET = 5 * 8
+ROW_SCALARS_OFFSET = ROW_P_OFFSET + 25 * 8
+ROW_SCALARS_FORMAT = "<qdqqq"          # t_us, nis, n_used, health, flags
+ROW_DETAIL_OFFSET = ROW_SCALARS_OFFSET + 5 * 8
+
+
+def detail_format(m: int) -> str:
+    """``struct`` format of a row's detail part (m sensors), at :data:`ROW_DETAIL_OFFSET`."""
+    return f"<?d{m}q{m}q{m}d{m}d{m}d{m}b"
+
+
 def row_format(m: int, detail: bool) -> str:
     """``struct`` format of one estimate row (m sensors; with or without the step detail)."""
-    f = "<qdqqq5d25d"
+    f = "<5d25dqdqqq"
     if detail:
-        f += f"?d{m}q{m}q{m}d{m}d{m}d{m}b"
+        f += detail_format(m)[1:]
     return f
 
 
 def row_dtype(m: int, detail: bool) -> np.dtype[Any]:
     """The numpy view of :func:`row_format` (same bytes, packed)."""
-    fields: list[Any] = [("t_us", "<i8"), ("nis", "<f8"), ("n_used", "<i8"), ("health", "<i8"),
-                         ("flags", "<i8"), ("x", "<f8", (5,)), ("P", "<f8", (25,))]
+    fields: list[Any] = [("x", "<f8", (5,)), ("P", "<f8", (25,)), ("t_us", "<i8"), ("nis", "<f8"),
+                         ("n_used", "<i8"), ("health", "<i8"), ("flags", "<i8")]
     if detail:
         fields += [("has_detail", "?"), ("loop_us", "<f8"), ("counts", "<i8", (m,)),
                    ("gain_idx", "<i8", (m,)), ("signal", "<f8", (m,)), ("h_pred", "<f8", (m,)),

@@ -132,6 +132,8 @@ class LoggerProcess:
         self.on_ready: Any = lambda info: None
         #: the non-blocking write end the hooks write rows to (after :meth:`start`)
         self.fd = -1
+        #: the loop's step counter the child paces itself by (None: no pacing here)
+        self.steps: Any = None
 
     def start(self) -> None:
         c_in_r, p_out_w = os.pipe()      # parent -> child
@@ -141,12 +143,20 @@ class LoggerProcess:
         os.set_blocking(p_out_w, False)
         env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")}
         cpus = self._cpus()
+        from psn_daemon.viz.pacing import StepMark
+
+        if self._args[0].pace_logger:
+            try:
+                self.steps = StepMark()
+            except OSError as exc:
+                log.info("rerun: the logger process is not paced by the loop (%s)", exc)
+        fds = (c_in_r, c_out_w) + ((self.steps.fd,) if self.steps else ())
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "psn_daemon.viz.logger_proc", str(c_in_r), str(c_out_w),
              str(logging.getLogger().getEffectiveLevel()),
-             ",".join(map(str, sorted(cpus))) if cpus else "-"],
-            pass_fds=(c_in_r, c_out_w), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-            env=env)
+             ",".join(map(str, sorted(cpus))) if cpus else "-",
+             str(self.steps.fd) if self.steps else "-"],
+            pass_fds=fds, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env)
         os.close(c_in_r)
         os.close(c_out_w)
         self.fd, self._r = p_out_w, p_in_r
@@ -227,6 +237,9 @@ class LoggerProcess:
         if not self.dead:
             self.send(("close",), timeout_s=5.0)
         os.close(self.fd)
+        if self.steps is not None:            # no more steps: the child stops pacing itself
+            self.steps.close()
+            self.steps = None
         try:
             self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -338,9 +351,11 @@ def _background(cpus: set[int] | None) -> str | None:
     return problem
 
 
-def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None) -> int:
-    """The logger process: open the recording; every batch period, log what arrived; finish the
-    file at ``close`` or at the end of input."""
+def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None,
+               steps_fd: int | None = None) -> int:
+    """The logger process: open the recording; every batch period, log what arrived, each rerun
+    call in a gap between the loop's steps (``steps_fd``: :mod:`psn_daemon.viz.pacing`); finish
+    the file at ``close`` or at the end of input."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
     problem = _background(cpus)
@@ -349,13 +364,16 @@ def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None
     if problem:
         log.warning("rerun: %s; it runs unpinned", problem)
     from psn_daemon.viz.batch import Batch, decode_rows, merge
+    from psn_daemon.viz.pacing import GapPacer
     from psn_daemon.viz.recording import Recording
 
     msg = inbox.wait_object()
     if msg is None or msg[0] != "open":
         return 2
     _, settings, arr, recording_id, derive, scales = msg
-    rec = Recording(settings, arr, recording_id=recording_id, derive=derive, scales=scales)
+    pace = None if steps_fd is None else GapPacer(steps_fd)
+    rec = Recording(settings, arr, recording_id=recording_id, derive=derive, scales=scales,
+                    pace=pace)
     send_frame(out_fd, ("ready", rec.info))
     if not rec.info.active:
         return 0
@@ -374,6 +392,8 @@ def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None
         closing = ended or any(o[0] == "close" for o in objs)
         batches: list[Batch] = []
         if est or truth or ev[0]:
+            if pace is not None:
+                pace()
             try:
                 batches.append(decode_rows(arr.m, settings.detail, est, truth, *ev))
             except Exception:
@@ -399,4 +419,5 @@ def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None
 
 if __name__ == "__main__":
     sys.exit(child_main(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]),
-                        None if sys.argv[4] == "-" else {int(c) for c in sys.argv[4].split(",")}))
+                        None if sys.argv[4] == "-" else {int(c) for c in sys.argv[4].split(",")},
+                        None if sys.argv[5] == "-" else int(sys.argv[5])))

@@ -126,7 +126,8 @@ class RerunWriter:
         rec.log(style.TRACE_P, rr.SeriesLines(names=["trace P"], colors=[style.EST_RGB]), static=True)
         rec.log(style.N_USED, rr.SeriesLines(names=["sensors used"], interpolation_mode="StepAfter"),
                 static=True)
-        rec.log(style.LOOP_US, rr.SeriesLines(names=["loop µs"], colors=[(120, 200, 255)]), static=True)
+        rec.log(style.LOOP_US, rr.SeriesLines(names=["loop µs (max since the previous point)"],
+                                              colors=[(120, 200, 255)]), static=True)
         rec.log(style.HEALTH, rr.SeriesLines(names=["health 0 OK 1 WARN 2 ERROR 3 STALE"],
                                              interpolation_mode="StepAfter"), static=True)
 
@@ -149,8 +150,6 @@ class RerunWriter:
         cols.add(style.TRACE_P, np.trace(P, axis1=1, axis2=2))
         cols.add(style.N_USED, est.n_used)
         cols.add(style.HEALTH, est.health)
-        if det is not None:
-            cols.add(style.LOOP_US, det.loop_us)
         cols.send(rec, est.t_us)
         if det is not None and det.full.any():
             # The per-sensor plots at the rows with full detail (detail_rate_hz + notable steps).
@@ -161,6 +160,7 @@ class RerunWriter:
             sc.add(style.COUNTS, det.counts[f])
             sc.add(style.GAIN, det.gain_idx[f])
             sc.add(style.INNOVATION, det.innovation[f])
+            sc.add(style.LOOP_US, det.loop_us[f])   # the longest step since the previous detail
             sc.send(rec, est.t_us[f])
         self._derive_events(est, det)
         self._write_geometry(est)
