@@ -21,7 +21,6 @@ YAML (every key optional; an absent section leaves rerun off unless the command 
       logger_cpus: auto             # CPUs the rerun logger process may use: auto (the last CPU
                                     # this process may use, when it may use two or more), all
                                     # (no pinning), or a list such as [3]
-      pace_logger: true             # the logger works only in the gaps between the loop's steps
 
 The command line (``psn-daemon run --rrd/--rerun-serve/--rerun-bind/--spawn-viewer/--web-viewer``)
 overrides these; see :func:`psn_daemon.sinks.rerun_sink.add_rerun_arguments`.
@@ -49,7 +48,7 @@ _MEMORY_RE = re.compile(r"^\s*(\d+(\.\d+)?)\s*(B|kB|KB|KiB|MB|MiB|GB|GiB|TB|TiB|
 
 _KEYS = ("rrd", "serve", "port", "bind", "server_memory_limit", "spawn_viewer", "web_viewer_port",
          "batch_period_ms", "geometry_rate_hz", "trail_s", "plot_window_s", "los_length", "detail",
-         "detail_rate_hz", "logger_cpus", "pace_logger")
+         "detail_rate_hz", "logger_cpus")
 
 
 @dataclass(frozen=True)
@@ -77,9 +76,6 @@ class RerunConfig:
         daemon may use, if it may use two or more; else not pinned), ``"all"`` (not pinned) or
         a tuple of CPU numbers. Pinned, rerun's threads stay off the other cores, where the loop
         runs (the loop's p99 moves by 40 % unpinned on 2 cores, by < 10 % pinned).
-    :param pace_logger: the logger process starts each rerun call in the gap after a loop step
-        (:mod:`psn_daemon.viz.pacing`), so that its work overlaps the loop's steps as little as
-        possible; off, it works whenever it has work.
     """
 
     rrd: str | None = None
@@ -97,7 +93,6 @@ class RerunConfig:
     detail: bool = True
     detail_rate_hz: float = 200.0
     logger_cpus: str | tuple[int, ...] = "auto"
-    pace_logger: bool = True
 
     @property
     def active(self) -> bool:
@@ -145,7 +140,7 @@ def parse_rerun(node: Node) -> RerunConfig:
     kw: dict[str, object] = {}
     if (n := f.opt("rrd")) is not None:
         kw["rrd"] = n.as_str()
-    for key in ("serve", "spawn_viewer", "detail", "pace_logger"):
+    for key in ("serve", "spawn_viewer", "detail"):
         if key in f:
             kw[key] = f.get(key).as_bool()
     for key in ("port", "web_viewer_port"):

@@ -1,12 +1,14 @@
 """The rerun sink: live inspection of the daemon in the rerun viewer, recorded to an .rrd file.
 
-Hot path: :meth:`RerunSink.on_estimate` packs the estimate (and its step detail) into one
-fixed-size row with a precompiled ``struct.Struct.pack_into`` and writes it straight into the
-pipe of the **rerun logger process** (:mod:`psn_daemon.viz.logger_proc`): one non-blocking
-``os.write`` of < ``PIPE_BUF`` bytes, atomic, ~2-4 µs; truth and events likewise. There is no
-thread in the daemon's process: the batching (every ``batch_period_ms``, 50 ms by default) and
-every rerun call happen in the logger process, which reads the rows back as columns
-(``np.frombuffer``) and logs each batch in a few calls into the .rrd file and the gRPC server.
+Hot path: :meth:`RerunSink.on_estimate` copies the estimate's x and P (their own bytes) and
+packs its scalars and step detail (``struct.Struct.pack_into``) into a preallocated row, and
+the loop thread's records go to the pipe of the **rerun logger process**
+(:mod:`psn_daemon.viz.logger_proc`) in one non-blocking ``os.write`` per :data:`WRITE_BYTES`
+(<= ``PIPE_BUF``: atomic) or :data:`WRITE_PERIOD_US` of board time; events from any thread
+are written at once. There is no thread in the daemon's process: the batching (every
+``batch_period_ms``, 50 ms by default) and every rerun call happen in the logger process,
+which reads the rows back as columns (``np.frombuffer``) and logs each batch in a few calls
+into the .rrd file and the gRPC server.
 So nothing of rerun ever holds the GIL the 1 kHz loop needs. While the pipe is full (the logger
 more than ~2 s behind) records wait in memory, up to :data:`MAX_BACKLOG`; beyond that they are
 dropped, counted and logged. :meth:`close` sends what is left and waits for the file's footer.
@@ -196,8 +198,6 @@ class RerunSink(Sink):
         self._wlock = threading.Lock()          # ... so writes and the backlog are serialised
         self._backlog: collections.deque[tuple[bytes, int]] = collections.deque()  # (data, records)
         self._backlog_n = 0                     # records in the backlog
-        # The hook ends the loop's step: counting it lets the logger work in the gap after it.
-        self._step = self._proc.steps.step if self._proc.steps is not None else None
 
     def _add(self, rec: bytearray, t: int) -> None:
         """A record of the loop thread into the current write (sent when full or old)."""
@@ -373,8 +373,6 @@ class RerunSink(Sink):
             self._last_t_us = t
             if self._pending_events:       # connect/handshake before any board time
                 self._flush_pending(t)
-            if self._step is not None:
-                self._step()
             return
         self._q.append(("e", est, detail))
         if not self._threaded and len(self._q) >= OFFLINE_BATCH:

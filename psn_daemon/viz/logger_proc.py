@@ -6,9 +6,10 @@ holds the GIL for milliseconds at a time, and a thread in the daemon would make 
 wait for it (measured with tools/bench_e2e.py: e2e median 0.6 → 6 ms with a logger thread).
 In its own process it has its own GIL.
 
-Why no feeder thread in the daemon: the loop's hook writes each packed row straight into the
-pipe (one non-blocking ``os.write`` of < ``PIPE_BUF`` bytes: atomic, ~2 µs, never blocks; a
-full pipe drops the row and counts it). A feeder thread that shipped blocks every 50 ms held the
+Why no feeder thread in the daemon: the loop's hook packs each row and writes ~8 of them at a
+time into the pipe (one non-blocking ``os.write`` of <= ``PIPE_BUF`` bytes: atomic, never
+blocks; while the pipe is full they wait in a bounded backlog, beyond it they are dropped and
+counted: :mod:`psn_daemon.sinks.rerun_sink`). A feeder thread that shipped blocks every 50 ms held the
 GIL for tens of µs each time, and whenever the OS preempted it there, the loop waited for it
 (README.md § Live inspection in rerun, "How it stays off the hot path"). The batching happens
 here instead: a reader thread collects the records, and every
@@ -132,8 +133,6 @@ class LoggerProcess:
         self.on_ready: Any = lambda info: None
         #: the non-blocking write end the hooks write rows to (after :meth:`start`)
         self.fd = -1
-        #: the loop's step counter the child paces itself by (None: no pacing here)
-        self.steps: Any = None
 
     def start(self) -> None:
         c_in_r, p_out_w = os.pipe()      # parent -> child
@@ -143,20 +142,12 @@ class LoggerProcess:
         os.set_blocking(p_out_w, False)
         env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")}
         cpus = self._cpus()
-        from psn_daemon.viz.pacing import StepMark
-
-        if self._args[0].pace_logger:
-            try:
-                self.steps = StepMark()
-            except OSError as exc:
-                log.info("rerun: the logger process is not paced by the loop (%s)", exc)
-        fds = (c_in_r, c_out_w) + ((self.steps.fd,) if self.steps else ())
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "psn_daemon.viz.logger_proc", str(c_in_r), str(c_out_w),
              str(logging.getLogger().getEffectiveLevel()),
-             ",".join(map(str, sorted(cpus))) if cpus else "-",
-             str(self.steps.fd) if self.steps else "-"],
-            pass_fds=fds, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env)
+             ",".join(map(str, sorted(cpus))) if cpus else "-"],
+            pass_fds=(c_in_r, c_out_w), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+            env=env)
         os.close(c_in_r)
         os.close(c_out_w)
         self.fd, self._r = p_out_w, p_in_r
@@ -237,9 +228,6 @@ class LoggerProcess:
         if not self.dead:
             self.send(("close",), timeout_s=5.0)
         os.close(self.fd)
-        if self.steps is not None:            # no more steps: the child stops pacing itself
-            self.steps.close()
-            self.steps = None
         try:
             self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -351,11 +339,9 @@ def _background(cpus: set[int] | None) -> str | None:
     return problem
 
 
-def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None,
-               steps_fd: int | None = None) -> int:
-    """The logger process: open the recording; every batch period, log what arrived, each rerun
-    call in a gap between the loop's steps (``steps_fd``: :mod:`psn_daemon.viz.pacing`); finish
-    the file at ``close`` or at the end of input."""
+def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None) -> int:
+    """The logger process: open the recording; every batch period, log what arrived; finish the
+    file at ``close`` or at the end of input."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
     problem = _background(cpus)
@@ -364,16 +350,13 @@ def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None
     if problem:
         log.warning("rerun: %s; it runs unpinned", problem)
     from psn_daemon.viz.batch import Batch, decode_rows, merge
-    from psn_daemon.viz.pacing import GapPacer
     from psn_daemon.viz.recording import Recording
 
     msg = inbox.wait_object()
     if msg is None or msg[0] != "open":
         return 2
     _, settings, arr, recording_id, derive, scales = msg
-    pace = None if steps_fd is None else GapPacer(steps_fd)
-    rec = Recording(settings, arr, recording_id=recording_id, derive=derive, scales=scales,
-                    pace=pace)
+    rec = Recording(settings, arr, recording_id=recording_id, derive=derive, scales=scales)
     send_frame(out_fd, ("ready", rec.info))
     if not rec.info.active:
         return 0
@@ -392,8 +375,6 @@ def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None
         closing = ended or any(o[0] == "close" for o in objs)
         batches: list[Batch] = []
         if est or truth or ev[0]:
-            if pace is not None:
-                pace()
             try:
                 batches.append(decode_rows(arr.m, settings.detail, est, truth, *ev))
             except Exception:
@@ -419,5 +400,4 @@ def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None
 
 if __name__ == "__main__":
     sys.exit(child_main(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]),
-                        None if sys.argv[4] == "-" else {int(c) for c in sys.argv[4].split(",")},
-                        None if sys.argv[5] == "-" else int(sys.argv[5])))
+                        None if sys.argv[4] == "-" else {int(c) for c in sys.argv[4].split(",")}))

@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import time
 import uuid
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +23,6 @@ from psn_daemon.model.measurement import SensorArray
 from psn_daemon.viz import geometry, style, viewer
 from psn_daemon.viz.batch import Batch, OpenInfo, ViewScales
 from psn_daemon.viz.blueprint import make_blueprint
-from psn_daemon.viz.pacing import PacedStream
 from psn_daemon.viz.writer import RerunWriter
 
 log = logging.getLogger(__name__)
@@ -39,9 +37,7 @@ class Recording:
 
     def __init__(self, settings: RerunConfig, arr: SensorArray, *, recording_id: str | None = None,
                  derive: frozenset[str] = frozenset({"gain", "gated"}),
-                 scales: ViewScales | None = None, pace: Callable[[], None] | None = None) -> None:
-        """:param pace: called before each rerun call (the live logger's
-        :class:`~psn_daemon.viz.pacing.GapPacer`); None: no pacing (offline)."""
+                 scales: ViewScales | None = None) -> None:
         self.settings = settings
         self.arr = arr
         self.info = OpenInfo()
@@ -59,8 +55,7 @@ class Recording:
         self.blueprint = make_blueprint(arr.names, x_range=xr, y_range=yr,
                                         plot_window_s=settings.plot_window_s, scales=scales)
         self.rec.set_sinks(*sinks, default_blueprint=self.blueprint)
-        stream = self.rec if pace is None else PacedStream(self.rec, pace)
-        self.writer = RerunWriter(stream, arr, geometry_rate_hz=settings.geometry_rate_hz,
+        self.writer = RerunWriter(self.rec, arr, geometry_rate_hz=settings.geometry_rate_hz,
                                   trail_s=settings.trail_s, los_length=settings.los_length,
                                   derive=derive)
         self.writer.log_static()
