@@ -314,6 +314,21 @@ def median_result(rs: list[Result]) -> Result:
 
 # -- one run ----------------------------------------------------------------------------------
 
+def round_spread(base: list[Result], other: list[Result]) -> str:
+    """How the rounds agree: the loop p99 range of each phase over the rounds, and the ratio of
+    each round's pair (round k of ``other`` over round k of ``base``, which ran back to back)."""
+    b = [r.loop_p99_us for r in base if r.loop_p99_us]
+    o = [r.loop_p99_us for r in other if r.loop_p99_us]
+    pairs = [x.loop_p99_us / y.loop_p99_us for x, y in zip(other, base, strict=False)
+             if x.loop_p99_us and y.loop_p99_us]
+    if not b or not o or not pairs:
+        return "per-round loop p99: not available"
+    ok = sum(r <= TARGET_SINK_P99 for r in pairs)
+    return (f"per-round loop p99: {min(b):.0f}-{max(b):.0f} µs off, {min(o):.0f}-{max(o):.0f} µs "
+            f"on; paired ratios median {float(np.median(pairs)):.3f}, range {min(pairs):.2f}-"
+            f"{max(pairs):.2f}, {ok} of {len(pairs)} rounds within {TARGET_SINK_P99:.2f}")
+
+
 def set_rt(pid: int, prio: int) -> None:
     """SCHED_FIFO at ``prio`` for ``pid`` (0: leave it alone); threads it starts inherit it."""
     if prio:
@@ -506,6 +521,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"e2e median {other.lat_med_us:.1f} vs {base.lat_med_us:.1f} µs, p99 "
                       f"{other.lat_p99_us:.1f} vs {base.lat_p99_us:.1f} µs; CPU "
                       f"{100 * other.cpu:.1f} vs {100 * base.cpu:.1f} %", flush=True)
+                if a.rounds > 1:
+                    print("   " + round_spread(runs[base.label], runs[other.label]), flush=True)
             results += mode_results
         load = os.getloadavg()
         print(f"scheduling: {'SCHED_FIFO ' + str(a.rt) if a.rt else 'normal (SCHED_OTHER)'}; "
