@@ -2,9 +2,10 @@
 
 Opens the board's port, handshakes, and streams estimates to the sinks until SIGTERM/SIGINT
 (exit 0 after STOP to the board and the sinks flushed); SIGHUP reloads the filter tuning.
-``--sim SCENARIO`` starts the simulated board on a pty in this process and connects to it
-through exactly the same path as a real port. With a TTY on stdout a one-line status is kept
-up to date twice a second; otherwise a status line is printed every few seconds.
+``--sim SCENARIO`` starts the simulated board on a pty in a child process (``psn-daemon sim``)
+and connects to it through exactly the same path as a real port. With a TTY on stdout a
+one-line status is kept up to date twice a second; otherwise a status line is printed every few
+seconds.
 """
 
 from __future__ import annotations
@@ -185,11 +186,12 @@ def run(args: argparse.Namespace) -> int:
     board = board_config(cfg)
     sim = None
     if args.sim is not None:
-        from psn_daemon.sim.board import SimBoard
+        from psn_daemon.sim.process import SimBoardProcess
 
         # The board simulates the scenario's own world (its `config:`), not ours: the daemon must
-        # not be able to tell it from a real board, mismatches included.
-        sim = SimBoard(args.sim, fast=args.sim_fast, link=args.sim_link).start()
+        # not be able to tell it from a real board, mismatches included; and it runs in its own
+        # process, as a real board is another device (in this one its thread delays the loop).
+        sim = SimBoardProcess(args.sim, fast=args.sim_fast, link=args.sim_link).start()
         port = sim.port
         log.info("simulated board (%s) on %s", args.sim, port)
     else:

@@ -1,19 +1,24 @@
 """``psn-daemon sim``: run the simulated PSN board behind a pseudo-terminal.
 
 Prints the port to open (``/dev/pts/N``, or the ``--link`` path) on stdout, one line, then runs
-until SIGINT/SIGTERM (or, with ``--exit-at-end``, until the scenario has been streamed).
+until SIGINT/SIGTERM (or, with ``--exit-at-end``, until the scenario has been streamed; with
+``--report-end`` it prints ``end`` then and runs on; ``--exit-with-parent PID`` stops it when
+that process has gone). ``psn-daemon run --sim`` runs it so
+(:class:`psn_daemon.sim.process.SimBoardProcess`).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
 from types import FrameType
 
 from psn_daemon.config.loader import load_config
+from psn_daemon.sim.process import END_LINE
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +38,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="override the scenario's noise seed")
     p.add_argument("--exit-at-end", action="store_true",
                    help="exit once the scenario's duration_s has been streamed")
+    p.add_argument("--report-end", action="store_true",
+                   help="print a line 'end' on stdout once the scenario has been streamed "
+                        "(and keep running)")
+    p.add_argument("--exit-with-parent", type=int, default=None, metavar="PID",
+                   help="exit when process PID (the parent) has gone")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,11 +62,19 @@ def run(args: argparse.Namespace) -> int:
         print(f"psn-daemon sim: scenario {board.scenario.name!r} ({board.scenario.duration_s:g} s), "
               f"pty {board.pty_path}, {'fast' if args.fast else 'real-time'} pacing; "
               "Ctrl-C to stop", file=sys.stderr, flush=True)
+        reported = False
         while not stop.wait(0.1):
             if board.error is not None:
                 print(f"psn-daemon sim: board thread failed: {board.error!r}", file=sys.stderr)
                 return 1
-            if args.exit_at_end and board.finished.is_set():
+            if board.finished.is_set():
+                if args.exit_at_end:
+                    break
+                if args.report_end and not reported:
+                    print(END_LINE, flush=True)
+                    reported = True
+            if args.exit_with_parent is not None and os.getppid() != args.exit_with_parent:
+                print("psn-daemon sim: the parent process has gone; stopping", file=sys.stderr)
                 break
     finally:
         board.stop()
