@@ -163,7 +163,9 @@ def test_status_line_formats_and_overwrites_on_a_tty() -> None:
 
 
 def test_run_cli_on_the_sim_ends_cleanly(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    rc = main(["run", "--config", PSN4, "--sim", STATIONARY, "--sim-fast", "--duration", "1.5",
+    # Real-time pacing: in its own process a fast board streams the 10 s scenario in ~0.5 s, and
+    # the status lines would show the silence after it rather than the streaming.
+    rc = main(["run", "--config", PSN4, "--sim", STATIONARY, "--duration", "1.5",
                "--status-line", "tty", "--status-socket", str(tmp_path / "s.sock"),
                "--sinks", ""])
     assert rc == 0
