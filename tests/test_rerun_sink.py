@@ -27,7 +27,7 @@ from psn_daemon.estimation.ekf import GATED, OUT_OF_MODEL, USED
 from psn_daemon.messages import Estimate, EstimateFlag, Health
 from psn_daemon.model.measurement import SensorArray, measure
 from psn_daemon.sinks import rerun_sink
-from psn_daemon.sinks.base import StepDetail
+from psn_daemon.sinks.base import Sink, StepDetail
 from psn_daemon.sinks.rerun_sink import RerunSink
 from psn_daemon.viz import geometry, style, viewer
 from psn_daemon.viz.rrd_read import n_blueprints, read_rrd
@@ -180,6 +180,49 @@ def test_steps_without_detail_keep_every_estimate(tmp_path: Path, cfg: PsnConfig
                                   [det.signal[2] for det in kept])
     np.testing.assert_array_equal(np.array(d[style.LOOP_US]["Scalars:scalars"])[:, 0],
                                   [det.loop_us for det in kept])
+
+
+def test_rows_forward_the_stream_sinks_datagram(tmp_path: Path, cfg: PsnConfig, monkeypatch) -> None:
+    """With the controller stream in front (as build_sinks links them), each row carries the
+    datagram the controller got, packed once; the file holds the same values as the stream."""
+    from psn_daemon.client import EstimateClient
+    from psn_daemon.config.stream import Destination
+    from psn_daemon.sinks import registry
+    from psn_daemon.sinks.udp_stream import UdpStreamSink
+
+    with EstimateClient(port=0) as client:
+        stream = UdpStreamSink((Destination("127.0.0.1", client.port),))
+        sink = RerunSink(RerunConfig(rrd=str(tmp_path / "w.rrd")), cfg, announce=lambda s: None)
+        sink.wire_source = stream
+        packed = []
+        orig = sink._packer.pack
+        sink._packer.pack = lambda est, t: packed.append(est) or orig(est, t)  # type: ignore[method-assign]
+        run = make_run(cfg, 300)
+        for est, det, _ in run:
+            stream.on_estimate(est)
+            sink.on_estimate(est, det)
+        extra = dataclasses.replace(run[-1][0], seq=999, t_board_us=run[-1][0].t_board_us + 1000)
+        sink.on_estimate(extra, None)              # not the one the stream sent: packed here
+        sink.close()
+        got = list(client.iter(timeout_s=0.5))
+        stream.close()
+    assert [e.seq for e in packed] == [999]
+    d = read_rrd(tmp_path / "w.rrd")
+    q2 = np.array(d[style.state_path("q2")]["Scalars:scalars"])[:, 0]
+    np.testing.assert_array_equal(q2[:300], [e.x[2] for e in got])
+    np.testing.assert_array_equal(d[style.state_path("q2")]["t"][:300],
+                                  [e.t_board_us * 1000 for e in got])
+    # build_sinks links a forwarding sink to the stream sink before it.
+    class Fwd(Sink):
+        wire_source = None
+
+    fwd = Fwd()
+    table = {"stream": "x:y", "fwd": "x:z"}
+    made = {"stream": stream, "fwd": fwd}
+    monkeypatch.setattr(registry, "available", lambda: table)
+    monkeypatch.setattr(registry, "load_factory", lambda name, target: (lambda c, a: made[name]))
+    assert registry.build_sinks(None) == [stream, fwd]
+    assert fwd.wire_source is stream
 
 
 def _free_port() -> int:

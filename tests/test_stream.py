@@ -116,6 +116,24 @@ def test_sink_sends_each_estimate_to_every_destination() -> None:
         assert sink.n_sent == 10 and sink.n_errors == 0
 
 
+def test_the_sent_datagram_is_offered_for_that_estimate_only() -> None:
+    """A later sink of the same step (rerun) may forward the bytes just sent, and never a
+    previous estimate's: the buffer is reused."""
+    with EstimateClient(port=0) as c:
+        sink = UdpStreamSink((Destination("127.0.0.1", c.port),))
+        e1, e2 = make_est(1), make_est(2)
+        assert sink.wire_of(e1) is None                    # nothing sent yet
+        sink.on_estimate(e1)
+        wire = sink.wire_of(e1)
+        assert wire is not None and decode(bytes(wire)).seq == 1
+        assert sink.wire_of(e2) is None and sink.wire_of(make_est(1)) is None   # identity
+        sink.on_estimate(e2)
+        assert sink.wire_of(e1) is None and decode(bytes(sink.wire_of(e2))).seq == 2
+        got = list(c.iter(timeout_s=0.3))
+        assert bytes(wire)[:16] == encode(e2)[:16] and [e.seq for e in got] == [1, 2]
+        sink.close()
+
+
 def test_send_errors_are_counted_and_logged_once_never_raised(caplog: pytest.LogCaptureFixture
                                                               ) -> None:
     # The limited broadcast address without SO_BROADCAST: sendto fails with EACCES every time.

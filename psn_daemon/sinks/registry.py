@@ -97,6 +97,11 @@ def build_sinks(cfg: Any, args: Any = None, names: Iterable[str] | None = None) 
     except BaseException:
         close_sinks(sinks)
         raise
+    for i, sink in enumerate(sinks):
+        # A sink that forwards the controller datagram reuses the stream sink's bytes (packed
+        # once per estimate); it runs after it, in registry order.
+        if hasattr(sink, "wire_source"):
+            sink.wire_source = next((s for s in sinks[:i] if hasattr(s, "wire_of")), None)
     return sinks
 
 

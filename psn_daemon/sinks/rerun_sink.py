@@ -1,8 +1,9 @@
 """The rerun sink: live inspection of the daemon in the rerun viewer, recorded to an .rrd file.
 
-Hot path: :meth:`RerunSink.on_estimate` copies the estimate's x and P (their own bytes) and
-packs its scalars and step detail (``struct.Struct.pack_into``) into a preallocated row, and
-the loop thread's records go to the pipe of the **rerun logger process**
+Hot path: :meth:`RerunSink.on_estimate` appends a row: the estimate's controller datagram (the
+bytes the stream sink has just sent, so an estimate is packed once per step; packed here when
+there is no stream) and, on steps with one, its step detail (``struct.Struct.pack_into``). The
+loop thread's records go to the pipe of the **rerun logger process**
 (:mod:`psn_daemon.viz.logger_proc`) in one non-blocking ``os.write`` per :data:`WRITE_BYTES`
 (<= ``PIPE_BUF``: atomic) or :data:`WRITE_PERIOD_US` of board time; events from any thread
 are written at once. There is no thread in the daemon's process: the batching (every
@@ -50,17 +51,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from psn_daemon.client import DATAGRAM
 from psn_daemon.config.rerun import RerunConfig, add_rerun_arguments, add_rrd_argument, settings_from
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.messages import Estimate
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.sinks.base import Sink, StepDetail
+from psn_daemon.sinks.udp_stream import DatagramPacker
 from psn_daemon.viz.batch import (
-    ROW_DETAIL_OFFSET,
-    ROW_P_OFFSET,
-    ROW_SCALARS_FORMAT,
-    ROW_SCALARS_OFFSET,
-    ROW_X_OFFSET,
     TRUTH_FORMAT,
     TRUTH_PERIOD_US,
     Batch,
@@ -70,7 +68,7 @@ from psn_daemon.viz.batch import (
     RrdWriteError,
     ViewScales,
     detail_format,
-    row_format,
+    row_size,
 )
 from psn_daemon.viz.logger_proc import EST, HEAD, LEVELS, TRUTH, event_record
 
@@ -119,6 +117,9 @@ class RerunSink(Sink):
 
     name = "rerun"
     wants_detail = True
+    #: the controller stream sink whose datagram this sink forwards (set by
+    #: :func:`psn_daemon.sinks.registry.build_sinks`); None: it packs its own
+    wire_source: Any = None
 
     def __init__(self, settings: RerunConfig, cfg: PsnConfig, *, recording_id: str | None = None,
                  threaded: bool = True, derive: frozenset[str] = frozenset({"gain", "gated"}),
@@ -166,24 +167,22 @@ class RerunSink(Sink):
             self._on_ready(self._rec.info)
 
     def _init_rows(self) -> None:
-        """The live path's preallocated records (see the module docstring): a record is the
-        header and a row, and a light row's detail part (no detail this step) is filled once."""
+        """The live path's preallocated parts of a record (see the module docstring): the
+        header, and the row's detail part for a step without detail (filled once)."""
         self._fd = self._proc.fd
         self._detail = bool(self.wants_detail)
         m = self.arr.m
-        row = struct.Struct(row_format(m, self._detail))
-        light = bytearray(HEAD.pack(EST, row.size) + bytes(row.size))
-        base = HEAD.size
+        size = row_size(m, self._detail)
+        self._est_head = HEAD.pack(EST, size)
+        self._rec_size = HEAD.size + size
+        tail = bytearray(size - DATAGRAM.size)
         if self._detail:
-            struct.pack_into(detail_format(m), light, base + ROW_DETAIL_OFFSET, False, math.nan,
-                             *([0] * (2 * m)), *([math.nan] * (3 * m)), *([0] * m))
-        self._light, self._full = light, bytearray(light)
-        self._pins = (memoryview(self._light), memoryview(self._full))   # fixed sizes
-        self._rec_size = len(light)
-        self._x_at, self._p_at = base + ROW_X_OFFSET, base + ROW_P_OFFSET
-        self._s_at, self._d_at = base + ROW_SCALARS_OFFSET, base + ROW_DETAIL_OFFSET
-        self._pack_scalars = struct.Struct(ROW_SCALARS_FORMAT).pack_into
+            struct.pack_into(detail_format(m), tail, 0, False, math.nan, *([0] * (2 * m)),
+                             *([math.nan] * (3 * m)), *([0] * m))
+        self._light_tail = bytes(tail)
+        self._full_tail = tail
         self._pack_detail = struct.Struct(detail_format(m)).pack_into
+        self._packer = DatagramPacker()         # when no stream sink packed the estimate
         self._trow = struct.Struct(TRUTH_FORMAT)
         self._tbuf = bytearray(HEAD.pack(TRUTH, self._trow.size) + bytes(self._trow.size))
         self._off = HEAD.size
@@ -351,25 +350,29 @@ class RerunSink(Sink):
         if self._closed:
             return
         if self._threaded:
+            # The row starts with the controller datagram: the stream sink's bytes when it has
+            # just sent this estimate (packed once per step), else packed here.
+            src = self.wire_source
+            wire = src.wire_of(est) if src is not None else None
+            if wire is None:
+                wire = self._packer.pack(est, 0)
             t = est.t_board_us
-            if detail is None or not self._detail:
-                buf = self._light
-            else:
-                buf = self._full
-                self._pack_detail(buf, self._d_at, True, detail.loop_us, *detail.counts,
-                                  *detail.gain_idx, *detail.signal, *detail.h_pred,
-                                  *detail.innovation, *detail.status)
-            try:
-                # The arrays' own bytes (float64: the Estimate's contract), no tolist(); the
-                # buffers are pinned (memoryviews held), so a wrong size raises, never resizes.
-                buf[self._x_at:self._p_at] = est.x.data
-                buf[self._p_at:self._s_at] = est.P.data
-            except BufferError:
-                raise ValueError(f"rerun: an estimate with x {est.x.dtype}{est.x.shape} and P "
-                                 f"{est.P.dtype}{est.P.shape}; expected float64 (5,) and (5, 5)"
-                                 ) from None
-            self._pack_scalars(buf, self._s_at, t, est.nis, est.n_used, est.health, est.flags)
-            self._add(buf, t)
+            ch = self._chunk
+            if not ch:
+                self._chunk_t0 = t
+            ch += self._est_head
+            ch += wire
+            if self._detail:
+                if detail is None:
+                    ch += self._light_tail
+                else:
+                    self._pack_detail(self._full_tail, 0, True, detail.loop_us, *detail.counts,
+                                      *detail.gain_idx, *detail.signal, *detail.h_pred,
+                                      *detail.innovation, *detail.status)
+                    ch += self._full_tail
+            self._chunk_n += 1
+            if len(ch) > self._chunk_room or t - self._chunk_t0 >= WRITE_PERIOD_US:
+                self._send_chunk()
             self._last_t_us = t
             if self._pending_events:       # connect/handshake before any board time
                 self._flush_pending(t)

@@ -92,6 +92,7 @@ class UdpStreamSink(Sink):
     def __init__(self, destinations: tuple[Destination, ...], *,
                  sndbuf_bytes: int = 1024 * 1024) -> None:
         self._packer = DatagramPacker()
+        self._last: Estimate | None = None      # the estimate the packer's buffer holds
         self._socks: dict[int, socket.socket] = {}
         self.stats: list[DestinationStats] = []
         self._logged: set[tuple[int, int]] = set()
@@ -116,6 +117,12 @@ class UdpStreamSink(Sink):
             raise
         log.info("controller stream to %s", ", ".join(str(d) for d in destinations))
 
+    def wire_of(self, est: Estimate) -> bytearray | None:
+        """This estimate's datagram if it is the one just sent (the buffer is reused by the
+        next estimate), else None: a later sink in the same loop step can forward the bytes
+        instead of packing the estimate again."""
+        return self._packer.buf if self._last is est else None
+
     @property
     def n_sent(self) -> int:
         """Datagrams sent, summed over destinations."""
@@ -130,6 +137,7 @@ class UdpStreamSink(Sink):
         if self._closed:
             return
         buf = self._packer.pack(est, time.monotonic_ns())
+        self._last = est
         for i, (sock, addr, st) in enumerate(self._targets):
             try:
                 sock.sendto(buf, addr)

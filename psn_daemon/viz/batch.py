@@ -7,12 +7,14 @@ are mV.
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from psn_daemon.client import DATAGRAM
 from psn_daemon.errors import PsnError
 from psn_daemon.estimation.ekf import GATED, OUT_OF_MODEL, USED
 
@@ -158,32 +160,28 @@ TRUTH_RATE_HZ = 200.0
 TRUTH_PERIOD_US = round(1e6 / TRUTH_RATE_HZ)
 
 
-#: An estimate row: the state and covariance first (copied in as the arrays' own bytes), then
-#: the scalars, then (with detail) the has-detail flag, the loop time and the per-sensor fields.
-ROW_X_OFFSET = 0
-ROW_P_OFFSET = 5 * 8
-ROW_SCALARS_OFFSET = ROW_P_OFFSET + 25 * 8
-ROW_SCALARS_FORMAT = "<qdqqq"          # t_us, nis, n_used, health, flags
-ROW_DETAIL_OFFSET = ROW_SCALARS_OFFSET + 5 * 8
+#: An estimate row is the estimate's controller-stream datagram (:data:`psn_daemon.client.DATAGRAM`,
+#: the same bytes the controller gets) followed, with detail, by :func:`detail_format`'s part.
+ROW_DETAIL_OFFSET = DATAGRAM.size
 
 
 def detail_format(m: int) -> str:
-    """``struct`` format of a row's detail part (m sensors), at :data:`ROW_DETAIL_OFFSET`."""
+    """``struct`` format of a row's detail part (m sensors), at :data:`ROW_DETAIL_OFFSET`:
+    has-detail flag, loop time, then counts, gains, signal, h(x), innovation, status."""
     return f"<?d{m}q{m}q{m}d{m}d{m}d{m}b"
 
 
-def row_format(m: int, detail: bool) -> str:
-    """``struct`` format of one estimate row (m sensors; with or without the step detail)."""
-    f = "<5d25dqdqqq"
-    if detail:
-        f += detail_format(m)[1:]
-    return f
+def row_size(m: int, detail: bool) -> int:
+    """Bytes of one estimate row."""
+    return DATAGRAM.size + (struct.calcsize(detail_format(m)) if detail else 0)
 
 
 def row_dtype(m: int, detail: bool) -> np.dtype[Any]:
-    """The numpy view of :func:`row_format` (same bytes, packed)."""
-    fields: list[Any] = [("x", "<f8", (5,)), ("P", "<f8", (25,)), ("t_us", "<i8"), ("nis", "<f8"),
-                         ("n_used", "<i8"), ("health", "<i8"), ("flags", "<i8")]
+    """The numpy view of a row (same bytes, packed)."""
+    fields: list[Any] = [("magic", "S4"), ("version", "<u2"), ("size", "<u2"), ("seq", "<u4"),
+                         ("flags", "<u2"), ("health", "u1"), ("n_used", "u1"), ("t_us", "<u8"),
+                         ("t_host_ns", "<u8"), ("t_send_ns", "<u8"), ("x", "<f8", (5,)),
+                         ("P", "<f8", (25,)), ("nis", "<f8")]
     if detail:
         fields += [("has_detail", "?"), ("loop_us", "<f8"), ("counts", "<i8", (m,)),
                    ("gain_idx", "<i8", (m,)), ("signal", "<f8", (m,)), ("h_pred", "<f8", (m,)),
@@ -203,10 +201,11 @@ def decode_rows(m: int, detail: bool, est: bytes, truth: bytes, ev_t_us: list[in
     if est:
         a = np.frombuffer(est, dtype=row_dtype(m, detail))
         n = len(a)
-        cols = EstimateColumns(t_us=a["t_us"].copy(), x=a["x"].copy(),
+        cols = EstimateColumns(t_us=a["t_us"].astype(np.int64), x=a["x"].copy(),
                                P=a["P"].reshape(n, 5, 5).copy(), nis=a["nis"].copy(),
-                               n_used=a["n_used"].copy(), health=a["health"].copy(),
-                               flags=a["flags"].copy())
+                               n_used=a["n_used"].astype(np.int64),
+                               health=a["health"].astype(np.int64),
+                               flags=a["flags"].astype(np.int64))
         if detail:
             dcols = DetailColumns.from_status(*(a[f].copy() for f in _DETAIL_FIELDS),
                                               full=a["has_detail"].copy())

@@ -17,7 +17,8 @@ here instead: a reader thread collects the records, and every
 (:func:`psn_daemon.viz.batch.decode_rows`) and logs them in a few calls.
 
 Parent → child, records of a 5-byte header ``<BI`` (kind, payload length) and the payload:
-``EST`` (one packed estimate row, :func:`psn_daemon.viz.batch.row_format`), ``TRUTH`` (one
+``EST`` (one estimate row: its controller datagram, then its step detail;
+:func:`psn_daemon.viz.batch.row_dtype`), ``TRUTH`` (one
 :data:`~psn_daemon.viz.batch.TRUTH_FORMAT` row), ``EVENT`` (``<qB`` board µs and level index,
 then UTF-8 text) and ``OBJ`` (a pickle: ``("open", ...)`` first, ``("batch", Batch)``,
 ``("close",)`` last). Child → parent: frames of an 8-byte little-endian length and a pickle:
