@@ -65,7 +65,12 @@ HEADER = struct.Struct("<4sHHIHBBQQQ")
 #: Byte offset of ``x``; ``x``, ``P`` and ``nis`` are 31 contiguous little-endian f64.
 FLOATS_OFFSET = HEADER.size
 N_FLOATS = 31
-assert DATAGRAM.size == 288 and FLOATS_OFFSET == 40
+#: The same layout as a numpy record, for reading many datagrams at once (``np.frombuffer``).
+DATAGRAM_DTYPE = np.dtype([("magic", "S4"), ("version", "<u2"), ("size", "<u2"), ("seq", "<u4"),
+                           ("flags", "<u2"), ("health", "u1"), ("n_used", "u1"),
+                           ("t_board_us", "<u8"), ("t_host_ns", "<u8"), ("t_send_ns", "<u8"),
+                           ("x", "<f8", (5,)), ("P", "<f8", (25,)), ("nis", "<f8")])
+assert DATAGRAM.size == 288 == DATAGRAM_DTYPE.itemsize and FLOATS_OFFSET == 40
 
 
 class StreamFormatError(PsnError, ValueError):

@@ -198,12 +198,15 @@ class RerunSink(Sink):
         self._backlog: collections.deque[tuple[bytes, int]] = collections.deque()  # (data, records)
         self._backlog_n = 0                     # records in the backlog
 
-    def _add(self, rec: bytearray, t: int) -> None:
-        """A record of the loop thread into the current write (sent when full or old)."""
+    def _add(self, t: int, part: bytes | bytearray, *more: bytes | bytearray) -> None:
+        """A record of the loop thread, given in parts, into the current write (sent when full
+        or old)."""
         ch = self._chunk
         if not ch:
             self._chunk_t0 = t
-        ch += rec
+        ch += part
+        for p in more:
+            ch += p
         self._chunk_n += 1
         if len(ch) > self._chunk_room or t - self._chunk_t0 >= WRITE_PERIOD_US:
             self._send_chunk()
@@ -357,22 +360,14 @@ class RerunSink(Sink):
             if wire is None:
                 wire = self._packer.pack(est, 0)
             t = est.t_board_us
-            ch = self._chunk
-            if not ch:
-                self._chunk_t0 = t
-            ch += self._est_head
-            ch += wire
-            if self._detail:
-                if detail is None:
-                    ch += self._light_tail
-                else:
-                    self._pack_detail(self._full_tail, 0, True, detail.loop_us, *detail.counts,
-                                      *detail.gain_idx, *detail.signal, *detail.h_pred,
-                                      *detail.innovation, *detail.status)
-                    ch += self._full_tail
-            self._chunk_n += 1
-            if len(ch) > self._chunk_room or t - self._chunk_t0 >= WRITE_PERIOD_US:
-                self._send_chunk()
+            if detail is None or not self._detail:
+                tail: bytes | bytearray = self._light_tail    # empty without detail
+            else:
+                tail = self._full_tail
+                self._pack_detail(tail, 0, True, detail.loop_us, *detail.counts,
+                                  *detail.gain_idx, *detail.signal, *detail.h_pred,
+                                  *detail.innovation, *detail.status)
+            self._add(t, self._est_head, wire, tail)
             self._last_t_us = t
             if self._pending_events:       # connect/handshake before any board time
                 self._flush_pending(t)
@@ -406,7 +401,7 @@ class RerunSink(Sink):
                 return
             self._last_truth_kk = kk
             self._trow.pack_into(self._tbuf, self._off, t, *x_true[:5])
-            self._add(self._tbuf, t)
+            self._add(t, self._tbuf)
             return
         self._q.append(("t", int(t_board_us), x_true))
 
@@ -510,7 +505,7 @@ class RerunSink(Sink):
             self._proc.close()
             rows = self._proc.rows_written
             if self._dropped:
-                log.warning("rerun: %d items were dropped in all (the logger process fell "
+                log.warning("rerun: %d records were dropped in all (the logger process fell "
                             "behind)", self._dropped)
         else:
             rows = self._rec.close()

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from psn_daemon.client import DATAGRAM
+from psn_daemon.client import DATAGRAM, DATAGRAM_DTYPE
 from psn_daemon.errors import PsnError
 from psn_daemon.estimation.ekf import GATED, OUT_OF_MODEL, USED
 
@@ -55,7 +55,7 @@ class DetailColumns:
     out_of_model: NDArray[np.bool_]
     gated: NDArray[np.bool_]
     loop_us: FloatArray
-    #: (N,) rows whose per-sensor fields are filled (the others carry only ``loop_us``)
+    #: (N,) rows whose step had a detail (the others are zeros and NaN, ``loop_us`` included)
     full: NDArray[np.bool_]
 
     @classmethod
@@ -178,10 +178,7 @@ def row_size(m: int, detail: bool) -> int:
 
 def row_dtype(m: int, detail: bool) -> np.dtype[Any]:
     """The numpy view of a row (same bytes, packed)."""
-    fields: list[Any] = [("magic", "S4"), ("version", "<u2"), ("size", "<u2"), ("seq", "<u4"),
-                         ("flags", "<u2"), ("health", "u1"), ("n_used", "u1"), ("t_us", "<u8"),
-                         ("t_host_ns", "<u8"), ("t_send_ns", "<u8"), ("x", "<f8", (5,)),
-                         ("P", "<f8", (25,)), ("nis", "<f8")]
+    fields: list[Any] = list(DATAGRAM_DTYPE.descr)
     if detail:
         fields += [("has_detail", "?"), ("loop_us", "<f8"), ("counts", "<i8", (m,)),
                    ("gain_idx", "<i8", (m,)), ("signal", "<f8", (m,)), ("h_pred", "<f8", (m,)),
@@ -201,7 +198,7 @@ def decode_rows(m: int, detail: bool, est: bytes, truth: bytes, ev_t_us: list[in
     if est:
         a = np.frombuffer(est, dtype=row_dtype(m, detail))
         n = len(a)
-        cols = EstimateColumns(t_us=a["t_us"].astype(np.int64), x=a["x"].copy(),
+        cols = EstimateColumns(t_us=a["t_board_us"].astype(np.int64), x=a["x"].copy(),
                                P=a["P"].reshape(n, 5, 5).copy(), nis=a["nis"].copy(),
                                n_used=a["n_used"].astype(np.int64),
                                health=a["health"].astype(np.int64),
