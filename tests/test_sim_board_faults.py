@@ -83,8 +83,9 @@ def test_stalls_are_silences_on_the_host_clock() -> None:
     # Real-time pacing: in fast mode the board keeps the pty full, so during a stall the host is
     # still draining that backlog and sees a silence shorter than the stall by the drain time
     # (~100 ms on a loaded CI machine). In real time the host keeps up: the silence is the stall.
-    scen = make_scenario(1.2, extra="faults: {stalls: [{at_s: 0.3, duration_ms: 300, buffered: false},"
-                                    " {at_s: 0.8, duration_ms: 200, buffered: true}]}\n")
+    # The stalls are long (400, 500 ms) because a loaded host alone has shown gaps of ~150 ms.
+    scen = make_scenario(2.0, extra="faults: {stalls: [{at_s: 0.3, duration_ms: 500, buffered: false},"
+                                    " {at_s: 1.2, duration_ms: 400, buffered: true}]}\n")
     with SimBoard(scen, fast=False) as board:
         host = Host(board.port)
         _start(host)
@@ -92,9 +93,10 @@ def test_stalls_are_silences_on_the_host_clock() -> None:
         host.close()
     t_host = np.array([t for t, f in host.frames if isinstance(f.msg, fp.Samples)])
     silences = np.sort(np.diff(t_host))[-2:]
-    assert silences[0] > 0.15 and silences[1] > 0.25
-    # Everything else arrives at the sweep rate: no third silence of stall length.
-    assert np.sort(np.diff(t_host))[-3] < 0.1
+    assert silences[0] > 0.35 and silences[1] > 0.45        # each stall, less 50 ms
+    # Everything else arrives at the sweep rate: no third silence of stall length (under half
+    # the shortest stall, as before).
+    assert np.sort(np.diff(t_host))[-3] < 0.2
 
 
 def test_unplug_raises_in_pyserial_and_replug_appears_at_the_link(tmp_path: Path) -> None:
