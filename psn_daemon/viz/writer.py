@@ -1,10 +1,11 @@
 """Turn batches of estimates into rerun rows: the one logging code behind the live sink, replay
 and the offline experiment writer.
 
-Input is columnar (numpy arrays of N samples): a batch's scalar entities go out in one
-``send_record_batch`` per time index (:class:`~psn_daemon.viz.scalar_columns.ScalarColumns`;
-rerun's fixed per-call overhead dominates), one chunk per entity. The gripper view is
-redrawn at ``geometry_rate_hz`` of *board* time, not per sample. All times are board time, µs,
+Input is columnar (numpy arrays of N samples): a batch's entities go out in one
+``send_record_batch`` per time index (:class:`~psn_daemon.viz.columns.EntityColumns`; rerun's
+fixed per-call overhead dominates), one chunk per entity: the scalars of every estimate, those
+of the rows with step detail, and the gripper view, which is redrawn at ``geometry_rate_hz`` of
+*board* time, not per sample. All times are board time, µs,
 stored on the ``board_time`` duration timeline (ns, exact). Lengths mm, signals mV; the state
 is ``[q1, q1_dot, q2, q2_dot, lambda]`` in the gripper frame G.
 
@@ -26,7 +27,7 @@ from psn_daemon.messages import EstimateFlag, Health
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.viz import geometry, style
 from psn_daemon.viz.batch import TRUTH_PERIOD_US, DetailColumns, EstimateColumns
-from psn_daemon.viz.scalar_columns import ScalarColumns
+from psn_daemon.viz.columns import EntityColumns
 
 log = logging.getLogger(__name__)
 
@@ -139,28 +140,28 @@ class RerunWriter:
         if n == 0:
             return
         rec = self.rec
-        cols = ScalarColumns(style.TIMELINE)
+        cols = EntityColumns(style.TIMELINE)
         x, P = est.x, est.P
         sig2 = 2.0 * np.sqrt(np.clip(np.diagonal(P, axis1=1, axis2=2), 0.0, None))  # (N, 5)
         for j, name in enumerate(STATE_NAMES):
-            cols.add(style.state_path(name),
+            cols.scalars(style.state_path(name),
                      np.column_stack([x[:, j], x[:, j] + sig2[:, j], x[:, j] - sig2[:, j]]))
         k = np.clip(est.n_used, 0, self.arr.m)
-        cols.add(style.NIS, np.column_stack([est.nis, self._chi2[k]]))
-        cols.add(style.TRACE_P, np.trace(P, axis1=1, axis2=2))
-        cols.add(style.N_USED, est.n_used)
-        cols.add(style.HEALTH, est.health)
+        cols.scalars(style.NIS, np.column_stack([est.nis, self._chi2[k]]))
+        cols.scalars(style.TRACE_P, np.trace(P, axis1=1, axis2=2))
+        cols.scalars(style.N_USED, est.n_used)
+        cols.scalars(style.HEALTH, est.health)
         cols.send(rec, est.t_us)
         if det is not None and det.full.any():
             # The per-sensor plots at the rows with full detail (detail_rate_hz + notable steps).
             f = det.full
-            sc = ScalarColumns(style.TIMELINE)
+            sc = EntityColumns(style.TIMELINE)
             for i, name in enumerate(self.arr.names):
-                sc.add(style.sensor_path(name), np.column_stack([det.signal[f, i], det.h_pred[f, i]]))
-            sc.add(style.COUNTS, det.counts[f])
-            sc.add(style.GAIN, det.gain_idx[f])
-            sc.add(style.INNOVATION, det.innovation[f])
-            sc.add(style.LOOP_US, det.loop_us[f])   # the longest step since the previous detail
+                sc.scalars(style.sensor_path(name), np.column_stack([det.signal[f, i], det.h_pred[f, i]]))
+            sc.scalars(style.COUNTS, det.counts[f])
+            sc.scalars(style.GAIN, det.gain_idx[f])
+            sc.scalars(style.INNOVATION, det.innovation[f])
+            sc.scalars(style.LOOP_US, det.loop_us[f])   # the longest step since the previous detail
             sc.send(rec, est.t_us[f])
         self._derive_events(est, det)
         self._write_geometry(est)
@@ -172,10 +173,10 @@ class RerunWriter:
         Also logs the innovations y − h."""
         if len(t_us) == 0:
             return
-        cols = ScalarColumns(style.TIMELINE)
+        cols = EntityColumns(style.TIMELINE)
         for i, name in enumerate(self.arr.names):
-            cols.add(style.sensor_path(name), np.column_stack([y[:, i], h_pred[:, i]]))
-        cols.add(style.INNOVATION, y - h_pred)
+            cols.scalars(style.sensor_path(name), np.column_stack([y[:, i], h_pred[:, i]]))
+        cols.scalars(style.INNOVATION, y - h_pred)
         cols.send(self.rec, t_us)
 
     def write_truth(self, t_us: IntArray, x_true: FloatArray) -> None:
@@ -187,17 +188,18 @@ class RerunWriter:
         # Truth is smooth: plotted at TRUTH_RATE_HZ at most (5 entities per batch saved for 4/5).
         keep = self._decimate(t_us // TRUTH_PERIOD_US, "_last_truth_series_k")
         if len(keep):
-            cols = ScalarColumns(style.TIMELINE)
+            cols = EntityColumns(style.TIMELINE)
             for j, name in enumerate(STATE_NAMES):
-                cols.add(style.truth_path(name), x_true[keep, j])
+                cols.scalars(style.truth_path(name), x_true[keep, j])
             cols.send(self.rec, t_us[keep])
         kk = t_us // self._geom_period_us
         idx = self._decimate(kk, "_last_truth_k")
         if len(idx):
             self._place(style.TRUTH, style.TRUTH_OUTLINE, style.TRUTH_CENTRE, style.TRUTH_RGB, 0.45,
                         35.0)   # thin, over the estimate's outline, so both stay visible
-            self.rec.send_columns(style.TRUTH, indexes=[_tc(t_us[idx])], columns=rr.Transform3D.columns(
-                translation=np.column_stack([x_true[idx, 0], x_true[idx, 2], np.zeros(len(idx))])))
+            tc = EntityColumns(style.TIMELINE)
+            tc.translations(style.TRUTH, x_true[idx][:, [0, 2]])
+            tc.send(self.rec, t_us[idx])
 
     def write_events(self, t_us: list[int], levels: list[str], texts: list[str]) -> None:
         """Text-log events at board times (µs), one send_columns."""
@@ -238,9 +240,10 @@ class RerunWriter:
                                                         draw_order=38.0), static=True)
 
     def _write_geometry(self, est: EstimateColumns) -> None:
-        """The gripper view at ``geometry_rate_hz`` of board time: for all of a batch's redraws
-        one ``send_columns`` per entity (a ``log`` per entity and redraw cost ~5x the CPU in
-        the logger process, which competes with the loop)."""
+        """The gripper view at ``geometry_rate_hz`` of board time: all of a batch's redraws, of
+        every entity, in one ``send_record_batch`` (a ``log`` per entity and redraw cost ~5x
+        the CPU of a ``send_columns`` per entity, and that ~2x this, in the logger process,
+        which competes with the loop)."""
         rec, arr = self.rec, self.arr
         kk = est.t_us // self._geom_period_us
         idx = self._decimate(kk, "_last_geom_k")
@@ -290,22 +293,25 @@ class RerunWriter:
             hits, ok = geometry.los_hits(arr, centres[r])
             hits_all.append(hits[ok])
             n_hits[r] = int(ok.sum())
-        tc = _tc(t)
-        rec.send_columns(style.EST, indexes=[tc], columns=rr.Transform3D.columns(
-            translation=np.column_stack([centres, np.zeros(n)])))
-        rec.send_columns(style.EST_COV, indexes=[tc], columns=rr.Transform3D.columns(mat3x3=mats))
-        if mag_rows:
-            rec.send_columns(style.EST_COV_MAG, indexes=[_tc(t[mag_rows])],
-                             columns=rr.Transform3D.columns(mat3x3=np.stack(mag_mats)))
+        g = EntityColumns(style.TIMELINE)         # the whole view in one call
+        g.translations(style.EST, centres)
+        g.mat3x3(style.EST_COV, mats)
         alpha_all = np.concatenate(strip_alpha)
-        segs = np.concatenate(strips)            # (S, 2, 2): one array, rerun's fast path
-        cols = np.column_stack([np.tile(style.EST_RGB, (len(alpha_all), 1)), alpha_all]).astype(np.uint8)
-        rec.send_columns(style.EST_TRAIL, indexes=[tc], columns=rr.LineStrips2D.columns(
-            strips=segs, colors=cols, radii=np.full(len(segs), 0.5)).partition(n_strips))
+        ns = len(alpha_all)
+        segs = np.concatenate(strips)            # (S, 2, 2)
+        g.segments(style.EST_TRAIL, segs, n_strips)
+        g.colors(style.EST_TRAIL, "LineStrips2D",
+                 np.column_stack([np.tile(style.EST_RGB, (ns, 1)), alpha_all]), n_strips)
+        g.radii(style.EST_TRAIL, "LineStrips2D", np.full(ns, 0.5), n_strips)
         pts = np.concatenate(hits_all) if hits_all else np.zeros((0, 2))
-        rec.send_columns(style.SENSOR_HITS, indexes=[tc], columns=rr.Points2D.columns(
-            positions=pts, colors=np.tile(style.SENSOR_RGB, (len(pts), 1)),
-            radii=np.full(len(pts), 1.2)).partition(n_hits))
+        g.points(style.SENSOR_HITS, pts, n_hits)
+        g.colors(style.SENSOR_HITS, "Points2D", np.tile(style.SENSOR_RGB, (len(pts), 1)), n_hits)
+        g.radii(style.SENSOR_HITS, "Points2D", np.full(len(pts), 1.2), n_hits)
+        g.send(rec, t)
+        if mag_rows:
+            mg = EntityColumns(style.TIMELINE)
+            mg.mat3x3(style.EST_COV_MAG, np.stack(mag_mats))
+            mg.send(rec, t[mag_rows])
 
     def _derive_events(self, est: EstimateColumns, det: DetailColumns | None) -> None:
         ts: list[int] = []
