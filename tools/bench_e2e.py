@@ -21,6 +21,12 @@ Targets (issue 6): zero drops, median added latency ≤ 150 µs, CPU ≤ 20 % of
 recorder) on, back to back with the plain one, and reports the daemon's loop p50/p99 (from
 its status socket), the e2e latency and the CPU of both.
 
+``--control`` (with ``--rerun``) adds a third phase, the control: rerun off, and a process that
+does nothing but burn the CPU share the rerun logger process used (measured in the rerun
+phase), with the logger's duty cycle (its batch period), scheduling (SCHED_IDLE) and CPU. On a
+machine whose cores slow each other down (a shared 2-vCPU VM) this shows how much of rerun's
+effect on the loop any work on the other CPU has, whatever the work.
+
 Usage::
 
     tools/bench_e2e.py                         # 1 kHz, 4 sensors, 60 s
@@ -30,6 +36,7 @@ Usage::
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun   # off/on alternated, medians compared
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun --rt 50   # the same at SCHED_FIFO, as
                                                # config/psn-daemon.service runs the daemon
+    tools/bench_e2e.py --duration 4 --rounds 8 --rerun --control # and the CPU-share control
     tools/bench_e2e.py --config my.yaml        # another 4-sensor config (e.g. another filter)
 """
 
@@ -116,6 +123,28 @@ def _role_reader(path: str, out: str) -> None:
     lens = np.array([len(d) for _, d in chunks], dtype=np.int64)
     np.savez(out, times=times, lens=lens, data=np.frombuffer(b"".join(d for _, d in chunks),
                                                              dtype=np.uint8))
+
+
+def _role_burner(share: float, period_s: float) -> None:
+    """The control's load: ``share`` of one CPU, burnt in one burst per ``period_s`` (as the
+    rerun logger process batches), SCHED_IDLE on the CPU the logger would be pinned to."""
+    from psn_daemon.config.rerun import logger_cpu_set
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    cpus = logger_cpu_set("auto", os.sched_getaffinity(0))
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    print("ready", flush=True)
+    k = 0
+    while not stop.is_set():
+        t_next = time.monotonic() + period_s
+        end = time.thread_time() + share * period_s
+        while time.thread_time() < end:
+            for i in range(100):
+                k += i * 3
+        stop.wait(max(0.0, t_next - time.monotonic()))
 
 
 # -- frame bookkeeping ------------------------------------------------------------------------
@@ -230,6 +259,22 @@ def proc_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def children_cpu_s(pid: int) -> float:
+    """utime + stime of the processes whose parent is ``pid`` (the daemon's rerun logger), s."""
+    total = 0.0
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
 def query_status(path: str, timeout_s: float = 2.0) -> dict[str, Any] | None:
     try:
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
@@ -267,6 +312,8 @@ class Result:
     cpu: float
     loop_p50_us: float | None
     loop_p99_us: float | None
+    #: CPU of the daemon's child processes (the rerun logger), fraction of one core
+    helpers_cpu: float = 0.0
 
     def lines(self) -> list[str]:
         loop = ("" if self.loop_p99_us is None else
@@ -288,7 +335,9 @@ class Result:
             f"   daemon read -> client receive (in-daemon + UDP): median {self.inproc_med_us:.1f} µs,"
             f" p99 {self.inproc_p99_us:.1f} µs",
             f"   daemon CPU: {100 * self.cpu:.1f} % of one core (target <= "
-            f"{100 * TARGET_CPU:g} %: {mark[2]})",
+            f"{100 * TARGET_CPU:g} %: {mark[2]})"
+            + (f"; its rerun logger process {100 * self.helpers_cpu:.1f} %" if self.helpers_cpu
+               else ""),
         ]
         if loop:
             out.append(loop)
@@ -314,7 +363,8 @@ def median_result(rs: list[Result]) -> Result:
 
 # -- one run ----------------------------------------------------------------------------------
 
-def round_spread(base: list[Result], other: list[Result]) -> str:
+def round_spread(base: list[Result], other: list[Result], names: tuple[str, str] = ("off", "on")
+                 ) -> str:
     """How the rounds agree: the loop p99 range of each phase over the rounds, and the ratio of
     each round's pair (round k of ``other`` over round k of ``base``, which ran back to back)."""
     b = [r.loop_p99_us for r in base if r.loop_p99_us]
@@ -324,9 +374,20 @@ def round_spread(base: list[Result], other: list[Result]) -> str:
     if not b or not o or not pairs:
         return "per-round loop p99: not available"
     ok = sum(r <= TARGET_SINK_P99 for r in pairs)
-    return (f"per-round loop p99: {min(b):.0f}-{max(b):.0f} µs off, {min(o):.0f}-{max(o):.0f} µs "
-            f"on; paired ratios median {float(np.median(pairs)):.3f}, range {min(pairs):.2f}-"
+    return (f"per-round loop p99: {min(b):.0f}-{max(b):.0f} µs {names[0]}, {min(o):.0f}-"
+            f"{max(o):.0f} µs {names[1]}; paired ratios median {float(np.median(pairs)):.3f}, "
+            f"range {min(pairs):.2f}-"
             f"{max(pairs):.2f}, {ok} of {len(pairs)} rounds within {TARGET_SINK_P99:.2f}")
+
+
+def batch_period_s(rerun_yaml: str) -> float:
+    """The rerun logger's batch period in the bench's rerun section (its default otherwise)."""
+    import yaml
+
+    from psn_daemon.config.rerun import RerunConfig
+
+    sec = (yaml.safe_load(rerun_yaml.replace("{tmp}", "/tmp")) or {}).get("rerun") or {}
+    return float(sec.get("batch_period_ms", RerunConfig.batch_period_ms)) * 1e-3
 
 
 def set_rt(pid: int, prio: int) -> None:
@@ -337,7 +398,9 @@ def set_rt(pid: int, prio: int) -> None:
 
 def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Path,
              extra_yaml: str = "", verbose: bool = False, rt: int = 0,
-             base_config: Path | None = None) -> Result:
+             base_config: Path | None = None, burn: tuple[float, float] | None = None) -> Result:
+    """One phase: board, daemon, client and baseline reader; ``burn`` = (share of a CPU,
+    period s) adds the control's load process."""
     from psn_daemon.sim.board import SimBoard
 
     me = [sys.executable, str(Path(__file__).resolve())]
@@ -365,6 +428,13 @@ def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Pat
         assert reader.stdout is not None
         if reader.stdout.readline().strip() != "ready":
             raise RuntimeError("the baseline reader did not start")
+        if burn is not None:
+            burner = subprocess.Popen([*me, "--_role", "burner", "--_out", f"{burn[0]}:{burn[1]}"],
+                                      stdout=subprocess.PIPE, text=True)
+            procs.append(burner)
+            assert burner.stdout is not None
+            if burner.stdout.readline().strip() != "ready":
+                raise RuntimeError("the control's load process did not start")
         board = SimBoard(scen, fast=False)
         tap = Tap(board, master)
         board.start()
@@ -382,9 +452,9 @@ def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Pat
                                    f"rerun with -v: {' '.join(cmd)}")
             time.sleep(0.05)
         time.sleep(WARMUP_S)
-        t0, cpu0 = time.monotonic_ns(), proc_cpu_s(daemon.pid)
+        t0, cpu0, hc0 = time.monotonic_ns(), proc_cpu_s(daemon.pid), children_cpu_s(daemon.pid)
         time.sleep(duration_s)
-        t1, cpu1 = time.monotonic_ns(), proc_cpu_s(daemon.pid)
+        t1, cpu1, hc1 = time.monotonic_ns(), proc_cpu_s(daemon.pid), children_cpu_s(daemon.pid)
         st = query_status(status)
         time.sleep(TAIL_S)
         board_stats = board.stats()
@@ -401,8 +471,9 @@ def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Pat
         for fd in (master, slave):
             if fd >= 0:
                 os.close(fd)
-    return analyse(label, sensors, rate_hz, tap, out_c, out_r, t0, t1, cpu1 - cpu0, st,
-                   board_stats)
+    res = analyse(label, sensors, rate_hz, tap, out_c, out_r, t0, t1, cpu1 - cpu0, st,
+                  board_stats)
+    return dataclasses.replace(res, helpers_cpu=(hc1 - hc0) / ((t1 - t0) * 1e-9))
 
 
 def analyse(label: str, sensors: int, rate_hz: int, tap: Tap, out_c: Path, out_r: Path,
@@ -458,6 +529,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="repeat the phases this often in rotating order and compare medians "
                          "(the loop's p99 comes from the status socket's last 4096 frames, so "
                          "use --duration 4 with --rounds)")
+    ap.add_argument("--control", action="store_true",
+                    help="with --rerun: add the control phase (rerun off, a process burning the "
+                         "CPU share the rerun logger used, on its CPU); see the module docstring")
     ap.add_argument("--record", action="store_true",
                     help="add a run with the MCAP recorder on, and compare")
     ap.add_argument("--rt", type=int, default=0, metavar="PRIO",
@@ -479,6 +553,12 @@ def main(argv: list[str] | None = None) -> int:
     if a._role == "reader":
         _role_reader(a._path, a._out)
         return 0
+    if a._role == "burner":
+        share, period = (float(v) for v in a._out.split(":"))
+        _role_burner(share, period)
+        return 0
+    if a.control and not a.rerun:
+        ap.error("--control compares with the rerun phase: add --rerun")
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING)
     set_rt(0, a.rt)  # this process: the simulated board's thread inherits it
     modes = [(4, 1000), (64, 500)] if a.all else [(64, 500)] if a.big else [(4, 1000)]
@@ -497,12 +577,26 @@ def main(argv: list[str] | None = None) -> int:
             if a.record:
                 phases.append((f"{m}x{r}Hz+record",
                                f"record:\n  enabled: true\n  path: {tmp}/{m}x{r}-{{index}}.mcap\n"))
+            control = f"{m}x{r}Hz+control"
+            if a.control:
+                phases.insert(2, (control, ""))
             runs: dict[str, list[Result]] = {label: [] for label, _ in phases}
             for k in range(a.rounds):
                 # Rotating order (A B, B A, ...): a drift in the machine's load hits all alike.
-                for label, extra in phases[k % len(phases):] + phases[:k % len(phases)]:
+                # The control runs after a rerun phase in the first round, and burns the median
+                # of the logger's CPU shares measured so far.
+                order = phases[k % len(phases):] + phases[:k % len(phases)]
+                if k == 0 or not runs[f"{m}x{r}Hz+rerun"]:
+                    order = phases
+                for label, extra in order:
+                    burn = None
+                    if label == control:
+                        share = float(np.median([x.helpers_cpu for x in runs[f"{m}x{r}Hz+rerun"]]))
+                        burn = (share, batch_period_s(a.rerun_yaml))
                     res = run_once(label, m, r, a.duration, tmp, extra, a.verbose, a.rt,
-                                   a.config.resolve() if a.config else None)
+                                   a.config.resolve() if a.config else None, burn)
+                    if burn is not None:
+                        res = dataclasses.replace(res, helpers_cpu=burn[0])
                     runs[label].append(res)
                     if a.rounds > 1:
                         res = dataclasses.replace(res, label=f"{label} round {k + 1}/{a.rounds}")
@@ -513,7 +607,12 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"\nmedians over {a.rounds} rounds of {a.duration:g} s:")
             for other in mode_results[1:]:
                 ratio = (other.loop_p99_us or math.nan) / (base.loop_p99_us or math.nan)
-                sinks_ok = sinks_ok and ratio <= TARGET_SINK_P99
+                if other.label == control:
+                    print(f"control: a process that only burns {100 * other.helpers_cpu:.1f} % of "
+                          "a CPU (the rerun logger's share, SCHED_IDLE, on the logger's CPU) with "
+                          "rerun off:")
+                else:
+                    sinks_ok = sinks_ok and ratio <= TARGET_SINK_P99
                 print(f"{other.label} vs {base.label}: daemon loop p99 {other.loop_p99_us:.1f} vs "
                       f"{base.loop_p99_us:.1f} µs (ratio {ratio:.3f}; target <= "
                       f"{TARGET_SINK_P99:.2f}: {'ok' if ratio <= TARGET_SINK_P99 else 'MISSED'}), "
@@ -522,7 +621,19 @@ def main(argv: list[str] | None = None) -> int:
                       f"{other.lat_p99_us:.1f} vs {base.lat_p99_us:.1f} µs; CPU "
                       f"{100 * other.cpu:.1f} vs {100 * base.cpu:.1f} %", flush=True)
                 if a.rounds > 1:
-                    print("   " + round_spread(runs[base.label], runs[other.label]), flush=True)
+                    names = ("off", "control" if other.label == control else "on")
+                    print("   " + round_spread(runs[base.label], runs[other.label], names),
+                          flush=True)
+            if a.control:
+                rr_ = next(x for x in mode_results if x.label == f"{m}x{r}Hz+rerun")
+                cc = next(x for x in mode_results if x.label == control)
+                print(f"rerun vs control: loop p99 ratio "
+                      f"{(rr_.loop_p99_us or math.nan) / (cc.loop_p99_us or math.nan):.3f}, p50 "
+                      f"ratio {(rr_.loop_p50_us or math.nan) / (cc.loop_p50_us or math.nan):.3f} "
+                      "(what rerun adds beyond its CPU share on the other CPU)", flush=True)
+                if a.rounds > 1:
+                    print("   " + round_spread(runs[control], runs[rr_.label], ("control", "rerun")),
+                          flush=True)
             results += mode_results
         load = os.getloadavg()
         print(f"scheduling: {'SCHED_FIFO ' + str(a.rt) if a.rt else 'normal (SCHED_OTHER)'}; "
