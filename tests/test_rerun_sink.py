@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import logging
 import os
 import shutil
 import signal
@@ -488,3 +489,26 @@ def test_busy_web_port_keeps_the_rest(tmp_path: Path, cfg: PsnConfig) -> None:
         assert any("web viewer" in p for p in sink.problems)
         feed(sink, make_run(cfg, 10))
         sink.close()
+
+
+def test_a_dead_logger_stops_the_sink_and_close_does_not_wait(tmp_path: Path, cfg: PsnConfig,
+                                                              caplog: pytest.LogCaptureFixture) -> None:
+    """The rows go into shared memory, which no system call reports as broken: the sink learns
+    of a killed logger process from its reply pipe, stops packing, logs it once, and closes
+    without waiting for a reader that is not there."""
+    sink = RerunSink(RerunConfig(rrd=str(tmp_path / "dead.rrd")), cfg, announce=lambda s: None)
+    sink.wait_ready()
+    run = make_run(cfg, 200)
+    feed(sink, run[:100])
+    os.kill(sink._proc.proc.pid, signal.SIGKILL)
+    deadline = time.monotonic() + 10
+    with caplog.at_level(logging.ERROR):
+        while not sink._closed and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert sink._closed
+    assert any("logger process has gone" in r.getMessage() for r in caplog.records)
+    t0 = time.perf_counter()
+    feed(sink, run[100:])                      # hooks return at once, nothing is queued
+    assert not sink._backlog
+    sink.close()
+    assert time.perf_counter() - t0 < 5.0

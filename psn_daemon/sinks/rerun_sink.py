@@ -3,14 +3,14 @@
 Hot path: :meth:`RerunSink.on_estimate` appends a row: the estimate's controller datagram (the
 bytes the stream sink has just sent, so an estimate is packed once per step; packed here when
 there is no stream) and, on steps with one, its step detail (``struct.Struct.pack_into``). The
-loop thread's records go to the pipe of the **rerun logger process**
-(:mod:`psn_daemon.viz.logger_proc`) in one non-blocking ``os.write`` per :data:`WRITE_BYTES`
-(<= ``PIPE_BUF``: atomic) or :data:`WRITE_PERIOD_US` of board time; events from any thread
-are written at once. There is no thread in the daemon's process: the batching (every
+loop thread's records go into a shared-memory ring (:class:`psn_daemon.viz.ring.ShmRing`: a
+``memcpy``, no system call) that the **rerun logger process** (:mod:`psn_daemon.viz.logger_proc`)
+empties every 10 ms; events from any thread go through its pipe (one non-blocking write each).
+There is no thread in the daemon's process: the batching (every
 ``batch_period_ms``, 50 ms by default) and every rerun call happen in the logger process,
 which reads the rows back as columns (``np.frombuffer``) and logs each batch in a few calls
 into the .rrd file and the gRPC server.
-So nothing of rerun ever holds the GIL the 1 kHz loop needs. While the pipe is full (the logger
+So nothing of rerun ever holds the GIL the 1 kHz loop needs. While the ring is full (the logger
 more than ~2 s behind) records wait in memory, up to :data:`MAX_BACKLOG`; beyond that they are
 dropped, counted and logged. :meth:`close` sends what is left and waits for the file's footer.
 
@@ -76,16 +76,11 @@ log = logging.getLogger(__name__)
 
 #: Offline mode writes every this many estimates.
 OFFLINE_BATCH = 200
-#: Live: records held in memory while the logger's pipe is full (with the 1 MiB pipe about 12 s
-#: at 1 kHz); beyond it they are dropped and counted.
+#: Live: records held in memory while the logger's ring (or, for events, its pipe) is full
+#: (about 20 s at 1 kHz beyond the ring's ~2 s); beyond it they are dropped and counted.
 MAX_BACKLOG = 20_000
-#: Live: queued writes moved on per write (a few µs each), faster than they arrive.
+#: Live: queued records moved on per call, faster than they arrive.
 FLUSH_PER_CALL = 32
-#: Live: records are collected into one write of at most this many bytes (POSIX's PIPE_BUF: a
-#: write this small goes into the pipe whole or not at all) ...
-WRITE_BYTES = 4096
-#: ... or of the rows of this much board time, µs (the logger batches every 20-50 ms anyway).
-WRITE_PERIOD_US = 10_000
 
 __all__ = ["RerunSink", "add_rerun_arguments", "add_rrd_argument", "create", "settings_from"]
 
@@ -149,6 +144,7 @@ class RerunSink(Sink):
             self._proc = LoggerProcess(settings, self.arr, rid, derive, scales)
             self._proc.on_problem = self.problems.append
             self._proc.on_ready = self._on_ready
+            self._proc.on_gone = self._on_gone
             try:
                 self._proc.start()
             except OSError as exc:
@@ -188,55 +184,60 @@ class RerunSink(Sink):
         self._off = HEAD.size
         self._geom_period_us = max(1, round(1e6 / self.settings.geometry_rate_hz))
         self._last_truth_kk: tuple[int, int] | None = None
-        # Records of the loop thread wait here for one write (WRITE_BYTES, WRITE_PERIOD_US).
-        self._chunk = bytearray()
-        self._chunk_n = 0
-        self._chunk_t0 = 0
-        self._chunk_room = max(0, WRITE_BYTES - self._rec_size)
-        self._events_lock = threading.Lock()   # events may come from other threads
-        self._wlock = threading.Lock()          # ... so writes and the backlog are serialised
-        self._backlog: collections.deque[tuple[bytes, int]] = collections.deque()  # (data, records)
+        self._ring = self._proc.ring
+        # The loop thread's records wait here while the ring is full (only that thread uses it).
+        self._backlog: collections.deque[bytes] = collections.deque()
         self._backlog_n = 0                     # records in the backlog
+        self._events_lock = threading.Lock()   # events may come from other threads
+        self._wlock = threading.Lock()          # ... so their writes and queue are serialised
+        self._ev_queue: collections.deque[bytes] = collections.deque()   # events the pipe refused
 
-    def _add(self, t: int, part: bytes | bytearray, *more: bytes | bytearray) -> None:
-        """A record of the loop thread, given in parts, into the current write (sent when full
-        or old)."""
-        ch = self._chunk
-        if not ch:
-            self._chunk_t0 = t
-        ch += part
-        for p in more:
-            ch += p
-        self._chunk_n += 1
-        if len(ch) > self._chunk_room or t - self._chunk_t0 >= WRITE_PERIOD_US:
-            self._send_chunk()
+    def _add(self, *parts: bytes | bytearray) -> None:
+        """A record of the loop thread, given in parts, into the ring (a copy; no system call).
+        While the ring is full, records queue in memory, up to :data:`MAX_BACKLOG`, and each
+        later call moves at most :data:`FLUSH_PER_CALL` of them on; beyond it they are dropped
+        (counted; logged at the 1st, 2nd, 4th, ... and every 1000th)."""
+        q = self._backlog
+        if not q and self._ring.put(*parts):
+            return
+        if self._backlog_n + len(self._ev_queue) >= MAX_BACKLOG:
+            self._drop()
+        else:
+            q.append(b"".join(parts))
+            self._backlog_n += 1
+        self._flush_backlog(FLUSH_PER_CALL)
 
-    def _send_chunk(self) -> None:
-        if self._chunk:
-            data, n = bytes(self._chunk), self._chunk_n
-            self._chunk.clear()
-            self._chunk_n = 0
-            self._write(data, n)
+    def _drop(self, n: int = 1) -> None:
+        d0 = self._dropped
+        self._dropped += n
+        if self._dropped.bit_length() > d0.bit_length() or self._dropped // 1000 > d0 // 1000:
+            log.warning("rerun: the logger process is behind (%d records queued); %d records "
+                        "dropped so far", self._backlog_n + len(self._ev_queue), self._dropped)
 
-    def _write(self, data: bytes, n: int = 1) -> None:
-        """``n`` whole records into the pipe (the hooks' only I/O). When the pipe is full (the
-        logger process starved or slow), they queue in memory, up to :data:`MAX_BACKLOG`
-        records, and each later write moves at most :data:`FLUSH_PER_CALL` queued writes on;
-        beyond it they are dropped (counted; logged at the 1st, 2nd, 4th, ... and every 1000th)."""
+    def _flush_backlog(self, most: int) -> bool:
+        """Move up to ``most`` queued records into the ring (loop thread); True when the queue is
+        empty."""
+        q, ring = self._backlog, self._ring
+        for _ in range(most):
+            if not q:
+                return True
+            if not ring.put(q[0]):
+                return False
+            q.popleft()
+            self._backlog_n -= 1
+        return not q
+
+    def _write(self, data: bytes) -> None:
+        """One event record into the pipe (any thread). When the pipe is full (the logger process
+        starved for long), events queue with the rows' limit."""
         with self._wlock:
-            q = self._backlog
+            q = self._ev_queue
             if q:
-                if self._backlog_n + n > MAX_BACKLOG:
-                    d0 = self._dropped
-                    self._dropped += n
-                    if (self._dropped).bit_length() > d0.bit_length() or \
-                            self._dropped // 1000 > d0 // 1000:
-                        log.warning("rerun: the logger process is behind (%d records queued); %d "
-                                    "records dropped so far", self._backlog_n, self._dropped)
+                if self._backlog_n + len(q) >= MAX_BACKLOG:
+                    self._drop()
                     return
-                q.append((data, n))
-                self._backlog_n += n
-                self._flush_backlog(FLUSH_PER_CALL)
+                q.append(data)
+                self._flush_events()
                 return
             try:
                 k = os.write(self._fd, data)    # <= PIPE_BUF bytes: all or nothing
@@ -246,32 +247,28 @@ class RerunSink(Sink):
                 self._gone(exc)
                 return
             if k < len(data):                   # (only a long event can be cut)
-                q.append((data[k:], n))
-                self._backlog_n += n
+                q.append(data[k:])
 
-    def _flush_backlog(self, most: int) -> bool:
-        """Move up to ``most`` queued writes into the pipe (under ``_wlock``); True when the
-        queue is empty."""
-        q = self._backlog
-        for _ in range(most):
-            if not q:
-                return True
-            head, n = q[0]
+    def _flush_events(self) -> bool:
+        """Move queued events into the pipe (under ``_wlock``); True when none is left."""
+        q = self._ev_queue
+        while q:
             try:
-                k = os.write(self._fd, head)
+                k = os.write(self._fd, q[0])
             except BlockingIOError:
                 return False
             except OSError as exc:
                 self._gone(exc)
                 q.clear()
-                self._backlog_n = 0
                 return True
-            if k < len(head):                   # a long record cut by a full pipe: the rest next
-                q[0] = (head[k:], n)
+            if k < len(q[0]):                   # a long record cut by a full pipe: the rest next
+                q[0] = q[0][k:]
                 return False
             q.popleft()
-            self._backlog_n -= n
-        return not q
+        return True
+
+    def _on_gone(self) -> None:
+        self._closed = True                     # nothing reads the ring any more
 
     def _gone(self, exc: OSError) -> None:
         self._closed = True
@@ -279,15 +276,17 @@ class RerunSink(Sink):
             self._proc.gone(exc)
 
     def _drain_backlog(self, timeout_s: float = 5.0) -> None:
-        """At close: wait until every queued record is in the pipe (the child is reading)."""
+        """At close: wait until every queued record is in the ring or the pipe (the child is
+        reading)."""
         end = time.monotonic() + timeout_s
         while True:
             with self._wlock:
-                if self._flush_backlog(10_000):
-                    return
+                done = self._flush_backlog(MAX_BACKLOG) & self._flush_events()
+            if done:
+                return
             if time.monotonic() > end:
                 log.error("rerun: %d queued records not delivered at close (the logger process "
-                          "does not read)", self._backlog_n)
+                          "does not read)", self._backlog_n + len(self._ev_queue))
                 return
             time.sleep(0.01)
 
@@ -367,7 +366,7 @@ class RerunSink(Sink):
                 self._pack_detail(tail, 0, True, detail.loop_us, *detail.counts,
                                   *detail.gain_idx, *detail.signal, *detail.h_pred,
                                   *detail.innovation, *detail.status)
-            self._add(t, self._est_head, wire, tail)
+            self._add(self._est_head, wire, tail)
             self._last_t_us = t
             if self._pending_events:       # connect/handshake before any board time
                 self._flush_pending(t)
@@ -401,7 +400,7 @@ class RerunSink(Sink):
                 return
             self._last_truth_kk = kk
             self._trow.pack_into(self._tbuf, self._off, t, *x_true[:5])
-            self._add(t, self._tbuf)
+            self._add(self._tbuf)
             return
         self._q.append(("t", int(t_board_us), x_true))
 
@@ -472,7 +471,7 @@ class RerunSink(Sink):
 
     @property
     def queued(self) -> int:
-        """Offline: items not written yet (live items are in the pipe at once)."""
+        """Offline: items not written yet (live items are in the ring at once)."""
         return len(self._q)
 
     def close(self) -> None:
@@ -488,9 +487,7 @@ class RerunSink(Sink):
             self._rec = None
             return
         self._drain()        # offline mode
-        if self._proc is not None:
-            self._send_chunk()
-        if self._proc is not None and self._backlog:
+        if self._proc is not None and not self._proc.dead and (self._backlog or self._ev_queue):
             self._drain_backlog()   # before anything else goes into the pipe
         if self._pending_events:
             ev, self._pending_events = self._pending_events, []

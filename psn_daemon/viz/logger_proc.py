@@ -6,17 +6,20 @@ holds the GIL for milliseconds at a time, and a thread in the daemon would make 
 wait for it (measured with tools/bench_e2e.py: e2e median 0.6 → 6 ms with a logger thread).
 In its own process it has its own GIL.
 
-Why no feeder thread in the daemon: the loop's hook packs each row and writes ~8 of them at a
-time into the pipe (one non-blocking ``os.write`` of <= ``PIPE_BUF`` bytes: atomic, never
-blocks; while the pipe is full they wait in a bounded backlog, beyond it they are dropped and
-counted: :mod:`psn_daemon.sinks.rerun_sink`). A feeder thread that shipped blocks every 50 ms held the
-GIL for tens of µs each time, and whenever the OS preempted it there, the loop waited for it
-(README.md § Live inspection in rerun, "How it stays off the hot path"). The batching happens
-here instead: a reader thread collects the records, and every
-``batch_period_ms`` the main thread turns what arrived into columns
-(:func:`psn_daemon.viz.batch.decode_rows`) and logs them in a few calls.
+Why no feeder thread in the daemon: the loop's hook packs each row into a shared-memory ring
+(:class:`psn_daemon.viz.ring.ShmRing`: a ``memcpy``, no system call; while the ring is full rows
+wait in a bounded backlog, beyond it they are dropped and counted:
+:mod:`psn_daemon.sinks.rerun_sink`). A feeder thread that shipped blocks every 50 ms held the
+GIL for tens of µs each time, and whenever the OS preempted it there, the loop waited for it;
+a pipe write of the rows cost the loop ~9 µs at the median, ~60 µs at worst (README.md § Live
+inspection in rerun, "How it stays off the hot path"). The batching happens here instead: a
+reader thread collects the records every :data:`READ_PAUSE_S`, and every ``batch_period_ms``
+the main thread turns what arrived into columns (:func:`psn_daemon.viz.batch.decode_rows`)
+and logs them in a few calls.
 
-Parent → child, records of a 5-byte header ``<BI`` (kind, payload length) and the payload:
+Parent → child, records of a 5-byte header ``<BI`` (kind, payload length) and the payload, in
+the ring (the loop's ``EST`` and ``TRUTH`` rows) or the pipe (events and objects, from any
+thread):
 ``EST`` (one estimate row: its controller datagram, then its step detail;
 :func:`psn_daemon.viz.batch.row_dtype`), ``TRUTH`` (one
 :data:`~psn_daemon.viz.batch.TRUTH_FORMAT` row), ``EVENT`` (``<qB`` board µs and level index,
@@ -58,8 +61,11 @@ MAX_EVENT_TEXT = 3000
 #: 1 MiB by default): ~2 s of rows at 1 kHz while the child starts up or lags
 PIPE_SIZE = 1 << 20
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
-#: the child's reader thread sleeps this long after each read, s
+#: the child's reader thread collects the ring's rows (and waits for the pipe) this often, s
 READ_PAUSE_S = 0.01
+#: the ring's data bytes: ~2 s of rows at 1 kHz (4 sensors with detail) while the child starts
+#: up or lags, before rows wait in the sink's backlog
+RING_BYTES = 1 << 20
 
 
 def send_frame(fd: int, obj: Any) -> None:
@@ -132,8 +138,13 @@ class LoggerProcess:
         self._ready = threading.Event()
         self.on_problem: Any = lambda text: None
         self.on_ready: Any = lambda info: None
-        #: the non-blocking write end the hooks write rows to (after :meth:`start`)
+        #: called (once, in whatever thread) when the child has gone: the sink stops writing
+        self.on_gone: Any = lambda: None
+        self._finished = False
+        #: the non-blocking write end of the pipe events and objects go to (after :meth:`start`)
         self.fd = -1
+        #: the ring the loop's rows go to (after :meth:`start`)
+        self.ring: Any = None
 
     def start(self) -> None:
         c_in_r, p_out_w = os.pipe()      # parent -> child
@@ -143,14 +154,29 @@ class LoggerProcess:
         os.set_blocking(p_out_w, False)
         env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")}
         cpus = self._cpus()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "psn_daemon.viz.logger_proc", str(c_in_r), str(c_out_w),
-             str(logging.getLogger().getEffectiveLevel()),
-             ",".join(map(str, sorted(cpus))) if cpus else "-"],
-            pass_fds=(c_in_r, c_out_w), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-            env=env)
+        from psn_daemon.viz.ring import ShmRing
+
+        try:
+            ring = ShmRing.create(RING_BYTES)
+        except OSError:
+            for fd in (c_in_r, p_out_w, p_in_r, c_out_w):
+                os.close(fd)
+            raise
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "psn_daemon.viz.logger_proc", str(c_in_r), str(c_out_w),
+                 str(logging.getLogger().getEffectiveLevel()),
+                 ",".join(map(str, sorted(cpus))) if cpus else "-", str(ring.fd), str(RING_BYTES)],
+                pass_fds=(c_in_r, c_out_w, ring.fd), stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL, env=env)
+        except OSError:
+            ring.close()
+            for fd in (c_in_r, p_out_w, p_in_r, c_out_w):
+                os.close(fd)
+            raise
         os.close(c_in_r)
         os.close(c_out_w)
+        self.ring = ring
         self.fd, self._r = p_out_w, p_in_r
         self.send(("open", *self._args))
         self._reader = threading.Thread(target=self._read_replies, name="rerun-logger-replies",
@@ -195,6 +221,10 @@ class LoggerProcess:
                 self.on_problem(msg[1])
             elif msg[0] == "closed":
                 self.rows_written = int(msg[1])
+                self._finished = True
+        if self._ready.is_set() and not self._finished:
+            # The child's output ended without "closed": it has exited (killed, crashed).
+            self.gone(OSError(f"exit code {self.proc.wait()}"))
         if not self._ready.is_set():
             self.dead = True
             log.error("rerun: the logger process exited before it was ready (code %s)",
@@ -207,6 +237,7 @@ class LoggerProcess:
         if not self.dead:
             self.dead = True
             log.error("rerun: the logger process has gone (%s); rerun output stops here", exc)
+            self.on_gone()
 
     def send(self, obj: Any, timeout_s: float = 30.0) -> bool:
         """Ship an object (open, a Batch, close), waiting for room in the pipe (not for the
@@ -228,7 +259,7 @@ class LoggerProcess:
         stops it after 10 s)."""
         if not self.dead:
             self.send(("close",), timeout_s=5.0)
-        os.close(self.fd)
+        os.close(self.fd)       # the child's end of input: it takes the rest of the ring
         try:
             self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
@@ -237,14 +268,18 @@ class LoggerProcess:
             return
         self._reader.join(timeout=5.0)
         os.close(self._r)
+        self.ring.close()
 
 
 class _Inbox:
-    """The child's reader thread: splits the input into records and collects them until the
-    main thread takes them (:meth:`take`)."""
+    """The child's reader thread: every :data:`READ_PAUSE_S` (or as soon as the pipe has
+    something) it takes the ring's rows and the pipe's records, splits them into records and
+    collects them until the main thread takes them (:meth:`take`). At ``close`` or the end of
+    the pipe it takes the whole ring (the parent filled it before that)."""
 
-    def __init__(self, fd: int) -> None:
+    def __init__(self, fd: int, ring: Any = None) -> None:
         self.fd = fd
+        self.ring = ring
         self.lock = threading.Lock()
         self.arrived = threading.Condition(self.lock)
         self.objects: list[Any] = []
@@ -258,33 +293,46 @@ class _Inbox:
 
     def _run(self) -> None:
         buf = bytearray()
-        hs = HEAD.size
         while True:
-            try:
-                chunk = os.read(self.fd, 1 << 20)
-            except OSError:
-                chunk = b""
-            if not chunk:
-                break
+            # Waiting in select, not read: the loop's rows are in the ring, and the pipe's rare
+            # records (events, objects) need no prompter reading than this.
+            ready = select.select([self.fd], [], [], READ_PAUSE_S)[0]
+            chunk = b""
+            if ready:
+                try:
+                    chunk = os.read(self.fd, 1 << 20)
+                except OSError:
+                    chunk = b""
+                if not chunk:
+                    break
             buf += chunk
-            pos = 0
             with self.lock:
-                while len(buf) - pos >= hs:
-                    kind, n = HEAD.unpack_from(buf, pos)
-                    if len(buf) - pos - hs < n:
-                        break
-                    body = bytes(buf[pos + hs:pos + hs + n])
-                    pos += hs + n
-                    self._add(kind, body)
+                pos = self._split(buf)
+                closing = any(o[0] == "close" for o in self.objects)
+                if self.ring is not None:
+                    rows = self.ring.take_all() if closing else self.ring.take()
+                    if self._split(rows) < len(rows):   # the ring holds whole records only
+                        self.bad_records += 1
                 self.arrived.notify_all()
             del buf[:pos]
-            # Read in bursts: rows wait in the pipe meanwhile, and a reader blocked in read()
-            # would be woken by each of the loop's writes (2000 wake-ups a second, each also
-            # costing the loop's write a wake-up).
-            time.sleep(READ_PAUSE_S)
         with self.lock:
+            if self.ring is not None:
+                self._split(self.ring.take_all())
             self.ended = True
             self.arrived.notify_all()
+
+    def _split(self, buf: bytes | bytearray) -> int:
+        """Collect the whole records at the start of ``buf`` (under the lock); returns the bytes
+        used."""
+        hs = HEAD.size
+        pos = 0
+        while len(buf) - pos >= hs:
+            kind, n = HEAD.unpack_from(buf, pos)
+            if len(buf) - pos - hs < n:
+                break
+            self._add(kind, bytes(buf[pos + hs:pos + hs + n]))
+            pos += hs + n
+        return pos
 
     def _add(self, kind: int, body: bytes) -> None:
         if kind == EST:
@@ -340,13 +388,17 @@ def _background(cpus: set[int] | None) -> str | None:
     return problem
 
 
-def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None) -> int:
+def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None,
+               ring_fd: int = -1, ring_bytes: int = 0) -> int:
     """The logger process: open the recording; every batch period, log what arrived; finish the
     file at ``close`` or at the end of input."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
     problem = _background(cpus)
-    inbox = _Inbox(in_fd)       # reading from the first moment: the pipe never fills at start-up
+    from psn_daemon.viz.ring import ShmRing
+
+    ring = ShmRing(ring_fd, ring_bytes) if ring_fd >= 0 else None
+    inbox = _Inbox(in_fd, ring)  # reading from the first moment: the ring fills only if it lags
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if problem:
         log.warning("rerun: %s; it runs unpinned", problem)
@@ -401,4 +453,5 @@ def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None
 
 if __name__ == "__main__":
     sys.exit(child_main(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]),
-                        None if sys.argv[4] == "-" else {int(c) for c in sys.argv[4].split(",")}))
+                        None if sys.argv[4] == "-" else {int(c) for c in sys.argv[4].split(",")},
+                        int(sys.argv[5]), int(sys.argv[6])))
