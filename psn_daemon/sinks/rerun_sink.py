@@ -185,6 +185,7 @@ class RerunSink(Sink):
         self._geom_period_us = max(1, round(1e6 / self.settings.geometry_rate_hz))
         self._last_truth_kk: tuple[int, int] | None = None
         self._ring = self._proc.ring
+        self._put = self._ring.put              # the hooks' fast path (one bound call)
         # The loop thread's records wait here while the ring is full (only that thread uses it).
         self._backlog: collections.deque[bytes] = collections.deque()
         self._backlog_n = 0                     # records in the backlog
@@ -192,13 +193,14 @@ class RerunSink(Sink):
         self._wlock = threading.Lock()          # ... so their writes and queue are serialised
         self._ev_queue: collections.deque[bytes] = collections.deque()   # events the pipe refused
 
-    def _add(self, *parts: bytes | bytearray) -> None:
-        """A record of the loop thread, given in parts, into the ring (a copy; no system call).
-        While the ring is full, records queue in memory, up to :data:`MAX_BACKLOG`, and each
-        later call moves at most :data:`FLUSH_PER_CALL` of them on; beyond it they are dropped
-        (counted; logged at the 1st, 2nd, 4th, ... and every 1000th)."""
+    def _queue(self, *parts: bytes | bytearray) -> None:
+        """A record of the loop thread, given in parts, that did not go into the ring (a copy;
+        no system call) at once: the hooks call this when the ring was full or records are
+        already queued. They queue in memory, up to :data:`MAX_BACKLOG`, and each later call
+        moves at most :data:`FLUSH_PER_CALL` of them on; beyond it they are dropped (counted;
+        logged at the 1st, 2nd, 4th, ... and every 1000th)."""
         q = self._backlog
-        if not q and self._ring.put(*parts):
+        if not q and self._put(*parts):
             return
         if self._backlog_n + len(self._ev_queue) >= MAX_BACKLOG:
             self._drop()
@@ -366,7 +368,8 @@ class RerunSink(Sink):
                 self._pack_detail(tail, 0, True, detail.loop_us, *detail.counts,
                                   *detail.gain_idx, *detail.signal, *detail.h_pred,
                                   *detail.innovation, *detail.status)
-            self._add(self._est_head, wire, tail)
+            if self._backlog or not self._put(self._est_head, wire, tail):
+                self._queue(self._est_head, wire, tail)
             self._last_t_us = t
             if self._pending_events:       # connect/handshake before any board time
                 self._flush_pending(t)
@@ -400,7 +403,8 @@ class RerunSink(Sink):
                 return
             self._last_truth_kk = kk
             self._trow.pack_into(self._tbuf, self._off, t, *x_true[:5])
-            self._add(self._tbuf)
+            if self._backlog or not self._put(self._tbuf):
+                self._queue(self._tbuf)
             return
         self._q.append(("t", int(t_board_us), x_true))
 

@@ -26,6 +26,7 @@ import os
 import struct
 
 _U64 = struct.Struct("<Q")
+_get, _put = _U64.unpack_from, _U64.pack_into
 HEADER = 64
 
 
@@ -69,25 +70,23 @@ class ShmRing:
     def put(self, *parts: bytes | bytearray) -> bool:
         """Append the concatenation of ``parts`` (one record) whole, or nothing (False) when it
         does not fit."""
-        n = sum(len(p) for p in parts)
-        if n > self.free():
+        # One join and one slice assignment: fewer bytecodes than a copy per part, which is
+        # what counts in the 1 kHz loop, where this code runs cache-cold.
+        data = b"".join(parts)
+        n = len(data)
+        head, cap = self._head, self.capacity
+        if n > cap - (head - _get(self._m, 8)[0]):
             return False
-        cap, data = self.capacity, self._data
-        pos = self._head % cap
-        for p in parts:
-            k = len(p)
-            if pos + k <= cap:
-                data[pos:pos + k] = p
-                pos += k
-            else:                               # wraps around the end
-                first = cap - pos
-                data[pos:cap] = p[:first]
-                data[:k - first] = p[first:]
-                pos = k - first
-            if pos == cap:
-                pos = 0
-        self._head += n
-        _U64.pack_into(self._m, 0, self._head)   # after the data: what makes it visible
+        pos = head % cap
+        end = pos + n
+        if end <= cap:
+            self._m[HEADER + pos:HEADER + end] = data
+        else:                                   # wraps around the end
+            first = cap - pos
+            self._m[HEADER + pos:HEADER + cap] = data[:first]
+            self._m[HEADER:HEADER + n - first] = data[first:]
+        self._head = head + n
+        _put(self._m, 0, head + n)              # after the data: what makes it visible
         return True
 
     # -- consumer ------------------------------------------------------------------------------
