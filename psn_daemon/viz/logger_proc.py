@@ -58,7 +58,7 @@ LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
 #: longest event text sent (bytes of UTF-8), so that an event record stays one atomic write
 MAX_EVENT_TEXT = 3000
 #: pipe capacity asked for (Linux caps unprivileged processes at /proc/sys/fs/pipe-max-size,
-#: 1 MiB by default): ~2 s of rows at 1 kHz while the child starts up or lags
+#: 1 MiB by default): room for events while the child starts up or lags, and for the objects
 PIPE_SIZE = 1 << 20
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
 #: the child's reader thread collects the ring's rows (and waits for the pipe) this often, s
