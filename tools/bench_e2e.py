@@ -37,6 +37,7 @@ Usage::
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun --rt 50   # the same at SCHED_FIFO, as
                                                # config/psn-daemon.service runs the daemon
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun --control # and the CPU-share control
+    tools/bench_e2e.py --duration 4 --rounds 8 --rerun --control memory   # memory-bound control
     tools/bench_e2e.py --config my.yaml        # another 4-sensor config (e.g. another filter)
 """
 
@@ -125,9 +126,11 @@ def _role_reader(path: str, out: str) -> None:
                                                              dtype=np.uint8))
 
 
-def _role_burner(share: float, period_s: float) -> None:
+def _role_burner(share: float, period_s: float, kind: str = "python") -> None:
     """The control's load: ``share`` of one CPU, burnt in one burst per ``period_s`` (as the
-    rerun logger process batches), SCHED_IDLE on the CPU the logger would be pinned to."""
+    rerun logger process batches), SCHED_IDLE on the CPU the logger would be pinned to.
+    ``kind``: ``python`` (interpreter arithmetic: CPU only) or ``memory`` (a numpy multiply
+    over 16 MiB, far beyond the L2 cache: CPU and memory traffic)."""
     from psn_daemon.config.rerun import logger_cpu_set
 
     stop = threading.Event()
@@ -136,14 +139,20 @@ def _role_burner(share: float, period_s: float) -> None:
     if cpus:
         os.sched_setaffinity(0, cpus)
     os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    big = np.ones(2 << 20) if kind == "memory" else None
     print("ready", flush=True)
     k = 0
     while not stop.is_set():
         t_next = time.monotonic() + period_s
         end = time.thread_time() + share * period_s
         while time.thread_time() < end:
-            for i in range(100):
-                k += i * 3
+            if big is not None:
+                part = big[(k % 16) << 17:((k % 16) + 1) << 17]   # 1 MiB at a time
+                part *= 1.0000001
+                k += 1
+            else:
+                for i in range(100):
+                    k += i * 3
         stop.wait(max(0.0, t_next - time.monotonic()))
 
 
@@ -398,9 +407,10 @@ def set_rt(pid: int, prio: int) -> None:
 
 def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Path,
              extra_yaml: str = "", verbose: bool = False, rt: int = 0,
-             base_config: Path | None = None, burn: tuple[float, float] | None = None) -> Result:
+             base_config: Path | None = None, burn: tuple[float, float, str] | None = None
+             ) -> Result:
     """One phase: board, daemon, client and baseline reader; ``burn`` = (share of a CPU,
-    period s) adds the control's load process."""
+    period s, kind) adds the control's load process."""
     from psn_daemon.sim.board import SimBoard
 
     me = [sys.executable, str(Path(__file__).resolve())]
@@ -429,7 +439,8 @@ def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Pat
         if reader.stdout.readline().strip() != "ready":
             raise RuntimeError("the baseline reader did not start")
         if burn is not None:
-            burner = subprocess.Popen([*me, "--_role", "burner", "--_out", f"{burn[0]}:{burn[1]}"],
+            burner = subprocess.Popen([*me, "--_role", "burner", "--_out",
+                                       f"{burn[0]}:{burn[1]}:{burn[2]}"],
                                       stdout=subprocess.PIPE, text=True)
             procs.append(burner)
             assert burner.stdout is not None
@@ -529,9 +540,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="repeat the phases this often in rotating order and compare medians "
                          "(the loop's p99 comes from the status socket's last 4096 frames, so "
                          "use --duration 4 with --rounds)")
-    ap.add_argument("--control", action="store_true",
+    ap.add_argument("--control", nargs="?", const="python", choices=("python", "memory"),
+                    default=None,
                     help="with --rerun: add the control phase (rerun off, a process burning the "
-                         "CPU share the rerun logger used, on its CPU); see the module docstring")
+                         "CPU share the rerun logger used, on its CPU): in pure Python (default) "
+                         "or in a memory-bound numpy loop; see the module docstring")
     ap.add_argument("--record", action="store_true",
                     help="add a run with the MCAP recorder on, and compare")
     ap.add_argument("--rt", type=int, default=0, metavar="PRIO",
@@ -554,8 +567,8 @@ def main(argv: list[str] | None = None) -> int:
         _role_reader(a._path, a._out)
         return 0
     if a._role == "burner":
-        share, period = (float(v) for v in a._out.split(":"))
-        _role_burner(share, period)
+        share, period, kind = a._out.split(":")
+        _role_burner(float(share), float(period), kind)
         return 0
     if a.control and not a.rerun:
         ap.error("--control compares with the rerun phase: add --rerun")
@@ -592,7 +605,7 @@ def main(argv: list[str] | None = None) -> int:
                     burn = None
                     if label == control:
                         share = float(np.median([x.helpers_cpu for x in runs[f"{m}x{r}Hz+rerun"]]))
-                        burn = (share, batch_period_s(a.rerun_yaml))
+                        burn = (share, batch_period_s(a.rerun_yaml), a.control)
                     res = run_once(label, m, r, a.duration, tmp, extra, a.verbose, a.rt,
                                    a.config.resolve() if a.config else None, burn)
                     if burn is not None:
@@ -609,8 +622,8 @@ def main(argv: list[str] | None = None) -> int:
                 ratio = (other.loop_p99_us or math.nan) / (base.loop_p99_us or math.nan)
                 if other.label == control:
                     print(f"control: a process that only burns {100 * other.helpers_cpu:.1f} % of "
-                          "a CPU (the rerun logger's share, SCHED_IDLE, on the logger's CPU) with "
-                          "rerun off:")
+                          f"a CPU ({a.control}; the rerun logger's share, SCHED_IDLE, on the "
+                          "logger's CPU) with rerun off:")
                 else:
                     sinks_ok = sinks_ok and ratio <= TARGET_SINK_P99
                 print(f"{other.label} vs {base.label}: daemon loop p99 {other.loop_p99_us:.1f} vs "
