@@ -261,11 +261,19 @@ board:
     return p
 
 
+def _stat(pid: int | str) -> list[str]:
+    """The fields of ``/proc/<pid>/stat`` after the command name (state first)."""
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rsplit(")", 1)[1].split()
+
+
+def _cpu_s(fields: list[str]) -> float:
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def proc_cpu_s(pid: int) -> float:
     """utime + stime of a process, s."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return _cpu_s(_stat(pid))
 
 
 def children_cpu_s(pid: int) -> float:
@@ -275,12 +283,11 @@ def children_cpu_s(pid: int) -> float:
         if not d.isdigit():
             continue
         try:
-            with open(f"/proc/{d}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
+            fields = _stat(d)
         except OSError:
             continue
         if int(fields[1]) == pid:
-            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+            total += _cpu_s(fields)
     return total
 
 
@@ -323,6 +330,8 @@ class Result:
     loop_p99_us: float | None
     #: CPU of the daemon's child processes (the rerun logger), fraction of one core
     helpers_cpu: float = 0.0
+    #: the control's load process: the CPU share it was told to burn (0: no control load)
+    control_cpu: float = 0.0
 
     def lines(self) -> list[str]:
         loop = ("" if self.loop_p99_us is None else
@@ -346,6 +355,8 @@ class Result:
             f"   daemon CPU: {100 * self.cpu:.1f} % of one core (target <= "
             f"{100 * TARGET_CPU:g} %: {mark[2]})"
             + (f"; its rerun logger process {100 * self.helpers_cpu:.1f} %" if self.helpers_cpu
+               else "")
+            + (f"; control load burning {100 * self.control_cpu:.1f} %" if self.control_cpu
                else ""),
         ]
         if loop:
@@ -609,7 +620,7 @@ def main(argv: list[str] | None = None) -> int:
                     res = run_once(label, m, r, a.duration, tmp, extra, a.verbose, a.rt,
                                    a.config.resolve() if a.config else None, burn)
                     if burn is not None:
-                        res = dataclasses.replace(res, helpers_cpu=burn[0])
+                        res = dataclasses.replace(res, control_cpu=burn[0])
                     runs[label].append(res)
                     if a.rounds > 1:
                         res = dataclasses.replace(res, label=f"{label} round {k + 1}/{a.rounds}")
@@ -621,7 +632,7 @@ def main(argv: list[str] | None = None) -> int:
             for other in mode_results[1:]:
                 ratio = (other.loop_p99_us or math.nan) / (base.loop_p99_us or math.nan)
                 if other.label == control:
-                    print(f"control: a process that only burns {100 * other.helpers_cpu:.1f} % of "
+                    print(f"control: a process that only burns {100 * other.control_cpu:.1f} % of "
                           f"a CPU ({a.control}; the rerun logger's share, SCHED_IDLE, on the "
                           "logger's CPU) with rerun off:")
                 else:

@@ -170,7 +170,6 @@ class RerunSink(Sink):
         m = self.arr.m
         size = row_size(m, self._detail)
         self._est_head = HEAD.pack(EST, size)
-        self._rec_size = HEAD.size + size
         tail = bytearray(size - DATAGRAM.size)
         if self._detail:
             struct.pack_into(detail_format(m), tail, 0, False, math.nan, *([0] * (2 * m)),
@@ -209,9 +208,9 @@ class RerunSink(Sink):
             self._backlog_n += 1
         self._flush_backlog(FLUSH_PER_CALL)
 
-    def _drop(self, n: int = 1) -> None:
+    def _drop(self) -> None:
         d0 = self._dropped
-        self._dropped += n
+        self._dropped += 1
         if self._dropped.bit_length() > d0.bit_length() or self._dropped // 1000 > d0 // 1000:
             log.warning("rerun: the logger process is behind (%d records queued); %d records "
                         "dropped so far", self._backlog_n + len(self._ev_queue), self._dropped)

@@ -156,13 +156,9 @@ class LoggerProcess:
         cpus = self._cpus()
         from psn_daemon.viz.ring import ShmRing
 
+        ring = None
         try:
             ring = ShmRing.create(RING_BYTES)
-        except OSError:
-            for fd in (c_in_r, p_out_w, p_in_r, c_out_w):
-                os.close(fd)
-            raise
-        try:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "psn_daemon.viz.logger_proc", str(c_in_r), str(c_out_w),
                  str(logging.getLogger().getEffectiveLevel()),
@@ -170,7 +166,8 @@ class LoggerProcess:
                 pass_fds=(c_in_r, c_out_w, ring.fd), stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL, env=env)
         except OSError:
-            ring.close()
+            if ring is not None:
+                ring.close()
             for fd in (c_in_r, p_out_w, p_in_r, c_out_w):
                 os.close(fd)
             raise
@@ -277,7 +274,7 @@ class _Inbox:
     collects them until the main thread takes them (:meth:`take`). At ``close`` or the end of
     the pipe it takes the whole ring (the parent filled it before that)."""
 
-    def __init__(self, fd: int, ring: Any = None) -> None:
+    def __init__(self, fd: int, ring: Any) -> None:
         self.fd = fd
         self.ring = ring
         self.lock = threading.Lock()
@@ -309,15 +306,13 @@ class _Inbox:
             with self.lock:
                 pos = self._split(buf)
                 closing = any(o[0] == "close" for o in self.objects)
-                if self.ring is not None:
-                    rows = self.ring.take_all() if closing else self.ring.take()
-                    if self._split(rows) < len(rows):   # the ring holds whole records only
-                        self.bad_records += 1
+                rows = self.ring.take_all() if closing else self.ring.take()
+                if self._split(rows) < len(rows):   # the ring holds whole records only
+                    self.bad_records += 1
                 self.arrived.notify_all()
             del buf[:pos]
         with self.lock:
-            if self.ring is not None:
-                self._split(self.ring.take_all())
+            self._split(self.ring.take_all())
             self.ended = True
             self.arrived.notify_all()
 
@@ -388,8 +383,8 @@ def _background(cpus: set[int] | None) -> str | None:
     return problem
 
 
-def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None,
-               ring_fd: int = -1, ring_bytes: int = 0) -> int:
+def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None, ring_fd: int,
+               ring_bytes: int) -> int:
     """The logger process: open the recording; every batch period, log what arrived; finish the
     file at ``close`` or at the end of input."""
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
@@ -397,8 +392,8 @@ def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None = None
     problem = _background(cpus)
     from psn_daemon.viz.ring import ShmRing
 
-    ring = ShmRing(ring_fd, ring_bytes) if ring_fd >= 0 else None
-    inbox = _Inbox(in_fd, ring)  # reading from the first moment: the ring fills only if it lags
+    # Reading from the first moment: the ring fills only if the child lags.
+    inbox = _Inbox(in_fd, ShmRing(ring_fd, ring_bytes))
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if problem:
         log.warning("rerun: %s; it runs unpinned", problem)

@@ -44,9 +44,8 @@ class ShmRing:
         self._view = memoryview(self._m)
         self._data = self._view[HEADER:]
         # producer's copy of head (it alone writes it); consumer's state
-        self._head = _U64.unpack_from(self._m, 0)[0]
-        self._tail_seen = _U64.unpack_from(self._m, 8)[0]
-        self._read = self._tail_seen        # consumer: bytes taken so far
+        self._head = _get(self._m, 0)[0]
+        self._read = _get(self._m, 8)[0]    # consumer: bytes taken so far
         self._visible = self._read          # consumer: the head seen on the previous call
 
     @classmethod
@@ -94,16 +93,16 @@ class ShmRing:
     def take(self) -> bytes:
         """The bytes written up to the head seen on the previous call (see the module
         docstring); marks those taken by earlier calls as free."""
-        _U64.pack_into(self._m, 8, self._read)
+        _put(self._m, 8, self._read)
         end = self._visible
-        self._visible = _U64.unpack_from(self._m, 0)[0]
+        self._visible = _get(self._m, 0)[0]
         return self._copy(end)
 
     def take_all(self) -> bytes:
         """Everything written so far (once the producer has stopped)."""
-        out = self._copy(_U64.unpack_from(self._m, 0)[0])
+        out = self._copy(_get(self._m, 0)[0])
         self._visible = self._read
-        _U64.pack_into(self._m, 8, self._read)
+        _put(self._m, 8, self._read)
         return out
 
     def _copy(self, end: int) -> bytes:
