@@ -21,6 +21,13 @@ Targets (issue 6): zero drops, median added latency ≤ 150 µs, CPU ≤ 20 % of
 recorder) on, back to back with the plain one, and reports the daemon's loop p50/p99 (from
 its status socket), the e2e latency and the CPU of both.
 
+``--rounds N`` repeats the phases in rotating order and compares the medians over the rounds.
+The verdict on a sink's loop p99 ratio comes with its 90 % bootstrap interval over the paired
+rounds (:func:`ratio_interval`): **ok** only when the whole interval is within 1.10,
+**MISSED** when it is all beyond, and *undecided* when the host's noise leaves it spanning the
+target. On the shared 2-vCPU VM one round's p99 moves by 2-3x when the host is busy, so 8
+rounds rarely decide; 30 rounds (about 8 minutes for two phases) usually do.
+
 ``--control`` (with ``--rerun``) adds a third phase, the control: rerun off, and a process that
 does nothing but burn the CPU share the rerun logger process used (measured in the rerun
 phase), with the logger's duty cycle (its batch period), scheduling (SCHED_IDLE) and CPU. On a
@@ -33,7 +40,7 @@ Usage::
     tools/bench_e2e.py --duration 10 --big     # 500 Hz, 64 sensors
     tools/bench_e2e.py --duration 20 --all     # both modes
     tools/bench_e2e.py --duration 20 --rerun   # rerun sink off, then on
-    tools/bench_e2e.py --duration 4 --rounds 8 --rerun   # off/on alternated, medians compared
+    tools/bench_e2e.py --duration 4 --rounds 30 --rerun  # off/on alternated, medians compared
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun --rt 50   # the same at SCHED_FIFO, as
                                                # config/psn-daemon.service runs the daemon
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun --control # and the CPU-share control
@@ -381,6 +388,57 @@ def median_result(rs: list[Result]) -> Result:
     return Result(**out)
 
 
+#: Bootstrap resamples behind :func:`ratio_interval`, and the interval's coverage.
+BOOTSTRAP_N = 4000
+INTERVAL = 0.90
+
+
+def ratio_interval(base: list[float], other: list[float], seed: int = 0
+                   ) -> tuple[float, float, float]:
+    """The ratio of the medians ``median(other) / median(base)`` and its 90 % bootstrap
+    interval, resampling the rounds in pairs (round k of both phases ran back to back, under
+    the same load on the host, so a pair is kept together).
+
+    Why an interval: on a shared host one round's p99 moves by a factor of 2-3 when the host is
+    busy (the baseline's pty reads show the same bursts), so a point ratio of a few rounds is
+    as much the host's as the sink's. Fixed seed: the same rounds give the same verdict.
+
+    :raises ValueError: for no rounds, or lists of different lengths.
+    """
+    if not base or len(base) != len(other):
+        raise ValueError(f"need paired rounds, got {len(base)} and {len(other)}")
+    b, o = np.asarray(base, dtype=float), np.asarray(other, dtype=float)
+    point = float(np.median(o) / np.median(b))
+    if len(b) < 2:
+        return point, point, point
+    idx = np.random.default_rng(seed).integers(0, len(b), size=(BOOTSTRAP_N, len(b)))
+    ratios = np.median(o[idx], axis=1) / np.median(b[idx], axis=1)
+    tail = 100 * (1 - INTERVAL) / 2
+    return point, float(np.percentile(ratios, tail)), float(np.percentile(ratios, 100 - tail))
+
+
+def loop_p99_ratio(base: list[Result], other: list[Result]) -> tuple[float, float, float]:
+    """:func:`ratio_interval` of the loop p99 of two phases' rounds (NaN where a round has
+    none)."""
+    pairs = [(y.loop_p99_us, x.loop_p99_us) for x, y in zip(other, base, strict=False)
+             if x.loop_p99_us and y.loop_p99_us]
+    if not pairs:
+        return math.nan, math.nan, math.nan
+    return ratio_interval([p[0] for p in pairs], [p[1] for p in pairs])
+
+
+def verdict(point: float, lo: float, hi: float, target: float = TARGET_SINK_P99) -> str:
+    """``ok`` when the whole interval is within ``target``, ``MISSED`` when it is all beyond,
+    otherwise undecided (more rounds narrow the interval). One round: the point alone."""
+    if lo == hi:
+        return "ok" if point <= target else "MISSED"
+    if hi <= target:
+        return "ok"
+    if lo > target:
+        return "MISSED"
+    return "undecided: the interval spans the target; run more rounds"
+
+
 # -- one run ----------------------------------------------------------------------------------
 
 def round_spread(base: list[Result], other: list[Result], names: tuple[str, str] = ("off", "on")
@@ -548,9 +606,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rerun-yaml", default="rerun:\n  rrd: {tmp}/bench.rrd\n",
                     help="config section that turns the rerun sink on ({tmp}: the work dir)")
     ap.add_argument("--rounds", type=int, default=1,
-                    help="repeat the phases this often in rotating order and compare medians "
-                         "(the loop's p99 comes from the status socket's last 4096 frames, so "
-                         "use --duration 4 with --rounds)")
+                    help="repeat the phases this often in rotating order and compare medians, "
+                         "with a 90 %% bootstrap interval (the loop's p99 comes from the status "
+                         "socket's last 4096 frames, so use --duration 4 with --rounds; 30 "
+                         "rounds usually decide on this VM)")
     ap.add_argument("--control", nargs="?", const="python", choices=("python", "memory"),
                     default=None,
                     help="with --rerun: add the control phase (rerun off, a process burning the "
@@ -565,7 +624,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", type=Path, default=None,
                     help="the 4-sensor config to run (default config/psn4.yaml; without "
                          "board: and stream: sections, which the bench adds)")
-    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="also write the results here: each phase's medians and every round")
     ap.add_argument("-v", "--verbose", action="store_true", help="show the daemon's log")
     ap.add_argument("--_role", help=argparse.SUPPRESS)
     ap.add_argument("--_out", help=argparse.SUPPRESS)
@@ -589,6 +649,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.rate or a.sensors:
         modes = [(a.sensors or m, a.rate or r) for m, r in modes[:1]]
     results: list[Result] = []
+    all_rounds: list[Result] = []         # every round of every phase, for --json
     sinks_ok = True
     with tempfile.TemporaryDirectory(prefix="psn-bench-") as td:
         tmp = Path(td)
@@ -630,16 +691,18 @@ def main(argv: list[str] | None = None) -> int:
             if a.rounds > 1:
                 print(f"\nmedians over {a.rounds} rounds of {a.duration:g} s:")
             for other in mode_results[1:]:
-                ratio = (other.loop_p99_us or math.nan) / (base.loop_p99_us or math.nan)
+                ratio, lo, hi = loop_p99_ratio(runs[base.label], runs[other.label])
+                said = verdict(ratio, lo, hi)
                 if other.label == control:
                     print(f"control: a process that only burns {100 * other.control_cpu:.1f} % of "
                           f"a CPU ({a.control}; the rerun logger's share, SCHED_IDLE, on the "
                           "logger's CPU) with rerun off:")
                 else:
-                    sinks_ok = sinks_ok and ratio <= TARGET_SINK_P99
+                    sinks_ok = sinks_ok and said == "ok"
+                interval = f", {100 * INTERVAL:.0f} % interval {lo:.3f}-{hi:.3f}" if lo < hi else ""
                 print(f"{other.label} vs {base.label}: daemon loop p99 {other.loop_p99_us:.1f} vs "
-                      f"{base.loop_p99_us:.1f} µs (ratio {ratio:.3f}; target <= "
-                      f"{TARGET_SINK_P99:.2f}: {'ok' if ratio <= TARGET_SINK_P99 else 'MISSED'}), "
+                      f"{base.loop_p99_us:.1f} µs (ratio {ratio:.3f}{interval}; target <= "
+                      f"{TARGET_SINK_P99:.2f}: {said}), "
                       f"p50 {other.loop_p50_us:.1f} vs {base.loop_p50_us:.1f} µs; "
                       f"e2e median {other.lat_med_us:.1f} vs {base.lat_med_us:.1f} µs, p99 "
                       f"{other.lat_p99_us:.1f} vs {base.lat_p99_us:.1f} µs; CPU "
@@ -651,20 +714,23 @@ def main(argv: list[str] | None = None) -> int:
             if a.control:
                 rr_ = next(x for x in mode_results if x.label == f"{m}x{r}Hz+rerun")
                 cc = next(x for x in mode_results if x.label == control)
-                print(f"rerun vs control: loop p99 ratio "
-                      f"{(rr_.loop_p99_us or math.nan) / (cc.loop_p99_us or math.nan):.3f}, p50 "
+                ratio, lo, hi = loop_p99_ratio(runs[control], runs[rr_.label])
+                interval = f" ({100 * INTERVAL:.0f} % interval {lo:.3f}-{hi:.3f})" if lo < hi else ""
+                print(f"rerun vs control: loop p99 ratio {ratio:.3f}{interval}, p50 "
                       f"ratio {(rr_.loop_p50_us or math.nan) / (cc.loop_p50_us or math.nan):.3f} "
                       "(what rerun adds beyond its CPU share on the other CPU)", flush=True)
                 if a.rounds > 1:
                     print("   " + round_spread(runs[control], runs[rr_.label], ("control", "rerun")),
                           flush=True)
             results += mode_results
+            all_rounds += [x for rs in runs.values() for x in rs]
         load = os.getloadavg()
         print(f"scheduling: {'SCHED_FIFO ' + str(a.rt) if a.rt else 'normal (SCHED_OTHER)'}; "
               f"host: {os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
               "(other work on the host inflates every latency here, baseline included)")
     if a.json is not None:
-        a.json.write_text(json.dumps([r.__dict__ for r in results], indent=2))
+        a.json.write_text(json.dumps({"medians": [r.__dict__ for r in results],
+                                      "rounds": [r.__dict__ for r in all_rounds]}, indent=2))
     ok = all(r.dropped == 0 and r.added_med_us <= TARGET_ADDED_US and r.cpu <= TARGET_CPU
              for r in results if r.sensors == 4 and "+" not in r.label)
     return 0 if ok and sinks_ok else 1
