@@ -183,6 +183,31 @@ def test_steps_without_detail_keep_every_estimate(tmp_path: Path, cfg: PsnConfig
                                   [det.loop_us for det in kept])
 
 
+def test_rows_handed_over_in_blocks_lose_no_tail_and_an_event_flushes_them(tmp_path: Path,
+                                                                           cfg: PsnConfig) -> None:
+    """The loop hands its rows to the logger ROWS_PER_PUT at a time. What a user relies on:
+    the last estimates before a disconnect reach the logger with the disconnect's event (not
+    only at the next connection), and a run whose length is no multiple of the block still has
+    every estimate and truth row in the file."""
+    path = tmp_path / "tail.rrd"
+    n = 3 * rerun_sink.ROWS_PER_PUT + 5
+    run = make_run(cfg, n)
+    sink = RerunSink(RerunConfig(rrd=str(path)), cfg, announce=lambda s: None)
+    feed(sink, run[:-3])
+    ring = sink._ring
+    before = ring._head
+    assert before > 0 and sink._nrows > 0
+    sink.on_event(None, "WARN", "disconnected: port lost")    # the loop thread's event
+    assert ring._head > before and sink._nrows == 0            # the pending rows went too
+    feed(sink, run[-3:])                                       # and 3 more, left for close
+    sink.close()
+    d = read_rrd(path)
+    t_ns = np.array([e.t_board_us for e, _, _ in run], dtype=np.int64) * 1000
+    np.testing.assert_array_equal(d[style.state_path("q1")]["t"], t_ns)
+    np.testing.assert_array_equal(d[style.truth_path("q1")]["t"], t_ns[::5])
+    assert "disconnected: port lost" in [r[0] for r in d[style.EVENTS]["TextLog:text"]]
+
+
 def test_rows_forward_the_stream_sinks_datagram(tmp_path: Path, cfg: PsnConfig, monkeypatch) -> None:
     """With the controller stream in front (as build_sinks links them), each row carries the
     datagram the controller got, packed once; the file holds the same values as the stream."""

@@ -1,11 +1,13 @@
 """The rerun sink: live inspection of the daemon in the rerun viewer, recorded to an .rrd file.
 
-Hot path: :meth:`RerunSink.on_estimate` appends a row: the estimate's controller datagram (the
-bytes the stream sink has just sent, so an estimate is packed once per step; packed here when
-there is no stream) and, on steps with one, its step detail (``struct.Struct.pack_into``). The
-loop thread's records go into a shared-memory ring (:class:`psn_daemon.viz.ring.ShmRing`: a
-``memcpy``, no system call) that the **rerun logger process** (:mod:`psn_daemon.viz.logger_proc`)
-empties every 10 ms; events from any thread go through its pipe (one non-blocking write each).
+Hot path: :meth:`RerunSink.on_estimate` appends a row to a buffer of the loop thread's: the
+estimate's controller datagram (the bytes the stream sink has just sent, so an estimate is
+packed once per step; packed here when there is no stream) and, on steps with one, its step
+detail (``struct.Struct.pack_into``). Every :data:`ROWS_PER_PUT` rows (and at a new connection,
+an event of the loop thread's, and close) the buffer goes into a shared-memory ring
+(:class:`psn_daemon.viz.ring.ShmRing`: a ``memcpy``, no system call) that the **rerun logger
+process** (:mod:`psn_daemon.viz.logger_proc`) empties every 10 ms; events from any thread go
+through its pipe (one non-blocking write each).
 There is no thread in the daemon's process: the batching (every
 ``batch_period_ms``, 50 ms by default) and every rerun call happen in the logger process,
 which reads the rows back as columns (``np.frombuffer``) and logs each batch in a few calls
@@ -79,8 +81,14 @@ OFFLINE_BATCH = 200
 #: Live: records held in memory while the logger's ring (or, for events, its pipe) is full
 #: (about 20 s at 1 kHz beyond the ring's ~2 s); beyond it they are dropped and counted.
 MAX_BACKLOG = 20_000
-#: Live: queued records moved on per call, faster than they arrive.
+#: Live: queued blocks of records moved on per call, faster than they arrive.
 FLUSH_PER_CALL = 32
+#: Live: the loop thread's rows go into the ring this many at a time. The other steps only
+#: append to a buffer: a step's hook then touches ~3 objects instead of the ring's code and
+#: memory, which at 1 kHz run cache-cold and slowed the rest of the step too (README.md §
+#: Live inspection in rerun, "Cost, measured"). 8 rows: 8 ms at 1 kHz, well inside the
+#: logger's 10 ms read period.
+ROWS_PER_PUT = 8
 
 __all__ = ["RerunSink", "add_rerun_arguments", "add_rrd_argument", "create", "settings_from"]
 
@@ -184,48 +192,55 @@ class RerunSink(Sink):
         self._geom_period_us = max(1, round(1e6 / self.settings.geometry_rate_hz))
         self._last_truth_kk: tuple[int, int] | None = None
         self._ring = self._proc.ring
-        self._put = self._ring.put              # the hooks' fast path (one bound call)
-        # The loop thread's records wait here while the ring is full (only that thread uses it).
-        self._backlog: collections.deque[bytes] = collections.deque()
+        self._put = self._ring.put
+        # The loop thread's rows since the last put (only that thread touches them).
+        self._rows = bytearray()
+        self._nrows = 0
+        self._loop_thread: int | None = None    # its ident, from the first estimate
+        # ... and blocks of them (bytes, records) while the ring is full.
+        self._backlog: collections.deque[tuple[bytes, int]] = collections.deque()
         self._backlog_n = 0                     # records in the backlog
         self._events_lock = threading.Lock()   # events may come from other threads
         self._wlock = threading.Lock()          # ... so their writes and queue are serialised
         self._ev_queue: collections.deque[bytes] = collections.deque()   # events the pipe refused
 
-    def _queue(self, *parts: bytes | bytearray) -> None:
-        """A record of the loop thread, given in parts, that did not go into the ring (a copy;
-        no system call) at once: the hooks call this when the ring was full or records are
-        already queued. They queue in memory, up to :data:`MAX_BACKLOG`, and each later call
-        moves at most :data:`FLUSH_PER_CALL` of them on; beyond it they are dropped (counted;
-        logged at the 1st, 2nd, 4th, ... and every 1000th)."""
-        q = self._backlog
-        if not q and self._put(*parts):
+    def _put_rows(self) -> None:
+        """The loop thread's buffered rows into the ring, or, while it is full (or blocks are
+        already queued), into the backlog: in memory, up to :data:`MAX_BACKLOG` records, each
+        later call moving at most :data:`FLUSH_PER_CALL` blocks on; beyond it they are dropped
+        (counted; logged at the 1st, 2nd, 4th, ... and every 1000th)."""
+        n = self._nrows
+        if not n:
             return
-        if self._backlog_n + len(self._ev_queue) >= MAX_BACKLOG:
-            self._drop()
-        else:
-            q.append(b"".join(parts))
-            self._backlog_n += 1
-        self._flush_backlog(FLUSH_PER_CALL)
+        rows = self._rows
+        q = self._backlog
+        if q or not self._put(rows):
+            if self._backlog_n + len(self._ev_queue) + n > MAX_BACKLOG:
+                self._drop(n)
+            else:
+                q.append((bytes(rows), n))
+                self._backlog_n += n
+            self._flush_backlog(FLUSH_PER_CALL)
+        rows.clear()
+        self._nrows = 0
 
-    def _drop(self) -> None:
+    def _drop(self, n: int = 1) -> None:
         d0 = self._dropped
-        self._dropped += 1
+        self._dropped += n
         if self._dropped.bit_length() > d0.bit_length() or self._dropped // 1000 > d0 // 1000:
             log.warning("rerun: the logger process is behind (%d records queued); %d records "
                         "dropped so far", self._backlog_n + len(self._ev_queue), self._dropped)
 
     def _flush_backlog(self, most: int) -> bool:
-        """Move up to ``most`` queued records into the ring (loop thread); True when the queue is
+        """Move up to ``most`` queued blocks into the ring (loop thread); True when the queue is
         empty."""
         q, ring = self._backlog, self._ring
         for _ in range(most):
             if not q:
                 return True
-            if not ring.put(q[0]):
+            if not ring.put(q[0][0]):
                 return False
-            q.popleft()
-            self._backlog_n -= 1
+            self._backlog_n -= q.popleft()[1]
         return not q
 
     def _write(self, data: bytes) -> None:
@@ -360,15 +375,22 @@ class RerunSink(Sink):
             if wire is None:
                 wire = self._packer.pack(est, 0)
             t = est.t_board_us
+            rows = self._rows
+            rows += self._est_head
+            rows += wire
             if detail is None or not self._detail:
-                tail: bytes | bytearray = self._light_tail    # empty without detail
+                rows += self._light_tail                     # empty without detail
             else:
                 tail = self._full_tail
                 self._pack_detail(tail, 0, True, detail.loop_us, *detail.counts,
                                   *detail.gain_idx, *detail.signal, *detail.h_pred,
                                   *detail.innovation, *detail.status)
-            if self._backlog or not self._put(self._est_head, wire, tail):
-                self._queue(self._est_head, wire, tail)
+                rows += tail
+            self._nrows += 1
+            if self._nrows >= ROWS_PER_PUT:
+                if self._loop_thread is None:
+                    self._loop_thread = threading.get_ident()
+                self._put_rows()
             self._last_t_us = t
             if self._pending_events:       # connect/handshake before any board time
                 self._flush_pending(t)
@@ -381,6 +403,8 @@ class RerunSink(Sink):
         if self._closed:
             return
         if self._threaded:
+            if self._nrows and threading.get_ident() == self._loop_thread:
+                self._put_rows()                # e.g. a disconnect: its last estimates now
             with self._events_lock:
                 t = t_board_us if t_board_us is not None else self._last_t_us
                 if t is None:
@@ -402,8 +426,8 @@ class RerunSink(Sink):
                 return
             self._last_truth_kk = kk
             self._trow.pack_into(self._tbuf, self._off, t, *x_true[:5])
-            if self._backlog or not self._put(self._tbuf):
-                self._queue(self._tbuf)
+            self._rows += self._tbuf            # in order with the estimates' rows
+            self._nrows += 1
             return
         self._q.append(("t", int(t_board_us), x_true))
 
@@ -490,6 +514,8 @@ class RerunSink(Sink):
             self._rec = None
             return
         self._drain()        # offline mode
+        if self._proc is not None and not self._proc.dead:
+            self._put_rows()
         if self._proc is not None and not self._proc.dead and (self._backlog or self._ev_queue):
             self._drain_backlog()   # before anything else goes into the pipe
         if self._pending_events:
