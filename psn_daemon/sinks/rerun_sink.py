@@ -3,8 +3,8 @@
 Hot path: :meth:`RerunSink.on_estimate` appends a row to a buffer of the loop thread's: the
 estimate's controller datagram (the bytes the stream sink has just sent, so an estimate is
 packed once per step; packed here when there is no stream) and, on steps with one, its step
-detail (``struct.Struct.pack_into``). Every :data:`ROWS_PER_PUT` rows (and at a new connection,
-an event of the loop thread's, and close) the buffer goes into a shared-memory ring
+detail (``struct.Struct.pack_into``). Every :data:`ROWS_PER_PUT` rows (and at an event of the
+loop thread's, such as a disconnect, and at close) the buffer goes into a shared-memory ring
 (:class:`psn_daemon.viz.ring.ShmRing`: a ``memcpy``, no system call) that the **rerun logger
 process** (:mod:`psn_daemon.viz.logger_proc`) empties every 10 ms; events from any thread go
 through its pipe (one non-blocking write each).
