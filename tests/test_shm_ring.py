@@ -23,7 +23,7 @@ def test_random_interleaving_delivers_every_accepted_byte_in_order() -> None:
     for k in range(20_000):
         if rng.random() < 0.6:
             parts = [bytes([k % 251]) * rng.randint(0, 9) for _ in range(rng.randint(1, 3))]
-            if w.put(*parts):
+            if w.put(b"".join(parts)):
                 sent += b"".join(parts)
             else:
                 refused += 1

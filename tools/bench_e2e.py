@@ -26,7 +26,8 @@ The verdict on a sink's loop p99 ratio comes with its 90 % bootstrap interval ov
 rounds (:func:`ratio_interval`): **ok** only when the whole interval is within 1.10,
 **MISSED** when it is all beyond, and *undecided* when the host's noise leaves it spanning the
 target. On the shared 2-vCPU VM one round's p99 moves by 2-3x when the host is busy, so 8
-rounds rarely decide; 30 rounds (about 8 minutes for two phases) usually do.
+rounds rarely decide; 30 rounds (10-16 minutes for two phases) narrow the interval to about
+±0.07, which decides only when the ratio is not close to 1.10.
 
 ``--control`` (with ``--rerun``) adds a third phase, the control: rerun off, and a process that
 does nothing but burn the CPU share the rerun logger process used (measured in the rerun
@@ -417,11 +418,16 @@ def ratio_interval(base: list[float], other: list[float], seed: int = 0
     return point, float(np.percentile(ratios, tail)), float(np.percentile(ratios, 100 - tail))
 
 
+def paired_p99(base: list[Result], other: list[Result]) -> list[tuple[float, float]]:
+    """(base, other) loop p99 of the rounds that ran back to back, where both have one, µs."""
+    return [(y.loop_p99_us, x.loop_p99_us) for x, y in zip(other, base, strict=False)
+            if x.loop_p99_us and y.loop_p99_us]
+
+
 def loop_p99_ratio(base: list[Result], other: list[Result]) -> tuple[float, float, float]:
-    """:func:`ratio_interval` of the loop p99 of two phases' rounds (NaN where a round has
-    none)."""
-    pairs = [(y.loop_p99_us, x.loop_p99_us) for x, y in zip(other, base, strict=False)
-             if x.loop_p99_us and y.loop_p99_us]
+    """:func:`ratio_interval` of the loop p99 of two phases' rounds (NaN where no round has
+    both)."""
+    pairs = paired_p99(base, other)
     if not pairs:
         return math.nan, math.nan, math.nan
     return ratio_interval([p[0] for p in pairs], [p[1] for p in pairs])
@@ -447,8 +453,7 @@ def round_spread(base: list[Result], other: list[Result], names: tuple[str, str]
     each round's pair (round k of ``other`` over round k of ``base``, which ran back to back)."""
     b = [r.loop_p99_us for r in base if r.loop_p99_us]
     o = [r.loop_p99_us for r in other if r.loop_p99_us]
-    pairs = [x.loop_p99_us / y.loop_p99_us for x, y in zip(other, base, strict=False)
-             if x.loop_p99_us and y.loop_p99_us]
+    pairs = [on / off for off, on in paired_p99(base, other)]
     if not b or not o or not pairs:
         return "per-round loop p99: not available"
     ok = sum(r <= TARGET_SINK_P99 for r in pairs)
@@ -609,7 +614,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="repeat the phases this often in rotating order and compare medians, "
                          "with a 90 %% bootstrap interval (the loop's p99 comes from the status "
                          "socket's last 4096 frames, so use --duration 4 with --rounds; 30 "
-                         "rounds usually decide on this VM)")
+                         "rounds give an interval of about +-0.07 on this VM)")
     ap.add_argument("--control", nargs="?", const="python", choices=("python", "memory"),
                     default=None,
                     help="with --rerun: add the control phase (rerun off, a process burning the "

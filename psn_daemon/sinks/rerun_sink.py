@@ -192,7 +192,6 @@ class RerunSink(Sink):
         self._geom_period_us = max(1, round(1e6 / self.settings.geometry_rate_hz))
         self._last_truth_kk: tuple[int, int] | None = None
         self._ring = self._proc.ring
-        self._put = self._ring.put
         # The loop thread's rows since the last put (only that thread touches them).
         self._rows = bytearray()
         self._nrows = 0
@@ -214,7 +213,7 @@ class RerunSink(Sink):
             return
         rows = self._rows
         q = self._backlog
-        if q or not self._put(rows):
+        if q or not self._ring.put(rows):
             if self._backlog_n + len(self._ev_queue) + n > MAX_BACKLOG:
                 self._drop(n)
             else:

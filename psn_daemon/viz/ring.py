@@ -66,12 +66,8 @@ class ShmRing:
         tail = _U64.unpack_from(self._m, 8)[0]
         return self.capacity - (self._head - tail)
 
-    def put(self, *parts: bytes | bytearray) -> bool:
-        """Append the concatenation of ``parts`` (one record) whole, or nothing (False) when it
-        does not fit."""
-        # One join and one slice assignment: fewer bytecodes than a copy per part, which is
-        # what counts in the 1 kHz loop, where this code runs cache-cold.
-        data = b"".join(parts)
+    def put(self, data: bytes | bytearray) -> bool:
+        """Append ``data`` (whole records) whole, or nothing (False) when it does not fit."""
         n = len(data)
         head, cap = self._head, self.capacity
         if n > cap - (head - _get(self._m, 8)[0]):
