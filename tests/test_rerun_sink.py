@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import rerun as rr
 
+from firmware_protocol import SimTruth, encode_frame
 from psn_daemon.config.loader import load_config, loads_config
 from psn_daemon.config.rerun import RerunConfig, add_rerun_arguments, logger_cpu_set, settings_from
 from psn_daemon.config.types import STATE_NAMES, PsnConfig
@@ -78,19 +79,26 @@ def make_run(cfg: PsnConfig, n: int, seed: int = 1):
 
 
 def feed(sink: RerunSink, run) -> None:
+    """As the pipeline calls the hooks: the detail to a sink that asks for it, the truth as its
+    SIM_TRUTH wire frame (the live sink takes it from there) and, to a sink that asks, as an
+    array."""
     for est, det, xt in run:
-        sink.on_estimate(est, det)
-        sink.on_truth(est.t_board_us, xt)
+        sink.on_estimate(est, det if sink.wants_detail else None)
+        sink.on_raw(encode_frame(SimTruth(est.t_board_us % 2**32, *map(float, xt)), est.seq), 0)
+        if sink.wants_truth:
+            sink.on_truth(est.t_board_us, xt)
 
 
 def test_file_holds_every_estimate_exactly(tmp_path: Path, cfg: PsnConfig) -> None:
+    """What the writer makes of known estimates, details and truth (fed as a replay feeds
+    them; the live path's detail, rebuilt from the wire, is checked against the loop's own in
+    test_live_detail_is_rebuilt_from_the_wire_exactly)."""
     path = tmp_path / "run.rrd"
     run = make_run(cfg, 600)
-    sink = RerunSink(RerunConfig(rrd=str(path)), cfg, announce=lambda s: None)
+    sink = RerunSink.offline(path, cfg)
     sink.on_event(None, "INFO", "connected to /dev/pts/3")     # before any board time
     feed(sink, run[:300])
     sink.on_event(None, "WARN", "board re-handshake")
-    time.sleep(0.06)                                            # let the logger thread batch
     feed(sink, run[300:])
     sink.close()
     sink.close()                                                # idempotent
@@ -155,16 +163,14 @@ def test_file_holds_every_estimate_exactly(tmp_path: Path, cfg: PsnConfig) -> No
     assert [r[0] for r in ev["TextLog:level"]][texts.index("board re-handshake")] == "WARN"
 
 
-@pytest.mark.parametrize("live", [True, False], ids=["live", "offline"])
-def test_steps_without_detail_keep_every_estimate(tmp_path: Path, cfg: PsnConfig, live: bool) -> None:
+def test_steps_without_detail_keep_every_estimate(tmp_path: Path, cfg: PsnConfig) -> None:
     """At the default detail rate most steps come without a StepDetail (None): every estimate
     is still in the file, the per-sensor plots and the loop time only at the steps with one,
-    with their values; live (packed rows) and offline (replay) alike."""
+    with their values."""
     path = tmp_path / "sparse.rrd"
     run = make_run(cfg, 400)
     with_detail = [k % 5 == 0 or k == 133 for k in range(len(run))]
-    sink = (RerunSink(RerunConfig(rrd=str(path)), cfg, announce=lambda s: None) if live
-            else RerunSink.offline(path, cfg))
+    sink = RerunSink.offline(path, cfg)
     for (est, det, xt), keep in zip(run, with_detail, strict=True):
         sink.on_estimate(est, det if keep else None)
         sink.on_truth(est.t_board_us, xt)
@@ -181,6 +187,90 @@ def test_steps_without_detail_keep_every_estimate(tmp_path: Path, cfg: PsnConfig
                                   [det.signal[2] for det in kept])
     np.testing.assert_array_equal(np.array(d[style.LOOP_US]["Scalars:scalars"])[:, 0],
                                   [det.loop_us for det in kept])
+
+
+def _sim_wire(cfg: PsnConfig, scenario: Path, seconds: float, rate_hz: int = 1000) -> list[bytes]:
+    """The simulated board's wire segments (INFO, ACKs, SAMPLES, SIM_TRUTH, STATUS) for
+    ``seconds`` of a scenario, produced without real-time pacing."""
+    from firmware_protocol import GetInfo, Start
+    from psn_daemon.sim.board import SimBoard
+
+    fw = SimBoard(scenario, cfg, fast=True).firmware
+    fw.receive(encode_frame(GetInfo(), 1) + encode_frame(Start(rate_hz, 0xF), 2), 0.0)
+    t = 0.0
+    while t < seconds:
+        t += 0.25
+        fw.produce(t, max_sweeps=2000)
+    data = bytes(fw.tx)
+    return [seg + b"\x00" for seg in data.split(b"\x00") if seg]
+
+
+def test_live_detail_is_rebuilt_from_the_wire_exactly(tmp_path: Path, cfg: PsnConfig) -> None:
+    """Live, the loop hands the rerun sink only the raw frames and the datagrams; the logger
+    process rebuilds each step's per-sensor detail and the truth. What a user relies on: the
+    plots show exactly what the loop's own filter saw (signal, h(x) at the prior, innovation,
+    counts, gains: equal, bit for bit, to the StepDetail the loop builds for a sink that asks),
+    at the detail rate plus every notable step, also after a reloaded tuning (SIGHUP); truth
+    as the board sent it."""
+    from psn_daemon.daemon.pipeline import Pipeline
+    from psn_daemon.sinks.base import DetailSchedule
+
+    class Capture(Sink):
+        wants_detail = True          # detail_rate_hz None: every step
+
+        def __init__(self) -> None:
+            self.rows: list = []
+            self.truth: list = []
+
+        def on_estimate(self, est, detail=None) -> None:  # type: ignore[no-untyped-def]
+            self.rows.append((est, detail))
+
+        def on_truth(self, t_board_us, x_true) -> None:  # type: ignore[no-untyped-def]
+            self.truth.append((t_board_us, x_true.copy()))
+
+    path = tmp_path / "live.rrd"
+    wire = _sim_wire(cfg, ROOT / "config" / "scenarios" / "paper_4_3_sinusoid.yaml", 3.0)
+    cap = Capture()
+    sink = RerunSink(RerunConfig(rrd=str(path)), cfg, announce=lambda s: None)
+    assert not sink.wants_detail and not sink.wants_truth     # the loop builds neither for it
+    pipe = Pipeline(cfg, sinks=[cap, sink])
+    tuned = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, gate_mahalanobis2=3.0))
+    half = len(wire) // 2
+    for k, w in enumerate(wire):
+        if k == half:                # as the runner applies SIGHUP, between two reads
+            pipe.set_filter_config(tuned)
+            sink.on_reconfig(time.monotonic_ns(), tuned)
+        pipe.feed(w, time.monotonic_ns())
+    sink.close()
+    assert len(cap.rows) > 2500
+
+    d = read_rrd(path)
+    t_ns = np.array([e.t_board_us for e, _ in cap.rows], dtype=np.int64) * 1000
+    np.testing.assert_array_equal(d[style.state_path("q1")]["t"], t_ns)
+    sched = DetailSchedule(RerunConfig().detail_rate_hz)
+    due = np.array([sched.due(e.t_board_us, int(e.flags), det.gain_idx) for e, det in cap.rows])
+    assert 0.2 < due.mean() < 0.5                              # 200 Hz plus the notable steps
+    det = [x for (_, x), keep in zip(cap.rows, due, strict=True) if keep]
+    np.testing.assert_array_equal(d[style.COUNTS]["t"], t_ns[due])   # none left unverified
+    for i, name in enumerate(cfg.sensor_names):
+        v = np.array(d[style.sensor_path(name)]["Scalars:scalars"])
+        np.testing.assert_array_equal(v[:, 0], [x.signal[i] for x in det])
+        np.testing.assert_array_equal(v[:, 1], [x.h_pred[i] for x in det])
+    np.testing.assert_array_equal(np.array(d[style.INNOVATION]["Scalars:scalars"]),
+                                  [x.innovation for x in det])
+    np.testing.assert_array_equal(np.array(d[style.COUNTS]["Scalars:scalars"]), [x.counts for x in det])
+    np.testing.assert_array_equal(np.array(d[style.GAIN]["Scalars:scalars"]), [x.gain_idx for x in det])
+    gated = sum(x.status.count(GATED) for x in det[len(det) // 2:])
+    assert gated > 0, "the tighter gate after the reload should gate some sensors"
+    lat = np.array(d[style.LOOP_US]["Scalars:scalars"])[1:, 0]
+    assert np.all(np.isfinite(lat)) and np.all(lat > 0)       # receive → estimate out, µs
+    # Truth: what the board sent, at the writer's rate (first of each 5 ms).
+    tt = np.array([t for t, _ in cap.truth])
+    first = np.r_[True, tt[1:] // 5000 != tt[:-1] // 5000]
+    truth = d[style.truth_path("q2")]
+    np.testing.assert_array_equal(truth["t"], tt[first] * 1000)
+    np.testing.assert_array_equal(np.array(truth["Scalars:scalars"])[:, 0],
+                                  [x[2] for (_, x), f in zip(cap.truth, first, strict=True) if f])
 
 
 def test_rows_handed_over_in_blocks_lose_no_tail_and_an_event_flushes_them(tmp_path: Path,
@@ -224,9 +314,9 @@ def test_rows_forward_the_stream_sinks_datagram(tmp_path: Path, cfg: PsnConfig, 
         orig = sink._packer.pack
         sink._packer.pack = lambda est, t: packed.append(est) or orig(est, t)  # type: ignore[method-assign]
         run = make_run(cfg, 300)
-        for est, det, _ in run:
+        for est, _, _ in run:
             stream.on_estimate(est)
-            sink.on_estimate(est, det)
+            sink.on_estimate(est)
         extra = dataclasses.replace(run[-1][0], seq=999, t_board_us=run[-1][0].t_board_us + 1000)
         sink.on_estimate(extra, None)              # not the one the stream sent: packed here
         sink.close()
@@ -377,10 +467,10 @@ def test_a_stalled_logger_never_blocks_the_loop_and_drops_are_counted(tmp_path: 
 
     def feed_one() -> None:
         nonlocal worst, n
-        est, det, _ = run[n % len(run)]
+        est, _, _ = run[n % len(run)]
         est = dataclasses.replace(est, seq=n, t_board_us=T0_US + 1000 * n)
         t0 = time.perf_counter()
-        sink.on_estimate(est, det)
+        sink.on_estimate(est)
         worst = max(worst, time.perf_counter() - t0)
         n += 1
 

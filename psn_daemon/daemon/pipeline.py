@@ -53,15 +53,12 @@ from psn_daemon.daemon.timing import LatencyRing
 from psn_daemon.errors import HandshakeError
 from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
 from psn_daemon.messages import Estimate, EstimateFlag, Health
-from psn_daemon.sinks.base import Sink, StepDetail
+from psn_daemon.sinks.base import DetailSchedule, Sink, StepDetail
 
 log = logging.getLogger(__name__)
 board_log = logging.getLogger("psn_daemon.board")
 
 _U32 = 1 << 32
-#: estimates that always get a full StepDetail (see ``Sink.detail_rate_hz``)
-_NOTABLE = int(EstimateFlag.REINIT | EstimateFlag.OUT_OF_MODEL | EstimateFlag.GATED
-               | EstimateFlag.SATURATED | EstimateFlag.NO_UPDATE)
 _HALF = 1 << 31
 #: longest run of bytes without a 0x00 delimiter held back; a longer run cannot be a frame and
 #: goes to the decoder (which counts it as oversize garbage) and to ``on_raw`` at once.
@@ -106,11 +103,9 @@ class Pipeline:
         self._detail_sinks = tuple(s for s in self.sinks if s.wants_detail)
         #: full detail every this many µs of board time (0: every step); the fastest asker wins
         rates = [s.detail_rate_hz for s in self._detail_sinks]
-        self._detail_period_us = 0 if any(r is None for r in rates) or not rates \
-            else round(1e6 / max(r for r in rates if r is not None))
-        self._detail_k: int | None = None
-        self._last_gains: tuple[int, ...] | None = None
-        self._was_notable = False
+        self._schedule = DetailSchedule(
+            None if any(r is None for r in rates) or not rates
+            else max(r for r in rates if r is not None))
         #: the longest step (ns) since the last StepDetail, which reports it (``loop_us``)
         self._loop_max_ns = 0
         #: reused step output of the EKF's ``step_into`` (detail, when a sink wants it, comes
@@ -121,7 +116,8 @@ class Pipeline:
         self.latency = LatencyRing()
         #: sinks that implement on_raw / on_truth: the base class's no-op is not called per frame
         self._raw_sinks = tuple(s for s in self.sinks if _implements(s, "on_raw"))
-        self._truth_sinks = tuple(s for s in self.sinks if _implements(s, "on_truth"))
+        self._truth_sinks = tuple(s for s in self.sinks
+                                  if _implements(s, "on_truth") and s.wants_truth)
         #: health stamped on each estimate; the live loop's monitor sets it
         self.health = Health.OK
         self.info: Info | None = None
@@ -412,17 +408,11 @@ class Pipeline:
         self.last_estimate = est
         if self._detail_sinks:
             # Plain lists and the frame's own tuples, ~2 µs where numpy arrays cost ~10; and only
-            # at the sinks' rate or when something happened, the other steps pass None: what
-            # moved the loop's p99 with rerun on (README.md § Live inspection in rerun, "Cost,
-            # measured").
+            # at the sinks' rate or when something happened, the other steps pass None. (The
+            # live rerun sink asks for none: its logger process rebuilds the detail from the
+            # wire, README.md § Live inspection in rerun, "Cost, measured".)
             counts, gains = conv.raw(s)
-            period = self._detail_period_us
-            k = self._t_us // period if period else None
-            notable = int(flags) & _NOTABLE or gains != self._last_gains
-            self._last_gains = gains
-            # The step after a notable one gets detail too, so that its end shows (edges in events).
-            if k is None or k != self._detail_k or notable or self._was_notable:
-                self._detail_k = k
+            if self._schedule.due(self._t_us, int(flags), gains):
                 h_pred, nu, status = self.ekf.detail_lists()
                 lm, self._loop_max_ns = self._loop_max_ns, 0
                 detail: StepDetail | None = StepDetail(
@@ -430,7 +420,6 @@ class Pipeline:
                     status=status, loop_us=lm * 1e-3 if lm else math.nan)
             else:
                 detail = None
-            self._was_notable = bool(notable)
             for sk in self.sinks:
                 try:
                     sk.on_estimate(est, detail if sk.wants_detail else None)

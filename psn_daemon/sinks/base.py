@@ -14,7 +14,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from psn_daemon.estimation.ekf import GATED, OUT_OF_MODEL, USED
-from psn_daemon.messages import Estimate
+from psn_daemon.messages import Estimate, EstimateFlag
+
+#: estimates that always get a full StepDetail (see :class:`DetailSchedule`)
+NOTABLE = int(EstimateFlag.REINIT | EstimateFlag.OUT_OF_MODEL | EstimateFlag.GATED
+              | EstimateFlag.SATURATED | EstimateFlag.NO_UPDATE)
 
 
 @dataclass(frozen=True, eq=False, slots=True)
@@ -64,6 +68,36 @@ class StepDetail:
         return np.asarray(self.status) == GATED
 
 
+class DetailSchedule:
+    """Which steps get a full per-sensor detail: one per period of board time at ``rate_hz``
+    (None: every step), every notable step (a flag of :data:`NOTABLE`, or a gain index that
+    changed) and the step after a notable one, so that its end shows too (edges in events).
+    Used by the loop for :class:`StepDetail` and by the rerun logger for the detail it rebuilds
+    from the wire (:mod:`psn_daemon.viz.wire_replay`), so both thin the same way.
+
+    :param rate_hz: detail rate, Hz of board time; None or 0: every step.
+    """
+
+    def __init__(self, rate_hz: float | None) -> None:
+        self.period_us = round(1e6 / rate_hz) if rate_hz else 0
+        self._k: int | None = None
+        self._last_gains: Sequence[int] | None = None
+        self._was_notable = False
+
+    def due(self, t_us: int, flags: int, gains: Sequence[int]) -> bool:
+        """Whether the step at board time ``t_us`` (µs) with these estimate ``flags`` and gain
+        indices gets a detail. Call once per step, in order."""
+        period = self.period_us
+        k = t_us // period if period else None
+        notable = bool(flags & NOTABLE) or gains != self._last_gains
+        self._last_gains = gains
+        due = k is None or k != self._k or notable or self._was_notable
+        if due:
+            self._k = k
+        self._was_notable = notable
+        return due
+
+
 class Sink:
     """Base class; every hook is optional. Hooks are called from the real-time loop thread."""
 
@@ -91,6 +125,9 @@ class Sink:
         YAML). A recorder marks the point so that replay swaps the tuning there too."""
 
     wants_detail = False
+    #: False: the sink takes the simulator's truth from the raw SIM_TRUTH frames (``on_raw``),
+    #: and the loop does not build the array for ``on_truth``
+    wants_truth = True
     #: with ``wants_detail``: detail at this rate of board time (and on notable steps), Hz;
     #: None: on every step
     detail_rate_hz: float | None = None

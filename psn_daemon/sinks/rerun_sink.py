@@ -1,10 +1,13 @@
 """The rerun sink: live inspection of the daemon in the rerun viewer, recorded to an .rrd file.
 
-Hot path: :meth:`RerunSink.on_estimate` appends a row to a buffer of the loop thread's: the
-estimate's controller datagram (the bytes the stream sink has just sent, so an estimate is
-packed once per step; packed here when there is no stream) and, on steps with one, its step
-detail (``struct.Struct.pack_into``). Every :data:`ROWS_PER_PUT` rows (and at an event of the
-loop thread's, such as a disconnect, and at close) the buffer goes into a shared-memory ring
+Hot path: the loop's hooks append to a buffer of the loop thread's what the loop has anyway:
+each raw wire segment (:meth:`RerunSink.on_raw`) and each estimate's controller datagram
+(:meth:`RerunSink.on_estimate`: the bytes the stream sink has just sent, so an estimate is
+packed once per step; packed here when there is no stream). The loop builds no step detail
+and no truth array for this sink: the logger process rebuilds both from these records
+(:mod:`psn_daemon.viz.wire_replay`). Every :data:`ROWS_PER_PUT` estimates (and at an event
+of the loop thread's, such as a disconnect, at a reloaded tuning, and at close) the buffer
+goes into a shared-memory ring
 (:class:`psn_daemon.viz.ring.ShmRing`: a ``memcpy``, no system call) that the **rerun logger
 process** (:mod:`psn_daemon.viz.logger_proc`) empties every 10 ms; events from any thread go
 through its pipe (one non-blocking write each).
@@ -41,7 +44,7 @@ import collections
 import logging
 import math
 import os
-import struct
+import pickle
 import sys
 import threading
 import time
@@ -61,18 +64,14 @@ from psn_daemon.model.measurement import SensorArray
 from psn_daemon.sinks.base import Sink, StepDetail
 from psn_daemon.sinks.udp_stream import DatagramPacker
 from psn_daemon.viz.batch import (
-    TRUTH_FORMAT,
-    TRUTH_PERIOD_US,
     Batch,
     DetailColumns,
     EstimateColumns,
     OpenInfo,
     RrdWriteError,
     ViewScales,
-    detail_format,
-    row_size,
 )
-from psn_daemon.viz.logger_proc import EST, HEAD, LEVELS, TRUTH, event_record
+from psn_daemon.viz.logger_proc import CONFIG, EST, HEAD, LEVELS, RAW, event_record
 
 log = logging.getLogger(__name__)
 
@@ -83,10 +82,10 @@ OFFLINE_BATCH = 200
 MAX_BACKLOG = 20_000
 #: Live: queued blocks of records moved on per call, faster than they arrive.
 FLUSH_PER_CALL = 32
-#: Live: the loop thread's rows go into the ring this many at a time. The other steps only
-#: append to a buffer: a step's hook then touches ~3 objects instead of the ring's code and
+#: Live: the loop thread's records go into the ring every this many estimates. The other steps
+#: only append to a buffer: a step's hooks then touch ~3 objects instead of the ring's code and
 #: memory, which at 1 kHz run cache-cold and slowed the rest of the step too (README.md §
-#: Live inspection in rerun, "Cost, measured"). 8 rows: 8 ms at 1 kHz, well inside the
+#: Live inspection in rerun, "Cost, measured"). 8 estimates: 8 ms at 1 kHz, well inside the
 #: logger's 10 ms read period.
 ROWS_PER_PUT = 8
 
@@ -149,7 +148,7 @@ class RerunSink(Sink):
         if threaded:
             from psn_daemon.viz.logger_proc import LoggerProcess
 
-            self._proc = LoggerProcess(settings, self.arr, rid, derive, scales)
+            self._proc = LoggerProcess(settings, self.arr, rid, derive, scales, cfg)
             self._proc.on_problem = self.problems.append
             self._proc.on_ready = self._on_ready
             self._proc.on_gone = self._on_gone
@@ -160,6 +159,7 @@ class RerunSink(Sink):
                           "rerun", exc)
                 self.problems.append(str(exc))
                 self.active = False
+                self._closed = True
                 self._proc = None
                 self._ready.set()
                 return
@@ -171,26 +171,16 @@ class RerunSink(Sink):
             self._on_ready(self._rec.info)
 
     def _init_rows(self) -> None:
-        """The live path's preallocated parts of a record (see the module docstring): the
-        header, and the row's detail part for a step without detail (filled once)."""
+        """The live path's preallocated parts of a record (see the module docstring)."""
+        # The loop builds no StepDetail and no truth array for this sink: the logger process
+        # rebuilds both from the raw frames (wants_* is read by the pipeline, per instance).
+        self.wants_detail = False
+        self.wants_truth = False
         self._fd = self._proc.fd
-        self._detail = bool(self.wants_detail)
-        m = self.arr.m
-        size = row_size(m, self._detail)
-        self._est_head = HEAD.pack(EST, size)
-        tail = bytearray(size - DATAGRAM.size)
-        if self._detail:
-            struct.pack_into(detail_format(m), tail, 0, False, math.nan, *([0] * (2 * m)),
-                             *([math.nan] * (3 * m)), *([0] * m))
-        self._light_tail = bytes(tail)
-        self._full_tail = tail
-        self._pack_detail = struct.Struct(detail_format(m)).pack_into
+        self._est_head = HEAD.pack(EST, DATAGRAM.size)
+        #: record headers of raw segments by length (frames are short; longer ones packed)
+        self._raw_heads = [HEAD.pack(RAW, n) for n in range(256)]
         self._packer = DatagramPacker()         # when no stream sink packed the estimate
-        self._trow = struct.Struct(TRUTH_FORMAT)
-        self._tbuf = bytearray(HEAD.pack(TRUTH, self._trow.size) + bytes(self._trow.size))
-        self._off = HEAD.size
-        self._geom_period_us = max(1, round(1e6 / self.settings.geometry_rate_hz))
-        self._last_truth_kk: tuple[int, int] | None = None
         self._ring = self._proc.ring
         # The loop thread's rows since the last put (only that thread touches them).
         self._rows = bytearray()
@@ -208,10 +198,10 @@ class RerunSink(Sink):
         already queued), into the backlog: in memory, up to :data:`MAX_BACKLOG` records, each
         later call moving at most :data:`FLUSH_PER_CALL` blocks on; beyond it they are dropped
         (counted; logged at the 1st, 2nd, 4th, ... and every 1000th)."""
-        n = self._nrows
-        if not n:
-            return
         rows = self._rows
+        if not rows:
+            return
+        n = max(self._nrows, 1)                 # a block of raw records alone counts as one
         q = self._backlog
         if q or not self._ring.put(rows):
             if self._backlog_n + len(self._ev_queue) + n > MAX_BACKLOG:
@@ -367,42 +357,54 @@ class RerunSink(Sink):
         if self._closed:
             return
         if self._threaded:
-            # The row starts with the controller datagram: the stream sink's bytes when it has
-            # just sent this estimate (packed once per step), else packed here.
+            # The controller datagram: the stream sink's bytes when it has just sent this
+            # estimate (packed once per step), else packed here (sent now, for the latency plot).
             src = self.wire_source
             wire = src.wire_of(est) if src is not None else None
             if wire is None:
-                wire = self._packer.pack(est, 0)
-            t = est.t_board_us
+                wire = self._packer.pack(est, time.monotonic_ns())
             rows = self._rows
             rows += self._est_head
             rows += wire
-            if detail is None or not self._detail:
-                rows += self._light_tail                     # empty without detail
-            else:
-                tail = self._full_tail
-                self._pack_detail(tail, 0, True, detail.loop_us, *detail.counts,
-                                  *detail.gain_idx, *detail.signal, *detail.h_pred,
-                                  *detail.innovation, *detail.status)
-                rows += tail
             self._nrows += 1
             if self._nrows >= ROWS_PER_PUT:
                 if self._loop_thread is None:
                     self._loop_thread = threading.get_ident()
                 self._put_rows()
-            self._last_t_us = t
+            self._last_t_us = est.t_board_us
             if self._pending_events:       # connect/handshake before any board time
-                self._flush_pending(t)
+                self._flush_pending(est.t_board_us)
             return
         self._q.append(("e", est, detail))
         if not self._threaded and len(self._q) >= OFFLINE_BATCH:
             self._drain()
 
+    def on_raw(self, wire: bytes, t_host_ns: int) -> None:
+        """Live: one received wire segment into the buffer, in order with the estimates (the
+        logger process decodes INFO, SAMPLES and SIM_TRUTH from them). Offline: nothing (the
+        replay hands detail and truth over as objects)."""
+        if self._closed or not self._threaded:
+            return
+        n = len(wire)
+        rows = self._rows
+        rows += self._raw_heads[n] if n < 256 else HEAD.pack(RAW, n)
+        rows += wire
+
+    def on_reconfig(self, t_host_ns: int, cfg: object) -> None:
+        """Live: the reloaded tuning goes to the logger process in order with the rows, so the
+        steps it rebuilds after this point use it too."""
+        if self._closed or not self._threaded:
+            return
+        body = pickle.dumps(cfg, protocol=pickle.HIGHEST_PROTOCOL)
+        self._rows += HEAD.pack(CONFIG, len(body))
+        self._rows += body
+        self._put_rows()
+
     def on_event(self, t_board_us: int | None, level: str, text: str) -> None:
         if self._closed:
             return
         if self._threaded:
-            if self._nrows and threading.get_ident() == self._loop_thread:
+            if self._rows and threading.get_ident() == self._loop_thread:
                 self._put_rows()                # e.g. a disconnect: its last estimates now
             with self._events_lock:
                 t = t_board_us if t_board_us is not None else self._last_t_us
@@ -416,17 +418,7 @@ class RerunSink(Sink):
     def on_truth(self, t_board_us: int, x_true: NDArray[np.float64]) -> None:
         if self._closed:
             return
-        if self._threaded:
-            # Only the rows the writer draws: the first of each truth-series period and of each
-            # gripper-view redraw (it decimates the same way); truth comes with every sweep.
-            t = int(t_board_us)
-            kk = (t // TRUTH_PERIOD_US, t // self._geom_period_us)
-            if kk == self._last_truth_kk:
-                return
-            self._last_truth_kk = kk
-            self._trow.pack_into(self._tbuf, self._off, t, *x_true[:5])
-            self._rows += self._tbuf            # in order with the estimates' rows
-            self._nrows += 1
+        if self._threaded:     # live: truth comes from the raw frames (on_raw)
             return
         self._q.append(("t", int(t_board_us), x_true))
 

@@ -18,13 +18,13 @@ the main thread turns what arrived into columns (:func:`psn_daemon.viz.batch.dec
 and logs them in a few calls.
 
 Parent → child, records of a 5-byte header ``<BI`` (kind, payload length) and the payload, in
-the ring (the loop's ``EST`` and ``TRUTH`` rows) or the pipe (events and objects, from any
-thread):
-``EST`` (one estimate row: its controller datagram, then its step detail;
-:func:`psn_daemon.viz.batch.row_dtype`), ``TRUTH`` (one
-:data:`~psn_daemon.viz.batch.TRUTH_FORMAT` row), ``EVENT`` (``<qB`` board µs and level index,
-then UTF-8 text) and ``OBJ`` (a pickle: ``("open", ...)`` first, ``("batch", Batch)``,
-``("close",)`` last). Child → parent: frames of an 8-byte little-endian length and a pickle:
+the ring (the loop's records, in its order) or the pipe (events and objects, from any thread):
+``RAW`` (one wire segment the loop received), ``EST`` (one estimate's controller datagram),
+``CONFIG`` (a pickled :class:`~psn_daemon.config.types.PsnConfig` the loop reloaded its tuning
+from), ``EVENT`` (``<qB`` board µs and level index, then UTF-8 text) and ``OBJ`` (a pickle:
+``("open", ...)`` first, ``("batch", Batch)``, ``("close",)`` last). The per-sensor detail and
+the truth rows are rebuilt here from the ring's records (:mod:`psn_daemon.viz.wire_replay`).
+Child → parent: frames of an 8-byte little-endian length and a pickle:
 ``("ready", OpenInfo)`` once, ``("problem", str)`` later, ``("closed", rows)`` at the end.
 The child ignores SIGINT/SIGTERM (the daemon decides when to stop) and finishes the file when
 its input ends, so even a daemon killed outright leaves a complete .rrd with its footer.
@@ -51,7 +51,7 @@ log = logging.getLogger(__name__)
 _LEN = struct.Struct("<Q")
 #: parent → child record header: kind, payload length
 HEAD = struct.Struct("<BI")
-EST, TRUTH, EVENT, OBJ = 1, 2, 3, 4
+EST, RAW, EVENT, OBJ, CONFIG = 1, 2, 3, 4, 5
 #: event record: board time µs, index into LEVELS; then the text
 EVENT_HEAD = struct.Struct("<qB")
 LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
@@ -130,8 +130,8 @@ class LoggerProcess:
     reads it from its first moment)."""
 
     def __init__(self, settings: Any, arr: Any, recording_id: str, derive: frozenset[str],
-                 scales: Any = None) -> None:
-        self._args = (settings, arr, recording_id, derive, scales)
+                 scales: Any = None, cfg: Any = None) -> None:
+        self._args = (settings, arr, recording_id, derive, scales, cfg)
         self.info: Any = None
         self.rows_written = 0
         self.dead = False
@@ -281,8 +281,9 @@ class _Inbox:
         self.arrived = threading.Condition(self.lock)
         self.objects: list[Any] = []
         self.ended = False
-        self._est = bytearray()
-        self._truth = bytearray()
+        #: rebuilds rows from the loop's records; made from the ``open`` message's config
+        self.replay: Any = None
+        self._early: list[tuple[int, bytes]] = []   # the loop's records before ``open``
         self._ev: tuple[list[int], list[str], list[str]] = ([], [], [])
         self.bad_records = 0
         self.thread = threading.Thread(target=self._run, name="rerun-inbox", daemon=True)
@@ -330,19 +331,42 @@ class _Inbox:
         return pos
 
     def _add(self, kind: int, body: bytes) -> None:
-        if kind == EST:
-            self._est += body
-        elif kind == TRUTH:
-            self._truth += body
+        if kind in (EST, RAW, CONFIG):
+            if self.replay is None:
+                self._early.append((kind, body))
+                return
+            try:
+                if kind == EST:
+                    self.replay.estimate(body)
+                elif kind == RAW:
+                    self.replay.raw(body)
+                else:
+                    self.replay.reconfig(pickle.loads(body))  # our own parent, private pipe
+            except Exception:
+                self.bad_records += 1
+                log.debug("rerun: record of kind %d not understood", kind, exc_info=True)
         elif kind == EVENT and len(body) >= EVENT_HEAD.size:
             t, lv = EVENT_HEAD.unpack_from(body)
             self._ev[0].append(t)
             self._ev[1].append(LEVELS[lv] if lv < len(LEVELS) else "INFO")
             self._ev[2].append(body[EVENT_HEAD.size:].decode("utf-8", "replace"))
         elif kind == OBJ:
-            self.objects.append(pickle.loads(body))  # our own parent over a private pipe
+            obj = pickle.loads(body)  # our own parent over a private pipe
+            if obj[0] == "open" and self.replay is None:
+                self._open_replay(obj)
+            self.objects.append(obj)
         else:
             self.bad_records += 1
+
+    def _open_replay(self, obj: tuple[Any, ...]) -> None:
+        from psn_daemon.viz.wire_replay import WireReplay
+
+        settings, cfg = obj[1], obj[6]
+        self.replay = WireReplay(cfg, detail=settings.detail, detail_rate_hz=settings.detail_rate_hz,
+                                 geometry_rate_hz=settings.geometry_rate_hz)
+        early, self._early = self._early, []
+        for kind, body in early:
+            self._add(kind, body)
 
     def wait_object(self) -> Any:
         """The first object (the ``open`` message), or None if the input ended first."""
@@ -355,9 +379,8 @@ class _Inbox:
         """Everything collected since the last call: estimate rows, truth rows, events,
         objects, and whether the input has ended (or ``close`` came)."""
         with self.lock:
-            est, truth, ev, objs = bytes(self._est), bytes(self._truth), self._ev, self.objects
-            self._est.clear()
-            self._truth.clear()
+            est, truth = self.replay.take() if self.replay is not None else (b"", b"")
+            ev, objs = self._ev, self.objects
             self._ev, self.objects = ([], [], []), []
             return est, truth, ev, objs, self.ended
 
@@ -403,7 +426,7 @@ def child_main(in_fd: int, out_fd: int, level: int, cpus: set[int] | None, ring_
     msg = inbox.wait_object()
     if msg is None or msg[0] != "open":
         return 2
-    _, settings, arr, recording_id, derive, scales = msg
+    _, settings, arr, recording_id, derive, scales, _cfg = msg
     rec = Recording(settings, arr, recording_id=recording_id, derive=derive, scales=scales)
     send_frame(out_fd, ("ready", rec.info))
     if not rec.info.active:
