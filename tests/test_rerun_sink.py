@@ -298,6 +298,26 @@ def test_rows_handed_over_in_blocks_lose_no_tail_and_an_event_flushes_them(tmp_p
     assert "disconnected: port lost" in [r[0] for r in d[style.EVENTS]["TextLog:text"]]
 
 
+def test_raw_frames_without_estimates_do_not_pile_up_in_the_loop(tmp_path: Path,
+                                                                  cfg: PsnConfig) -> None:
+    """A board that sends only line noise (or STATUS) gives the loop raw segments and no
+    estimate: they go on to the logger once a few KiB wait, so the loop's buffer stays bounded,
+    and the file still opens with the estimates that come afterwards."""
+    path = tmp_path / "noise.rrd"
+    sink = RerunSink(RerunConfig(rrd=str(path)), cfg, announce=lambda s: None)
+    noise = bytes(range(1, 200)) + b"\x00"
+    for _ in range(5000):                                       # ~1 MB of garbage segments
+        sink.on_raw(noise, 0)
+        assert len(sink._rows) < rerun_sink.MAX_PENDING_BYTES
+    run = make_run(cfg, 20)
+    feed(sink, run)
+    sink.close()
+    assert sink.dropped == 0
+    d = read_rrd(path)
+    np.testing.assert_array_equal(d[style.state_path("q1")]["t"],
+                                  [e.t_board_us * 1000 for e, _, _ in run])
+
+
 def test_rows_forward_the_stream_sinks_datagram(tmp_path: Path, cfg: PsnConfig, monkeypatch) -> None:
     """With the controller stream in front (as build_sinks links them), each row carries the
     datagram the controller got, packed once; the file holds the same values as the stream."""

@@ -7,16 +7,17 @@ EKF, sink hooks. Variants, in rotating order within every round so that machine 
 of them alike:
 
 - ``off``: no sink;
-- ``rerun``: the rerun sink (.rrd file and gRPC server, its logger process) without StepDetail;
-- ``detail-only``: a null sink that asks for StepDetail (``step_into`` filling h_pred and the
-  innovation, the StepDetail built from it; no rerun at all: what asking for detail costs by
-  itself);
-- ``rerun+detail``: the rerun sink with StepDetail (the default view).
+- ``rerun``: the rerun sink (.rrd file and gRPC server, its logger process), ``detail: false``;
+- ``detail-only``: a null sink that asks for StepDetail (the loop builds it at the sink's rate
+  and on notable steps; no rerun at all: what asking for detail costs the loop by itself, as
+  calibration capture does);
+- ``rerun+detail``: the rerun sink with its per-sensor detail (the default view), which its
+  logger process rebuilds from the wire: the loop builds no StepDetail for it.
 
 Prints per variant the median over rounds of the per-frame median and p99 (µs), and the ratios
 against ``off`` (and ``rerun+detail`` against ``detail-only``). The target (issue 8): the rerun
-sink moves the loop's p99 by at most 10 %, with and without StepDetail (the default view has
-it).
+sink moves the loop's p99 by at most 10 %, with and without the per-sensor detail (the
+default view has it).
 
 Usage::
 

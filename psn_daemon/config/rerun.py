@@ -67,9 +67,10 @@ class RerunConfig:
     :param trail_s: length of the trail of past estimates in the gripper view, s.
     :param plot_window_s: visible window of the time-series plots, s.
     :param los_length: drawn length of each sensor's line of sight, mm.
-    :param detail: ask the loop for each step's per-sensor detail (StepDetail: counts, gains,
-        signals, h(x), innovations); without it the sensor plots stay empty. Its cost to the loop
-        is measured in README.md § Live inspection in rerun.
+    :param detail: the per-sensor plots (counts, gains, signals, h(x), innovations); live, the
+        logger process rebuilds them from the raw frames (:mod:`psn_daemon.viz.wire_replay`), so
+        they cost the loop nothing; offline the replay's loop hands them over (StepDetail).
+        Without it the sensor plots stay empty (README.md § Live inspection in rerun).
     :param detail_rate_hz: the rate of the per-sensor detail, Hz of board time (every notable
         step also has it; every estimate is logged at full rate regardless).
     :param logger_cpus: CPUs the logger process is pinned to: ``"auto"`` (the last CPU the

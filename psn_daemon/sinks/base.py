@@ -41,7 +41,9 @@ class StepDetail:
         ``GATED``, ``REJECTED`` of :mod:`psn_daemon.estimation.ekf`);
     :param loop_us: the longest loop time (decode through every sink's hook) of the steps since
         the previous detail, µs; NaN on the first. A step's own time is only known after its
-        hooks, and the maximum over the gap means a spike is never skipped.
+        hooks, and the maximum over the gap means a spike is never skipped. (The live rerun
+        view shows each estimate's receive-to-datagram latency there instead, from the
+        datagram's own times: :mod:`psn_daemon.viz.wire_replay`.)
     """
 
     counts: Sequence[int]

@@ -88,6 +88,9 @@ FLUSH_PER_CALL = 32
 #: Live inspection in rerun, "Cost, measured"). 8 estimates: 8 ms at 1 kHz, well inside the
 #: logger's 10 ms read period.
 ROWS_PER_PUT = 8
+#: Live: ... or as soon as this many bytes wait (raw frames with no estimate among them, e.g. a
+#: board that sends only line noise or STATUS, must not pile up in the loop's memory).
+MAX_PENDING_BYTES = 16 * 1024
 
 __all__ = ["RerunSink", "add_rerun_arguments", "add_rrd_argument", "create", "settings_from"]
 
@@ -389,6 +392,8 @@ class RerunSink(Sink):
         rows = self._rows
         rows += self._raw_heads[n] if n < 256 else HEAD.pack(RAW, n)
         rows += wire
+        if len(rows) >= MAX_PENDING_BYTES:
+            self._put_rows()
 
     def on_reconfig(self, t_host_ns: int, cfg: object) -> None:
         """Live: the reloaded tuning goes to the logger process in order with the rows, so the

@@ -60,7 +60,7 @@ INNOVATION = "/filter/innovation"         #: y − h(x̂⁻), mV, one series per
 NIS = "/filter/nis"                       #: [NIS, χ²₀.₉₅(n_used)]
 TRACE_P = "/filter/trace_P"               #: trace of P (the paper's proposed health monitor)
 N_USED = "/filter/n_used"
-LOOP_US = "/health/loop_us"               #: longest loop time since the previous point, µs
+LOOP_US = "/health/loop_us"               #: the daemon's time per frame, max since the previous point, µs
 HEALTH = "/health/status"                 #: 0 OK, 1 WARN, 2 ERROR, 3 STALE
 EVENTS = "/events"                        #: TextLog
 

@@ -32,6 +32,7 @@ import struct
 import numpy as np
 
 from firmware_protocol import ProtocolVersionError, StreamDecoder
+from firmware_protocol.framing import Frame, decode_segment
 from firmware_protocol.messages import Info, Samples, SimTruth
 from psn_daemon.client import DATAGRAM, FLOATS_OFFSET, HEADER, N_FLOATS
 from psn_daemon.config.board import board_config
@@ -50,6 +51,9 @@ _U32 = 1 << 32
 _HALF = 1 << 31
 _REINIT = int(EstimateFlag.REINIT)
 _FLOATS = struct.Struct(f"<{N_FLOATS}d")
+#: the datagram's board time: after magic, version, size, seq, flags, health, n_used
+_T_US = struct.Struct("<Q")
+_T_OFFSET = struct.calcsize("<4sHHIHBB")
 
 
 class WireReplay:
@@ -81,8 +85,8 @@ class WireReplay:
         self._schedule = DetailSchedule(detail_rate_hz)
         self._samples: tuple[int, Samples] | None = None
         self._sig: list[float] = []
-        #: the previous estimate: board µs, x, P (from its datagram)
-        self._prev: tuple[int, tuple[float, ...], tuple[float, ...]] | None = None
+        #: the previous estimate's datagram (its board time, x and P: the filter's state)
+        self._prev: bytes | None = None
         self._last_t_us: int | None = None
         self._lat_max_us = math.nan
         self._pack = struct.Struct(detail_format(m)).pack
@@ -98,23 +102,32 @@ class WireReplay:
     def raw(self, wire: bytes) -> None:
         """One wire segment as the loop received it (good or not): INFO configures the
         conversion, SAMPLES waits for its estimate, SIM_TRUTH becomes a truth row."""
+        if wire[-1:] == b"\x00" and wire.find(0) == len(wire) - 1:
+            res = decode_segment(wire[:-1])      # the usual case: one whole, good frame
+            if type(res) is Frame:
+                self._frame(res)
+                return
         try:
+            # Damaged or cut: the stream decoder salvages what the loop's own decoder does.
             frames = self._decoder.feed(wire)
         except ProtocolVersionError:       # the loop refuses such a board; nothing to show
             return
         for fr in frames:
-            msg = fr.msg
-            if type(msg) is Samples:
-                self._samples = (fr.seq, msg)
-            elif type(msg) is SimTruth:
-                self._add_truth(msg)
-            elif type(msg) is Info:
-                try:
-                    self._conv = Converter(msg, self._channels)
-                except (PsnError, ValueError) as exc:
-                    log.warning("rerun: the board's INFO does not fit the config (%s); no "
-                                "per-sensor detail until one does", exc)
-                    self._conv = None
+            self._frame(fr)
+
+    def _frame(self, fr: Frame) -> None:
+        msg = fr.msg
+        if type(msg) is Samples:
+            self._samples = (fr.seq, msg)
+        elif type(msg) is SimTruth:
+            self._add_truth(msg)
+        elif type(msg) is Info:
+            try:
+                self._conv = Converter(msg, self._channels)
+            except (PsnError, ValueError) as exc:
+                log.warning("rerun: the board's INFO does not fit the config (%s); no "
+                            "per-sensor detail until one does", exc)
+                self._conv = None
 
     def estimate(self, datagram: bytes) -> None:
         """One estimate's controller datagram: appends its row (datagram, then its detail)."""
@@ -122,8 +135,7 @@ class WireReplay:
             raise ValueError(f"estimate record of {len(datagram)} bytes, expected {DATAGRAM.size}")
         _, _, _, seq, flags, _, _, t_us, t_host, t_send = HEADER.unpack_from(datagram, 0)
         self.est += datagram
-        floats = _FLOATS.unpack_from(datagram, FLOATS_OFFSET)
-        prev, self._prev = self._prev, (t_us, floats[0:5], floats[5:30])
+        prev, self._prev = self._prev, datagram       # unpacked only where a detail is due
         self._last_t_us = t_us
         if not self.detail:
             return
@@ -145,7 +157,7 @@ class WireReplay:
         if not self._schedule.due(t_us, flags, gains):
             self.est += self._no_detail
             return
-        detail = self._step(s, conv, t_us, flags, prev, floats)
+        detail = self._step(s, conv, t_us, flags, prev, datagram)
         if detail is None:
             self.unverified += 1
             self._unverified_log(seq)
@@ -170,24 +182,26 @@ class WireReplay:
 
     # -- the step -----------------------------------------------------------------------------
 
-    def _step(self, s: Samples, conv: Converter, t_us: int, flags: int,
-              prev: tuple[int, tuple[float, ...], tuple[float, ...]] | None,
-              floats: tuple[float, ...]) -> tuple[list[float], list[float], list[int]] | None:
-        """The loop's step from the previous posterior; its (h, nu, status) when it reproduces
-        this estimate's posterior exactly, else None."""
+    def _step(self, s: Samples, conv: Converter, t_us: int, flags: int, prev: bytes | None,
+              datagram: bytes) -> tuple[list[float], list[float], list[int]] | None:
+        """The loop's step from the previous posterior (``prev``, the previous estimate's
+        datagram); its (h, nu, status) when it reproduces this estimate's posterior exactly,
+        else None."""
         ekf = self._ekf
         if flags & _REINIT:
             ekf.reset()                     # the loop restarted from x0, P0 here
         elif prev is None:
             return None
         else:
-            ekf.reset(x0=np.array(prev[1]), P0=np.array(prev[2]).reshape(5, 5))
-            ekf.t = prev[0] * 1e-6
+            pf = _FLOATS.unpack_from(prev, FLOATS_OFFSET)
+            ekf.reset(x0=np.array(pf[0:5]), P0=np.array(pf[5:30]).reshape(5, 5))
+            ekf.t = _T_US.unpack_from(prev, _T_OFFSET)[0] * 1e-6
         sig, _ = conv.signals(s)
         self._sig = sig
         o = self._out
         ekf.step_into(t_us * 1e-6, sig, o)
-        if o.x.tolist() != list(floats[0:5]) or o.P.ravel().tolist() != list(floats[5:30]):
+        post = _FLOATS.unpack_from(datagram, FLOATS_OFFSET)
+        if o.x.tolist() != list(post[0:5]) or o.P.ravel().tolist() != list(post[5:30]):
             return None
         return ekf.detail_lists()
 

@@ -127,8 +127,9 @@ class RerunWriter:
         rec.log(style.TRACE_P, rr.SeriesLines(names=["trace P"], colors=[style.EST_RGB]), static=True)
         rec.log(style.N_USED, rr.SeriesLines(names=["sensors used"], interpolation_mode="StepAfter"),
                 static=True)
-        rec.log(style.LOOP_US, rr.SeriesLines(names=["loop µs (max since the previous point)"],
-                                              colors=[(120, 200, 255)]), static=True)
+        rec.log(style.LOOP_US,
+                rr.SeriesLines(names=["µs per frame in the daemon (max since the previous point)"],
+                               colors=[(120, 200, 255)]), static=True)
         rec.log(style.HEALTH, rr.SeriesLines(names=["health 0 OK 1 WARN 2 ERROR 3 STALE"],
                                              interpolation_mode="StepAfter"), static=True)
 
