@@ -23,7 +23,8 @@ NOTABLE = int(EstimateFlag.REINIT | EstimateFlag.OUT_OF_MODEL | EstimateFlag.GAT
 
 @dataclass(frozen=True, eq=False, slots=True)
 class StepDetail:
-    """Per-sensor detail of one step, for inspection sinks (rerun). Each field is a sequence of
+    """Per-sensor detail of one step, for sinks that ask (calibration capture, the rerun sink
+    offline; the live rerun sink rebuilds it in its logger process). Each field is a sequence of
     m plain Python numbers in the config's sensor order, built fresh for this step (a sink may
     keep it): the loop builds it without numpy because it runs at 1 kHz (README.md § Live
     inspection in rerun, "Cost, measured").

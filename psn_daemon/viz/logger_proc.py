@@ -283,7 +283,7 @@ class _Inbox:
         self.ended = False
         #: rebuilds rows from the loop's records; made from the ``open`` message's config
         self.replay: Any = None
-        self._early: list[tuple[int, bytes]] = []   # the loop's records before ``open``
+        self._loop_records: list[tuple[int, bytes]] = []   # RAW, EST, CONFIG, in order
         self._ev: tuple[list[int], list[str], list[str]] = ([], [], [])
         self.bad_records = 0
         self.thread = threading.Thread(target=self._run, name="rerun-inbox", daemon=True)
@@ -332,19 +332,7 @@ class _Inbox:
 
     def _add(self, kind: int, body: bytes) -> None:
         if kind in (EST, RAW, CONFIG):
-            if self.replay is None:
-                self._early.append((kind, body))
-                return
-            try:
-                if kind == EST:
-                    self.replay.estimate(body)
-                elif kind == RAW:
-                    self.replay.raw(body)
-                else:
-                    self.replay.reconfig(pickle.loads(body))  # our own parent, private pipe
-            except Exception:
-                self.bad_records += 1
-                log.debug("rerun: record of kind %d not understood", kind, exc_info=True)
+            self._loop_records.append((kind, body))     # rebuilt at the batch (see ``take``)
         elif kind == EVENT and len(body) >= EVENT_HEAD.size:
             t, lv = EVENT_HEAD.unpack_from(body)
             self._ev[0].append(t)
@@ -364,9 +352,21 @@ class _Inbox:
         settings, cfg = obj[1], obj[6]
         self.replay = WireReplay(cfg, detail=settings.detail, detail_rate_hz=settings.detail_rate_hz,
                                  geometry_rate_hz=settings.geometry_rate_hz)
-        early, self._early = self._early, []
-        for kind, body in early:
-            self._add(kind, body)
+
+    def _rebuild(self, records: list[tuple[int, bytes]]) -> None:
+        """The loop's records through the replay, in order (main thread)."""
+        replay = self.replay
+        for kind, body in records:
+            try:
+                if kind == EST:
+                    replay.estimate(body)
+                elif kind == RAW:
+                    replay.raw(body)
+                else:
+                    replay.reconfig(pickle.loads(body))  # our own parent over a private pipe
+            except Exception:
+                self.bad_records += 1
+                log.debug("rerun: record of kind %d not understood", kind, exc_info=True)
 
     def wait_object(self) -> Any:
         """The first object (the ``open`` message), or None if the input ended first."""
@@ -379,10 +379,20 @@ class _Inbox:
         """Everything collected since the last call: estimate rows, truth rows, events,
         objects, and whether the input has ended (or ``close`` came)."""
         with self.lock:
-            est, truth = self.replay.take() if self.replay is not None else (b"", b"")
-            ev, objs = self._ev, self.objects
+            ev, objs, ended = self._ev, self.objects, self.ended
             self._ev, self.objects = ([], [], []), []
-            return est, truth, ev, objs, self.ended
+            records = self._loop_records
+            if self.replay is not None:
+                self._loop_records = []
+        # The replay runs here, in the main thread at the batch period, not as records arrive:
+        # the logger's work stays in one burst per batch, beside rerun's own (work of the
+        # logger's spread over the 10 ms reads moved the loop's p99 by ~1.9 against ~1.2 for
+        # the same work without it, README.md § Live inspection in rerun, "Cost, measured").
+        if self.replay is None:
+            return b"", b"", ev, objs, ended
+        self._rebuild(records)
+        est, truth = self.replay.take()
+        return est, truth, ev, objs, ended
 
 
 def _background(cpus: set[int] | None) -> str | None:
