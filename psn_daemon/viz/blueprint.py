@@ -68,7 +68,7 @@ def make_blueprint(sensor_names: Sequence[str], *, x_range: tuple[float, float],
         ts("NIS, χ² 95 %", style.NIS, legend=True, axis_y=rrb.ScalarAxis(range=(0.0, nis_top))),
         ts("innovation (mV)", style.INNOVATION,
            axis_y=rrb.ScalarAxis(range=(-sc.innovation_mv, sc.innovation_mv))),
-        rrb.Tabs(ts("loop time (µs)", style.LOOP_US, axis_y=rrb.ScalarAxis(range=(0.0, sc.loop_max_us))),
+        rrb.Tabs(ts("µs per frame", style.LOOP_US, axis_y=rrb.ScalarAxis(range=(0.0, sc.loop_max_us))),
                  ts("raw counts", style.COUNTS, legend=True),
                  ts("gain index", style.GAIN, legend=True), ts("sensors used", style.N_USED),
                  ts("health", style.HEALTH), name="health"))
