@@ -13,9 +13,9 @@ wait in a bounded backlog, beyond it they are dropped and counted:
 GIL for tens of µs each time, and whenever the OS preempted it there, the loop waited for it;
 a pipe write of the rows cost the loop ~9 µs at the median, ~60 µs at worst (README.md § Live
 inspection in rerun, "How it stays off the hot path"). The batching happens here instead: a
-reader thread collects the records every :data:`READ_PAUSE_S`, and every ``batch_period_ms``
-the main thread turns what arrived into columns (:func:`psn_daemon.viz.batch.decode_rows`)
-and logs them in a few calls.
+reader thread waits for the pipe's records, and every ``batch_period_ms`` the main thread takes
+the ring's rows, turns what arrived into columns (:func:`psn_daemon.viz.batch.decode_rows`)
+and logs them in a few calls: one burst of work per batch period.
 
 Parent → child, records of a 5-byte header ``<BI`` (kind, payload length) and the payload, in
 the ring (the loop's records, in its order) or the pipe (events and objects, from any thread):
@@ -61,7 +61,8 @@ MAX_EVENT_TEXT = 3000
 #: 1 MiB by default): room for events while the child starts up or lags, and for the objects
 PIPE_SIZE = 1 << 20
 _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
-#: the child's reader thread collects the ring's rows (and waits for the pipe) this often, s
+#: until the main thread takes the ring at its batch period (once the recording is open), the
+#: reader thread takes it this often, s
 READ_PAUSE_S = 0.01
 #: the ring's data bytes: ~2 s of rows at 1 kHz (4 sensors with detail) while the child starts
 #: up or lags, before rows wait in the sink's backlog
@@ -269,10 +270,12 @@ class LoggerProcess:
 
 
 class _Inbox:
-    """The child's reader thread: every :data:`READ_PAUSE_S` (or as soon as the pipe has
-    something) it takes the ring's rows and the pipe's records, splits them into records and
-    collects them until the main thread takes them (:meth:`take`). At ``close`` or the end of
-    the pipe it takes the whole ring (the parent filled it before that)."""
+    """The child's reader thread: it waits for the pipe's records (events, objects), splits them
+    into records and collects them until the main thread takes them (:meth:`take`). The ring's
+    rows the main thread takes itself, at its batch period, so that the child's work on the
+    loop's rows comes in one burst per batch (:meth:`take`); only until its first take (while
+    the recording opens) does the reader thread take them, every :data:`READ_PAUSE_S`. At
+    ``close`` or the end of the pipe the whole ring is taken (the parent filled it before)."""
 
     def __init__(self, fd: int, ring: Any) -> None:
         self.fd = fd
@@ -286,15 +289,17 @@ class _Inbox:
         self._loop_records: list[tuple[int, bytes]] = []   # RAW, EST, CONFIG, in order
         self._ev: tuple[list[int], list[str], list[str]] = ([], [], [])
         self.bad_records = 0
+        self._main_takes = False                # set at the main thread's first take
         self.thread = threading.Thread(target=self._run, name="rerun-inbox", daemon=True)
         self.thread.start()
 
     def _run(self) -> None:
         buf = bytearray()
         while True:
-            # Waiting in select, not read: the loop's rows are in the ring, and the pipe's rare
-            # records (events, objects) need no prompter reading than this.
-            ready = select.select([self.fd], [], [], READ_PAUSE_S)[0]
+            # A wake-up every 10 ms of a thread of the logger's (as against one per batch
+            # period) slows the loop's steps it overlaps, README.md § Live inspection in rerun,
+            # "Cost, measured"; so once the main thread takes the ring, only the pipe wakes this.
+            ready = select.select([self.fd], [], [], None if self._main_takes else READ_PAUSE_S)[0]
             chunk = b""
             if ready:
                 try:
@@ -306,16 +311,21 @@ class _Inbox:
             buf += chunk
             with self.lock:
                 pos = self._split(buf)
-                closing = any(o[0] == "close" for o in self.objects)
-                rows = self.ring.take_all() if closing else self.ring.take()
-                if self._split(rows) < len(rows):   # the ring holds whole records only
-                    self.bad_records += 1
+                if not self._main_takes:
+                    self._take_ring(all_of_it=False)
                 self.arrived.notify_all()
             del buf[:pos]
         with self.lock:
-            self._split(self.ring.take_all())
+            self._take_ring(all_of_it=True)
             self.ended = True
             self.arrived.notify_all()
+
+    def _take_ring(self, all_of_it: bool) -> None:
+        """Collect the ring's rows (under the lock): all of them once the parent has stopped
+        writing, else those below its head at the previous take (:meth:`ShmRing.take`)."""
+        rows = self.ring.take_all() if all_of_it else self.ring.take()
+        if self._split(rows) < len(rows):       # the ring holds whole records only
+            self.bad_records += 1
 
     def _split(self, buf: bytes | bytearray) -> int:
         """Collect the whole records at the start of ``buf`` (under the lock); returns the bytes
@@ -379,6 +389,8 @@ class _Inbox:
         """Everything collected since the last call: estimate rows, truth rows, events,
         objects, and whether the input has ended (or ``close`` came)."""
         with self.lock:
+            self._main_takes = True
+            self._take_ring(all_of_it=self.ended or any(o[0] == "close" for o in self.objects))
             ev, objs, ended = self._ev, self.objects, self.ended
             self._ev, self.objects = ([], [], []), []
             records = self._loop_records
