@@ -64,3 +64,49 @@ def test_unpaired_rounds_are_refused_with_a_clear_error() -> None:
         bench.ratio_interval([300.0, 310.0], [320.0])
     with pytest.raises(ValueError, match="paired rounds"):
         bench.ratio_interval([], [])
+
+
+def test_pooled_runs_of_one_code_narrow_the_interval_each_against_its_own_baseline() -> None:
+    # Two runs of a sink costing 5 %, made while the host was in different states (the loop's
+    # p99 ~190 µs in one, ~280 µs in the other).
+    b1, o1 = _rounds(20, 1.05, 0.12, seed=9)
+    b2, o2 = _rounds(20, 1.05, 0.12, seed=10)
+    b1, o1 = [x * 0.68 for x in b1], [x * 0.68 for x in o1]
+    one = [bench.ratio_interval(b, o) for b, o in ((b1, o1), (b2, o2))]
+    point, lo, hi = bench.pooled_interval([(b1, o1), (b2, o2)])
+    assert hi - lo < min(r[2] - r[1] for r in one)
+    assert lo < 1.05 < hi
+    # the pooled point is the runs' ratios' geometric mean, not a median across host states
+    assert point == pytest.approx(float(np.sqrt(one[0][0] * one[1][0])))
+    # one run pooled is that run's ratio and interval, exactly
+    assert bench.pooled_interval([(b1, o1)]) == bench.ratio_interval(b1, o1)
+    with pytest.raises(ValueError, match="paired rounds"):
+        bench.pooled_interval([(b1, o1), ([300.0], [])])
+
+
+def test_pool_reads_earlier_json_results_and_refuses_other_files(tmp_path: Path) -> None:
+    def write(name: str, base: list[float], other: list[float]) -> Path:
+        def res(label: str, p99: float) -> dict[str, object]:
+            return {"label": label, "sensors": 4, "rate_hz": 1000, "window_s": 4.0,
+                    "written": 4000, "received": 4000, "dropped": 0, "board_dropped_tx": 0,
+                    "lat_med_us": 200.0, "lat_p99_us": 600.0, "base_med_us": 100.0,
+                    "base_p99_us": 400.0, "added_med_us": 100.0, "read_med_us": 70.0,
+                    "proc_med_us": 70.0, "inproc_med_us": 140.0, "inproc_p99_us": 400.0,
+                    "cpu": 0.16, "loop_p50_us": 100.0, "loop_p99_us": p99}
+        rounds = [r for b, o in zip(base, other, strict=True)
+                  for r in (res("4x1000Hz", b), res("4x1000Hz+rerun", o))]
+        path = tmp_path / name
+        path.write_text(__import__("json").dumps({"medians": [], "rounds": rounds}))
+        return path
+
+    b1, o1 = _rounds(30, 1.02, 0.05, seed=7)
+    b2, o2 = _rounds(30, 1.33, 0.05, seed=8)
+    cheap, dear = write("a.json", b1, o1), write("b.json", b2, o2)
+    report = bench.pool_files([cheap])
+    assert report.splitlines()[-1].endswith(": ok")
+    assert bench.main(["--pool", str(cheap)]) == 0
+    assert bench.main(["--pool", str(dear)]) == 1       # the exit status says MISSED
+    bad = tmp_path / "c.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match=r"not a tools/bench_e2e\.py --json result"):
+        bench.pool_files([bad])

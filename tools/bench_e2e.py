@@ -47,6 +47,7 @@ Usage::
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun --control # and the CPU-share control
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun --control memory   # memory-bound control
     tools/bench_e2e.py --config my.yaml        # another 4-sensor config (e.g. another filter)
+    tools/bench_e2e.py --pool a.json b.json    # earlier --json runs of the same code, pooled
 """
 
 from __future__ import annotations
@@ -406,16 +407,81 @@ def ratio_interval(base: list[float], other: list[float], seed: int = 0
 
     :raises ValueError: for no rounds, or lists of different lengths.
     """
-    if not base or len(base) != len(other):
-        raise ValueError(f"need paired rounds, got {len(base)} and {len(other)}")
-    b, o = np.asarray(base, dtype=float), np.asarray(other, dtype=float)
-    point = float(np.median(o) / np.median(b))
-    if len(b) < 2:
+    return pooled_interval([(base, other)], seed)
+
+
+def pooled_interval(runs: list[tuple[list[float], list[float]]], seed: int = 0
+                    ) -> tuple[float, float, float]:
+    """:func:`ratio_interval` over several runs (``(base, other)`` rounds each) of the same
+    code: the geometric mean of the runs' ratios of medians, weighted by their rounds, and its
+    90 % bootstrap interval, resampling each run's pairs within the run. Each run keeps its own
+    baseline, so runs made while the host was in different states (loop p99 190 µs in one, 280
+    µs in the next) are not mixed into one median. One run: exactly :func:`ratio_interval`.
+
+    :raises ValueError: for no runs, a run without rounds, or lists of different lengths.
+    """
+    if not runs:
+        raise ValueError("need at least one run")
+    total = 0
+    parts = []
+    for base, other in runs:
+        if not base or len(base) != len(other):
+            raise ValueError(f"need paired rounds, got {len(base)} and {len(other)}")
+        parts.append((np.asarray(base, dtype=float), np.asarray(other, dtype=float)))
+        total += len(base)
+    point_log = sum(len(b) / total * math.log(np.median(o) / np.median(b)) for b, o in parts)
+    point = math.exp(point_log)
+    if all(len(b) < 2 for b, _ in parts):
         return point, point, point
-    idx = np.random.default_rng(seed).integers(0, len(b), size=(BOOTSTRAP_N, len(b)))
-    ratios = np.median(o[idx], axis=1) / np.median(b[idx], axis=1)
+    rng = np.random.default_rng(seed)
+    logs = np.zeros(BOOTSTRAP_N)
+    for b, o in parts:
+        if len(b) < 2:
+            logs += len(b) / total * math.log(np.median(o) / np.median(b))
+            continue
+        idx = rng.integers(0, len(b), size=(BOOTSTRAP_N, len(b)))
+        logs += len(b) / total * np.log(np.median(o[idx], axis=1) / np.median(b[idx], axis=1))
+    ratios = np.exp(logs)
+    if len(parts) == 1:     # the plain ratio, bit for bit, for one run
+        b, o = parts[0]
+        point = float(np.median(o) / np.median(b))
     tail = 100 * (1 - INTERVAL) / 2
     return point, float(np.percentile(ratios, tail)), float(np.percentile(ratios, 100 - tail))
+
+
+def pool_files(paths: list[Path], other_suffix: str = "+rerun") -> str:
+    """The report of ``--pool``: each ``--json`` file's loop p99 ratio (the phase labelled
+    ``<mode><other_suffix>`` against ``<mode>``) and the pooled one, with verdicts.
+
+    :raises ValueError: for a file that is not a ``--json`` result with such phases.
+    """
+    runs: list[tuple[list[float], list[float]]] = []
+    lines = []
+    for path in paths:
+        try:
+            rounds = json.loads(path.read_text())["rounds"]
+            byl: dict[str, list[Result]] = {}
+            for d in rounds:
+                res = Result(**d)
+                byl.setdefault(res.label, []).append(res)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: not a tools/bench_e2e.py --json result ({exc})") from exc
+        others = [lab for lab in byl if lab.endswith(other_suffix)]
+        if not others or others[0].removesuffix(other_suffix) not in byl:
+            raise ValueError(f"{path}: no {other_suffix} phase with its base phase")
+        pairs = paired_p99(byl[others[0].removesuffix(other_suffix)], byl[others[0]])
+        if not pairs:
+            raise ValueError(f"{path}: no round with the loop's p99 in both phases")
+        run = ([p[0] for p in pairs], [p[1] for p in pairs])
+        runs.append(run)
+        point, lo, hi = ratio_interval(*run)
+        lines.append(f"{path}: {len(pairs)} rounds, loop p99 ratio {point:.3f} ({lo:.3f}-{hi:.3f}):"
+                     f" {verdict(point, lo, hi)}")
+    point, lo, hi = pooled_interval(runs)
+    lines.append(f"pooled, {sum(len(r[0]) for r in runs)} rounds of {len(runs)} runs: loop p99 "
+                 f"ratio {point:.3f} ({100 * INTERVAL:.0f} % interval {lo:.3f}-{hi:.3f}; target "
+                 f"<= {TARGET_SINK_P99:.2f}): {verdict(point, lo, hi)}")
+    return "\n".join(lines)
 
 
 def paired_p99(base: list[Result], other: list[Result]) -> list[tuple[float, float]]:
@@ -631,6 +697,10 @@ def main(argv: list[str] | None = None) -> int:
                          "board: and stream: sections, which the bench adds)")
     ap.add_argument("--json", type=Path, default=None,
                     help="also write the results here: each phase's medians and every round")
+    ap.add_argument("--pool", type=Path, nargs="+", default=None, metavar="JSON",
+                    help="run nothing: pool the rounds of earlier --json results of the same "
+                         "code (--rerun) and print each run's loop p99 ratio and the pooled one "
+                         "(see pooled_interval)")
     ap.add_argument("-v", "--verbose", action="store_true", help="show the daemon's log")
     ap.add_argument("--_role", help=argparse.SUPPRESS)
     ap.add_argument("--_out", help=argparse.SUPPRESS)
@@ -646,6 +716,13 @@ def main(argv: list[str] | None = None) -> int:
         share, period, kind = a._out.split(":")
         _role_burner(float(share), float(period), kind)
         return 0
+    if a.pool:
+        try:
+            report = pool_files(a.pool)
+        except ValueError as exc:
+            ap.error(str(exc))
+        print(report)
+        return 0 if report.rsplit(": ", 1)[1] == "ok" else 1
     if a.control and not a.rerun:
         ap.error("--control compares with the rerun phase: add --rerun")
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING)
