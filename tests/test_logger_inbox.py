@@ -14,9 +14,10 @@ import os
 import pickle
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
+from test_daemon_run import wait_for
 
 from psn_daemon.viz.logger_proc import OBJ, RAW, _Inbox, event_record, record
 from psn_daemon.viz.ring import ShmRing
@@ -40,15 +41,6 @@ class CountingRing:
     def take_all(self) -> bytes:
         self._count()
         return self.ring.take_all()
-
-
-def _wait_for(cond: Callable[[], bool], timeout_s: float = 3.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.005)
-    return cond()
 
 
 @pytest.fixture
@@ -81,7 +73,7 @@ def test_reader_takes_the_ring_only_until_the_main_thread_does(inbox) -> None:  
     # keeps the ring empty.
     for k in range(5):
         assert ring.put(_raw(k))
-    assert _wait_for(lambda: len(_bodies(box)) == 5), "rows piled up in the ring during start-up"
+    assert wait_for(lambda: len(_bodies(box)) == 5), "rows piled up in the ring during start-up"
     assert counting.calls.get("rerun-inbox", 0) >= 2
 
     box.take()                                  # the main thread's first take
@@ -102,11 +94,11 @@ def test_events_arrive_at_once_and_close_takes_the_whole_ring(inbox) -> None:  #
     box, ring, w_fd, _ = inbox
     box.take()
     os.write(w_fd, event_record(1234, "WARN", "board disconnected"))
-    assert _wait_for(lambda: bool(box._ev[0]))
+    assert wait_for(lambda: bool(box._ev[0]))
     for k in range(3):
         assert ring.put(_raw(k))
     os.write(w_fd, record(OBJ, pickle.dumps(("close",))))
-    assert _wait_for(lambda: any(o[0] == "close" for o in box.objects))
+    assert wait_for(lambda: any(o[0] == "close" for o in box.objects))
     _, _, ev, objs, ended = box.take()
     assert ev == ([1234], ["WARN"], ["board disconnected"])
     assert objs == [("close",)] and not ended
@@ -120,7 +112,7 @@ def test_end_of_input_takes_what_the_ring_still_holds(inbox) -> None:  # type: i
     for k in range(4):
         assert ring.put(_raw(k))
     os.close(w_fd)                              # the daemon is gone
-    assert _wait_for(lambda: box.ended)
+    assert wait_for(lambda: box.ended)
     *_, ended = box.take()
     assert ended
     assert _bodies(box) == [bytes([k]) * 12 for k in range(4)]
