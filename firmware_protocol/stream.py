@@ -28,6 +28,15 @@ _U32 = 1 << 32
 _HALF = 1 << 31
 
 
+def wrap_delta(a: int, b: int) -> int:
+    """The signed difference ``a - b`` of two u32 board counters (µs or seq), taking the
+    shorter way round: in ``[-2**31, 2**31)``. Unwrapped ``a`` near an unwrapped ``B`` whose
+    raw value is ``b`` (or ``B`` itself: it is the same mod 2**32) is ``B + wrap_delta(a, b)``.
+    """
+    d = (a - b) % _U32
+    return d - _U32 if d >= _HALF else d
+
+
 class SeqTracker:
     """Wrap-safe gap detector for a 32-bit sequence number that increments by 1 per frame.
 
@@ -86,10 +95,7 @@ class TimestampUnwrapper:
         if last is None:
             self._total = t_us
             return t_us
-        d = (t_us - last) % _U32
-        if d >= _HALF:
-            d -= _U32
-        self._total += d
+        self._total += wrap_delta(t_us, last)
         return self._total
 
     def reset(self) -> None:

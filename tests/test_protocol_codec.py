@@ -336,3 +336,15 @@ def test_info_decode_refuses_values_the_host_cannot_convert_with(field: str) -> 
         good[-4:] = struct.pack("<f", 0.0)
     with pytest.raises(fp.MalformedError, match="INFO out of range"):
         Info.decode(bytes(good))
+
+
+@given(st.integers(0, 0xFFFFFFFF), st.integers(0, 0xFFFFFFFF))
+def test_wrap_delta_is_the_short_way_round_between_u32_counters(a: int, b: int) -> None:
+    # The loop (non-SAMPLES board times) and the rerun logger (truth) place a u32 time next to
+    # the last unwrapped one with it; both must land on the raw value, by the shorter way.
+    from firmware_protocol.stream import wrap_delta
+
+    d = wrap_delta(a, b)
+    assert -(1 << 31) <= d < (1 << 31)
+    assert (b + d) % (1 << 32) == a
+    assert wrap_delta(a, b + (1 << 32) * 3) == d              # an unwrapped b: the same

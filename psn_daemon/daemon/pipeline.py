@@ -45,6 +45,7 @@ import numpy as np
 
 from firmware_protocol import MAX_WIRE, ProtocolVersionError, StreamDecoder
 from firmware_protocol.messages import Ack, Info, Log, Nack, Samples, SimTruth, Status
+from firmware_protocol.stream import wrap_delta
 from psn_daemon.config.board import BoardConfig, board_config
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.daemon.convert import Converter, check_info, sensor_channels
@@ -301,8 +302,7 @@ class Pipeline:
         """Unwrapped µs of a non-SAMPLES board time, relative to the last SAMPLES time."""
         if self._t_raw is None:
             return t_raw
-        d = (t_raw - self._t_raw) % _U32
-        return self._t_us + (d - _U32 if d >= _HALF else d)
+        return self._t_us + wrap_delta(t_raw, self._t_raw)
 
     def _reboot(self, why: str) -> None:
         self.counters.reboots += 1

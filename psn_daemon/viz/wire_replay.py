@@ -34,6 +34,7 @@ import numpy as np
 from firmware_protocol import ProtocolVersionError, StreamDecoder
 from firmware_protocol.framing import Frame, decode_segment
 from firmware_protocol.messages import Info, Samples, SimTruth
+from firmware_protocol.stream import wrap_delta
 from psn_daemon.client import DATAGRAM, FLOATS_OFFSET, HEADER, N_FLOATS
 from psn_daemon.config.board import board_config
 from psn_daemon.config.types import PsnConfig
@@ -47,8 +48,6 @@ from psn_daemon.viz.batch import TRUTH_FORMAT, TRUTH_PERIOD_US, detail_format
 
 log = logging.getLogger(__name__)
 
-_U32 = 1 << 32
-_HALF = 1 << 31
 _REINIT = int(EstimateFlag.REINIT)
 _FLOATS = struct.Struct(f"<{N_FLOATS}d")
 #: the datagram's board time: after magic, version, size, seq, flags, health, n_used
@@ -218,11 +217,7 @@ class WireReplay:
         """A truth row on the board's unwrapped time: relative to the last estimate's (the loop
         unwraps SIM_TRUTH against the last SAMPLES time, which is the same instant mod 2**32)."""
         last = self._last_t_us
-        if last is None:
-            t = msg.t_us
-        else:
-            d = (msg.t_us - last) % _U32
-            t = last + (d - _U32 if d >= _HALF else d)
+        t = msg.t_us if last is None else last + wrap_delta(msg.t_us, last)
         kk = (t // TRUTH_PERIOD_US, t // self._geom_period_us)
         if kk == self._last_truth_kk:
             return
