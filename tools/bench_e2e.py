@@ -429,18 +429,19 @@ def pooled_interval(runs: list[tuple[list[float], list[float]]], seed: int = 0
             raise ValueError(f"need paired rounds, got {len(base)} and {len(other)}")
         parts.append((np.asarray(base, dtype=float), np.asarray(other, dtype=float)))
         total += len(base)
-    point_log = sum(len(b) / total * math.log(np.median(o) / np.median(b)) for b, o in parts)
-    point = math.exp(point_log)
+    weights = [len(b) / total for b, _ in parts]
+    log_ratios = [math.log(np.median(o) / np.median(b)) for b, o in parts]
+    point = math.exp(sum(w * r for w, r in zip(weights, log_ratios, strict=True)))
     if all(len(b) < 2 for b, _ in parts):
         return point, point, point
     rng = np.random.default_rng(seed)
     logs = np.zeros(BOOTSTRAP_N)
-    for b, o in parts:
-        if len(b) < 2:
-            logs += len(b) / total * math.log(np.median(o) / np.median(b))
+    for (b, o), w, r in zip(parts, weights, log_ratios, strict=True):
+        if len(b) < 2:              # one round: its point, in every resample
+            logs += w * r
             continue
         idx = rng.integers(0, len(b), size=(BOOTSTRAP_N, len(b)))
-        logs += len(b) / total * np.log(np.median(o[idx], axis=1) / np.median(b[idx], axis=1))
+        logs += w * np.log(np.median(o[idx], axis=1) / np.median(b[idx], axis=1))
     ratios = np.exp(logs)
     if len(parts) == 1:     # the plain ratio, bit for bit, for one run
         b, o = parts[0]

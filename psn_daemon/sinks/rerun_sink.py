@@ -9,7 +9,7 @@ and no truth array for this sink: the logger process rebuilds both from these re
 of the loop thread's, such as a disconnect, at a reloaded tuning, and at close) the buffer
 goes into a shared-memory ring
 (:class:`psn_daemon.viz.ring.ShmRing`: a ``memcpy``, no system call) that the **rerun logger
-process** (:mod:`psn_daemon.viz.logger_proc`) empties every 10 ms; events from any thread go
+process** (:mod:`psn_daemon.viz.logger_proc`) empties once per batch period; events from any thread go
 through its pipe (one non-blocking write each).
 There is no thread in the daemon's process: the batching (every
 ``batch_period_ms``, 50 ms by default) and every rerun call happen in the logger process,
@@ -86,7 +86,7 @@ FLUSH_PER_CALL = 32
 #: only append to a buffer: a step's hooks then touch ~3 objects instead of the ring's code and
 #: memory, which at 1 kHz run cache-cold and slowed the rest of the step too (README.md §
 #: Live inspection in rerun, "Cost, measured"). 8 estimates: 8 ms at 1 kHz, well inside the
-#: logger's 10 ms read period.
+#: logger's batch period (20-50 ms).
 ROWS_PER_PUT = 8
 #: Live: ... or as soon as this many bytes wait (raw frames with no estimate among them, e.g. a
 #: board that sends only line noise or STATUS, must not pile up in the loop's memory).

@@ -64,7 +64,7 @@ _F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
 #: until the main thread takes the ring at its batch period (once the recording is open), the
 #: reader thread takes it this often, s
 READ_PAUSE_S = 0.01
-#: the ring's data bytes: ~2 s of rows at 1 kHz (4 sensors with detail) while the child starts
+#: the ring's data bytes: ~2 s of records at 1 kHz (4 sensors: frames and datagrams) while the child starts
 #: up or lags, before rows wait in the sink's backlog
 RING_BYTES = 1 << 20
 
