@@ -69,15 +69,22 @@ def machine_line() -> str:
             f"Python {platform.python_version()}, numpy {np.__version__}")
 
 
-def command_line(argv: Sequence[str] | None = None) -> str:
-    """``argv`` (default ``sys.argv``) as a shell command: a script as ``python <path>``
-    relative to the working directory, an installed entry point by its name."""
+def _interpreter() -> str:
+    """This interpreter, relative to the working directory when it lies below it."""
+    rel = os.path.relpath(sys.executable)
+    return rel if not rel.startswith("..") else sys.executable
+
+
+def command_line(argv: Sequence[str] | None = None, python: str | None = None) -> str:
+    """``argv`` (default ``sys.argv``) as a shell command: a script as ``<python> <path>``
+    (``python`` default this interpreter), paths relative to the working directory; an
+    installed entry point by its name."""
     args = list(sys.argv if argv is None else argv)
     if not args:
         return ""
     prog = args[0]
     if prog.endswith(".py"):
-        head = ["python", os.path.relpath(prog)]
+        head = [python or _interpreter(), os.path.relpath(prog)]
     else:
         head = [os.path.basename(prog)]
     return shlex.join(head + args[1:])

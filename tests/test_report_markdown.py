@@ -37,7 +37,7 @@ def test_write_section_replaces_its_own_and_keeps_the_others(tmp_path: Path) -> 
     after = page.read_text()
 
     assert "alpha two" in after and "alpha one" not in after
-    assert "`python tools/alpha.py --steps 9`" in after
+    assert "tools/alpha.py --steps 9`" in after
     assert after.startswith("# Bench\n\nHand-written intro.\n")
     # everything from the end of alpha's section on is byte-identical
     tail = before[before.index("<!-- END alpha -->"):]
@@ -77,6 +77,20 @@ def test_table_and_command_line() -> None:
     assert table(("m", "µs"), [(4, "1|2")], align="lr") == "| m | µs |\n|:---|---:|\n| 4 | 1\\|2 |"
     with pytest.raises(ValueError):
         table(("a", "b"), [(1,)])
-    assert command_line(["tools/bench_x.py", "--m", "4 16"]) == "python tools/bench_x.py --m '4 16'"
+    assert command_line(["tools/bench_x.py", "--m", "4 16"], python="python") == \
+        "python tools/bench_x.py --m '4 16'"
     assert command_line(["/usr/bin/psn-daemon", "experiments", "--markdown"]) == \
         "psn-daemon experiments --markdown"
+
+
+def test_experiments_markdown_writes_its_section_and_keeps_the_page(tmp_path: Path) -> None:
+    from psn_daemon.cli.main import main
+
+    page = tmp_path / "experiments.md"
+    page.write_text("# Experiments\n\nHand-written intro.\n")
+    assert main(["experiments", "--only", "4.1", "--tuning", "default", "--no-plots",
+                 "--markdown", str(page)]) == 0
+    text = page.read_text()
+    assert text.startswith("# Experiments\n\nHand-written intro.\n\n<!-- BEGIN experiments")
+    assert "| 4.1 | max position error, 2nd half | < 0.5 mm |" in text
+    assert text.rstrip().endswith("<!-- END experiments -->")

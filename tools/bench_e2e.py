@@ -16,8 +16,8 @@ Measured over the window (after a warm-up): frames the board wrote vs estimates 
 (drops), latency board-write → client-receive (median, p99) vs board-write → bare read, the
 difference of the medians (the daemon's added latency: decode, EKF, UDP), and the daemon's CPU
 share (``utime + stime`` from ``/proc/<pid>/stat`` over the window / wall time).
-Targets (issue 6): zero drops, median added latency ≤ 150 µs, CPU ≤ 20 % of a core at
-1 kHz with 4 sensors. ``--rerun`` (``--record``) adds a run with the rerun sink (the MCAP
+Targets: zero drops, median added latency ≤ 150 µs, CPU ≤ 20 % of a core at 1 kHz with
+4 sensors. ``--rerun`` (``--record``) adds a run with the rerun sink (the MCAP
 recorder) on, back to back with the plain one, and reports the daemon's loop p50/p99 (from
 its status socket), the e2e latency and the CPU of both.
 
@@ -25,9 +25,9 @@ its status socket), the e2e latency and the CPU of both.
 The verdict on a sink's loop p99 ratio comes with its 90 % bootstrap interval over the paired
 rounds (:func:`ratio_interval`): **ok** only when the whole interval is within 1.10,
 **MISSED** when it is all beyond, and *undecided* when the host's noise leaves it spanning the
-target. On the shared 2-vCPU VM one round's p99 moves by 2-3x when the host is busy, so 8
-rounds rarely decide; 30 rounds (10-16 minutes for two phases) narrow the interval to about
-±0.07, which decides only when the ratio is not close to 1.10.
+target. On a shared host one round's p99 moves with the host's load, so a few rounds rarely
+decide; more rounds narrow the interval (docs/benchmarks.md shows the interval of a run with
+its round count).
 
 ``--control`` (with ``--rerun``) adds a third phase, the control: rerun off, and a process that
 does nothing but burn the CPU share the rerun logger process used (measured in the rerun
@@ -47,7 +47,8 @@ Usage::
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun --control # and the CPU-share control
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun --control memory   # memory-bound control
     tools/bench_e2e.py --config my.yaml        # another 4-sensor config (e.g. another filter)
-    tools/bench_e2e.py --pool a.json b.json    # earlier --json runs of the same code, pooled
+    tools/bench_e2e.py --pool a.json b.json    # other --json runs of the same code, pooled
+    tools/bench_e2e.py --duration 10 --markdown  # also write the table into docs/benchmarks.md
 """
 
 from __future__ import annotations
@@ -76,12 +77,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from psn_daemon.report_markdown import BENCHMARKS_PAGE  # noqa: E402
+
 log = logging.getLogger("bench_e2e")
 
-#: issue 6's targets
+#: targets at 1 kHz with 4 sensors: the daemon's added median latency, µs, and its CPU share
 TARGET_ADDED_US = 150.0
 TARGET_CPU = 0.20
-#: issue 8's: a sink (rerun) moves the loop's p99 by at most 10 %
+#: a sink (rerun) moves the loop's p99 by at most 10 %
 TARGET_SINK_P99 = 1.10
 #: seconds of streaming before the measurement window opens (imports, handshake, caches)
 WARMUP_S = 2.0
@@ -401,9 +404,9 @@ def ratio_interval(base: list[float], other: list[float], seed: int = 0
     interval, resampling the rounds in pairs (round k of both phases ran back to back, under
     the same load on the host, so a pair is kept together).
 
-    Why an interval: on a shared host one round's p99 moves by a factor of 2-3 when the host is
-    busy (the baseline's pty reads show the same bursts), so a point ratio of a few rounds is
-    as much the host's as the sink's. Fixed seed: the same rounds give the same verdict.
+    Why an interval: on a shared host one round's p99 moves several-fold when the host is busy
+    (the baseline's pty reads show the same bursts), so a point ratio of a few rounds is as
+    much the host's as the sink's. Fixed seed: the same rounds give the same verdict.
 
     :raises ValueError: for no rounds, or lists of different lengths.
     """
@@ -415,8 +418,8 @@ def pooled_interval(runs: list[tuple[list[float], list[float]]], seed: int = 0
     """:func:`ratio_interval` over several runs (``(base, other)`` rounds each) of the same
     code: the geometric mean of the runs' ratios of medians, weighted by their rounds, and its
     90 % bootstrap interval, resampling each run's pairs within the run. Each run keeps its own
-    baseline, so runs made while the host was in different states (loop p99 190 µs in one, 280
-    µs in the next) are not mixed into one median. One run: exactly :func:`ratio_interval`.
+    baseline, so runs made while the host was in different states (a quiet host in one, a busy
+    one in the next) are not mixed into one median. One run: exactly :func:`ratio_interval`.
 
     :raises ValueError: for no runs, a run without rounds, or lists of different lengths.
     """
@@ -680,8 +683,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=1,
                     help="repeat the phases this often in rotating order and compare medians, "
                          "with a 90 %% bootstrap interval (the loop's p99 comes from the status "
-                         "socket's last 4096 frames, so use --duration 4 with --rounds; 30 "
-                         "rounds give an interval of about +-0.07 on this VM)")
+                         "socket's last 4096 frames, so use --duration 4 with --rounds)")
     ap.add_argument("--control", nargs="?", const="python", choices=("python", "memory"),
                     default=None,
                     help="with --rerun: add the control phase (rerun off, a process burning the "
@@ -699,9 +701,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None,
                     help="also write the results here: each phase's medians and every round")
     ap.add_argument("--pool", type=Path, nargs="+", default=None, metavar="JSON",
-                    help="run nothing: pool the rounds of earlier --json results of the same "
+                    help="run nothing: pool the rounds of other --json results of the same "
                          "code (--rerun) and print each run's loop p99 ratio and the pooled one "
                          "(see pooled_interval)")
+    ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
+                    metavar="PATH", help="also write the table into this page's bench_e2e "
+                    "section (default docs/benchmarks.md)")
     ap.add_argument("-v", "--verbose", action="store_true", help="show the daemon's log")
     ap.add_argument("--_role", help=argparse.SUPPRESS)
     ap.add_argument("--_out", help=argparse.SUPPRESS)
@@ -734,6 +739,11 @@ def main(argv: list[str] | None = None) -> int:
     results: list[Result] = []
     all_rounds: list[Result] = []         # every round of every phase, for --json
     sinks_ok = True
+    notes: list[str] = []                 # the comparisons, for --markdown
+
+    def say(line: str) -> None:
+        print(line, flush=True)
+        notes.append(line.strip())
     with tempfile.TemporaryDirectory(prefix="psn-bench-") as td:
         tmp = Path(td)
         for m, r in modes:
@@ -777,46 +787,70 @@ def main(argv: list[str] | None = None) -> int:
                 ratio, lo, hi = loop_p99_ratio(runs[base.label], runs[other.label])
                 said = verdict(ratio, lo, hi)
                 if other.label == control:
-                    print(f"control: a process that only burns {100 * other.control_cpu:.1f} % of "
-                          f"a CPU ({a.control}; the rerun logger's share, SCHED_IDLE, on the "
-                          "logger's CPU) with rerun off:")
+                    say(f"control: a process that only burns {100 * other.control_cpu:.1f} % of "
+                        f"a CPU ({a.control}; the rerun logger's share, SCHED_IDLE, on the "
+                        "logger's CPU) with rerun off:")
                 else:
                     sinks_ok = sinks_ok and said == "ok"
                 interval = f", {100 * INTERVAL:.0f} % interval {lo:.3f}-{hi:.3f}" if lo < hi else ""
-                print(f"{other.label} vs {base.label}: daemon loop p99 {other.loop_p99_us:.1f} vs "
-                      f"{base.loop_p99_us:.1f} µs (ratio {ratio:.3f}{interval}; target <= "
-                      f"{TARGET_SINK_P99:.2f}: {said}), "
-                      f"p50 {other.loop_p50_us:.1f} vs {base.loop_p50_us:.1f} µs; "
-                      f"e2e median {other.lat_med_us:.1f} vs {base.lat_med_us:.1f} µs, p99 "
-                      f"{other.lat_p99_us:.1f} vs {base.lat_p99_us:.1f} µs; CPU "
-                      f"{100 * other.cpu:.1f} vs {100 * base.cpu:.1f} %", flush=True)
+                say(f"{other.label} vs {base.label}: daemon loop p99 {other.loop_p99_us:.1f} vs "
+                    f"{base.loop_p99_us:.1f} µs (ratio {ratio:.3f}{interval}; target <= "
+                    f"{TARGET_SINK_P99:.2f}: {said}), "
+                    f"p50 {other.loop_p50_us:.1f} vs {base.loop_p50_us:.1f} µs; "
+                    f"e2e median {other.lat_med_us:.1f} vs {base.lat_med_us:.1f} µs, p99 "
+                    f"{other.lat_p99_us:.1f} vs {base.lat_p99_us:.1f} µs; CPU "
+                    f"{100 * other.cpu:.1f} vs {100 * base.cpu:.1f} %")
                 if a.rounds > 1:
                     names = ("off", "control" if other.label == control else "on")
-                    print("   " + round_spread(runs[base.label], runs[other.label], names),
-                          flush=True)
+                    say("   " + round_spread(runs[base.label], runs[other.label], names))
             if a.control:
                 rr_ = next(x for x in mode_results if x.label == f"{m}x{r}Hz+rerun")
                 cc = next(x for x in mode_results if x.label == control)
                 ratio, lo, hi = loop_p99_ratio(runs[control], runs[rr_.label])
                 interval = f" ({100 * INTERVAL:.0f} % interval {lo:.3f}-{hi:.3f})" if lo < hi else ""
-                print(f"rerun vs control: loop p99 ratio {ratio:.3f}{interval}, p50 "
-                      f"ratio {(rr_.loop_p50_us or math.nan) / (cc.loop_p50_us or math.nan):.3f} "
-                      "(what rerun adds beyond its CPU share on the other CPU)", flush=True)
+                say(f"rerun vs control: loop p99 ratio {ratio:.3f}{interval}, p50 "
+                    f"ratio {(rr_.loop_p50_us or math.nan) / (cc.loop_p50_us or math.nan):.3f} "
+                    "(what rerun adds beyond its CPU share on the other CPU)")
                 if a.rounds > 1:
-                    print("   " + round_spread(runs[control], runs[rr_.label], ("control", "rerun")),
-                          flush=True)
+                    say("   " + round_spread(runs[control], runs[rr_.label], ("control", "rerun")))
             results += mode_results
             all_rounds += [x for rs in runs.values() for x in rs]
         load = os.getloadavg()
-        print(f"scheduling: {'SCHED_FIFO ' + str(a.rt) if a.rt else 'normal (SCHED_OTHER)'}; "
-              f"host: {os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
-              "(other work on the host inflates every latency here, baseline included)")
+        say(f"scheduling: {'SCHED_FIFO ' + str(a.rt) if a.rt else 'normal (SCHED_OTHER)'}; "
+            f"host: {os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
+            "(other work on the host inflates every latency here, baseline included)")
     if a.json is not None:
         a.json.write_text(json.dumps({"medians": [r.__dict__ for r in results],
                                       "rounds": [r.__dict__ for r in all_rounds]}, indent=2))
     ok = all(r.dropped == 0 and r.added_med_us <= TARGET_ADDED_US and r.cpu <= TARGET_CPU
              for r in results if r.sensors == 4 and "+" not in r.label)
+    if a.markdown is not None:
+        print(f"wrote {write_markdown(a.markdown, results, notes, a.rounds, a.duration)}")
     return 0 if ok and sinks_ok else 1
+
+
+def write_markdown(path: Path, results: list[Result], notes: list[str], rounds: int,
+                   duration_s: float) -> Path:
+    """The bench_e2e section of the benchmarks page: one row per phase, then the comparisons."""
+    from psn_daemon.report_markdown import table, write_benchmark
+
+    def us(v: float | None) -> str:
+        return "-" if v is None or math.isnan(v) else f"{v:.1f}"
+
+    rows = [(r.label, f"{r.written}", f"{r.dropped}", us(r.lat_med_us), us(r.lat_p99_us),
+             us(r.base_med_us), us(r.base_p99_us), us(r.added_med_us), f"{100 * r.cpu:.1f}",
+             us(r.loop_p50_us), us(r.loop_p99_us)) for r in results]
+    per = f"medians over {rounds} rounds of {duration_s:g} s" if rounds > 1 else \
+        f"one window of {duration_s:g} s"
+    body = "\n".join([
+        f"Simulated board → pty → `psn-daemon run` → UDP → client, {per}. Latencies in µs from "
+        "the board's pty write; the baseline is a bare pty read of the same frames; *added* is "
+        "the difference of the medians. Targets at 1 kHz with 4 sensors: no drops, added "
+        f"median ≤ {TARGET_ADDED_US:g} µs, daemon CPU ≤ {100 * TARGET_CPU:g} % of a core.", "",
+        table(("phase", "frames", "dropped", "e2e median", "e2e p99", "baseline median",
+               "baseline p99", "added", "CPU %", "loop p50", "loop p99"), rows, "lrrrrrrrrrr"),
+        "", *(f"- {n}" for n in notes)])
+    return write_benchmark("bench_e2e", "End to end: board to controller", body, path)
 
 
 if __name__ == "__main__":

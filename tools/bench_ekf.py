@@ -15,7 +15,7 @@ convergence from x0, are dropped as warm-up, as for every row): there the plain 
 below ``iterate_above_mm`` and the IEKF costs what the plain filter does. The mean number of
 linearisations per step and the share of iterated steps are printed below the table.
 
-    .venv/bin/python tools/bench_ekf.py [--steps 2000] [--rounds 5] [--m 4 16 64]
+    .venv/bin/python tools/bench_ekf.py [--steps 2000] [--rounds 5] [--m 4 16 64] [--markdown]
     .venv/bin/python tools/bench_ekf.py --soak 1000000      # P symmetric and PD after 1e6 steps
 """
 
@@ -45,6 +45,7 @@ from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
 from psn_daemon.estimation.tuning import process_noise, transition
 from psn_daemon.model.layouts import fan_config, synthetic_signals
 from psn_daemon.model.measurement import SensorArray, measure
+from psn_daemon.report_markdown import BENCHMARKS_PAGE, table, write_benchmark
 
 Stepper = Callable[[float, np.ndarray], object]
 
@@ -163,9 +164,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--m", type=int, nargs="+", default=[4, 16, 64])
     ap.add_argument("--soak", type=int, default=0, help="instead: run N steps and check P")
+    ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
+                    metavar="PATH", help="also write the table into this page's bench_ekf "
+                    "section (default docs/benchmarks.md)")
     a = ap.parse_args(argv)
     if a.soak:
         return soak(a.soak)
+    rows: list[tuple[object, ...]] = []
+    notes: list[str] = []
     # p99 is sensitive to other processes on the machine (the medians much less): show the load.
     print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; "
           f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
@@ -179,9 +185,22 @@ def main(argv: list[str] | None = None) -> int:
             med, p99 = float(np.median(v)), float(np.percentile(v, 99))
             print(f"{m:>3} {name:<32} {med:>10.1f} {p99:>9.1f} {fp_med / med:>22.2f}x "
                   f"{fp_p99 / p99:>6.2f}x")
-        print(f"{m:>3} IEKF(5): {its.mean():.2f} linearisations of h per step on average, "
-              f"{np.mean(its > 1) * 100:.2f} % of the steps iterated")
+            rows.append((m, f"`{name}`", f"{med:.1f}", f"{p99:.1f}", f"{fp_med / med:.2f}x",
+                         f"{fp_p99 / p99:.2f}x"))
+        iekf = (f"IEKF(5): {its.mean():.2f} linearisations of h per step on average, "
+                f"{np.mean(its > 1) * 100:.2f} % of the steps iterated")
+        print(f"{m:>3} {iekf}")
+        notes.append(f"m = {m}: {iekf}.")
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
+    if a.markdown is not None:
+        body = "\n".join([
+            f"One predict+update per step, µs; medians and p99 over {a.rounds} rounds of "
+            f"{a.steps} steps (the first 10 % dropped as warm-up); ratios are filterpy's time "
+            "over the row's, measured in the same run. Targets: fast >= 5x filterpy at m = 4, "
+            "never slower at m = 64.", "",
+            table(("m", "implementation", "median µs", "p99 µs", "filterpy/this (median)",
+                   "(p99)"), rows, align="lrrrrr"), "", *(f"- {n}" for n in notes)])
+        print(f"wrote {write_benchmark('bench_ekf', 'EKF step: psn against filterpy', body, a.markdown)}")
     return 0
 
 

@@ -9,7 +9,7 @@ median over ``--repeats`` runs. Peers measured in the same run:
 * ``decode_frame``: the pure framer called frame by frame on a buffer fed 4 kB reads (pymodbus
   style), without the stream decoder's split fast path.
 
-Usage: ``.venv/bin/python tools/bench_protocol.py [--repeats 7] [--frames 20000]``
+Usage: ``.venv/bin/python tools/bench_protocol.py [--repeats 7] [--frames 20000] [--markdown]``
 """
 
 from __future__ import annotations
@@ -21,10 +21,12 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 from cobs import cobs
 
 from firmware_protocol import Frame, Samples, StreamDecoder, decode_frame, encode_frame
+from psn_daemon.report_markdown import BENCHMARKS_PAGE, table, write_benchmark
 
 RATE_HZ = 1000.0
 """Board rate the headroom is measured against, Hz."""
@@ -102,7 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7, help="runs per figure; the median is printed")
     ap.add_argument("--frames", type=int, default=20000, help="frames per 4-channel stream")
+    ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
+                    metavar="PATH", help="also write the table into this page's bench_protocol "
+                    "section (default docs/benchmarks.md)")
     args = ap.parse_args(argv)
+    md_rows: list[tuple[str, ...]] = []
 
     print(f"python {sys.version.split()[0]}, median of {args.repeats} runs, headroom = rate / {RATE_HZ:g} Hz")
     print(f"{'stream':<22}{'method':<30}{'frames/s':>12}{'headroom':>10}{'x floor':>9}")
@@ -126,11 +132,19 @@ def main(argv: list[str] | None = None) -> int:
                                                                 args.repeats)))
         for name, rate in rows:
             print(f"{label:<22}{name:<30}{rate:>12,.0f}{rate / RATE_HZ:>9.0f}x{rate / floor:>9.2f}")
+            md_rows.append((label, name, f"{rate:,.0f}", f"{rate / RATE_HZ:.0f}x", f"{rate / floor:.2f}"))
             if n_channels == 4 and name.startswith("StreamDecoder"):
                 worst_4ch = min(worst_4ch, rate)
     verdict = "meets" if worst_4ch >= 20 * RATE_HZ else "MISSES"
-    print(f"4-channel StreamDecoder worst case: {worst_4ch / RATE_HZ:.0f}x headroom at 1 kHz "
-          f"({verdict} the 20x target)")
+    summary = (f"4-channel StreamDecoder worst case: {worst_4ch / RATE_HZ:.0f}x headroom at 1 kHz "
+               f"({verdict} the 20x target)")
+    print(summary)
+    if args.markdown is not None:
+        body = (f"Decoded frames/s, median of {args.repeats} runs; headroom = rate / "
+                f"{RATE_HZ:g} Hz; `x floor` = rate / the floor's rate in the same run.\n\n"
+                + table(("stream", "method", "frames/s", "headroom", "x floor"), md_rows, "llrrr")
+                + f"\n\n{summary}.")
+        print(f"wrote {write_benchmark('bench_protocol', 'Protocol decode throughput', body, args.markdown)}")
     return 0 if worst_4ch >= 20 * RATE_HZ else 1
 
 

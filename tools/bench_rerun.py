@@ -15,14 +15,15 @@ of them alike:
   logger process rebuilds from the wire: the loop builds no StepDetail for it.
 
 Prints per variant the median over rounds of the per-frame median and p99 (µs), and the ratios
-against ``off`` (and ``rerun+detail`` against ``detail-only``). The target (issue 8): the rerun
-sink moves the loop's p99 by at most 10 %, with and without the per-sensor detail (the
-default view has it).
+against ``off`` (and ``rerun+detail`` against ``detail-only``). The target: the rerun sink
+moves the loop's p99 by at most 10 %, with and without the per-sensor detail (the default view
+has it).
 
 Usage::
 
     tools/bench_rerun.py                 # 5 rounds x 4 variants x 4 s
     tools/bench_rerun.py --rounds 3 --seconds 3
+    tools/bench_rerun.py --markdown      # also write the table into docs/benchmarks.md
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
+
+from psn_daemon.report_markdown import BENCHMARKS_PAGE  # noqa: E402
 
 log = logging.getLogger("bench_rerun")
 VARIANTS = ("off", "rerun", "detail-only", "rerun+detail")
@@ -92,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--seconds", type=float, default=4.0, help="per variant and round")
+    ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
+                    metavar="PATH", help="also write the table into this page's bench_rerun "
+                    "section (default docs/benchmarks.md)")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     res: dict[str, list[tuple[float, float]]] = {v: [] for v in VARIANTS}
@@ -109,11 +115,23 @@ def main(argv: list[str] | None = None) -> int:
     for v in VARIANTS:
         print(f"  {v:<13} median {med[v][0]:7.1f}   p99 {med[v][1]:7.1f}")
     off, rr_, det, full = (med[v][1] for v in VARIANTS)
-    print(f"p99 ratios: rerun/off {rr_ / off:.3f}; detail-only/off {det / off:.3f}; "
-          f"rerun+detail/off {full / off:.3f}; rerun+detail/detail-only {full / det:.3f}")
+    ratios = (f"p99 ratios: rerun/off {rr_ / off:.3f}; detail-only/off {det / off:.3f}; "
+              f"rerun+detail/off {full / off:.3f}; rerun+detail/detail-only {full / det:.3f}")
+    print(ratios)
     ok_plain, ok_full = rr_ / off <= 1.10, full / off <= 1.10
-    print(f"target: the rerun sink within 10 % of off at p99: without detail "
-          f"{'ok' if ok_plain else 'MISSED'}, with detail {'ok' if ok_full else 'MISSED'}")
+    target = (f"target: the rerun sink within 10 % of off at p99: without detail "
+              f"{'ok' if ok_plain else 'MISSED'}, with detail {'ok' if ok_full else 'MISSED'}")
+    print(target)
+    if a.markdown is not None:
+        from psn_daemon.report_markdown import table, write_benchmark
+        rows = [(f"`{v}`", f"{med[v][0]:.1f}", f"{med[v][1]:.1f}", f"{med[v][1] / off:.3f}")
+                for v in VARIANTS]
+        body = (f"Per-frame loop time (`Pipeline.feed`), µs: medians over {a.rounds} rounds of "
+                f"{a.seconds:g} s at 1 kHz, variants in rotating order within each round.\n\n"
+                + table(("variant", "median µs", "p99 µs", "p99 / off"), rows, "lrrr")
+                + f"\n\n{ratios}.\n\n{target[0].upper()}{target[1:]}.")
+        page = write_benchmark("bench_rerun", "Cost of the rerun sink to the loop", body, a.markdown)
+        print(f"wrote {page}")
     return 0 if ok_plain and ok_full else 1
 
 

@@ -11,7 +11,8 @@ the daemon reads:
   from the host clock, their error against the commanded rate, frame lateness percentiles
   (arrival against the board's schedule) and lost frames.
 
-Usage: ``.venv/bin/python tools/bench_sim_board.py [--rate 1000] [--fast-s 60] [--real-s 60]``
+Usage: ``.venv/bin/python tools/bench_sim_board.py [--rate 1000] [--fast-s 60] [--real-s 60]
+[--markdown]``
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import firmware_protocol as fp  # noqa: E402
+from psn_daemon.report_markdown import BENCHMARKS_PAGE, table, write_benchmark  # noqa: E402
 from psn_daemon.sim.board import SimBoard  # noqa: E402
 from psn_daemon.sim.scenario import loads_scenario  # noqa: E402
 
@@ -72,25 +74,41 @@ def run_once(duration_s: float, rate_hz: int, fast: bool) -> dict[str, float]:
             "late_p99_ms": float(np.percentile(late, 99) * 1e3)}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rate", type=int, default=1000, help="sweep rate, Hz")
     ap.add_argument("--fast-s", type=float, default=60.0, help="board time of the fast runs, s")
     ap.add_argument("--real-s", type=float, default=60.0, help="length of the real-time run, s")
     ap.add_argument("--repeats", type=int, default=3, help="fast-mode runs (median)")
-    args = ap.parse_args()
+    ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
+                    metavar="PATH", help="also write the table into this page's bench_sim_board "
+                    "section (default docs/benchmarks.md)")
+    args = ap.parse_args(argv)
 
     fast = [run_once(args.fast_s, args.rate, True) for _ in range(args.repeats)]
     wall = statistics.median(r["wall_s"] for r in fast)
+    lost_fast = max(r["lost"] for r in fast)
     print(f"fast: {args.fast_s:g} s of board time at {args.rate} Hz in {wall:.2f} s (median of "
           f"{args.repeats}); real-time peer {args.fast_s:g} s: x{args.fast_s / wall:.1f} real time; "
-          f"lost {max(r['lost'] for r in fast)}")
+          f"lost {lost_fast}")
     r = run_once(args.real_s, args.rate, False)
+    rows = [("fast", f"wall time for {args.fast_s:g} s of board time (median of {args.repeats})",
+             f"{wall:.2f} s", f"x{args.fast_s / wall:.1f} real time; lost {lost_fast}")]
     for key in ("rate_board_hz", "rate_host_hz"):
         err = (r[key] / args.rate - 1.0) * 100
         print(f"real: {key} {r[key]:.3f} ({err:+.4f} % of {args.rate} Hz)")
+        rows.append(("real", f"rate from the {'board' if 'board' in key else 'host'} clock",
+                     f"{r[key]:.3f} Hz", f"{err:+.4f} % of {args.rate} Hz"))
     print(f"real: lateness p50 {r['late_p50_ms']:.2f} ms, p99 {r['late_p99_ms']:.2f} ms; "
           f"frames {r['frames']}, lost {r['lost']}")
+    rows.append(("real", "lateness against the board's schedule, p50 / p99",
+                 f"{r['late_p50_ms']:.2f} / {r['late_p99_ms']:.2f} ms",
+                 f"frames {r['frames']}, lost {r['lost']}"))
+    if args.markdown is not None:
+        body = (f"The simulated board over a real pty at {args.rate} Hz, read with pyserial and "
+                f"`StreamDecoder` as the daemon reads; the real-time run lasts {args.real_s:g} s.\n\n"
+                + table(("run", "measure", "value", "against"), rows, "llrl"))
+        print(f"wrote {write_benchmark('bench_sim_board', 'Simulated board', body, args.markdown)}")
     return 0
 
 
