@@ -11,12 +11,12 @@ import pytest
 from test_daemon_fakes import FakeBoard, psn4
 
 from psn_daemon.cli.main import main
-from psn_daemon.cli.replay import CSV_COLUMNS, recorded_config, replay
 from psn_daemon.config import load_config, loads_config
 from psn_daemon.config.record import RecordConfig
 from psn_daemon.daemon.pipeline import Pipeline
 from psn_daemon.messages import Estimate, EstimateFlag
 from psn_daemon.offline import mcap_log
+from psn_daemon.offline.replay import CSV_COLUMNS, recorded_config, replay
 from psn_daemon.sinks.base import Sink
 from psn_daemon.sinks.recorder import McapRecorder
 

@@ -11,10 +11,10 @@ import numpy as np
 
 from firmware_protocol import StreamDecoder
 from firmware_protocol.messages import Info, Samples
-from psn_daemon.cli.replay import recorded_config, replay
 from psn_daemon.client import EstimateClient, StreamEstimate
 from psn_daemon.messages import Estimate
 from psn_daemon.offline import mcap_log
+from psn_daemon.offline.replay import recorded_config, replay
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -1,12 +1,15 @@
 """``psn-daemon`` entry point: dispatches to one module per sub-command.
 
 Each command module defines ``HELP: str``, ``add_arguments(parser)`` and ``run(args) -> int``.
-Modules are imported lazily so that ``psn-daemon status`` does not pay for numpy, rerun, etc.
+A command module imports only what its options need (no numpy, scipy or rerun) and its
+implementation inside ``run``, so ``psn-daemon --help`` and ``psn-daemon CMD --help`` start at
+once; ``tests/test_cli_startup.py`` checks that ``--help`` imports none of them.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
 import sys
@@ -25,11 +28,40 @@ COMMANDS: dict[str, str] = {
     "calibrate": "psn_daemon.cli.calibrate",
 }
 
+_QUIET_HELP = "no progress bars (they are drawn only when stdout and stderr are terminals)"
+
+
+def version() -> str:
+    """The installed distribution's version, or the package's own when it is not installed."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("psn-daemon")
+    except PackageNotFoundError:
+        from psn_daemon import __version__
+        return __version__
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: print it and exit; the version is looked up only when asked for."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS,
+                 default: str = argparse.SUPPRESS, help: str | None = None) -> None:
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0,
+                         help=help)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        parser.exit(message=f"{parser.prog} {version()}\n")
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="psn-daemon", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action=_VersionAction, help="print the version and exit")
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="more log output (-v info, -vv debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", default=False, help=_QUIET_HELP)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, mod_name in COMMANDS.items():
         try:
@@ -40,6 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
             raise
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
+        # Also after the command; SUPPRESS keeps the subparser from resetting a global -q.
+        with contextlib.suppress(argparse.ArgumentError):  # the command has its own --quiet
+            p.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                           help=_QUIET_HELP)
         p.set_defaults(_run=mod.run)
     return parser
 
@@ -49,6 +85,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from psn_daemon.progress import set_quiet
+    set_quiet(args.quiet)
     try:
         return int(args._run(args) or 0)
     except PsnError as exc:

@@ -17,9 +17,6 @@ import sys
 import threading
 from types import FrameType
 
-from psn_daemon.config.loader import load_config
-from psn_daemon.sim.process import END_LINE
-
 log = logging.getLogger(__name__)
 
 HELP = "run the simulated board (a scenario behind a pseudo-terminal) for the daemon to open"
@@ -46,7 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from psn_daemon.config.loader import load_config
     from psn_daemon.sim.board import SimBoard
+    from psn_daemon.sim.process import END_LINE
 
     cfg = load_config(args.config) if args.config else None
     board = SimBoard(args.scenario, cfg, fast=args.fast, link=args.link, seed=args.seed)

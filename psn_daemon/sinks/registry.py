@@ -17,15 +17,16 @@ from __future__ import annotations
 import importlib
 import logging
 from collections.abc import Callable, Iterable
-from importlib.metadata import entry_points
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from psn_daemon.errors import ConfigError
-from psn_daemon.sinks.base import Sink
+
+if TYPE_CHECKING:  # the sinks need numpy; `psn-daemon run --help` imports this module
+    from psn_daemon.sinks.base import Sink
 
 log = logging.getLogger(__name__)
 
-SinkFactory = Callable[[Any, Any], Sink | None]
+SinkFactory = Callable[[Any, Any], "Sink | None"]
 
 #: name -> "module:factory". Each sink's owner adds its line.
 SINKS: dict[str, str] = {
@@ -47,6 +48,8 @@ ENTRY_POINT_GROUP = "psn.sinks"
 
 def available() -> dict[str, str]:
     """Every known sink: the built-in table merged with the ``psn.sinks`` entry points."""
+    from importlib.metadata import entry_points  # slow to import; only needed here
+
     out = dict(SINKS)
     try:
         for ep in entry_points(group=ENTRY_POINT_GROUP):
