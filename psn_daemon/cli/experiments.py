@@ -18,10 +18,13 @@ HELP = "reproduce the paper's experiments (Sec. 4.1-4.3) in simulation: table an
 
 log = logging.getLogger(__name__)
 
+#: where the plots go unless --out says otherwise (``out/`` is git-ignored)
+DEFAULT_OUT = Path("out") / "experiments"
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", type=Path, default=Path("experiments-out"),
-                   help="folder for the PNG plots (default: experiments-out)")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                   help=f"folder for the PNG plots (default: {DEFAULT_OUT})")
     p.add_argument("--tuning", choices=("paper", "default", "both"), default="both",
                    help="filter tuning: the config's (default), the paper's Q and R (paper), or both")
     p.add_argument("--config", type=Path, default=None,
@@ -65,6 +68,7 @@ def _write_markdown(path: Path, head: tuple[str, ...], rows: list[tuple[str, ...
 def run(args: argparse.Namespace) -> int:
     from psn_daemon.config.loader import load_config
     from psn_daemon.experiments.paper import EXPERIMENTS, run_experiment
+    from psn_daemon.progress import track
 
     tunings = ("default", "paper") if args.tuning == "both" else (args.tuning,)
     keys = args.only or list(EXPERIMENTS)
@@ -75,20 +79,20 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     rerun_runs: list = []  # -- rerun --
     ok_default = True
-    for key in keys:
-        for tuning in tunings:
-            res = run_experiment(key, tuning=tuning, cfg=cfg)
-            titles[key] = res.title
-            for m in res.metrics:
-                rows.append((key, m.name, m.paper, _fmt(m.value, m.unit),
-                             f"<= {_fmt(m.bound, m.unit)}", "pass" if m.passed else "FAIL", tuning))
-            if getattr(args, "rrd", None):  # -- rerun: collect the runs for the .rrd --
-                rerun_runs.append(res)
-            if tuning == "default":
-                ok_default &= res.passed
-            if not args.no_plots:
-                from psn_daemon.experiments.plots import plot_experiment
-                plots.append(plot_experiment(res, args.out))
+    runs = [(key, tuning) for key in keys for tuning in tunings]
+    for key, tuning in track(runs, desc="experiments", unit="run"):
+        res = run_experiment(key, tuning=tuning, cfg=cfg)
+        titles[key] = res.title
+        for m in res.metrics:
+            rows.append((key, m.name, m.paper, _fmt(m.value, m.unit),
+                         f"<= {_fmt(m.bound, m.unit)}", "pass" if m.passed else "FAIL", tuning))
+        if getattr(args, "rrd", None):  # -- rerun: collect the runs for the .rrd --
+            rerun_runs.append(res)
+        if tuning == "default":
+            ok_default &= res.passed
+        if not args.no_plots:
+            from psn_daemon.experiments.plots import plot_experiment
+            plots.append(plot_experiment(res, args.out))
     head = ("sec", "metric", "paper", "ours", "bound", "result", "tuning")
     widths = [max(len(r[i]) for r in (head, *rows)) for i in range(len(head))]
     line = "  ".join(f"{{:<{w}}}" for w in widths)
