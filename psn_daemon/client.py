@@ -10,9 +10,16 @@ Usage::
 
         est = c.recv(timeout_s=0.5)            # raises StreamTimeoutError after 0.5 s
 
-A datagram with a wrong magic, a different version or a wrong length raises
+A datagram with a wrong magic, an unknown version or a wrong length raises
 :class:`StreamFormatError` (both from :meth:`EstimateClient.recv` and from
-:meth:`EstimateClient.iter`), so that a controller never acts on a misread state.
+:meth:`EstimateClient.iter`), so that a controller never acts on a misread state. Versions 1 and
+2 are read; the daemon sends version 2.
+
+Lost datagrams: ``index`` (version 2) counts the daemon's estimates, one per datagram, so a
+datagram was lost exactly when ``index`` differs from the previous one + 1 (:class:`GapCounter`
+does the bookkeeping). ``seq`` is the board's counter over every frame type (SAMPLES, SIM_TRUTH,
+STATUS, LOG...), so consecutive estimates' ``seq`` normally steps by more than 1 and says
+nothing about the stream.
 
 This module is also the single definition of the datagram layout: the daemon's sink
 (:mod:`psn_daemon.sinks.udp_stream`) and the recorder encode with :data:`DATAGRAM`.
@@ -38,17 +45,19 @@ log = logging.getLogger(__name__)
 
 #: First four bytes of every datagram.
 MAGIC = b"PSNE"
-#: Format version; bumped on any change of the layout. Readers reject other versions.
-VERSION = 1
+#: Format version the daemon sends; bumped on any change of the layout.
+VERSION = 2
+#: Versions :func:`decode` reads (1: without ``index``, 288 bytes).
+READ_VERSIONS = (1, 2)
 
-#: The whole datagram, little-endian, 288 bytes, no padding:
+#: The whole datagram, little-endian, 296 bytes, no padding:
 #:
 #: ====== ==== ======== ========================================================
 #: offset size type     field
 #: ====== ==== ======== ========================================================
 #: 0      4    char[4]  magic ``b"PSNE"``
-#: 4      2    u16      version (1)
-#: 6      2    u16      total length in bytes (288)
+#: 4      2    u16      version (2)
+#: 6      2    u16      total length in bytes (296)
 #: 8      4    u32      seq: the frame's board sequence number
 #: 12     2    u16      flags: :class:`~psn_daemon.messages.EstimateFlag` bits
 #: 14     1    u8       health: :class:`~psn_daemon.messages.Health` (0 OK .. 3 STALE)
@@ -59,18 +68,30 @@ VERSION = 1
 #: 40     40   f64[5]   x = [q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]
 #: 80     200  f64[25]  P, the 5×5 covariance, row-major
 #: 280    8    f64      nis (NaN when no sensor was used)
+#: 288    8    u64      index: the estimate's number in the daemon's output, 0, 1, 2, ... (one
+#:                      per datagram, across reconnects and re-initialisations; restarts at 0
+#:                      with the daemon)
 #: ====== ==== ======== ========================================================
-DATAGRAM = struct.Struct("<4sHHIHBBQQQ5d25dd")
+#:
+#: Version 1 is the same without ``index`` (288 bytes).
+DATAGRAM = struct.Struct("<4sHHIHBBQQQ5d25ddQ")
+DATAGRAM_V1 = struct.Struct("<4sHHIHBBQQQ5d25dd")
 HEADER = struct.Struct("<4sHHIHBBQQQ")
 #: Byte offset of ``x``; ``x``, ``P`` and ``nis`` are 31 contiguous little-endian f64.
 FLOATS_OFFSET = HEADER.size
 N_FLOATS = 31
+#: Byte offset of ``index`` (u64), right after the floats.
+INDEX_OFFSET = FLOATS_OFFSET + 8 * N_FLOATS
 #: The same layout as a numpy record, for reading many datagrams at once (``np.frombuffer``).
 DATAGRAM_DTYPE = np.dtype([("magic", "S4"), ("version", "<u2"), ("size", "<u2"), ("seq", "<u4"),
                            ("flags", "<u2"), ("health", "u1"), ("n_used", "u1"),
                            ("t_board_us", "<u8"), ("t_host_ns", "<u8"), ("t_send_ns", "<u8"),
-                           ("x", "<f8", (5,)), ("P", "<f8", (25,)), ("nis", "<f8")])
-assert DATAGRAM.size == 288 == DATAGRAM_DTYPE.itemsize and FLOATS_OFFSET == 40
+                           ("x", "<f8", (5,)), ("P", "<f8", (25,)), ("nis", "<f8"),
+                           ("index", "<u8")])
+assert DATAGRAM.size == 296 == DATAGRAM_DTYPE.itemsize and FLOATS_OFFSET == 40
+assert INDEX_OFFSET == 288 == DATAGRAM_V1.size
+_SIZES = {1: DATAGRAM_V1.size, 2: DATAGRAM.size}
+_INDEX = struct.Struct("<Q")
 
 
 class StreamFormatError(PsnError, ValueError):
@@ -91,6 +112,8 @@ class StreamEstimate(Estimate):
         (the clock of ``t_host_ns``).
     :param t_recv_ns: this client's receive time, ns, same clock (0 if not known).
     :param version: format version of the datagram.
+
+    ``index`` is -1 for a version 1 datagram (which has no counter).
     """
 
     t_send_ns: int
@@ -99,19 +122,21 @@ class StreamEstimate(Estimate):
 
 
 def decode(data: bytes | bytearray | memoryview, t_recv_ns: int = 0) -> StreamEstimate:
-    """Decode one datagram; raises :class:`StreamFormatError` if it is not version 1 psn."""
+    """Decode one datagram (version 1 or 2); raises :class:`StreamFormatError` if it is not
+    one."""
     if len(data) < 8:
         raise StreamFormatError(f"datagram of {len(data)} bytes is too short for a psn header")
     magic, version, length = struct.unpack_from("<4sHH", data, 0)
     if magic != MAGIC:
         raise StreamFormatError(f"bad magic {bytes(magic)!r}, expected {MAGIC!r}: not a psn stream")
-    if version != VERSION:
+    size = _SIZES.get(version)
+    if size is None:
         raise StreamFormatError(
-            f"stream format version {version}, this client reads version {VERSION}: "
-            "update psn_daemon on one side")
-    if length != DATAGRAM.size or len(data) != DATAGRAM.size:
-        raise StreamFormatError(
-            f"datagram of {len(data)} bytes (header says {length}), expected {DATAGRAM.size}")
+            f"stream format version {version}, this client reads versions "
+            f"{', '.join(map(str, READ_VERSIONS))}: update psn_daemon on one side")
+    if length != size or len(data) != size:
+        raise StreamFormatError(f"version {version} datagram of {len(data)} bytes (header says "
+                                f"{length}), expected {size}")
     _, _, _, seq, flags, health, n_used, t_board, t_host, t_send = HEADER.unpack_from(data, 0)
     floats = np.frombuffer(data, dtype="<f8", count=N_FLOATS, offset=FLOATS_OFFSET).astype(np.float64)
     floats.flags.writeable = False
@@ -119,10 +144,39 @@ def decode(data: bytes | bytearray | memoryview, t_recv_ns: int = 0) -> StreamEs
         h = Health(health)
     except ValueError:
         raise StreamFormatError(f"unknown health value {health}") from None
+    index = _INDEX.unpack_from(data, INDEX_OFFSET)[0] if version >= 2 else -1
     return StreamEstimate(seq=seq, t_board_us=t_board, t_host_ns=t_host, t_send_ns=t_send,
                           t_recv_ns=t_recv_ns, x=floats[0:5], P=floats[5:30].reshape(5, 5),
                           nis=float(floats[30]), n_used=n_used, health=h,
-                          flags=EstimateFlag(flags), version=version)
+                          flags=EstimateFlag(flags), version=version, index=index)
+
+
+class GapCounter:
+    """Counts datagrams lost between the ones a controller received, from ``index``.
+
+    ``add(est)`` returns how many datagrams are missing right before ``est`` (0 normally).
+    An ``index`` lower than the previous one + 1 is a restarted daemon (counted in
+    :attr:`restarts`, not as a loss). Version 1 datagrams carry no counter and are not counted.
+    """
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.lost = 0
+        self.restarts = 0
+
+    def add(self, est: StreamEstimate) -> int:
+        i = est.index
+        if i < 0:
+            return 0
+        last, self.last = self.last, i
+        if last is None:
+            return 0
+        if i <= last:
+            self.restarts += 1
+            return 0
+        missing = i - last - 1
+        self.lost += missing
+        return missing
 
 
 class EstimateClient:

@@ -8,7 +8,7 @@ latency measurements and the raw log, never used by the filter.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,6 +48,9 @@ class Estimate:
     :param n_used: how many sensors entered the update.
     :param health: overall daemon health at this estimate.
     :param flags: :class:`EstimateFlag` bits.
+    :param index: the estimate's number in the daemon's output (0, 1, 2, ...; consecutive across
+        reconnects and re-initialisations), the counter by which a controller sees a lost
+        datagram (``seq`` counts every frame type of the board).
     """
 
     seq: int
@@ -59,6 +62,7 @@ class Estimate:
     n_used: int
     health: Health
     flags: EstimateFlag
+    index: int = field(default=0, kw_only=True)
 
     @property
     def t_board_s(self) -> float:

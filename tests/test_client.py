@@ -9,7 +9,9 @@ import time
 import pytest
 
 from psn_daemon.client import (
+    DATAGRAM_V1,
     EstimateClient,
+    GapCounter,
     StreamFormatError,
     StreamTimeoutError,
     decode,
@@ -19,10 +21,10 @@ from psn_daemon.messages import Estimate, EstimateFlag, Health
 from psn_daemon.sinks.udp_stream import encode
 
 
-def _datagram(seq: int = 1) -> bytes:
+def _datagram(seq: int = 1, index: int = 0) -> bytes:
     import numpy as np
     return encode(Estimate(seq=seq, t_board_us=5, t_host_ns=6, x=np.zeros(5), P=np.eye(5), nis=0.5,
-                           n_used=2, health=Health.OK, flags=EstimateFlag.NONE))
+                           n_used=2, health=Health.OK, flags=EstimateFlag.NONE, index=index))
 
 
 def _send(port: int, data: bytes) -> None:
@@ -32,8 +34,9 @@ def _send(port: int, data: bytes) -> None:
 
 @pytest.mark.parametrize(("mutate", "needle"), [
     (lambda d: b"XXXX" + d[4:], "bad magic"),
-    (lambda d: d[:4] + struct.pack("<H", 2) + d[6:], "version 2"),
-    (lambda d: d[:-8], "expected 288"),
+    (lambda d: d[:4] + struct.pack("<H", 3) + d[6:], "version 3"),
+    (lambda d: d[:-8], "expected 296"),
+    (lambda d: d[:4] + struct.pack("<H", 1) + d[6:], "expected 288"),
     (lambda d: d[:5], "too short"),
     (lambda d: d[:14] + bytes([9]) + d[15:], "unknown health"),
 ])
@@ -44,7 +47,7 @@ def test_malformed_datagrams_raise_a_clear_format_error(mutate, needle: str) -> 
 
 def test_recv_raises_format_error_and_iter_does_too() -> None:
     with EstimateClient(port=0) as c:
-        _send(c.port, b"PSNE" + struct.pack("<HH", 9, 288) + bytes(280))
+        _send(c.port, b"PSNE" + struct.pack("<HH", 9, 296) + bytes(288))
         with pytest.raises(StreamFormatError, match="version 9"):
             c.recv(timeout_s=1.0)
         _send(c.port, b"hello")
@@ -99,5 +102,25 @@ def test_timeout_zero_polls_none_waits_and_a_stream_estimate_is_an_estimate() ->
         assert c.recv(timeout_s=0).seq == 8  # timeout 0 with a datagram queued returns it
         # The decoded datagram is the daemon's Estimate plus the stream's own fields.
         assert isinstance(e, Estimate)
-        assert e.t_board_s == 5 * 1e-6 and e.t_host_ns == 6 and e.version == 1
+        assert e.t_board_s == 5 * 1e-6 and e.t_host_ns == 6 and e.version == 2
         assert e.P.shape == (5, 5) and not e.P.flags.writeable
+
+
+def test_a_version_1_datagram_still_decodes_without_an_index() -> None:
+    v2 = _datagram(seq=9, index=77)
+    v1 = v2[:4] + struct.pack("<HH", 1, DATAGRAM_V1.size) + v2[8:DATAGRAM_V1.size]
+    e1, e2 = decode(v1), decode(v2)
+    assert (e1.version, e1.index, e2.version, e2.index) == (1, -1, 2, 77)
+    assert e1.seq == e2.seq == 9 and e1.nis == e2.nis == 0.5
+    assert e1.x.tobytes() == e2.x.tobytes() and e1.P.tobytes() == e2.P.tobytes()
+
+
+def test_index_reveals_exactly_the_lost_datagrams_whatever_seq_does() -> None:
+    # Board seq steps by 2 or 3 between estimates (SIM_TRUTH, STATUS, LOG in between);
+    # index steps by 1, so only the real losses (indices 3 and 6, 7) count.
+    seqs = [10, 12, 15, 17, 19, 22, 24, 26, 28]
+    indices = [0, 1, 2, 4, 5, 8, 9, 10, 11]
+    g = GapCounter()
+    missing = [g.add(decode(_datagram(s, i))) for s, i in zip(seqs, indices, strict=True)]
+    assert missing == [0, 0, 0, 1, 0, 2, 0, 0, 0] and g.lost == 3 and g.restarts == 0
+    assert g.add(decode(_datagram(3, 0))) == 0 and g.restarts == 1  # a restarted daemon

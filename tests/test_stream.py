@@ -27,7 +27,8 @@ def make_est(seq: int, *, nis: float = 2.5) -> Estimate:
     a = rng.normal(size=(5, 5))
     return Estimate(seq=seq, t_board_us=1_000_000 + 1000 * seq, t_host_ns=time.monotonic_ns(),
                     x=rng.normal(size=5) * 100, P=a @ a.T, nis=nis, n_used=4,
-                    health=Health.WARN, flags=EstimateFlag.GATED | EstimateFlag.SEQ_GAP)
+                    health=Health.WARN, flags=EstimateFlag.GATED | EstimateFlag.SEQ_GAP,
+                    index=1000 + seq)
 
 
 # -- config --------------------------------------------------------------------------------------
@@ -77,14 +78,15 @@ def test_stream_section_loads_through_the_config_loader() -> None:
 def test_datagram_layout_is_the_documented_little_endian_struct() -> None:
     est = make_est(7)
     data = encode(est, t_send_ns=123456789)
-    assert len(data) == DATAGRAM.size == 288
+    assert len(data) == DATAGRAM.size == 296
     assert data[0:4] == b"PSNE"
-    assert struct.unpack_from("<HHI", data, 4) == (1, 288, 7)
+    assert struct.unpack_from("<HHI", data, 4) == (2, 296, 7)
     assert struct.unpack_from("<HBB", data, 12) == (int(est.flags), int(Health.WARN), 4)
     assert struct.unpack_from("<QQQ", data, 16) == (est.t_board_us, est.t_host_ns, 123456789)
     assert struct.unpack_from("<5d", data, 40) == tuple(est.x)
     assert struct.unpack_from("<25d", data, 80) == tuple(est.P.ravel())
     assert struct.unpack_from("<d", data, 280) == (est.nis,)
+    assert struct.unpack_from("<Q", data, 288) == (est.index,)
 
 
 def test_decode_roundtrips_every_field_bit_for_bit() -> None:
@@ -95,6 +97,7 @@ def test_decode_roundtrips_every_field_bit_for_bit() -> None:
     assert np.array_equal(got.x, est.x) and np.array_equal(got.P, est.P)
     assert got.P.shape == (5, 5) and math.isnan(got.nis)
     assert got.health is Health.WARN and got.flags == est.flags and got.n_used == 4
+    assert got.index == est.index and got.version == 2
     with pytest.raises(ValueError):
         got.x[0] = 1.0  # read-only: a controller cannot corrupt a shared estimate
 

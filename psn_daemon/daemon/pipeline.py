@@ -403,14 +403,15 @@ class Pipeline:
                     c.nis_avg += NIS_ALPHA * (nis - c.nis_avg)
                     c.dof_avg += NIS_ALPHA * (n_used - c.dof_avg)
         est = Estimate(seq=seq, t_board_us=self._t_us, t_host_ns=t_host_ns, x=x, P=P,
-                       nis=nis, n_used=n_used, health=self.health, flags=flags)
+                       nis=nis, n_used=n_used, health=self.health, flags=flags,
+                       index=c.estimates)
         c.estimates += 1
         self.last_estimate = est
         if self._detail_sinks:
-            # Plain lists and the frame's own tuples, ~2 µs where numpy arrays cost ~10; and only
-            # at the sinks' rate or when something happened, the other steps pass None. (The
-            # live rerun sink asks for none: its logger process rebuilds the detail from the
-            # wire, README.md § Live inspection in rerun, "Cost, measured".)
+            # Plain lists and the frame's own tuples, cheaper than numpy arrays at this size; and
+            # only at the sinks' rate or when something happened, the other steps pass None.
+            # (The live rerun sink asks for none: its logger process rebuilds the detail from
+            # the wire; its cost to the loop is in docs/benchmarks.md.)
             counts, gains = conv.raw(s)
             if self._schedule.due(self._t_us, int(flags), gains):
                 h_pred, nu, status = self.ekf.detail_lists()

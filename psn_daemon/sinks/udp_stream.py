@@ -1,12 +1,13 @@
 """Controller stream: every estimate goes out as one UDP datagram to each destination.
 
-The datagram layout (288 bytes, little-endian, versioned) is defined once in
+The datagram layout (296 bytes, little-endian, versioned) is defined once in
 :mod:`psn_daemon.client` and documented in README.md § Controller stream.
 
 The send happens inline in the real-time loop, because handing the estimate to a thread would
 cost more latency than the send itself: the datagram is packed into a preallocated buffer
-(a struct header plus one numpy copy of x, P and nis, ~2 µs) and sent with one non-blocking
-``sendto`` per destination on a socket bound once at start-up (~5 µs on loopback). A failed send
+(a struct header plus one numpy copy of x, P and nis) and sent with one non-blocking
+``sendto`` per destination on a socket bound once at start-up (the end-to-end latency is in
+docs/benchmarks.md). A failed send
 (ECONNREFUSED, ENOBUFS, EAGAIN when the socket buffer is full, a network down...) is counted
 per destination and logged once per destination and errno; it never raises into the loop.
 """
@@ -23,7 +24,15 @@ from typing import Any
 
 import numpy as np
 
-from psn_daemon.client import DATAGRAM, FLOATS_OFFSET, HEADER, MAGIC, N_FLOATS, VERSION
+from psn_daemon.client import (
+    DATAGRAM,
+    FLOATS_OFFSET,
+    HEADER,
+    INDEX_OFFSET,
+    MAGIC,
+    N_FLOATS,
+    VERSION,
+)
 from psn_daemon.config.stream import Destination, StreamConfig
 from psn_daemon.errors import ConfigError
 from psn_daemon.messages import Estimate
@@ -36,10 +45,11 @@ _U64 = 0xFFFFFFFFFFFFFFFF
 
 
 class DatagramPacker:
-    """Packs estimates into one reusable 288-byte buffer (not thread-safe; one per sender).
+    """Packs estimates into one reusable datagram buffer (not thread-safe; one per sender).
 
     The header is one ``struct.pack_into``; x, P and nis are three copies into a float64 view of
-    the buffer's tail (cheaper than passing 31 floats through ``struct``). ``flags`` and
+    the buffer's tail (cheaper than passing 31 floats through ``struct``), and ``index`` one
+    store into a u64 view. ``flags`` and
     ``health`` go through ``int()`` before masking: ``&`` on an ``IntFlag`` builds a new flag
     member, ten times the cost of the int operation.
     """
@@ -49,6 +59,7 @@ class DatagramPacker:
         self._floats = np.frombuffer(self.buf, dtype="<f8", count=N_FLOATS, offset=FLOATS_OFFSET)
         self._x = self._floats[0:5]
         self._p = self._floats[5:30].reshape(5, 5)
+        self._index = np.frombuffer(self.buf, dtype="<u8", count=1, offset=INDEX_OFFSET)
         self._head = partial(HEADER.pack_into, self.buf, 0, MAGIC, VERSION, DATAGRAM.size)
 
     def pack(self, est: Estimate, t_send_ns: int) -> bytearray:
@@ -60,6 +71,7 @@ class DatagramPacker:
         self._x[:] = est.x
         self._p[:] = est.P
         self._floats[30] = est.nis
+        self._index[0] = est.index & _U64
         return self.buf
 
 
