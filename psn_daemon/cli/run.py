@@ -107,6 +107,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--status-socket", default=None, metavar="PATH",
                    help=f"Unix socket for `psn-daemon status` (default: {default_socket_path()}); "
                         "'none' disables it")
+    p.add_argument("--status-group", default=None, metavar="GROUP",
+                   help="group that may read the status socket (mode 0660; default: only the "
+                        "daemon's user, mode 0600)")
     p.add_argument("--sinks", default=None, metavar="NAMES",
                    help="comma-separated sinks to consider (default: every registered sink; "
                         "each starts only if its config enables it)")
@@ -211,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         sinks = build_sinks(cfg, args, names)
         daemon = Daemon(cfg, port, sinks=sinks, config_path=args.config, status_socket=sock,
-                        on_status=printer)
+                        status_group=args.status_group, on_status=printer)
     except BaseException:
         if sim is not None:
             sim.stop()

@@ -11,10 +11,11 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 from typing import Any, TextIO
 
-from psn_daemon.daemon.status_server import default_socket_path, query
+from psn_daemon.daemon.status_server import candidate_socket_paths, query
 
 log = logging.getLogger(__name__)
 
@@ -26,12 +27,13 @@ EXIT_NO_DAEMON = 4
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--socket", default=None,
-                   help=f"the daemon's status socket (default: {default_socket_path()})")
+                   help="the daemon's status socket (default: the first that exists of "
+                        f"{', '.join(candidate_socket_paths())})")
     p.add_argument("--json", action="store_true", help="print the raw JSON document")
 
 
 def run(args: argparse.Namespace) -> int:
-    path = args.socket or default_socket_path()
+    path = args.socket or _find_socket(candidate_socket_paths())
     try:
         doc = query(path)
     except (OSError, ValueError) as exc:
@@ -43,6 +45,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         print_status(doc, sys.stdout)
     return _EXIT.get(str(doc.get("health")), 2)
+
+
+def _find_socket(paths: list[str]) -> str:
+    """The first of ``paths`` that exists, else the first (for the error message)."""
+    return next((p for p in paths if os.path.exists(p)), paths[0])
 
 
 def _fmt(v: Any) -> str:

@@ -60,11 +60,10 @@ def freeze_heap() -> None:
     By the time the loop starts, the heap holds every imported module (numpy, scipy, yaml, the
     sinks' libraries), the config and the sinks: some 40 000 container objects that live as long
     as the process. Python's cyclic collector would still walk all of them in each full
-    (generation 2) collection, about 8 ms on the 2-core reference host, landing on whichever
-    frame triggered it: a latency spike and, at 1 kHz, a backlog of frames. After
-    :func:`gc.freeze` they sit in the permanent generation and a full collection walks only what
-    the loop allocated since (microseconds). Reference counting, which frees almost everything
-    the loop creates, is unaffected.
+    (generation 2) collection, milliseconds of work landing on whichever frame triggered it: a
+    latency spike and, at 1 kHz, a backlog of frames. After :func:`gc.freeze` they sit in the
+    permanent generation and a full collection walks only what the loop allocated since.
+    Reference counting, which frees almost everything the loop creates, is unaffected.
     """
     gc.collect()
     gc.freeze()
@@ -87,6 +86,7 @@ class Daemon:
     :param sinks: built by :func:`psn_daemon.sinks.registry.build_sinks`; closed by :meth:`run`.
     :param config_path: the file SIGHUP re-reads (None: reload is refused with a log line).
     :param status_socket: Unix socket path of the status server (None: no server).
+    :param status_group: group that may read the status socket (mode 0660); None: 0600.
     :param notifier: systemd notification (default: from the environment).
     :param on_status: called every :data:`STATUS_PERIOD_S` with :meth:`snapshot` (status line).
     :param read_timeout_s: longest block in ``link.read``; bounds stop and tick latency, s.
@@ -95,6 +95,7 @@ class Daemon:
 
     def __init__(self, cfg: PsnConfig, port: str, *, sinks: Sequence[Sink] = (),
                  config_path: str | Path | None = None, status_socket: str | None = None,
+                 status_group: str | None = None,
                  notifier: Notifier | None = None,
                  on_status: Callable[[dict[str, Any]], None] | None = None,
                  read_timeout_s: float = 0.02, rng: random.Random | None = None) -> None:
@@ -104,6 +105,7 @@ class Daemon:
         self.sinks = tuple(sinks)
         self.config_path = str(config_path) if config_path is not None else None
         self.status_socket = status_socket
+        self.status_group = status_group
         self.notifier = notifier or Notifier()
         self.on_status = on_status
         self.read_timeout_s = read_timeout_s
@@ -155,7 +157,8 @@ class Daemon:
         try:
             if self.status_socket:
                 try:
-                    self._server = StatusServer(self.status_socket, self.snapshot)
+                    self._server = StatusServer(self.status_socket, self.snapshot,
+                                                group=self.status_group)
                 except OSError as exc:
                     raise PsnError(f"cannot serve status at {self.status_socket}: {exc}") from exc
             freeze_heap()
