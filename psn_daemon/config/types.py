@@ -19,7 +19,7 @@ import numpy as np
 STATE_NAMES: tuple[str, ...] = ("q1", "q1_dot", "q2", "q2_dot", "lambda")
 N_STATE = 5
 #: default ``filter.update.iterate_above_mm``: plain update steps that move (q1, q2) by less
-#: than this are not iterated (measured in README.md § Offline estimation)
+#: than this are not iterated (docs/filter.md § The iterated update)
 DEFAULT_ITERATE_ABOVE_MM = 0.5
 
 
@@ -104,7 +104,8 @@ class FilterConfig:
         this, mm (YAML ``update.tol_mm``).
     :param update_iterate_above_mm: with ``update_iterations > 1``, the plain eq. (5) step is
         the answer when it moves (q1, q2) by less than this, mm (YAML
-        ``update.iterate_above_mm``); only larger steps are iterated (README.md § Offline estimation).
+        ``update.iterate_above_mm``); only larger steps are iterated (docs/filter.md § The iterated
+        update).
     :param reacquire_after: the daemon re-initialises the filter from ``x0, P0`` after this
         many consecutive estimates without any sensor used in the update (all out of model,
         gated or rejected) while samples arrive; None disables it.

@@ -53,8 +53,8 @@ from psn_daemon.estimation.ekf import (
 from psn_daemon.estimation.fast_vec import _COLS, _FULL, _FULL33, _IU, VecCore
 from psn_daemon.estimation.iekf import MeasureFn, iterated_update
 
-#: Up to this many sensors the scalar path is faster than the numpy one (measured crossover
-#: ~50 with tools/bench_ekf.py --m 32 48 64; pure Python also has the steadier p99).
+#: Up to this many sensors the scalar path is faster than the numpy one (the crossover shows
+#: in tools/bench_ekf.py --m 32 48 64; pure Python also has the steadier p99).
 SCALAR_MAX_M = 48
 
 _INF = math.inf
@@ -206,7 +206,7 @@ class FastEkf:
         """The last step's per-sensor detail as new Python lists (m,), as :meth:`step` reports
         it: h at the prior, mV (NaN out of model); ``y - h`` at the prior for the used sensors,
         mV (NaN elsewhere); the status code per sensor. No numpy on the scalar path, so a
-        1 kHz loop can hand it to inspection sinks for ~1 µs."""
+        1 kHz loop can hand it to inspection sinks cheaply."""
         st = self._status
         vec = self._vec
         if vec is not None:

@@ -94,7 +94,7 @@ def run_offline(world: World, cfg: PsnConfig, *, x0: FloatArray | None = None,
     All sensors are sampled at the step's instant (offline there is no multiplexing skew).
     The noise comes from ``numpy.random.default_rng(seed)``, seed defaulting to the scenario's,
     so a run is reproducible. ``fast`` runs :class:`~psn_daemon.estimation.fast_ekf.FastEkf`
-    (the same filter, about 10x quicker), otherwise the reference :class:`Ekf`.
+    (the same filter, quicker; docs/benchmarks.md), otherwise the reference :class:`Ekf`.
     """
     cfg_t = with_tuning(cfg, tuning)
     rate = cfg_t.filter.rate_hz if rate_hz is None else rate_hz

@@ -1,9 +1,8 @@
 """The simulated board in its own process: what ``psn-daemon run --sim`` starts.
 
 A :class:`~psn_daemon.sim.board.SimBoard` in the daemon's own process shares its GIL: the
-board's thread, which builds and writes 1000 frames a second, then delays the loop (the loop's
-p99 was 1.1-1.2 ms that way against 0.3-0.8 ms with the board in another process, on the 2-vCPU
-reference VM). A real board is another device, so a bench test should have the board in another
+board's thread, which builds and writes 1000 frames a second, then delays the loop and raises
+its p99. A real board is another device, so a bench test should have the board in another
 process too: this runs ``psn-daemon sim`` as a child, reads the port it prints, and is told
 when the scenario has been streamed.
 

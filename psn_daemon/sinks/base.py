@@ -26,8 +26,8 @@ class StepDetail:
     """Per-sensor detail of one step, for sinks that ask (calibration capture, the rerun sink
     offline; the live rerun sink rebuilds it in its logger process). Each field is a sequence of
     m plain Python numbers in the config's sensor order, built fresh for this step (a sink may
-    keep it): the loop builds it without numpy because it runs at 1 kHz (README.md § Live
-    inspection in rerun, "Cost, measured").
+    keep it): the loop builds it without numpy because it runs at 1 kHz (numpy's per-call
+    overhead dominates arrays of m numbers).
 
     A sink that asks for detail at ``detail_rate_hz`` gets one at that rate of board time and on
     every notable step (re-initialisation, a sensor out of model, gated or saturated, no update,

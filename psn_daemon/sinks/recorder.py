@@ -17,7 +17,7 @@ Every message's ``publish_time`` is the host's ``time.monotonic_ns()`` receive t
 loop saw it (so that replay reproduces the loop bit for bit); ``log_time`` is the same instant
 on the wall clock (``publish_time + clock_offset_ns``) so that MCAP tools show real dates.
 
-The real-time loop only appends to a deque (~1 µs); a background thread polls it every 10 ms
+The real-time loop only appends to a deque; a background thread polls it every 10 ms
 and owns the file. The MCAP Writer is not exception-safe, so every value is checked before a
 Writer call, and a write error (disk full...) stops the recorder with one logged error and
 counted drops instead of a corrupt file.

@@ -83,10 +83,10 @@ MAX_BACKLOG = 20_000
 #: Live: queued blocks of records moved on per call, faster than they arrive.
 FLUSH_PER_CALL = 32
 #: Live: the loop thread's records go into the ring every this many estimates. The other steps
-#: only append to a buffer: a step's hooks then touch ~3 objects instead of the ring's code and
-#: memory, which at 1 kHz run cache-cold and slowed the rest of the step too (README.md §
-#: Live inspection in rerun, "Cost, measured"). 8 estimates: 8 ms at 1 kHz, well inside the
-#: logger's batch period (20-50 ms).
+#: only append to a buffer: a step's hooks then touch a few objects instead of the ring's code
+#: and memory, which at 1 kHz run cache-cold and slow the rest of the step too (the sink's cost
+#: to the loop is in docs/benchmarks.md). 8 estimates: 8 ms at 1 kHz, well inside the logger's
+#: batch period (20-50 ms).
 ROWS_PER_PUT = 8
 #: Live: ... or as soon as this many bytes wait (raw frames with no estimate among them, e.g. a
 #: board that sends only line noise or STATUS, must not pile up in the loop's memory).
@@ -355,7 +355,7 @@ class RerunSink(Sink):
     # -- hooks (real-time loop thread: enqueue only) -------------------------------------------
 
     def on_estimate(self, est: Estimate, detail: StepDetail | None = None) -> None:
-        """Live: pack one row (a few µs). Offline: enqueue (the Estimate and StepDetail are
+        """Live: pack one row into a buffer. Offline: enqueue (the Estimate and StepDetail are
         frozen with owned arrays, so no copy)."""
         if self._closed:
             return

@@ -7,9 +7,9 @@ The send happens inline in the real-time loop, because handing the estimate to a
 cost more latency than the send itself: the datagram is packed into a preallocated buffer
 (a struct header plus one numpy copy of x, P and nis) and sent with one non-blocking
 ``sendto`` per destination on a socket bound once at start-up (the end-to-end latency is in
-docs/benchmarks.md). A failed send
-(ECONNREFUSED, ENOBUFS, EAGAIN when the socket buffer is full, a network down...) is counted
-per destination and logged once per destination and errno; it never raises into the loop.
+docs/benchmarks.md). A failed send (ECONNREFUSED, ENOBUFS, EAGAIN when the socket buffer is
+full, a network down...) is counted per destination and logged once per destination and errno;
+it never raises into the loop.
 """
 
 from __future__ import annotations

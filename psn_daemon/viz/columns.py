@@ -1,8 +1,8 @@
 """Many rerun entities on one time index, sent in one call.
 
-``rec.send_columns`` costs ~200 µs of CPU per call whatever the row count (rerun's Python-side
-wrappers, ``rr.<Archetype>.columns`` and ``send_columns``, dominate), and a batch of the
-daemon's view has ~25 entities. One Arrow record batch whose columns name their entities
+``rec.send_columns`` costs a fixed amount of CPU per call whatever the row count (rerun's
+Python-side wrappers, ``rr.<Archetype>.columns`` and ``send_columns``, dominate), and a batch of
+the daemon's view has about 25 entities. One Arrow record batch whose columns name their entities
 (``rerun:entity_path`` field metadata, the same metadata ``rr.<Archetype>.columns`` produces)
 goes through ``send_record_batch`` as one call and still becomes one chunk per entity. The
 arrays are built here straight from numpy, with the Arrow types rerun's own archetypes give
@@ -10,7 +10,7 @@ arrays are built here straight from numpy, with the Arrow types rerun's own arch
 each column equals what ``rr.<Archetype>.columns`` makes of the same data.
 
 This is what the rerun logger process spends its CPU on, and that CPU competes with the 1 kHz
-loop on a small machine (README.md § Live inspection in rerun, "Cost, measured").
+loop on a small machine (its cost to the loop: ``tools/bench_rerun.py``, docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -3,19 +3,18 @@ server, viewers) on behalf of the daemon, fed through a pipe.
 
 Why a process: rerun's Python-side work (building arrow arrays for ~20 entities every 50 ms)
 holds the GIL for milliseconds at a time, and a thread in the daemon would make the 1 kHz loop
-wait for it (measured with tools/bench_e2e.py: e2e median 0.6 → 6 ms with a logger thread).
-In its own process it has its own GIL.
+wait for it. In its own process it has its own GIL.
 
 Why no feeder thread in the daemon: the loop's hook packs each row into a shared-memory ring
 (:class:`psn_daemon.viz.ring.ShmRing`: a ``memcpy``, no system call; while the ring is full rows
 wait in a bounded backlog, beyond it they are dropped and counted:
-:mod:`psn_daemon.sinks.rerun_sink`). A feeder thread that shipped blocks every 50 ms held the
-GIL for tens of µs each time, and whenever the OS preempted it there, the loop waited for it;
-a pipe write of the rows cost the loop ~9 µs at the median, ~60 µs at worst (README.md § Live
-inspection in rerun, "How it stays off the hot path"). The batching happens here instead: a
-reader thread waits for the pipe's records, and every ``batch_period_ms`` the main thread takes
-the ring's rows, turns what arrived into columns (:func:`psn_daemon.viz.batch.decode_rows`)
-and logs them in a few calls: one burst of work per batch period.
+:mod:`psn_daemon.sinks.rerun_sink`). A feeder thread that shipped blocks would hold the GIL
+each time, and whenever the OS preempted it there the loop would wait for it; a pipe write per
+batch of rows is a system call in the loop (docs/live-view.md § How it stays off the real-time
+loop). The batching happens here instead: a reader thread waits for the pipe's records, and
+every ``batch_period_ms`` the main thread takes the ring's rows, turns what arrived into
+columns (:func:`psn_daemon.viz.batch.decode_rows`) and logs them in a few calls: one burst of
+work per batch period.
 
 Parent → child, records of a 5-byte header ``<BI`` (kind, payload length) and the payload, in
 the ring (the loop's records, in its order) or the pipe (events and objects, from any thread):
@@ -297,8 +296,8 @@ class _Inbox:
         buf = bytearray()
         while True:
             # A wake-up every 10 ms of a thread of the logger's (as against one per batch
-            # period) slows the loop's steps it overlaps, README.md § Live inspection in rerun,
-            # "Cost, measured"; so once the main thread takes the ring, only the pipe wakes this.
+            # period) slows the loop's steps it overlaps (tools/bench_rerun.py); so once the
+            # main thread takes the ring, only the pipe wakes this.
             ready = select.select([self.fd], [], [], None if self._main_takes else READ_PAUSE_S)[0]
             chunk = b""
             if ready:
@@ -397,9 +396,8 @@ class _Inbox:
             if self.replay is not None:
                 self._loop_records = []
         # The replay runs here, in the main thread at the batch period, not as records arrive:
-        # the logger's work stays in one burst per batch, beside rerun's own (work of the
-        # logger's spread over the 10 ms reads moved the loop's p99 by ~1.9 against ~1.2 for
-        # the same work without it, README.md § Live inspection in rerun, "Cost, measured").
+        # the logger's work stays in one burst per batch, beside rerun's own (the same work
+        # spread over the 10 ms reads overlaps, and slows, more of the loop's steps).
         if self.replay is None:
             return b"", b"", ev, objs, ended
         self._rebuild(records)

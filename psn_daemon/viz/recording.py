@@ -59,7 +59,7 @@ class Recording:
                                   trail_s=settings.trail_s, los_length=settings.los_length,
                                   derive=derive)
         self.writer.log_static()
-        # The first TimeColumn/Scalars in a process cost ~10 ms: pay that now.
+        # The first TimeColumn/Scalars in a process cost milliseconds: pay that now.
         rr.TimeColumn(style.TIMELINE, duration=np.zeros(1, dtype="timedelta64[us]"))
         self._start_viewers()
 

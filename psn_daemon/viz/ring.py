@@ -1,10 +1,10 @@
 """A single-producer, single-consumer byte ring in shared memory: how the 1 kHz loop hands its
 rerun records to the logger process without a system call.
 
-One side writes (:meth:`ShmRing.put`: a ``memcpy`` and an 8-byte store, well under a µs), the
-other reads whenever it likes (:meth:`ShmRing.take`). A pipe write of the same records cost
-the loop ~9 µs at the median and up to ~60 µs (README.md § Live inspection in rerun, "Cost,
-measured"). The memory is a ``memfd`` the child process maps from an inherited fd.
+One side writes (:meth:`ShmRing.put`: a ``memcpy`` and an 8-byte store), the other reads
+whenever it likes (:meth:`ShmRing.take`). A pipe write of the same records would be a system
+call in the loop, slower and with a longer tail. The memory is a ``memfd`` the child process
+maps from an inherited fd.
 
 Layout: a 64-byte header, ``head`` (bytes ever written, u64, at 0; written by the producer
 only) and ``tail`` (bytes ever consumed, u64, at 8; written by the consumer only), then the

@@ -1,7 +1,7 @@
 """The live rerun view's per-sensor detail and truth, rebuilt off the loop from the wire frames.
 
-The live loop hands the rerun logger process only what it has anyway (README.md § Live
-inspection in rerun, "Cost, measured"): every raw wire segment it received (``on_raw``) and
+The live loop hands the rerun logger process only what it has anyway (docs/live-view.md § How
+it stays off the real-time loop): every raw wire segment it received (``on_raw``) and
 every estimate's controller datagram, in order. :class:`WireReplay` runs in the logger process
 and turns them back into the rows :func:`psn_daemon.viz.batch.decode_rows` reads: each
 estimate's datagram followed by its step detail, and the truth rows.

@@ -242,9 +242,9 @@ class RerunWriter:
 
     def _write_geometry(self, est: EstimateColumns) -> None:
         """The gripper view at ``geometry_rate_hz`` of board time: all of a batch's redraws, of
-        every entity, in one ``send_record_batch`` (a ``log`` per entity and redraw cost ~5x
-        the CPU of a ``send_columns`` per entity, and that ~2x this, in the logger process,
-        which competes with the loop)."""
+        every entity, in one ``send_record_batch`` (a ``log`` per entity and redraw costs
+        several times the CPU of a ``send_columns`` per entity, and that more than this, in the
+        logger process, which competes with the loop)."""
         rec, arr = self.rec, self.arr
         kk = est.t_us // self._geom_period_us
         idx = self._decimate(kk, "_last_geom_k")
