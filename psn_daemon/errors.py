@@ -36,6 +36,20 @@ class LinkOpenError(PsnError, OSError):
     """The board's serial port could not be opened."""
 
 
+class PortBusyError(LinkOpenError):
+    """The board's port is held by another process; :attr:`holder` names it where it can be
+    found (``None`` otherwise)."""
+
+    def __init__(self, message: str, holder: str | None = None) -> None:
+        super().__init__(message)
+        self.holder = holder
+
+
+class PortNotSerialError(PsnError, OSError):
+    """The port path exists but is not a serial device or pty (a regular file, a directory,
+    ``/dev/null``): a configuration error, not a board that is away."""
+
+
 class LinkIOError(PsnError, OSError):
     """Reading from or writing to an open port failed (for example, the USB was unplugged)."""
 

@@ -97,6 +97,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="serial device or pyserial URL of the board (default: board.port)")
     src.add_argument("--sim", metavar="SCENARIO", type=Path, default=None,
                      help="start the simulated board on a pty with this scenario and use it")
+    p.add_argument("--wait-for-port", action="store_true",
+                   help="if another process holds the port at start-up, wait for it (retried "
+                        "with backoff) instead of exiting with status 2")
     p.add_argument("--sim-fast", action="store_true",
                    help="with --sim: pace the simulation by the daemon's reading speed")
     p.add_argument("--sim-link", default=None, metavar="PATH",
@@ -213,8 +216,11 @@ def run(args: argparse.Namespace) -> int:
         else None
     try:
         sinks = build_sinks(cfg, args, names)
+        stop_when = (_finished(sim) if sim is not None and not args.sim_keep_running
+                     else None)
         daemon = Daemon(cfg, port, sinks=sinks, config_path=args.config, status_socket=sock,
-                        status_group=args.status_group, on_status=printer)
+                        status_group=args.status_group, on_status=printer,
+                        wait_for_port=args.wait_for_port, stop_when=stop_when)
     except BaseException:
         if sim is not None:
             sim.stop()
@@ -223,8 +229,6 @@ def run(args: argparse.Namespace) -> int:
         raise
     if args.duration is not None:
         daemon.on_status = _with_deadline(printer, args.duration, daemon.request_stop)
-    if sim is not None and not args.sim_keep_running:
-        daemon.on_status = _stop_when_finished(daemon.on_status, sim, daemon.request_stop)
     old = _install_signals(daemon)
     try:
         return daemon.run()
@@ -251,16 +255,16 @@ def _with_deadline(printer: StatusPrinter | None, duration_s: float | None,
     return on_status
 
 
-def _stop_when_finished(inner: Callable[[dict[str, Any]], None] | None, sim: Any,
-                        stop: Callable[[], None]) -> Callable[[dict[str, Any]], None]:
-    def on_status(doc: dict[str, Any]) -> None:
-        if inner is not None:
-            inner(doc)
+def _finished(sim: Any) -> Callable[[], bool]:
+    """The daemon's ``stop_when`` for ``--sim``: the scenario has been streamed (checked at
+    every 10 Hz tick, before the daemon would restart the board it finds stopped)."""
+    def done() -> bool:
         if sim.finished.is_set():
             log.info("scenario complete; stopping")
-            stop()
+            return True
+        return False
 
-    return on_status
+    return done
 
 
 _Handler = Callable[[int, FrameType | None], Any] | int | None

@@ -1,7 +1,9 @@
 """Overall health, in the manner of robot_localization's diagnostics: OK, WARN, ERROR, STALE.
 
 Evaluated about ten times a second by the loop (never per frame) from the link state and
-counter differences over a sliding window of ``window_s``. The first matching rule wins:
+counter differences over a sliding window of ``window_s``, and at once when a sample arrives
+while the health says STALE (so the first estimates after a start, a reconnect or a stall carry
+the right health, not the STALE of the silence before them). The first matching rule wins:
 
 STALE
     the port is gone or being reopened, or no SAMPLES arrived for more than
@@ -14,7 +16,9 @@ WARN
     (the mean number of sensors used; NIS is chi² with that many degrees of freedom); more than
     ``frame_error_rate`` of the frames had CRC/COBS/format errors or were lost; more than
     ``out_of_model_rate`` of the sensor-steps were out of the model's domain or gated; the board
-    reported overruns or transmit drops; or a channel saturated.
+    reported overruns or transmit drops; a channel saturated; or the board rebooted (its
+    sequence or clock restarted), which keeps the health at WARN for ``window_s`` after the
+    reboot.
 OK
     otherwise.
 """
@@ -63,6 +67,7 @@ class _Snap:
     diverged: int
     saturated: int
     board_errs: int
+    reboots: int
 
 
 class HealthMonitor:
@@ -110,7 +115,7 @@ class HealthMonitor:
         """
         self.note_samples(t_s, c.samples)
         snap = _Snap(t_s, c.frames, c.samples, c.frame_errors, c.lost_frames,
-                     c.out_of_model + c.gated, c.diverged, c.saturated, board_errors)
+                     c.out_of_model + c.gated, c.diverged, c.saturated, board_errors, c.reboots)
         snaps = self._snaps
         snaps.append(snap)
         while len(snaps) > 2 and snaps[1].t_s <= t_s - self.th.window_s:
@@ -148,6 +153,10 @@ class HealthMonitor:
                 reasons.append(f"board overruns/drops +{snap.board_errs - old.board_errs}")
             if snap.saturated > old.saturated:
                 reasons.append(f"{snap.saturated - old.saturated} saturated sweeps")
+            if snap.reboots > old.reboots:
+                n = snap.reboots - old.reboots
+                reasons.append(f"board rebooted{f' {n} times' if n > 1 else ''} "
+                               f"in the last {th.window_s:g} s")
             if reasons:
                 health = Health.WARN
         self.health = health

@@ -39,7 +39,7 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -121,6 +121,9 @@ class Pipeline:
                                   if _implements(s, "on_truth") and s.wants_truth)
         #: health stamped on each estimate; the live loop's monitor sets it
         self.health = Health.OK
+        #: called (if set) when an estimate would be stamped STALE: samples are flowing, so the
+        #: live loop evaluates its health at once and returns it (replay leaves it None)
+        self.health_check: Callable[[], Health] | None = None
         self.info: Info | None = None
         self.converter: Converter | None = None
         self.last_status: Status | None = None
@@ -402,8 +405,11 @@ class Pipeline:
                 else:
                     c.nis_avg += NIS_ALPHA * (nis - c.nis_avg)
                     c.dof_avg += NIS_ALPHA * (n_used - c.dof_avg)
+        health = self.health
+        if health is Health.STALE and self.health_check is not None:
+            health = self.health_check()
         est = Estimate(seq=seq, t_board_us=self._t_us, t_host_ns=t_host_ns, x=x, P=P,
-                       nis=nis, n_used=n_used, health=self.health, flags=flags,
+                       nis=nis, n_used=n_used, health=health, flags=flags,
                        index=c.estimates)
         c.estimates += 1
         self.last_estimate = est

@@ -10,11 +10,18 @@ frame. Faults and what the loop does:
 - **Port gone** (USB unplugged, pty closed): :class:`LinkIOError`. Logged once, health STALE,
   the port is reopened with exponential backoff plus jitter (reset by the first good frame),
   re-handshaken, and the filter re-initialised.
+- **Port that is not a serial device** (a regular file, ``/dev/null``):
+  :class:`PortNotSerialError` propagates out of :meth:`Daemon.run` (the CLI exits 2).
+- **Port held by another process** at start-up: :class:`PortBusyError` (naming the holder)
+  propagates, unless ``wait_for_port``; once the daemon has been connected, a busy port (a
+  modem manager probing a re-plugged device) is retried like an absent one.
 - **Garbage, CRC errors, lost frames**: counted by the decoder, which resynchronises on the
   next delimiter; a lost frame is a longer prediction.
-- **Board reboot**: the pipeline sees the sequence/time restart and re-initialises; a board
-  left idle by its reboot (STATUS says IDLE, or silence for ``restart_after_s``) is
-  re-handshaken on the open port.
+- **Board reboot**: the pipeline sees the sequence/time restart and re-initialises (health
+  WARN for the monitor's window); a board left idle by its reboot (a STATUS says IDLE after a
+  reboot was seen, or its uptime went back) is re-handshaken on the open port at once. A board
+  that reports IDLE without having rebooted (stopped by something else) is re-handshaken once
+  it has stayed idle, or silent, for ``restart_after_s``.
 - **Config that does not match the board**: :class:`HandshakeError` propagates out of
   :meth:`Daemon.run` (the CLI exits non-zero with the message).
 """
@@ -39,7 +46,14 @@ from psn_daemon.daemon.health import HealthMonitor
 from psn_daemon.daemon.notify import Notifier
 from psn_daemon.daemon.pipeline import Pipeline
 from psn_daemon.daemon.status_server import STATUS_VERSION, StatusServer
-from psn_daemon.errors import ConfigError, LinkIOError, LinkOpenError, LinkTimeoutError, PsnError
+from psn_daemon.errors import (
+    ConfigError,
+    LinkIOError,
+    LinkOpenError,
+    LinkTimeoutError,
+    PortBusyError,
+    PsnError,
+)
 from psn_daemon.link import open_link
 from psn_daemon.link.backoff import Backoff
 from psn_daemon.link.base import Link
@@ -91,6 +105,10 @@ class Daemon:
     :param on_status: called every :data:`STATUS_PERIOD_S` with :meth:`snapshot` (status line).
     :param read_timeout_s: longest block in ``link.read``; bounds stop and tick latency, s.
     :param rng: jitter source of the reconnect backoff.
+    :param wait_for_port: a port held by another process at start-up is waited for (retried
+        with backoff) instead of being fatal.
+    :param stop_when: polled at every housekeeping tick, before the board checks; True stops
+        the daemon as :meth:`request_stop` does (``run --sim``: the scenario is complete).
     """
 
     def __init__(self, cfg: PsnConfig, port: str, *, sinks: Sequence[Sink] = (),
@@ -98,7 +116,9 @@ class Daemon:
                  status_group: str | None = None,
                  notifier: Notifier | None = None,
                  on_status: Callable[[dict[str, Any]], None] | None = None,
-                 read_timeout_s: float = 0.02, rng: random.Random | None = None) -> None:
+                 read_timeout_s: float = 0.02, rng: random.Random | None = None,
+                 wait_for_port: bool = False,
+                 stop_when: Callable[[], bool] | None = None) -> None:
         self.cfg = cfg
         self.board = board_config(cfg)
         self.port = port
@@ -110,6 +130,9 @@ class Daemon:
         self.on_status = on_status
         self.read_timeout_s = read_timeout_s
         self.pipeline = Pipeline(cfg, sinks=self.sinks)
+        self.pipeline.health_check = self._health_now
+        self.wait_for_port = wait_for_port
+        self.stop_when = stop_when
         rate = self.board.rate_hz if self.board.rate_hz is not None else cfg.filter.rate_hz
         self.rate_hz = rate
         stale_s = self.board.stale_periods / rate
@@ -131,6 +154,12 @@ class Daemon:
         self._status_at = 0.0
         self._watchdog_at = 0.0
         self._last_health: Health | None = None
+        self._handshake_t = 0.0
+        self._est_at_handshake = 0
+        self._last_status_seen: object = None
+        self._reboots_at_handshake = 0
+        self._idle_since: float | None = None
+        self._status_uptime_us = 0
         self._down_logged = False
         self._server: StatusServer | None = None
         self._rates_prev: tuple[float, int, int] = (self._t_start, 0, 0)
@@ -168,6 +197,10 @@ class Daemon:
                 except _Cancelled:
                     break
                 except LinkOpenError as exc:
+                    if (isinstance(exc, PortBusyError) and not self.wait_for_port
+                            and self.n_connects == 0):
+                        raise PortBusyError(f"{exc}; give --wait-for-port to wait until it is "
+                                            "free", exc.holder) from exc
                     self.handshake_error = None  # the port is gone: STALE, not ERROR
                     self._down("port unavailable", exc)
                 except LinkTimeoutError as exc:
@@ -231,6 +264,9 @@ class Daemon:
         self._handshake_t = now
         self._est_at_handshake = self.pipeline.counters.estimates
         self._last_status_seen = self.pipeline.last_status
+        self._reboots_at_handshake = self.pipeline.counters.reboots
+        self._idle_since = None
+        self._status_uptime_us = 0
         self._set_state("streaming")
         self.pipeline.event("INFO", f"connected to board {info.board_id} on {self.port}")
         if not self._ready_sent:
@@ -259,6 +295,8 @@ class Daemon:
             t = clock()
             if t >= self._tick_at:
                 self._tick(t)
+                if self._stop:
+                    break
                 c = self.pipeline.counters
                 if not backoff_reset and c.estimates > self._est_at_handshake:
                     self.backoff.reset()  # the first good frame after a (re)connect
@@ -266,12 +304,30 @@ class Daemon:
                 self._check_board(t)
 
     def _check_board(self, t: float) -> None:
-        """Raise :class:`_Rehandshake` if the started board is idle or has gone silent."""
+        """Raise :class:`_Rehandshake` if the started board is idle or has gone silent.
+
+        IDLE right after a reboot (seen by the pipeline, or the STATUS uptime went back) is
+        re-handshaken at once; IDLE without a reboot only after ``restart_after_s`` of it, so
+        that whoever stopped the board (``run --sim`` at the end of its scenario) gets to stop
+        the daemon first."""
         st = self.pipeline.last_status
+        rebooted = False
         if st is not None and st is not self._last_status_seen:
             self._last_status_seen = st
-            if st.state == BoardState.IDLE and t - self._handshake_t > 0.5:
-                raise _Rehandshake("the board reports IDLE (it rebooted or stopped)")
+            rebooted = st.uptime_us < self._status_uptime_us
+            self._status_uptime_us = st.uptime_us
+            if st.state == BoardState.IDLE:
+                if self._idle_since is None:
+                    self._idle_since = t
+            else:
+                self._idle_since = None
+        if self._idle_since is not None and t - self._handshake_t > 0.5:
+            rebooted = rebooted or self.pipeline.counters.reboots > self._reboots_at_handshake
+            if rebooted:
+                raise _Rehandshake("the board reports IDLE after a reboot")
+            idle = t - self._idle_since
+            if idle >= self.restart_after_s:
+                raise _Rehandshake(f"the board has reported IDLE for {idle:.1f} s (stopped)")
         silent = self.monitor.silent_for(t)
         if silent > self.restart_after_s and t - self._handshake_t > self.restart_after_s:
             raise _Rehandshake(f"no samples for {silent:.1f} s")
@@ -309,13 +365,13 @@ class Daemon:
 
     # -- housekeeping ---------------------------------------------------------------------------
 
-    def _tick(self, t: float) -> None:
-        self._tick_at = t + TICK_S
+    def _evaluate_health(self, t: float, link_state: str, handshake_error: str | None) -> Health:
+        """Evaluate the health monitor, stamp the result on the pipeline, publish a change."""
         p = self.pipeline
         c = p.refresh_counters()
         st = p.last_status
         board_errs = (st.overruns + st.dropped_tx) if st is not None else 0
-        h = self.monitor.evaluate(t, self.link_state, self.handshake_error, c, board_errs,
+        h = self.monitor.evaluate(t, link_state, handshake_error, c, board_errs,
                                   c.estimates - p.estimates_at_reinit)
         p.health = h
         if h != self._last_health:
@@ -326,6 +382,26 @@ class Daemon:
                 p.event(level, text)
             self._last_health = h
             self.notifier.notify(STATUS=text[:200])
+        return h
+
+    def _health_now(self) -> Health:
+        """The pipeline's call when a sample arrives while the health says STALE (the first
+        samples after a start, a reconnect or a stall): samples flow, so the health is
+        evaluated now instead of at the next tick, and this estimate carries the result. A
+        board streaming during the handshake (after START's ACK) counts as streaming."""
+        state = self.link_state
+        err = self.handshake_error
+        if state == "handshake":
+            state, err = "streaming", None
+        return self._evaluate_health(time.monotonic(), state, err)
+
+    def _tick(self, t: float) -> None:
+        self._tick_at = t + TICK_S
+        p = self.pipeline
+        c = p.counters
+        self._evaluate_health(t, self.link_state, self.handshake_error)
+        if self.stop_when is not None and not self._stop and self.stop_when():
+            self.request_stop()
         if self._reload:
             self._do_reload()
         wd = self.notifier.watchdog_interval_s
