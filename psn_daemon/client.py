@@ -1,4 +1,4 @@
-"""Reader of the controller stream: one UDP datagram per estimate (format in README.md § Controller stream).
+"""Reader of the controller stream: one UDP datagram per estimate (format in docs/controller-stream.md).
 
 Usage::
 

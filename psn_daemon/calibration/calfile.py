@@ -2,7 +2,7 @@
 :func:`psn_daemon.config.loader.load_calibration` reads and a config merges with
 ``calibration: file.yaml``.
 
-Layout (documented in README.md § Calibration)::
+Layout (documented in docs/calibration.md)::
 
     spec: psn-calibration/1
     sensors:
@@ -97,7 +97,7 @@ def write_calibration(result: CalibrationResult, path: str | Path, *, sweep: str
     :func:`load_calibration`, then renamed over ``path``). Returns the path written."""
     out = Path(path)
     doc = calibration_document(result, sweep=sweep, config=config)
-    text = ("# psn sensor calibration, written by `psn-daemon calibrate` (see README.md § Calibration).\n"
+    text = ("# psn sensor calibration, written by `psn-daemon calibrate` (see docs/calibration.md).\n"
             "# Use it from a config with a top-level line:  calibration: " + out.name + "\n"
             + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100))
     try:

@@ -158,13 +158,13 @@ def capture_sweep(cfg: PsnConfig, *, scenario: str | Path | Sequence[str | Path]
     :param scenario: one or more calibration-sweep scenarios: each runs the simulated board
         (fast pacing) on a pty as the positioner, and their sweeps are concatenated per sensor.
     :param port: a real board's port instead (not supported yet: a real positioner must report
-        positions; see README.md § Calibration).
+        positions; see docs/calibration.md).
     :param timeout_s: wall-clock limit per scenario, s.
     """
     if port is not None:
         raise InputError("--capture --port needs a positioner that reports the cylinder's "
                          "position; only the simulated board's sweep (--sim) does so far. Capture "
-                         "positions and readings to a CSV (README.md § Calibration) and fit that instead")
+                         "positions and readings to a CSV (docs/calibration.md) and fit that instead")
     if scenario is None:
         raise InputError("--capture needs --sim SCENARIO (a calibration-sweep scenario)")
     paths = [scenario] if isinstance(scenario, str | Path) else list(scenario)

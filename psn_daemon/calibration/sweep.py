@@ -2,7 +2,7 @@
 
 A sweep is, per sensor, the cylinder centre in that sensor's frame ``(u, w)`` (mm: ``u``
 lateral, ``w`` range along the line of sight, the paper's q1 and q3) and the sensor's signal
-in mV (unity-gain referred). The CSV format, documented in README.md § Calibration::
+in mV (unity-gain referred). The CSV format, documented in docs/calibration.md::
 
     # psn-sweep/1
     # full_scale_mv: 5000        (flags, only needed when the rows carry raw counts)

@@ -1,7 +1,7 @@
 """``psn-daemon calibrate``: fit eq. (1) per sensor to a calibration sweep (paper Sec. 2.2) and
 write a ``psn-calibration/1`` file that a config merges with ``calibration: FILE``.
 
-The sweep is a CSV (format in README.md § Calibration) or is captured through the daemon's board
+The sweep is a CSV (format in docs/calibration.md) or is captured through the daemon's board
 link from the simulated board's calibration-sweep scenario (``--capture --sim SCENARIO``).
 Nothing is written unless every sensor's fit succeeded.
 """
@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("sweep", nargs="?", metavar="SWEEP",
-                   help="sweep CSV (sensor,u,w,signal ...; see README.md § Calibration)")
+                   help="sweep CSV (sensor,u,w,signal ...; see docs/calibration.md)")
     p.add_argument("--config", required=True, metavar="C",
                    help="the PSN config (sensor names and poses, cylinder radius)")
     p.add_argument("--out", metavar="FILE", help="calibration file to write (YAML)")

@@ -1,7 +1,7 @@
 """``psn-daemon estimate --config C --input signals.csv --output estimates.csv``.
 
 Runs the paper's EKF (eqs. (3)-(5)) offline over a CSV of calibrated signals and writes one
-estimate per input row. Formats: README.md § Offline estimation.
+estimate per input row. Formats: docs/filter.md § Offline estimation.
 """
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ def single_thread_blas() -> dict[str, int]:
     filter) and cannot gain from threads; a BLAS that handed them to worker threads would make
     each call wait for a worker to be scheduled, on a 2-core host whose other core is busy with
     the board, the controller or other jobs, and spinning workers cost CPU. One thread makes
-    every call run to completion where it was made (README.md § The daemon, "Process settings").
+    every call run to completion where it was made (docs/daemon.md § What happens on start-up).
 
     The environment variables (:data:`THREAD_ENV`, unless the user set them) reach libraries
     loaded from now on and child processes; the OpenBLAS copies already loaded (the CLI imports

@@ -1,6 +1,6 @@
 """Load and validate a psn YAML config into :class:`~psn_daemon.config.types.PsnConfig`.
 
-The format is documented in README.md ("Config") and in ``config/psn4.yaml``. Every error is a
+The format is documented in docs/config.md and in ``config/psn4.yaml``. Every error is a
 :class:`~psn_daemon.errors.ConfigError` naming the file, the key path and what was expected.
 """
 

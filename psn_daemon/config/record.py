@@ -13,7 +13,7 @@ YAML::
 ``path`` is a template: ``{time}`` is the UTC start of the recording (``YYYYmmdd-HHMMSS``) and
 ``{index}`` the file's number in the rotation (0, 1, ...). A template without ``{index}`` gets
 ``_001``, ``_002``... inserted before the suffix from the second file on. A crash loses at most
-the chunk being written: about ``flush_s`` seconds of data. The format is in README.md § Recording and replay.
+the chunk being written: about ``flush_s`` seconds of data. The format is in docs/recording.md.
 """
 
 from __future__ import annotations

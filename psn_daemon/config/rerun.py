@@ -70,7 +70,7 @@ class RerunConfig:
     :param detail: the per-sensor plots (counts, gains, signals, h(x), innovations); live, the
         logger process rebuilds them from the raw frames (:mod:`psn_daemon.viz.wire_replay`), so
         they cost the loop nothing; offline the replay's loop hands them over (StepDetail).
-        Without it the sensor plots stay empty (README.md § Live inspection in rerun).
+        Without it the sensor plots stay empty (docs/live-view.md).
     :param detail_rate_hz: the rate of the per-sensor detail, Hz of board time (every notable
         step also has it; every estimate is logged at full rate regardless).
     :param logger_cpus: CPUs the logger process is pinned to: ``"auto"`` (the last CPU the

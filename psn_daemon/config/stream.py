@@ -10,7 +10,7 @@ YAML::
         - controller.local:47600    # names are resolved once, when the daemon starts
         - 47602                     # a bare port means 127.0.0.1:<port>
 
-The datagram format is documented in README.md § Controller stream.
+The datagram format is documented in docs/controller-stream.md.
 """
 
 from __future__ import annotations

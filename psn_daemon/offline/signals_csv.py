@@ -1,6 +1,6 @@
 """CSV files of calibrated signals (input) and of estimates (output). I/O only, no maths.
 
-Signals (read by ``psn-daemon estimate``), see README.md § Offline estimation::
+Signals (read by ``psn-daemon estimate``), see docs/filter.md § Offline estimation::
 
     t,s1,s2,s3,s4            header: the time column t (s) and one column per sensor name
     0.000,101.2,98.7,,97.1   calibrated signal h of eq. (1), mV; an empty cell = no sample

@@ -1,7 +1,7 @@
 """The scenario's ``board:`` section: what the simulated board is and how its firmware behaves.
 
 Registered in :data:`psn_daemon.sim.scenario.SCENARIO_SECTIONS`; absent means all defaults
-(the defaults are a 4-channel, 12-bit board like the paper's, see README.md § The simulated board). The
+(the defaults are a 4-channel, 12-bit board like the paper's, see docs/simulated-board.md). The
 ``faults:`` section lives in :mod:`psn_daemon.sim.faults`, the calibration ``sweep:`` in
 :mod:`psn_daemon.sim.sweep`.
 

@@ -48,7 +48,7 @@ US_PER_S = 1_000_000
 
 @dataclass(frozen=True)
 class ElectronicsConfig:
-    """The front end's parameters; the defaults are those of README.md § The simulated board.
+    """The front end's parameters; the defaults are those of docs/simulated-board.md.
 
     :param adc_bits: ADC resolution, bits (12: counts 0..4095).
     :param full_scale_mv: ADC input range, mV (0..full scale).

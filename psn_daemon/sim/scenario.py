@@ -2,7 +2,7 @@
 
 A scenario is the truth the simulated board and the offline experiments use: the object's
 trajectory and reflectance against time, the true sensor response and the PSN config whose
-layout the world has. The format is documented in README.md § Simulated world and the paper's
+layout the world has. The format is documented in docs/simulated-board.md § Scenarios and the paper's
 experiments and shown by ``config/scenarios/*.yaml``. Like pyvisa-sim's device files it is
 versioned by a ``spec:`` key:
 a missing or malformed spec, another major version or a newer minor version is rejected. Every

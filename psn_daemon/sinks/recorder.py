@@ -1,13 +1,13 @@
 """Raw log: every received byte chunk, every estimate and the config, written to MCAP files.
 
-Layout of a file (details in README.md § Recording and replay)::
+Layout of a file (details in docs/recording.md)::
 
     metadata   "psn.recording"  session id, file index, clock offset, versions
     metadata   "psn.config"     {"yaml": <PsnConfig.text>, "source": <path>}
     attachment "config.yaml"    the same YAML text
     channel    /psn/raw         wire bytes exactly as the daemon received them (per read)
-    channel    /psn/estimate    the controller-stream datagram of each estimate (README.md § Controller
-                                     stream)
+    channel    /psn/estimate    the controller-stream datagram of each estimate
+                                     (docs/controller-stream.md)
     channel    /psn/event       JSON {"t_board_us", "level", "text"}
     channel    /psn/truth       simulator truth: u64 t_board_us + 5 f64 (SIM_TRUTH only)
     channel    /psn/resync      empty message: the loop reset the pipeline (a new connection)

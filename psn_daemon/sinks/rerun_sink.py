@@ -19,7 +19,7 @@ So nothing of rerun ever holds the GIL the 1 kHz loop needs. While the ring is f
 more than ~2 s behind) records wait in memory, up to :data:`MAX_BACKLOG`; beyond that they are
 dropped, counted and logged. :meth:`close` sends what is left and waits for the file's footer.
 
-Outputs (see :class:`psn_daemon.config.rerun.RerunConfig` and README.md § Live inspection in rerun):
+Outputs (see :class:`psn_daemon.config.rerun.RerunConfig` and docs/live-view.md):
 - an .rrd file (``--rrd PATH``);
 - a gRPC server a viewer can attach to at any time, receiving the buffered history
   (``--rerun-serve [PORT]``, loopback unless ``--rerun-bind`` says otherwise), bounded by

@@ -1,7 +1,7 @@
 """Controller stream: every estimate goes out as one UDP datagram to each destination.
 
 The datagram layout (296 bytes, little-endian, versioned) is defined once in
-:mod:`psn_daemon.client` and documented in README.md § Controller stream.
+:mod:`psn_daemon.client` and documented in docs/controller-stream.md.
 
 The send happens inline in the real-time loop, because handing the estimate to a thread would
 cost more latency than the send itself: the datagram is packed into a preallocated buffer

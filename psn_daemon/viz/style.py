@@ -1,4 +1,4 @@
-"""Entity paths, colours and timeline of psn's rerun recordings (README.md § Live inspection in rerun).
+"""Entity paths, colours and timeline of psn's rerun recordings (docs/live-view.md).
 
 Every path psn logs to is built here, so the writer, the blueprint, the tests and the docs agree.
 Colours are RGB(A) 0-255. The estimate's colour is deliberately a saturated orange that nothing
