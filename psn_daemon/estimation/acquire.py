@@ -1,0 +1,120 @@
+"""Start from nothing: candidate object states from one frame of signals, with no x0.
+
+The measurement model, eqs. (1) and (2) through ^Si T_G, is linear in the reflectance gain:
+``h(q1, q2, lambda) = lambda * g(q1, q2)`` with ``g = h(q1, q2, 1)``. So for every position
+on a grid over the sensors' field of view the best lambda is a weighted least-squares ratio,
+
+    lambda*(q) = sum_i g_i y_i / r_i  /  sum_i g_i^2 / r_i,
+
+and the cost ``J(q) = sum_i (y_i - lambda* g_i)^2 / r_i`` is the cost minimised over lambda
+exactly (lambda profiled out). A sensor whose line of sight misses the cylinder at ``q``
+(out of the model's domain) predicts no signal there, so a sensor that sees nothing is
+evidence too. The few lowest, well-separated local minima of J are the hypotheses handed to
+the filters of :mod:`psn_daemon.estimation.supervisor`, which refine them with the iterated
+update and keep the one the data favour.
+
+Why a grid and not one Gauss-Newton start: J has several basins (q2 against lambda is nearly
+collinear, and a symmetric layout mirrors q1), and eq. (1)'s 1/d^2 makes a single linearised
+step from far away overshoot out of the domain. One evaluation of the grid is one vectorised
+pass over (cells x sensors), done once per acquisition, not per frame.
+
+Units: mm, mV, mV^2; frame G. No I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from psn_daemon.model.geometry import sensor_frame
+from psn_daemon.model.measurement import SensorArray
+from psn_daemon.model.sensor import sensor_response
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FieldOfView:
+    """The region of G searched for an object, mm, and the grid step.
+
+    :param q1_range: lateral extent (min, max), mm.
+    :param q2_range: range extent (min, max), mm (in front of the palm).
+    :param step: grid step, mm; the hypotheses' initial sigma follows from it.
+    :param lam_range: reflectance gains considered (min, max), dimensionless.
+    """
+
+    q1_range: tuple[float, float] = (-60.0, 60.0)
+    q2_range: tuple[float, float] = (15.0, 200.0)
+    step: float = 4.0
+    lam_range: tuple[float, float] = (0.05, 2.0)
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """One candidate start: position (mm, G), reflectance gain and the grid cost J (mV^2/r)."""
+
+    q1: float
+    q2: float
+    lam: float
+    cost: float
+
+
+class GridSearch:
+    """The precomputed grid of :class:`FieldOfView` for one sensor array (see module doc)."""
+
+    def __init__(self, arr: SensorArray, fov: FieldOfView = FieldOfView()) -> None:
+        self.fov = fov
+        q1 = np.arange(fov.q1_range[0], fov.q1_range[1] + 1e-9, fov.step)
+        q2 = np.arange(fov.q2_range[0], fov.q2_range[1] + 1e-9, fov.step)
+        self.shape = (q1.size, q2.size)
+        Q1, Q2 = np.meshgrid(q1, q2, indexing="ij")
+        self.q1 = Q1.ravel()
+        self.q2 = Q2.ravel()
+        r = arr.radius
+        u, w = sensor_frame(self.q1[:, None], self.q2[:, None], arr.sx, arr.sy, arr.cos_a,
+                            arr.sin_a)
+        b = arr.beta
+        with np.errstate(all="ignore"):
+            inside = np.abs(u) < r
+            uu = np.where(inside, u, 0.0)
+            theta = np.arcsin(uu / r)
+            d = w - r * np.cos(theta)
+            inside &= d + b[:, 3] > 0.0
+            g = sensor_response(np.where(inside, d, 1.0), theta, 1.0,
+                                b[:, 0], b[:, 1], b[:, 2], b[:, 3])
+        #: (cells, m): eq. (1) at lambda = 1 for each cell, 0 where out of the model's domain
+        self.g = np.where(inside & np.isfinite(g), g, 0.0)
+
+    def search(self, y: FloatArray, r: FloatArray, k: int = 3,
+               min_separation: float = 12.0) -> list[Hypothesis]:
+        """The ``k`` best well-separated hypotheses for signals ``y`` (m,), mV, with noise
+        variances ``r`` (m,), mV^2. Sensors with a non-finite ``y`` are left out.
+
+        Minima closer than ``min_separation`` mm to a better one are skipped, so the
+        hypotheses are distinct basins rather than neighbouring cells of one.
+        """
+        ok = np.isfinite(y)
+        yy = np.where(ok, y, 0.0)
+        wgt = np.where(ok, 1.0 / r, 0.0)
+        g = self.g
+        gy = g @ (yy * wgt)
+        gg = (g * g) @ wgt
+        lo, hi = self.fov.lam_range
+        with np.errstate(all="ignore"):
+            lam = np.where(gg > 0.0, gy / gg, lo)
+        lam = np.clip(lam, lo, hi)
+        res = yy[None, :] - lam[:, None] * g
+        cost = (res * res) @ wgt
+        order = np.argsort(cost, kind="stable")
+        out: list[Hypothesis] = []
+        sep2 = min_separation * min_separation
+        for i in order:
+            q1, q2 = float(self.q1[i]), float(self.q2[i])
+            if any((q1 - h.q1) ** 2 + (q2 - h.q2) ** 2 < sep2 for h in out):
+                continue
+            out.append(Hypothesis(q1=q1, q2=q2, lam=float(lam[i]), cost=float(cost[i])))
+            if len(out) == k:
+                break
+        return out

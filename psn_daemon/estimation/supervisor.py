@@ -1,0 +1,534 @@
+"""The supervisory level over the EKF: is an object there, start from nothing, say when a track
+is lost. No I/O.
+
+The paper's EKF, eqs. (3)-(5), assumes an object in front of the sensors and a start near it.
+:class:`Supervisor` wraps it with a track state, decided from the data:
+
+``NO_OBJECT``
+    Fewer than ``min_sensors`` sensors see anything. No filter runs; the published state is
+    NaN. Each sensor's baseline (ambient light's residual after the demodulator) is learned here.
+``ACQUIRING``
+    Enough sensors see something. A grid over the field of view with the reflectance profiled
+    out (:mod:`~psn_daemon.estimation.acquire`) gives the best few starts (plus ``filter.x0``
+    where the config gives one, and the last lock after a loss); one EKF runs from each, side
+    by side, scored by the prediction error of every sensor (the NIS over the sensors in the
+    model's domain, ``y^2 / r`` for those whose line of sight misses the object). This is a
+    multi-start filter: a Gaussian sum whose components never mix, pruned by likelihood ratio,
+    because J has a few well-separated basins (q2 against lambda, mirrored q1) and a handful of
+    starts covers them at a few filter steps each. The published state is the best one's.
+``TRACKING``
+    One hypothesis dominates (its score leads every other's by ``dominance``, a likelihood
+    ratio of ``exp(dominance / 2)``), its position sigma (from the trace of P, the paper's
+    proposed monitor) is below ``track_sigma_mm`` and its windowed NIS is consistent.
+``LOST``
+    While tracking, the signals fell to the noise floor, no sensor was in the model's domain,
+    the windowed NIS left its chi-square band or P's trace grew: the filter stops (it would
+    otherwise coast outwards at its last velocity) and the last lock is published with its
+    age. Signals that return start an acquisition that also tries the last lock;
+    ``no_object_after_s`` of silence gives NO_OBJECT.
+
+Per sensor, "sees" means its signal, averaged over ``presence_window`` samples, exceeds its
+baseline by ``presence_sigma`` noise sigmas. A sensor whose reading does not change for
+``stuck_after`` samples in a row (impossible with real noise and a 12-bit ADC) is stuck: it is
+ignored for presence and handed to the filter as missing.
+
+Every transition is a :class:`Transition` with its reason, collected in :attr:`Supervisor.events`
+for the caller to publish. Units: mm, s, mV; frame G.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from psn_daemon.config.types import PsnConfig
+from psn_daemon.estimation.acquire import FieldOfView, GridSearch
+from psn_daemon.estimation.ekf import OUT_OF_MODEL, StepOut
+from psn_daemon.estimation.fast_ekf import FastEkf
+from psn_daemon.model.measurement import SensorArray
+
+FloatArray = NDArray[np.float64]
+_NAN = math.nan
+
+
+class TrackState(IntEnum):
+    """What the supervisor knows of the object (the datagram's ``track_state``)."""
+
+    NO_OBJECT = 0
+    ACQUIRING = 1
+    TRACKING = 2
+    LOST = 3
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """Thresholds of :class:`Supervisor` (YAML ``supervisor:``). Counts are samples, times s.
+
+    :param presence_sigma: a sensor sees the object when its averaged signal exceeds its
+        baseline by this many noise sigmas (sqrt of its R entry).
+    :param presence_window: samples averaged for presence (an EWMA of this span).
+    :param min_sensors: sensors that must see the object to acquire or keep a track.
+    :param confirm: consecutive samples with enough sensors before an acquisition starts.
+    :param stuck_after: identical readings in a row that mark a sensor as stuck.
+    :param common_mode: at least this many sensors crossing their threshold in one sample, from
+        below, is a step common to all channels (ambient light), taken into
+        the baselines rather than seen as an object.
+    :param hypotheses: grid starts run side by side while acquiring.
+    :param dominance: score lead (a chi-square difference) that decides among hypotheses.
+    :param speed_sigma: prior sigma of each velocity component of a grid start, mm/s (an
+        object may enter at a few hundred mm/s).
+    :param start_sigma_mm: prior sigma of each position component of a grid start, mm.
+    :param acquire_min: samples every acquisition runs before it may decide.
+    :param acquire_max: samples after which an undecided acquisition starts over.
+    :param track_sigma_mm: position sigma, sqrt(P_q1 + P_q2), below which a track is a lock.
+    :param track_range_mm: the farthest q2 at which a track is taken or kept, mm. Beyond it
+        range and reflectance trade off almost exactly (``tools/observability.py``): an object
+        far away and a small offset on every sensor (ambient light) look alike, and P cannot
+        be trusted there.
+    :param lock_nis_dof: a lock also needs the hypothesis's recent NIS per sensor (an EWMA
+        over about 10 samples) at or below this: its P is believed only where its
+        predictions fit (far away, q2 and lambda trade off and P can be overconfident).
+    :param lost_sigma_mm: position sigma above which a track is lost.
+    :param nis_window: samples in the windowed NIS.
+    :param nis_p: upper tail of the windowed NIS's chi-square band (probability).
+    :param nis_scale: the band's bound is multiplied by this, for the model's own error
+        against a real sensor (eq. (1) is a fit, Fig. 2).
+    :param lost_after: consecutive samples with too few sensors (or none in the model) that
+        lose a track.
+    :param no_object_after_s: silence after which LOST becomes NO_OBJECT.
+    :param baseline_tau_s: time constant of the baseline learned in NO_OBJECT.
+    :param field_of_view: the region searched when acquiring.
+    """
+
+    presence_sigma: float = 6.0
+    presence_window: int = 4
+    min_sensors: int = 2
+    confirm: int = 3
+    stuck_after: int = 50
+    common_mode: int = 3
+    hypotheses: int = 3
+    dominance: float = 9.0
+    speed_sigma: float = 300.0
+    start_sigma_mm: float = 15.0
+    acquire_min: int = 10
+    acquire_max: int = 250
+    track_sigma_mm: float = 2.0
+    track_range_mm: float = 160.0
+    lock_nis_dof: float = 2.0
+    lost_sigma_mm: float = 10.0
+    nis_window: int = 100
+    nis_p: float = 0.999
+    nis_scale: float = 2.0
+    lost_after: int = 10
+    no_object_after_s: float = 0.3
+    baseline_tau_s: float = 1.0
+    field_of_view: FieldOfView = field(default_factory=FieldOfView)
+
+
+@dataclass(frozen=True)
+class Transition:
+    """A change of track state at board time ``t`` (s), with why."""
+
+    t: float
+    old: TrackState
+    new: TrackState
+    reason: str
+
+
+def chi2_upper(dof: float, p: float) -> float:
+    """The chi-square quantile at ``p`` for ``dof`` degrees of freedom (Wilson-Hilferty).
+
+    Within 1.5 % of the exact quantile for dof >= 10 and p <= 0.9999, which is all the windowed
+    NIS needs, at the cost of a few float operations (no scipy in the loop).
+    """
+    if dof <= 0:
+        return math.inf
+    z = _norm_ppf(p)
+    a = 2.0 / (9.0 * dof)
+    return dof * (1.0 - a + z * math.sqrt(a)) ** 3
+
+
+def _norm_ppf(p: float) -> float:
+    """The standard normal quantile (Acklam's rational approximation, |error| < 1.2e-9)."""
+    a = (-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02,
+         1.383577518672690e02, -3.066479806614716e01, 2.506628277459239e00)
+    b = (-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02,
+         6.680131188771972e01, -1.328068155288572e01)
+    c = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00,
+         -2.549732539343734e00, 4.374664141464968e00, 2.938163982698783e00)
+    d = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00,
+         3.754408661907416e00)
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"probability must be in (0, 1), got {p}")
+    if p > 1.0 - 0.02425:
+        q = math.sqrt(-2.0 * math.log(1.0 - p))
+        return -(((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5]) / \
+            ((((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1.0)
+    if p < 0.02425:
+        return -_norm_ppf(1.0 - p)
+    q = p - 0.5
+    s = q * q
+    return (((((a[0] * s + a[1]) * s + a[2]) * s + a[3]) * s + a[4]) * s + a[5]) * q / \
+        (((((b[0] * s + b[1]) * s + b[2]) * s + b[3]) * s + b[4]) * s + 1.0)
+
+
+class _Track:
+    """One hypothesis: an EKF, its reusable step output and its running score."""
+
+    __slots__ = ("ekf", "nis_dof", "out", "score", "steps")
+
+    def __init__(self, cfg: PsnConfig, x0: FloatArray, P0: FloatArray) -> None:
+        self.ekf = FastEkf(cfg)
+        self.ekf.reset(x0=x0, P0=P0)
+        self.out = StepOut(len(cfg.sensors))
+        self.score = 0.0
+        self.steps = 0
+        #: EWMA of NIS per degree of freedom (about the last 10 samples; 1 when consistent)
+        self.nis_dof = math.nan
+
+    def step(self, t: float, y: FloatArray | list[float], y2r: list[float]) -> StepOut:
+        o = self.ekf.step_into(t, y, self.out)
+        s = o.nis if o.n_used else 0.0
+        if o.n_out_of_model:
+            st = o.status.tolist()
+            s += sum(v for v, c in zip(y2r, st, strict=True) if c == OUT_OF_MODEL)
+        self.score += s
+        self.steps += 1
+        if o.n_used:
+            r = o.nis / o.n_used
+            self.nis_dof = r if self.nis_dof != self.nis_dof else self.nis_dof + 0.2 * (r - self.nis_dof)
+        return o
+
+    def position_sigma(self) -> float:
+        P = self.out.P
+        return math.sqrt(max(P[0, 0] + P[2, 2], 0.0))
+
+
+class Supervisor:
+    """Track state over the EKF (see the module docstring).
+
+    :param cfg: the loaded config: sensors, filter tuning (its ``x0`` is an optional prior).
+    :param scfg: the supervisor's thresholds.
+    :param use_x0: try ``cfg.filter.x0`` as one of the acquisition's starts.
+    """
+
+    def __init__(self, cfg: PsnConfig, scfg: SupervisorConfig | None = None, *,
+                 use_x0: bool = True) -> None:
+        self.cfg = cfg
+        self.scfg = scfg = scfg or SupervisorConfig()
+        self.m = m = len(cfg.sensors)
+        self.r = cfg.r_diag()
+        self._sigma = [math.sqrt(v) for v in self.r.tolist()]
+        self._inv_r = [1.0 / v for v in self.r.tolist()]
+        self._grid = GridSearch(SensorArray.from_config(cfg), scfg.field_of_view)
+        self._use_x0 = use_x0
+        self._alpha = 2.0 / (scfg.presence_window + 1.0)
+        self._thr = [scfg.presence_sigma * s for s in self._sigma]
+        self._nis_ring = [0.0] * scfg.nis_window
+        self._dof_ring = [0] * scfg.nis_window
+        #: chi-square bound of the windowed NIS by its degrees of freedom (all that can occur)
+        self._nis_bound = [scfg.nis_scale * chi2_upper(k, scfg.nis_p)
+                           for k in range(scfg.nis_window * m + 1)]
+        self.events: list[Transition] = []
+        self.state = TrackState.NO_OBJECT
+        self.t_state = _NAN
+        self.t = _NAN
+        self.n_present = 0
+        self.reacquisitions = 0
+        #: common-mode steps taken into the baselines (see :meth:`_presence`)
+        self.common_mode_steps = 0
+        self._samples = 0
+        self.diverged = 0
+        self.baseline = [0.0] * m
+        self._avg = [0.0] * m
+        self._last = [_NAN] * m
+        self._same = [0] * m
+        self.stuck = [False] * m
+        self._restart_state()
+
+    # -- public ---------------------------------------------------------------------------------
+
+    def restart(self, t: float, reason: str) -> None:
+        """Drop every track and hypothesis (new board, reboot, gap in time): NO_OBJECT, and
+        an acquisition starts again from the data. The baseline and stuck flags are kept."""
+        self._restart_state()
+        if self.state != TrackState.NO_OBJECT:
+            self._go(t, TrackState.NO_OBJECT, reason)
+
+    @property
+    def track(self) -> _Track | None:
+        """The hypothesis whose state is published (None in NO_OBJECT)."""
+        return self._best
+
+    def time_in_state(self) -> float:
+        """Seconds since the last transition (board time; NaN before the first sample)."""
+        return self.t - self.t_state if self.t_state == self.t_state else _NAN
+
+    def step(self, t: float, y: FloatArray | list[float]) -> TrackState:
+        """Take one frame: board time ``t`` (s) and calibrated signals ``y`` (m,), mV (NaN:
+        missing). Returns the state after it; :attr:`track` holds the published estimate."""
+        self.t = t
+        if self.t_state != self.t_state:
+            self.t_state = t
+        yl = y.tolist() if isinstance(y, np.ndarray) else list(y)
+        n = self._presence(yl)
+        if any(self.stuck):
+            yl = [_NAN if s else v for v, s in zip(yl, self.stuck, strict=True)]
+        st = self.state
+        if st == TrackState.TRACKING:
+            self._tracking(t, yl, n)
+        elif st == TrackState.ACQUIRING:
+            self._acquiring(t, yl, n)
+        else:
+            self._waiting(t, yl, n)
+        return self.state
+
+    # -- presence -------------------------------------------------------------------------------
+
+    def _presence(self, y: list[float]) -> int:
+        """Update the averaged signals, stuck flags and (in NO_OBJECT) baselines; count the
+        sensors that see something."""
+        a = self._alpha
+        avg, base, thr = self._avg, self.baseline, self._thr
+        last, same, stuck = self._last, self._same, self.stuck
+        learn = self.state == TrackState.NO_OBJECT
+        n = 0
+        jumped = 0
+        for i in range(self.m):
+            v = y[i]
+            if v != v:  # missing
+                continue
+            if v == last[i]:
+                same[i] += 1
+                if same[i] >= self.scfg.stuck_after:
+                    stuck[i] = True
+            else:
+                same[i] = 0
+                stuck[i] = False
+                last[i] = v
+            was = avg[i] - base[i] > thr[i]
+            avg[i] += a * (v - avg[i])
+            if stuck[i]:
+                continue
+            if avg[i] - base[i] > thr[i]:
+                n += 1
+                jumped += not was and v - base[i] > thr[i]
+            elif learn:
+                base[i] += self._beta * (avg[i] - base[i])
+        if learn and n and jumped == n >= self.scfg.common_mode and self._samples > self.scfg.confirm:
+            # Every seeing sensor jumped in the same sample from below its threshold: a step
+            # common to all channels (ambient light, a supply step), not an object, which
+            # enters the lines of sight one after another over many samples.
+            for i in range(self.m):
+                if not stuck[i] and y[i] == y[i]:
+                    base[i] = avg[i] = y[i]
+            self.common_mode_steps += 1
+            n = 0
+        self._samples += 1
+        self.n_present = n
+        return n
+
+    # -- states ---------------------------------------------------------------------------------
+
+    def _waiting(self, t: float, y: list[float], n: int) -> None:
+        """NO_OBJECT or LOST: wait for enough sensors, then acquire."""
+        if n >= self.scfg.min_sensors:
+            self._seen += 1
+            if self._seen >= self.scfg.confirm:
+                self._start_acquisition(t, y)
+            return
+        self._seen = 0
+        if (self.state == TrackState.LOST
+                and t - self.t_state >= self.scfg.no_object_after_s):
+            self._best = None
+            self._lock = None
+            self._go(t, TrackState.NO_OBJECT,
+                     f"no sensor saw the object for {self.scfg.no_object_after_s:g} s")
+
+    def _start_acquisition(self, t: float, y: list[float]) -> None:
+        sc = self.scfg
+        hyps = self._grid.search(np.asarray(self._avg_signals(y)), self.r, k=sc.hypotheses)
+        starts: list[tuple[FloatArray, FloatArray]] = []
+        # A grid minimum lies somewhere along J's valley (q2 against lambda), not within a
+        # grid step of the truth: the prior spans the valley and the iterated update walks it.
+        s2 = sc.start_sigma_mm * sc.start_sigma_mm
+        v2 = sc.speed_sigma * sc.speed_sigma
+        for h in hyps:
+            starts.append((np.array([h.q1, 0.0, h.q2, 0.0, h.lam]),
+                           np.diag([s2, v2, s2, v2, (0.5 * h.lam) ** 2 + 1e-4])))
+        if self._lock is not None:
+            x, P = self._lock
+            starts.append((x.copy(), P + np.diag([s2, v2, s2, v2, 0.01])))
+        elif self._use_x0:
+            f = self.cfg.filter
+            starts.append((np.array(f.x0, dtype=float), np.diag(f.p0).astype(float)))
+        self._hyps = [_Track(self.cfg, x, P) for x, P in starts]
+        self._acq_steps = 0
+        self._seen = 0
+        self._best = self._hyps[0]
+        if self.state == TrackState.LOST:
+            self.reacquisitions += 1
+        self._go(t, TrackState.ACQUIRING,
+                 f"{self.n_present} sensors see an object; {len(starts)} starts")
+        self._acquiring(t, y, self.n_present)
+
+    def _avg_signals(self, y: list[float]) -> list[float]:
+        """Averaged signals less the baselines, for the grid (missing stays NaN)."""
+        return [v if v != v else a - b for v, a, b in zip(y, self._avg, self.baseline, strict=True)]
+
+    def _acquiring(self, t: float, y: list[float], n: int) -> None:
+        sc = self.scfg
+        if n < sc.min_sensors:
+            self._gone += 1
+            if self._gone >= sc.lost_after:
+                self._abandon(t, f"only {n} sensors see the object")
+                return
+        else:
+            self._gone = 0
+        y2r = [0.0 if v != v else v * v * w for v, w in zip(y, self._inv_r, strict=True)]
+        alive: list[_Track] = []
+        for h in self._hyps:
+            o = h.step(t, y, y2r)
+            if _finite(o):
+                alive.append(h)
+        if not alive:
+            self.diverged += 1
+            self._abandon(t, "every hypothesis diverged")
+            return
+        alive.sort(key=lambda h: h.score)
+        # Hypotheses that converged onto a better one are the same basin: keep one.
+        kept: list[_Track] = []
+        for h in alive:
+            if any(_close(h, k) for k in kept):
+                continue
+            if h.score - alive[0].score > 4.0 * sc.dominance and kept:
+                continue
+            kept.append(h)
+        self._hyps = kept
+        best = kept[0]
+        self._best = best
+        self._acq_steps += 1
+        if self._acq_steps < sc.acquire_min:
+            return
+        lead = kept[1].score - best.score if len(kept) > 1 else math.inf
+        if (lead >= sc.dominance and best.position_sigma() <= sc.track_sigma_mm
+                and best.nis_dof <= sc.lock_nis_dof and best.out.x[2] <= sc.track_range_mm):
+            self._hyps = [best]
+            self._reset_nis()
+            self._lock = None
+            self._go(t, TrackState.TRACKING,
+                     f"locked: position sigma {best.position_sigma():.2f} mm, score lead "
+                     f"{lead:.1f}" if lead != math.inf else
+                     f"locked: position sigma {best.position_sigma():.2f} mm, one hypothesis")
+            return
+        if self._acq_steps >= sc.acquire_max:
+            self._abandon(t, f"no hypothesis dominated within {sc.acquire_max} samples")
+
+    def _abandon(self, t: float, reason: str) -> None:
+        """An acquisition that does not lock: back to waiting (LOST if there was a lock)."""
+        self._hyps = []
+        self._seen = 0
+        if self._lock is not None:
+            self._best = None
+            self._go(t, TrackState.LOST, reason)
+        else:
+            self._best = None
+            self._go(t, TrackState.NO_OBJECT, reason)
+
+    def _tracking(self, t: float, y: list[float], n: int) -> None:
+        sc = self.scfg
+        tr = self._best
+        assert tr is not None
+        o = tr.ekf.step_into(t, y, tr.out)
+        if not _finite(o):
+            self.diverged += 1
+            self._lose(t, "filter diverged (non-finite state)", keep_lock=True)
+            return
+        if n < sc.min_sensors:
+            self._gone += 1
+            if self._gone >= sc.lost_after:
+                self._lose(t, f"signals at the noise floor: {n} sensors see the object")
+                return
+        else:
+            self._gone = 0
+        if o.n_used == 0:
+            self._no_update += 1
+            if self._no_update >= sc.lost_after:
+                self._lose(t, f"no sensor in the model's domain for {sc.lost_after} samples")
+                return
+        else:
+            self._no_update = 0
+        i = self._nis_i
+        self._nis_sum += (o.nis if o.n_used else 0.0) - self._nis_ring[i]
+        self._dof_sum += o.n_used - self._dof_ring[i]
+        self._nis_ring[i] = o.nis if o.n_used else 0.0
+        self._dof_ring[i] = o.n_used
+        self._nis_i = (i + 1) % sc.nis_window
+        self._nis_n += 1
+        if self._nis_n >= sc.nis_window and self._nis_sum > self._nis_bound[self._dof_sum]:
+            # A manoeuvre the constant-velocity model of eq. (3) lags for a moment is not a
+            # loss; a window that stays beyond its band for a whole window's length is.
+            self._nis_over += 1
+            if self._nis_over >= sc.nis_window:
+                self._lose(t, f"windowed NIS {self._nis_sum:.0f} beyond its bound "
+                              f"{self._nis_bound[self._dof_sum]:.0f} ({self._dof_sum} dof) "
+                              f"for {sc.nis_window} samples")
+                return
+        else:
+            self._nis_over = 0
+        if o.x[2] > sc.track_range_mm + sc.lost_sigma_mm:
+            self._lose(t, f"out of range: q2 {o.x[2]:.0f} mm beyond {sc.track_range_mm:g} mm")
+            return
+        sig = tr.position_sigma()
+        if sig > sc.lost_sigma_mm:
+            self._lose(t, f"position sigma {sig:.1f} mm above {sc.lost_sigma_mm:g} mm")
+
+    def _lose(self, t: float, reason: str, *, keep_lock: bool = True) -> None:
+        tr = self._best
+        if tr is not None and keep_lock and _finite(tr.out):
+            self._lock = (tr.out.x.copy(), tr.out.P.copy())
+        self._hyps = []
+        self._seen = 0
+        self._go(t, TrackState.LOST, reason)
+
+    # -- bookkeeping ----------------------------------------------------------------------------
+
+    def _go(self, t: float, new: TrackState, reason: str) -> None:
+        self.events.append(Transition(t=t, old=self.state, new=new, reason=reason))
+        self.state = new
+        self.t_state = t
+
+    def _restart_state(self) -> None:
+        self._hyps: list[_Track] = []
+        self._best: _Track | None = None
+        self._lock: tuple[FloatArray, FloatArray] | None = None
+        self._seen = 0
+        self._gone = 0
+        self._no_update = 0
+        self._acq_steps = 0
+        self._beta = 1.0 / max(self.scfg.baseline_tau_s * self.cfg.filter.rate_hz, 1.0)
+        self._reset_nis()
+
+    def _reset_nis(self) -> None:
+        self._nis_ring = [0.0] * self.scfg.nis_window
+        self._dof_ring = [0] * self.scfg.nis_window
+        self._nis_sum = 0.0
+        self._dof_sum = 0
+        self._nis_i = 0
+        self._nis_n = 0
+        self._nis_over = 0
+        self._gone = 0
+        self._no_update = 0
+
+
+def _finite(o: StepOut) -> bool:
+    return math.isfinite(sum(o.x.tolist()) + sum(o.P.ravel().tolist()))
+
+
+def _close(a: _Track, b: _Track, mm: float = 2.0) -> bool:
+    xa, xb = a.out.x, b.out.x
+    return (xa[0] - xb[0]) ** 2 + (xa[2] - xb[2]) ** 2 < mm * mm

@@ -1,0 +1,156 @@
+"""The supervisory level: presence, acquisition from nothing, loss and re-acquisition."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from psn_daemon.config.loader import load_config
+from psn_daemon.estimation.acquire import GridSearch
+from psn_daemon.estimation.supervisor import Supervisor, TrackState, chi2_upper
+from psn_daemon.model.measurement import SensorArray
+from psn_daemon.sim.scenario import loads_scenario
+from psn_daemon.sim.world import World
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+CFG = load_config(CONFIG_DIR / "psn4.yaml")
+RATE = 1000.0
+
+
+def _world(waypoints: list[tuple[float, float, float]], lam: float, dur: float,
+           seed: int = 1) -> World:
+    wp = "\n".join(f"    - {{t: {t}, q1: {a}, q2: {b}}}" for t, a, b in waypoints)
+    sc = loads_scenario(f"""spec: psn-scenario/1
+name: supervisor_test
+description: supervisor test
+config: psn4.yaml
+duration_s: {dur}
+seed: {seed}
+trajectory:
+  kind: piecewise
+  interpolation: smooth
+  waypoints:
+{wp}
+reflectance: {{kind: constant, value: {lam}}}
+truth: {{kind: fig2, noise_rms_mv: 1.0, adc_lsb_mv: 0.25}}
+""", base_dir=CONFIG_DIR)
+    return World(sc, CFG)
+
+
+def _run(sup: Supervisor, t: np.ndarray, Y: np.ndarray, X: np.ndarray | None = None
+         ) -> tuple[np.ndarray, np.ndarray]:
+    """States and position errors (mm, NaN where no track) of a run."""
+    st = np.zeros(len(t), dtype=int)
+    err = np.full(len(t), np.nan)
+    for k in range(len(t)):
+        st[k] = sup.step(float(t[k]), Y[k])
+        tr = sup.track
+        if tr is not None and X is not None:
+            err[k] = float(np.hypot(tr.out.x[0] - X[k, 0], tr.out.x[2] - X[k, 2]))
+    return st, err
+
+
+def _sample(w: World) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    t = np.arange(0.0, w.duration_s, 1.0 / RATE)
+    return t, w.sample(t[:, None], w.rng()), w.object_state(t).as_vector()
+
+
+def _first(mask: np.ndarray, start: int = 0) -> int:
+    idx = np.flatnonzero(mask[start:])
+    assert idx.size, "never happened"
+    return start + int(idx[0])
+
+
+def test_chi2_upper_matches_scipy() -> None:
+    for dof in (10, 50, 200, 400, 800):
+        for p in (0.99, 0.999, 0.9999):
+            exact = stats.chi2.ppf(p, dof)
+            assert abs(chi2_upper(dof, p) - exact) / exact < 0.015
+
+
+def test_grid_finds_a_noiseless_object_within_a_step() -> None:
+    grid = GridSearch(SensorArray.from_config(CFG))
+    w = _world([(0.0, -12.0, 85.0), (1.0, -12.0, 85.0)], lam=0.4, dur=1.0)
+    y = w.response(0.0)
+    best = grid.search(y, CFG.r_diag(), k=3)[0]
+    # the grid's step is 4 mm and eq. (1) differs from the truth's Fig. 2 biases by a few %
+    assert abs(best.q1 + 12.0) <= 6.0 and abs(best.q2 - 85.0) <= 8.0
+    assert 0.25 < best.lam < 0.6
+
+
+def test_no_object_never_tracks_through_noise_ambient_steps_and_stuck_sensors() -> None:
+    rng = np.random.default_rng(3)
+    n = 40_000
+    Y = np.round(rng.normal(0.0, 1.0, (n, 4)) / 0.25) * 0.25
+    Y[8_000:] += 12.0             # an ambient step on every channel, twice the threshold
+    Y[16_000:] += 0.5 * np.sin(np.arange(n - 16_000) * 0.628)[:, None]  # 100 Hz flicker
+    Y[20_000:, 2] = 37.0          # a sensor stuck at a constant value
+    Y[30_000:, 1] = 60.0          # and a second one
+    sup = Supervisor(CFG)
+    st, _ = _run(sup, np.arange(n) / RATE, Y)
+    assert not (st == TrackState.TRACKING).any(), sup.events[:5]
+    assert sup.stuck == [False, True, True, False]
+    assert sup.common_mode_steps >= 1
+
+
+@pytest.mark.parametrize(("q1", "lam"), [(-15.0, 1.0), (0.0, 0.3), (15.0, 0.5)])
+def test_an_object_entering_is_acquired_without_x0(q1: float, lam: float) -> None:
+    w = _world([(0.0, q1, 320.0), (0.5, q1, 320.0), (1.5, q1, 90.0), (3.0, q1, 90.0)],
+               lam=lam, dur=3.0)
+    t, Y, X = _sample(w)
+    sup = Supervisor(CFG, use_x0=False)
+    st, err = _run(sup, t, Y, X)
+    seen = _first(st == TrackState.ACQUIRING)
+    locked = _first(st == TrackState.TRACKING, seen)
+    assert (locked - seen) / RATE <= 0.3, sup.events
+    # once the object has stopped, the lock holds and is accurate
+    rest = t >= 2.0
+    assert (st[rest] == TrackState.TRACKING).all(), sup.events
+    assert np.nanmax(err[rest]) < 1.5
+
+
+def test_an_object_leaving_is_lost_within_50_ms_of_the_noise_floor() -> None:
+    w = _world([(0.0, 5.0, 80.0), (1.5, 5.0, 80.0), (2.5, 5.0, 320.0), (4.0, 5.0, 320.0)],
+               lam=1.0, dur=4.0)
+    t, Y, X = _sample(w)
+    sup = Supervisor(CFG)
+    st, _ = _run(sup, t, Y, X)
+    assert (st[500:1500] == TrackState.TRACKING).all()
+    # the noise floor: every sensor's true signal below its presence threshold
+    floor = _first((w.response(t[:, None]) < sup.scfg.presence_sigma).all(axis=1), 1500)
+    gone = _first(np.isin(st, (TrackState.LOST, TrackState.NO_OBJECT)), 1500)
+    assert (gone - floor) / RATE <= 0.05
+    assert not (st[gone:] == TrackState.TRACKING).any()
+    assert st[-1] == TrackState.NO_OBJECT
+    reasons = [e.reason for e in sup.events if e.new == TrackState.LOST]
+    assert reasons, sup.events
+
+
+def test_an_occlusion_of_two_sensors_is_lost_and_reacquired() -> None:
+    w = _world([(0.0, 0.0, 75.0), (3.0, 0.0, 75.0)], lam=0.8, dur=3.0)
+    t, Y, X = _sample(w)
+    occ = (t >= 1.0) & (t < 1.2)
+    Y[occ, :2] = np.round(np.random.default_rng(5).normal(0.0, 1.0, (occ.sum(), 2)) / 0.25) * 0.25
+    sup = Supervisor(CFG)
+    st, err = _run(sup, t, Y, X)
+    back = _first(t >= 1.2)
+    assert (st[back - 1] != TrackState.TRACKING) or (err[back - 1] < 3.0)
+    relock = _first(st == TrackState.TRACKING, back)
+    assert (relock - back) / RATE <= 0.2, sup.events
+    assert np.nanmax(err[relock + 200:]) < 1.0
+
+
+def test_restart_drops_the_track_with_an_event() -> None:
+    w = _world([(0.0, 0.0, 70.0), (1.0, 0.0, 70.0)], lam=1.0, dur=1.0)
+    t, Y, _ = _sample(w)
+    sup = Supervisor(CFG)
+    _run(sup, t[:500], Y[:500])
+    assert sup.state == TrackState.TRACKING
+    sup.restart(0.5, "board reboot detected")
+    assert sup.state == TrackState.NO_OBJECT and sup.track is None
+    assert sup.events[-1].reason == "board reboot detected"
+    st, _ = _run(sup, t[500:], Y[500:])
+    assert st[-1] == TrackState.TRACKING
