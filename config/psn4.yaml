@@ -1,7 +1,7 @@
 # psn4: the paper's four-sensor Proximity Sensor Network and its cylinder (Petryk & Buehler).
 spec: psn-config/1
 
-# Frames and units (see README, "Frames and conventions"):
+# Frames and units (see docs/filter.md, "Frames, state and units"):
 #   Gripper frame G: x across the palm, y out of the palm towards the object. mm, s, rad inside.
 #   Each sensor: x, y = centre of its face in G (mm); alpha_deg = direction of its line of sight,
 #   counter-clockwise from G's x-axis (degrees). From these psn builds the paper's ^Si T_G, which
@@ -79,7 +79,7 @@ filter:
   preset: default          # or: paper (Q = diag(1, 2, 0.1, 0.5, 0.001) per step at 1 kHz, R = I)
   rate_hz: 1000.0
   # Tuned on the paper's experiments in simulation against a truth that is not eq. (1)
-  # (`psn-daemon experiments`, README.md § Simulated world and the paper's experiments), where it meets all their bounds.
+  # (`psn-daemon experiments`, docs/filter.md § The paper's experiments; results in docs/experiments.md), where it meets all their bounds.
   Q:
     model: cwna            # continuous white-noise acceleration, scaled by each step's tau
     accel_psd: [500.0, 500.0]     # mm^2/s^3 for q1 and q2: tracks Sec. 4.3's 8 mm, 0.5 Hz swing
@@ -93,13 +93,13 @@ filter:
   # takes nearly the full linearised Gauss-Newton step; with h ~ 1/d^2 that step from 20 mm
   # off overshoots out of the model's domain (|u| >= r for every sensor), where the plain EKF
   # stays lost. The iterated update below relinearises h at each iterate and halves steps that
-  # raise the MAP cost or leave the domain (IEKF, Bell & Cathey 1993; README.md § Offline estimation), so the
+  # raise the MAP cost or leave the domain (IEKF, Bell & Cathey 1993; docs/filter.md § The iterated update), so the
   # first frame already lands within ~1 mm of the truth (from 21/25 mm off in Sec. 4.1).
   P0: [400.0, 400.0, 400.0, 400.0, 0.25]   # mm^2, (mm/s)^2, mm^2, (mm/s)^2, lambda^2
   # Gauss-Newton iterations of each update (1 = the paper's EKF exactly), stopping once a step
   # moves the position by < tol_mm. Only updates whose plain eq. (5) step moves the position by
   # >= iterate_above_mm are iterated (acquisition, re-acquisition); smaller ones (the steady
-  # state's tens of µm) are the plain EKF's, at its cost (README.md § Offline estimation).
+  # state's tens of µm) are the plain EKF's, at its cost (docs/filter.md § The iterated update).
   update:
     iterations: 5
     tol_mm: 1.0e-3
