@@ -1,12 +1,13 @@
 """The iterated update (IEKF, Bell & Cathey 1993; ``filter.update``) in all three EKF paths.
 
 - ``iterations: 1`` (the default) is the paper's eq. (5) bit for bit.
-- The fast paths (scalar and vector) agree with the reference :class:`Ekf` to 1e-9 over long
-  messy runs, iteration counts and counters included.
+- The fast paths (scalar and vector) agree with the reference :class:`Ekf` step by step from
+  the same priors (to one step's rounding, see test_ekf_fast), over long messy runs and the
+  paper's experiments, iteration counts and counters included.
 - From an honest P0 20-25 mm off, the plain EKF's first step leaves the model's domain; the
   iterated one stays inside and lands near the truth, without raising the MAP cost.
-- At convergence the iterate is a stationary point of the MAP cost, and P is the Joseph form at
-  the final iterate.
+- At convergence the iterate is a stationary point of the MAP cost to within what the stopping
+  rule guarantees, and P is the Joseph form at the final iterate.
 """
 
 from __future__ import annotations
@@ -16,7 +17,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_ekf_fast import _assert_same, _messy_run
+from test_ekf_fast import (
+    C_ROUND,
+    EPS,
+    _assert_same,
+    _assert_same_from_same_priors,
+    _messy_run,
+    update_amplification,
+)
 
 from psn_daemon.config import load_config
 from psn_daemon.config.loader import loads_config
@@ -86,6 +94,7 @@ def test_fast_iterated_matches_reference_step_by_step_over_messy_run(
     cfg = fan_config(m, seed=seed, filter_overrides=over)
     assert cfg.filter.update_iterations == 5
     ref, fast = Ekf(cfg), FastEkf(cfg, mode=mode)  # type: ignore[arg-type]
+    arr, r_diag = SensorArray.from_config(cfg), cfg.r_diag()
     hist = np.zeros(6, dtype=int)
     out = StepOut(m)
     twin = FastEkf(cfg, mode=mode)  # type: ignore[arg-type]
@@ -94,7 +103,7 @@ def test_fast_iterated_matches_reference_step_by_step_over_messy_run(
         a = ref.step(float(t[k]), y[k])
         b = fast.step(float(t[k]), y[k])
         if min(a.x_prior[4], a.x[4]) > 0.05:
-            _assert_same(b, a, k)
+            _assert_same(b, a, arr, r_diag, y[k], k)
             n_compared += 1
         else:
             for name in ("used", "missing", "out_of_model", "gated"):
@@ -117,10 +126,11 @@ def test_fast_iterated_matches_reference_step_by_step_over_messy_run(
 
 @pytest.mark.parametrize("mode", ["scalar", "vector"])
 @pytest.mark.parametrize("key", ["4.1", "4.2", "4.3"])
-def test_fast_iterated_matches_reference_free_running_on_the_paper_experiments(
+def test_fast_iterated_matches_reference_step_by_step_on_the_paper_experiments(
         key: str, mode: str) -> None:
     """psn4's default (iterated) filter over 1.5 s of each paper experiment, from its far
-    start (the big first iterated updates, then the steady state): x, P, NIS, S to 1e-9."""
+    start (the big first iterated updates, then the steady state), each step from the
+    reference's posterior: x, P, NIS, S and iteration counts as in test_ekf_fast."""
     from psn_daemon.experiments.paper import EXPERIMENTS, SCENARIO_DIR
     from psn_daemon.sim import World, load_scenario
 
@@ -132,13 +142,7 @@ def test_fast_iterated_matches_reference_free_running_on_the_paper_experiments(
     ref, fast = Ekf(PSN4), FastEkf(PSN4, mode=mode)  # type: ignore[arg-type]
     for f in (ref, fast):
         f.reset(x0=np.array(ex.x0))
-    iters = np.zeros(t.size, dtype=int)
-    for k in range(t.size):
-        a = ref.step(float(t[k]), y[k])
-        b = fast.step(float(t[k]), y[k])
-        _assert_same(b, a, k)
-        assert b.iterations == a.iterations, k
-        iters[k] = a.iterations
+    iters = np.array([a.iterations for a, _ in _assert_same_from_same_priors(ref, fast, t, y)])
     # It really iterated the acquisition's big steps; the steady state's plain steps (tens of
     # µm, below iterate_above_mm) are the plain EKF's.
     assert iters[0] >= 2
@@ -233,6 +237,16 @@ def test_first_update_from_20_mm_off_stays_in_the_domain() -> None:
 
 
 def test_converged_iterate_is_the_map_point_and_P_is_joseph_there() -> None:
+    """The bound is what the stopping rule guarantees. With ``g = P_p^-1 (x - x_p) - H^T R^-1
+    (y - h)`` (half the gradient of the MAP cost J at the returned x) and the Gauss–Newton
+    information ``L = P_p^-1 + H^T R^-1 H`` there, the Gauss–Newton step from x (Bell &
+    Cathey's, in the information form by the matrix inversion lemma) is ``dx = -L^-1 g``. The
+    iteration returns x once that step moves (q1, q2) by less than ``tol_mm``, so at x
+    ``hypot((L^-1 g)[0], (L^-1 g)[2]) < tol_mm``; evaluating g adds rounding of about eps
+    times its terms' sizes ``T = |P_p^-1 (x - x_p)| + |H^T R^-1 (y - h)|``, i.e. up to
+    ``C_ROUND * eps * |L^-1| T`` on the step. tol_mm is 1e-6 mm, where a step changes J by
+    ~|H|^2 tol² ≈ 1e-10, far above J's rounding (~1e-14), so the iteration stops by this
+    rule and not by rounding in its descent test."""
     arr = SensorArray.from_config(PSN4)
     rng = np.random.default_rng(1)
     y = measure(TRUTH, arr).h + rng.standard_normal(4)
@@ -240,24 +254,39 @@ def test_converged_iterate_is_the_map_point_and_P_is_joseph_there() -> None:
     Pp = np.diag([400.0, 400.0, 400.0, 400.0, 0.25])
     m0 = measure(xp, arr)
     r = np.ones(4)
+    tol_mm = 1e-6
 
     def meas(x: np.ndarray):  # type: ignore[no-untyped-def]
         mm = measure(x, arr)
         return (mm.h, mm.H) if mm.valid.all() else None
 
-    x, P, nis, n = iterated_update(xp, Pp, y, r, m0.h, m0.H, meas, 50, 1e-9)
-    assert n < 50
+    x, P, nis, n = iterated_update(xp, Pp, y, r, m0.h, m0.H, meas, 50, tol_mm)
+    assert 2 < n < 50                                     # it iterated, and stopped by itself
     mx = measure(x, arr)
-    grad = np.linalg.solve(Pp, x - xp) - mx.H.T @ (y - mx.h)
-    assert np.abs(grad).max() < 1e-6 * np.abs(mx.H.T @ (y - mx.h)).max(initial=1.0)
     H = mx.H
+    Pinv = np.linalg.inv(Pp)
+    prior_term = Pinv @ (x - xp)
+    meas_term = H.T @ ((y - mx.h) / r)
+    g = prior_term - meas_term
+    L = Pinv + H.T @ (H / r[:, None])
+    Linv = np.linalg.inv(L)
+    step = Linv @ g
+    rounding = C_ROUND * EPS * (np.abs(Linv) @ (np.abs(prior_term) + np.abs(meas_term)))
+    assert math.hypot(step[0], step[2]) < tol_mm + math.hypot(rounding[0], rounding[2])
+    # Not a loose bound: from the prior, the same g is ~1e6 times larger.
+    g0 = -m0.H.T @ ((y - m0.h) / r)
+    assert math.hypot(*(np.linalg.inv(Pinv + m0.H.T @ m0.H) @ g0)[[0, 2]]) > 1.0
+    # P: the Joseph form with the gain at x, to one update's rounding (test_ekf_fast).
     S = H @ Pp @ H.T + np.diag(r)
     K = Pp @ H.T @ np.linalg.inv(S)
     A = np.eye(5) - K @ H
-    np.testing.assert_allclose(P, A @ Pp @ A.T + K @ K.T, rtol=1e-9, atol=1e-12)
+    sig = np.sqrt(np.diag(Pp))
+    amp = update_amplification(H, Pp, S, r)
+    assert (np.abs(P - (A @ Pp @ A.T + K @ K.T)) <= C_ROUND * EPS * amp * np.outer(sig, sig)).all()
     S0 = m0.H @ Pp @ m0.H.T + np.eye(4)
     nu0 = y - m0.h
-    assert nis == pytest.approx(float(nu0 @ np.linalg.solve(S0, nu0)), rel=1e-12)
+    amp0 = update_amplification(m0.H, Pp, S0, r)
+    assert nis == pytest.approx(float(nu0 @ np.linalg.solve(S0, nu0)), rel=C_ROUND * EPS * amp0)
 
 
 def test_cost_never_increases_and_iterations_are_bounded() -> None:

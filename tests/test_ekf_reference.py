@@ -1,5 +1,6 @@
 """The reference Ekf is exactly eqs. (3)-(5): checked against filterpy's ExtendedKalmanFilter
-(independent code, also Joseph form) and against the textbook identities of its outputs."""
+(independent code, also Joseph form), one step at a time from the same prior, and against the
+textbook identities of its outputs."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import math
 import numpy as np
 import pytest
 from filterpy.kalman import ExtendedKalmanFilter
+from test_ekf_fast import C_ROUND, EPS, step_tolerance
 
 from psn_daemon.estimation.ekf import Ekf
 from psn_daemon.estimation.tuning import process_noise, transition
@@ -36,10 +38,13 @@ def test_plain_ekf_equals_filterpy_step_by_step(preset: str) -> None:
             fp.predict()
         assert r.used.all()
         fp.update(y[k], lambda x: measure(x, arr).H, lambda x: measure(x, arr).h)
-        scale = np.abs(fp.P).max()
-        assert np.allclose(r.x, fp.x, rtol=1e-9, atol=1e-9), k
-        assert np.abs(r.P - fp.P).max() <= 1e-9 * scale, k
-        assert np.allclose(r.S, fp.S, rtol=1e-9, atol=1e-9 * np.abs(fp.S).max())
+        # One step's rounding (test_ekf_fast's model): both filters start it from ekf's prior.
+        sig = np.sqrt(np.diag(r.P_prior))
+        tol = C_ROUND * EPS * step_tolerance(r, arr, cfg.r_diag())
+        assert (np.abs(r.x - fp.x) <= tol * (np.abs(r.x) + sig)).all(), k
+        assert (np.abs(r.P - fp.P) <= tol * np.outer(sig, sig)).all(), k
+        assert (np.abs(r.S - fp.S) <= tol * np.abs(r.S).max()).all(), k
+        fp.x, fp.P = r.x.copy(), r.P.copy()                # the next step from the same prior
 
 
 def test_transition_is_constant_velocity_and_constant_lambda() -> None:
