@@ -40,6 +40,7 @@ from psn_daemon.sim.faults import (
     DisconnectFault,
     FaultInjector,
     FaultsConfig,
+    GarbageFault,
     RebootFault,
     StallFault,
 )
@@ -207,6 +208,8 @@ class SimBoard:
                         fw._log(30, f"main loop stalled {ev.duration_ms:g} ms (fault injection)", sim)
                     elif isinstance(ev, RebootFault):
                         fw.boot(sim, resume=ev.resume)
+                    elif isinstance(ev, GarbageFault):
+                        fw.tx += self.injector.garbage(ev.n_bytes)
                     elif isinstance(ev, DisconnectFault) and not unplugged:
                         tr.close()
                         self.connected.clear()

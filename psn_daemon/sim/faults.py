@@ -11,7 +11,7 @@ START, the clock of the scenario's trajectory); durations carry their unit.
       corrupt:                    # flip random bits in transmitted bytes
         byte_rate: 1.0e-4         # probability per byte
         from_s: 0.0               # optional window, scenario time
-        until_s: 30.0
+        until_s: 30.0             # (a list of such mappings: one burst each)
       drop:                       # frames generated (their seq consumed) but never sent
         frame_rate: 0.01          # probability per frame
         types: [samples]          # which frames: samples, truth, status, log, all (default samples)
@@ -24,6 +24,8 @@ START, the clock of the scenario's trajectory); durations carry their unit.
       reboots:                    # watchdog reset: seq restarts at 0, the µs clock jumps
         - {at_s: 8.0, resume: false}            # resume: streaming resumes without a START
       garbage_at_boot_bytes: 64   # random bytes sent before the first frame after each boot
+      garbage:                    # line noise: random bytes between two frames
+        - {at_s: 9.0, bytes: 512}
 
 Semantics, each visible on the wire:
 
@@ -42,6 +44,8 @@ Semantics, each visible on the wire:
   idle unless ``resume``; a LOG ``boot`` frame announces it.
 - ``garbage_at_boot_bytes``: the bootloader's noise, sent before the first frame after each
   boot (at first power-up: before the reply to the host's first command).
+- ``garbage``: ``bytes`` random bytes (zeros included) queued after the frames already in the
+  transmit buffer at ``at_s``; the frame after them is usually lost with them.
 """
 
 from __future__ import annotations
@@ -113,21 +117,30 @@ class RebootFault:
 
 
 @dataclass(frozen=True)
+class GarbageFault:
+    """``n_bytes`` random bytes on the line at scenario time ``at_s``."""
+
+    at_s: float
+    n_bytes: int
+
+
+@dataclass(frozen=True)
 class FaultsConfig:
     """The parsed ``faults:`` section; the default injects nothing."""
 
     seed: int | None = None
-    corrupt: CorruptFault | None = None
+    corrupt: tuple[CorruptFault, ...] = ()
     drop: DropFault | None = None
     stalls: tuple[StallFault, ...] = ()
     disconnects: tuple[DisconnectFault, ...] = ()
     reboots: tuple[RebootFault, ...] = ()
     garbage_at_boot_bytes: int = 0
+    garbage: tuple[GarbageFault, ...] = ()
 
     @property
     def any(self) -> bool:
         return bool(self.corrupt or self.drop or self.stalls or self.disconnects or self.reboots
-                    or self.garbage_at_boot_bytes)
+                    or self.garbage_at_boot_bytes or self.garbage)
 
 
 # -- parsing --------------------------------------------------------------------------------------
@@ -141,15 +154,13 @@ def parse_faults(node: Node) -> FaultsConfig:
     if node.value is None:
         return FaultsConfig()
     f = node.mapping(optional=("seed", "corrupt", "drop", "stalls", "disconnects", "reboots",
-                               "garbage_at_boot_bytes"))
+                               "garbage_at_boot_bytes", "garbage"))
     kw: dict[str, object] = {}
     if (n := f.opt("seed")) is not None:
         kw["seed"] = n.as_int(lo=0)
     if (n := f.opt("corrupt")) is not None:
-        cf = n.mapping(required=("byte_rate",), optional=("from_s", "until_s"))
-        kw["corrupt"] = CorruptFault(
-            byte_rate=cf.get("byte_rate").as_float(lo=0.0, hi=1.0, unit="probability per byte"),
-            window=_window(cf))
+        items = n.sequence() if isinstance(n.value, list) else [n]
+        kw["corrupt"] = tuple(_corrupt(it) for it in items)
     if (n := f.opt("drop")) is not None:
         df = n.mapping(required=("frame_rate",), optional=("types", "from_s", "until_s"))
         kinds: frozenset[str] = frozenset({"samples"})
@@ -185,7 +196,20 @@ def parse_faults(node: Node) -> FaultsConfig:
         kw["reboots"] = tuple(sorted(outr, key=lambda s: s.at_s))
     if (n := f.opt("garbage_at_boot_bytes")) is not None:
         kw["garbage_at_boot_bytes"] = n.as_int(lo=0, hi=1 << 20)
+    if (n := f.opt("garbage")) is not None:
+        outg = []
+        for it in n.sequence():
+            gf = it.mapping(required=("at_s", "bytes"))
+            outg.append(GarbageFault(at_s=_at(gf), n_bytes=gf.get("bytes").as_int(lo=1, hi=1 << 20)))
+        kw["garbage"] = tuple(sorted(outg, key=lambda g: g.at_s))
     return FaultsConfig(**kw)  # type: ignore[arg-type]
+
+
+def _corrupt(node: Node) -> CorruptFault:
+    cf = node.mapping(required=("byte_rate",), optional=("from_s", "until_s"))
+    return CorruptFault(
+        byte_rate=cf.get("byte_rate").as_float(lo=0.0, hi=1.0, unit="probability per byte"),
+        window=_window(cf))
 
 
 def _at(f: Fields) -> float:
@@ -218,7 +242,7 @@ class FaultCounters:
     garbage_bytes: int = 0
 
 
-Event = StallFault | DisconnectFault | RebootFault
+Event = StallFault | DisconnectFault | RebootFault | GarbageFault
 
 
 class FaultInjector:
@@ -233,7 +257,7 @@ class FaultInjector:
         self.cfg = cfg
         self.rng = rng
         self.counters = FaultCounters()
-        events: list[Event] = [*cfg.stalls, *cfg.disconnects, *cfg.reboots]
+        events: list[Event] = [*cfg.stalls, *cfg.disconnects, *cfg.reboots, *cfg.garbage]
         self._events = sorted(events, key=lambda e: e.at_s)
         self._next = 0
 
@@ -254,7 +278,7 @@ class FaultInjector:
                 self.counters.stalls += 1
             elif isinstance(ev, DisconnectFault):
                 self.counters.disconnects += 1
-            else:
+            elif isinstance(ev, RebootFault):
                 self.counters.reboots += 1
             log.info("fault at t=%.3f s: %s", t_s, ev)
         return out
@@ -272,8 +296,8 @@ class FaultInjector:
     def corrupt(self, data: bytes, t_s: float) -> bytes:
         """``data`` with random bit flips at the configured per-byte rate (unchanged outside
         the window)."""
-        c = self.cfg.corrupt
-        if c is None or c.byte_rate <= 0 or not data or not c.window.contains(t_s):
+        c = next((c for c in self.cfg.corrupt if c.window.contains(t_s)), None)
+        if c is None or c.byte_rate <= 0 or not data:
             return data
         n = self.rng.binomial(len(data), c.byte_rate)
         if n == 0:
@@ -286,9 +310,10 @@ class FaultInjector:
         self.counters.bytes_corrupted += int(idx.size)
         return bytes(buf)
 
-    def garbage(self) -> bytes:
-        """The boot-time garbage burst (random bytes, zeros included), possibly empty."""
-        n = self.cfg.garbage_at_boot_bytes
+    def garbage(self, n: int | None = None) -> bytes:
+        """``n`` random bytes, zeros included (default: the boot-time burst, possibly empty)."""
+        if n is None:
+            n = self.cfg.garbage_at_boot_bytes
         if n <= 0:
             return b""
         self.counters.garbage_bytes += n
