@@ -56,7 +56,8 @@ def _git_commit(cwd: Path) -> str | None:
 
 
 def machine_line() -> str:
-    """One line: CPU model, logical CPUs (and how many this process may use), OS, Python, numpy."""
+    """One line: CPU model, logical CPUs (and how many this process may use), the 1-minute load
+    average, OS, Python, numpy."""
     import numpy as np
 
     n = os.cpu_count() or 0
@@ -65,7 +66,12 @@ def machine_line() -> str:
     except (AttributeError, OSError):
         usable = n
     cores = f"{n} logical CPUs" + (f" ({usable} usable)" if usable != n else "")
-    return (f"{cpu_model()}, {cores}; {platform.system()} {platform.release()}; "
+    try:
+        # other work on the machine shows in every timing: say how busy it was
+        load = f", load average {os.getloadavg()[0]:.2f} when written"
+    except OSError:
+        load = ""
+    return (f"{cpu_model()}, {cores}{load}; {platform.system()} {platform.release()}; "
             f"Python {platform.python_version()}, numpy {np.__version__}")
 
 
