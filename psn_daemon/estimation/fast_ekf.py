@@ -33,6 +33,7 @@ The batch innovation covariance S is built only by :meth:`FastEkf.step` (for its
 from __future__ import annotations
 
 import math
+from operator import itemgetter
 from typing import Literal
 
 import numpy as np
@@ -58,6 +59,8 @@ from psn_daemon.estimation.iekf import MeasureFn, iterated_update
 SCALAR_MAX_M = 48
 
 _INF = math.inf
+#: The diagonal of P from its 15-entry upper triangle (row by row).
+_DIAG = itemgetter(*(int(_FULL[i, i]) for i in range(5)))
 
 def _pack(P: FloatArray) -> tuple[float, ...]:
     """Upper triangle of P (row by row), averaged with the lower one, as 15 Python floats."""
@@ -195,6 +198,16 @@ class FastEkf:
         if out.h_pred is not None:
             self._detail_into(out)
         return out
+
+    def step_row(self, t: float, y: FloatArray | list[float]) -> tuple[float, ...]:
+        """Like :meth:`step_into` but returns only the numbers of a row of the estimates CSV, as
+        Python numbers with no numpy in between (the offline path): ``(q1, q1_dot, q2, q2_dot,
+        lambda)`` (mm, mm/s, –), the diagonal of P (their squares), the NIS (NaN without an
+        update) and n_used (an int)."""
+        self._advance(t, y)
+        st = self._status
+        n_used = st.count(USED) if isinstance(st, list) else int(np.count_nonzero(st == USED))
+        return (*self._x, *_DIAG(self._p), self._nis, n_used)
 
     def _detail_into(self, out: StepOut) -> None:
         """Fill ``out.h_pred`` and ``out.innovation`` (see :meth:`detail_lists`)."""

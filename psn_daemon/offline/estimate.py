@@ -2,16 +2,23 @@
 
 Wiring only: reading and writing live in :mod:`psn_daemon.offline.signals_csv`, the filter in
 :mod:`psn_daemon.estimation`. The time column is the filter's only clock (tau between rows).
+The input is read and the output written a block of rows at a time; in between, each row goes
+through :meth:`FastEkf.step_row <psn_daemon.estimation.fast_ekf.FastEkf.step_row>`, the same
+arithmetic as the daemon's ``step_into``, so the numbers are those of a row-by-row run.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from psn_daemon.config.types import PsnConfig
-from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
-from psn_daemon.offline.signals_csv import EstimateWriter, iter_signals
+from psn_daemon.estimation.fast_ekf import FastEkf
+from psn_daemon.offline.signals_csv import ESTIMATE_COLUMNS, EstimateWriter, iter_signal_blocks
+from psn_daemon.progress import progress
+
+_N_USED = len(ESTIMATE_COLUMNS) - 1      # index of n_used in a row
 
 
 @dataclass(frozen=True)
@@ -26,23 +33,37 @@ class EstimateSummary:
     no_update_rows: int
 
 
-def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
-                 ) -> EstimateSummary:
+def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path, *,
+                 quiet: bool | None = None) -> EstimateSummary:
     """Run the EKF over every row of ``input_path``; write one estimate per row.
+
+    On a terminal a progress bar counts the input's bytes (``quiet``: as
+    :func:`psn_daemon.progress.progress`).
 
     :raises InputError: for a malformed input (nothing is written to ``output_path`` then).
     :raises OSError: when the output cannot be written.
     """
     ekf = FastEkf(cfg)
-    out = StepOut(ekf.m)
+    step = ekf.step_row
     no_update = 0
-    with EstimateWriter(output_path) as w:
-        for _line, t, y in iter_signals(input_path, cfg.sensor_names):
-            ekf.step_into(t, y, out)
-            P = out.P
-            w.write(t, out.x, (P[0, 0], P[1, 1], P[2, 2], P[3, 3], P[4, 4]), out.nis,
-                    out.n_used)
-            no_update += out.n_used == 0
+    try:
+        size: int | None = os.stat(input_path).st_size
+    except OSError:
+        size = None                       # the reader reports it
+    with EstimateWriter(output_path) as w, progress(size, desc="estimate", unit="B",
+                                                    unit_scale=True, quiet=quiet) as bar:
+        done = 0
+        for block in iter_signal_blocks(input_path, cfg.sensor_names):
+            flat: list[float] = []
+            add = flat.append
+            extend = flat.extend
+            for t, y in zip(block.t.tolist(), block.y.tolist(), strict=True):
+                add(t)
+                extend(step(t, y))
+            no_update += flat[_N_USED::len(ESTIMATE_COLUMNS)].count(0)
+            w.write_rows(flat)
+            bar.update(block.bytes_read - done)
+            done = block.bytes_read
         rows = w.rows
     return EstimateSummary(rows=rows, n_out_of_model=ekf.n_out_of_model, n_gated=ekf.n_gated,
                            n_rejected=ekf.n_rejected, n_resets=ekf.n_resets,
