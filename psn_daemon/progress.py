@@ -24,13 +24,16 @@ once per chunk of items, not per item. While a bar is open, log records go throu
 from __future__ import annotations
 
 import contextlib
+import math
+import os
 import sys
 from collections.abc import Iterable, Iterator
 from typing import Any, Protocol, TextIO, TypeVar
 
 T = TypeVar("T")
 
-#: seconds of work before a bar appears (shorter runs show none)
+#: seconds of work before a bar appears (shorter runs show none); the environment variable
+#: ``PSN_PROGRESS_DELAY_S`` overrides it (0: from the start)
 DEFAULT_DELAY_S = 0.5
 
 _quiet = False
@@ -116,24 +119,34 @@ class _Bar:
         self.close()
 
 
+def _default_delay_s() -> float:
+    text = os.environ.get("PSN_PROGRESS_DELAY_S", "")
+    try:
+        value = float(text)
+    except ValueError:
+        return DEFAULT_DELAY_S  # unset or not a number: the default, as for any bad setting
+    return value if math.isfinite(value) and value >= 0.0 else DEFAULT_DELAY_S
+
+
 def progress(total: float | None = None, *, desc: str, unit: str = "it", unit_scale: bool = False,
-             quiet: bool | None = None, delay_s: float = DEFAULT_DELAY_S) -> Progress:
+             quiet: bool | None = None, delay_s: float | None = None) -> Progress:
     """A progress bar for ``total`` units of work (None: unknown, then no time left is shown).
 
     :param desc: what is being done, shown before the bar (e.g. ``"replay"``).
     :param unit: the name of one unit (``"row"``, ``"segment"``, ``"run"``).
     :param unit_scale: show counts with k/M prefixes.
     :param quiet: force quiet (True) or not (False); None follows :func:`set_quiet`.
-    :param delay_s: seconds of work before the bar appears.
+    :param delay_s: seconds of work before the bar appears (None: :data:`DEFAULT_DELAY_S`,
+        or ``PSN_PROGRESS_DELAY_S``).
     :returns: a context manager; ``update(n)`` after every ``n`` units done.
     """
     if not enabled(quiet):
         return _Silent()
-    return _Bar(total, desc, unit, unit_scale, delay_s)
+    return _Bar(total, desc, unit, unit_scale, _default_delay_s() if delay_s is None else delay_s)
 
 
 def track(items: Iterable[T], *, total: float | None = None, desc: str, unit: str = "it",
-          quiet: bool | None = None, delay_s: float = DEFAULT_DELAY_S) -> Iterator[T]:
+          quiet: bool | None = None, delay_s: float | None = None) -> Iterator[T]:
     """Yield ``items`` while a :func:`progress` bar counts them (``total``: ``len(items)``
     when it has one)."""
     if total is None and hasattr(items, "__len__"):

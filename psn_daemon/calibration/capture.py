@@ -33,6 +33,7 @@ from psn_daemon.calibration.sweep import SensorSweep, Sweep
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.errors import CalibrationError, InputError
 from psn_daemon.messages import Estimate, EstimateFlag
+from psn_daemon.progress import progress
 from psn_daemon.sinks.base import Sink, StepDetail
 
 log = logging.getLogger(__name__)
@@ -206,7 +207,10 @@ def _capture_one(cfg: PsnConfig, scenario_path: Path, timeout_s: float) -> Sweep
         daemon = Daemon(cfg, board.port, sinks=[sink], status_socket=None, notifier=Notifier(env={}))
         stop.append(daemon.request_stop)
         t_end = time.monotonic() + timeout_s
-        state: dict[str, Any] = {"n": -1, "timed_out": False}
+        state: dict[str, Any] = {"n": -1, "timed_out": False, "shown_s": 0.0}
+        # On a terminal: the seconds of board time captured, of the sweep's duration_s.
+        bar = progress(board.scenario.duration_s, desc=f"capture {scenario_path.name} (board s)",
+                       unit="s", unit_scale=True)
 
         def on_status(doc: dict[str, Any]) -> None:
             # Backstop: the scenario has ended and nothing more arrives.
@@ -219,11 +223,17 @@ def _capture_one(cfg: PsnConfig, scenario_path: Path, timeout_s: float) -> Sweep
                 daemon.request_stop()
             if board.error is not None:
                 daemon.request_stop()
+            t = sink.t_samples
+            if t:
+                done_s = (t[-1] - t[0]) * 1e-6
+                bar.update(done_s - state["shown_s"])
+                state["shown_s"] = done_s
 
         daemon.on_status = on_status
         log.info("capturing %s: %d sweep points, %.0f s of board time", scenario_path,
                  sc.sections["sweep"].n_points, board.scenario.duration_s)
-        daemon.run()
+        with bar:
+            daemon.run()
     finally:
         board.stop()
     if board.error is not None:

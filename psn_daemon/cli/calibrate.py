@@ -58,9 +58,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from psn_daemon.calibration.calfile import write_calibration
-    from psn_daemon.calibration.fit import FitOptions, fit_sweep
+    from psn_daemon.calibration.fit import CalibrationResult, FitOptions, fit_sensor
     from psn_daemon.calibration.sweep import read_sweep_csv, write_sweep_csv
     from psn_daemon.config.loader import load_config
+    from psn_daemon.progress import track
 
     cfg = load_config(args.config)
     if args.capture:
@@ -94,7 +95,11 @@ def run(args: argparse.Namespace) -> int:
     opts = FitOptions(loss=args.loss, f_scale_mv=args.f_scale_mv, fit_region=args.fit_region,
                       theta_max_deg=args.theta_max_deg, d_min_mm=args.d_min_mm, lam=args.lam,
                       max_nfev=args.max_nfev)
-    result = fit_sweep(sweep, cfg.object.radius, opts)
+    # One sensor at a time (as fit_sweep does), so that a terminal shows the fit's progress.
+    fits = tuple(fit_sensor(s, cfg.object.radius, opts)
+                 for s in track(sweep.sensors, desc="fit eq. (1)", unit="sensor"))
+    result = CalibrationResult(fits=fits, options=opts, radius=cfg.object.radius,
+                               source=sweep.source)
     print(format_report(result))
     out = write_calibration(result, args.out, sweep=str(sweep.source), config=str(args.config))
     print(f"wrote {out}; add `calibration: {_rel(out, Path(args.config).parent)}` to the config")
