@@ -7,6 +7,7 @@ import io
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -227,5 +228,37 @@ def test_signals_stop_cleanly_and_sighup_reloads(tmp_path: Path, sig: int) -> No
             proc.kill()
         nsrv.close()
     assert proc.returncode == 0, err
-    assert "sent STOP to the board" in err and "filter tuning reloaded" in err
+    assert "sent STOP to the board" in err and "SIGHUP: filter tuning reloaded" in err
     assert not os.path.exists(sock)
+
+
+# -- the systemd sandbox -----------------------------------------------------------------------
+
+MDWE_CHILD = """
+import ctypes, mmap, sys
+libc = ctypes.CDLL(None, use_errno=True)
+if libc.prctl(65, 1, 0, 0, 0) != 0:  # PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN (Linux >= 6.3)
+    sys.exit(77)
+try:  # the restriction is on: a writable and executable mapping is refused
+    mmap.mmap(-1, 4096, prot=mmap.PROT_READ | mmap.PROT_WRITE | mmap.PROT_EXEC)
+    sys.exit(78)
+except PermissionError:
+    pass
+from psn_daemon.cli.main import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_daemon_runs_without_writable_executable_memory() -> None:
+    """What the unit's MemoryDenyWriteExecute=yes asks: the daemon (numpy, scipy's OpenBLAS,
+    the EKF, the simulated board it starts) never maps memory writable and executable. The
+    kernel's own MDWE (prctl, inherited by the board's process) stands in for systemd's."""
+    proc = subprocess.run(
+        [sys.executable, "-c", MDWE_CHILD, "-v", "run", "--config", PSN4, "--sim", STATIONARY,
+         "--status-line", "off", "--status-socket", "none", "--sinks", "", "--duration", "3"],
+        capture_output=True, text=True, timeout=60)
+    if proc.returncode == 77:
+        pytest.skip("this kernel has no PR_SET_MDWE")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    m = re.search(r"stopped: (\d+) frames, (\d+) estimates", proc.stderr)
+    assert m is not None and int(m.group(2)) > 1000, proc.stderr[-2000:]

@@ -51,7 +51,7 @@ from psn_daemon.config.types import PsnConfig
 from psn_daemon.daemon.convert import Converter, check_info, sensor_channels
 from psn_daemon.daemon.counters import FRAME_ERROR_KEYS, PipelineCounters, stats_dict
 from psn_daemon.daemon.timing import LatencyRing
-from psn_daemon.errors import HandshakeError
+from psn_daemon.errors import ConfigError, HandshakeError
 from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
 from psn_daemon.messages import Estimate, EstimateFlag, Health
 from psn_daemon.sinks.base import DetailSchedule, Sink, StepDetail
@@ -121,8 +121,9 @@ class Pipeline:
                                   if _implements(s, "on_truth") and s.wants_truth)
         #: health stamped on each estimate; the live loop's monitor sets it
         self.health = Health.OK
-        #: called (if set) when an estimate would be stamped STALE: samples are flowing, so the
-        #: live loop evaluates its health at once and returns it (replay leaves it None)
+        #: called (if set) when an estimate would be stamped STALE (samples are flowing again) or
+        #: re-initialises the filter (a reboot, a reconnect): the live loop evaluates its health
+        #: at once and returns it, instead of at its next tick (replay leaves it None)
         self.health_check: Callable[[], Health] | None = None
         self.info: Info | None = None
         self.converter: Converter | None = None
@@ -178,10 +179,22 @@ class Pipeline:
         self._reinit_quiet = quiet
 
     def set_filter_config(self, cfg: PsnConfig) -> None:
-        """Swap the filter tuning (SIGHUP) without losing the state: only ``cfg.filter`` is
-        taken (sensors and board stay as they are); a new EKF built from it continues from the
-        current x, P and time. Live reload and replay both call this with the re-read config."""
-        merged = dataclasses.replace(self.cfg, filter=cfg.filter, text=cfg.text)
+        """Swap the filter tuning and the sensor model (SIGHUP) without losing the state:
+        ``cfg.filter``, ``cfg.object`` and each sensor's pose, eq. (1) calibration and noise
+        are taken (the board section and the sinks stay as they are); a new EKF built from them
+        continues from the current x, P and time. Live reload and replay both call this with
+        the re-read config.
+
+        :raises ConfigError: ``cfg`` has other sensors (names or order) than the running
+            config: the channel mapping and the board's START depend on them, so that needs a
+            restart.
+        """
+        if cfg.sensor_names != self.cfg.sensor_names:
+            raise ConfigError(f"the sensors changed (from {', '.join(self.cfg.sensor_names)} to "
+                              f"{', '.join(cfg.sensor_names)}); that needs a restart",
+                              key="sensors")
+        merged = dataclasses.replace(self.cfg, filter=cfg.filter, object=cfg.object,
+                                     sensors=cfg.sensors, text=cfg.text)
         old = self.ekf
         new = _make_ekf(merged)
         new.reset(x0=np.array(old.x, dtype=float), P0=np.array(old.P, dtype=float))
@@ -406,7 +419,7 @@ class Pipeline:
                     c.nis_avg += NIS_ALPHA * (nis - c.nis_avg)
                     c.dof_avg += NIS_ALPHA * (n_used - c.dof_avg)
         health = self.health
-        if health is Health.STALE and self.health_check is not None:
+        if self.health_check is not None and (health is Health.STALE or int(flags) & 1):
             health = self.health_check()
         est = Estimate(seq=seq, t_board_us=self._t_us, t_host_ns=t_host_ns, x=x, P=P,
                        nis=nis, n_used=n_used, health=health, flags=flags,

@@ -66,6 +66,9 @@ log = logging.getLogger(__name__)
 TICK_S = 0.1
 #: period of the ``on_status`` callback (the CLI's live status line), s
 STATUS_PERIOD_S = 0.5
+#: once ``stop_when`` holds, the loop reads on until a read times out empty (what the board
+#: wrote before it finished is still in the port's buffer), for at most this long, s
+DRAIN_MAX_S = 1.0
 
 
 def freeze_heap() -> None:
@@ -81,6 +84,15 @@ def freeze_heap() -> None:
     """
     gc.collect()
     gc.freeze()
+
+
+def restart_keys(old: PsnConfig, new: PsnConfig) -> list[str]:
+    """Sections of ``new`` that differ from ``old`` and that a reload does not apply: the
+    ``board:`` link and the sinks' sections (``stream``, ``record``, ``rerun``...) are set up
+    once at start-up. (A change of the sensors themselves, names or order, is refused by
+    :meth:`Pipeline.set_filter_config`.)"""
+    keys = sorted(set(old.sections) | set(new.sections))
+    return [k for k in keys if old.sections.get(k) != new.sections.get(k)]
 
 
 class _Cancelled(Exception):  # noqa: N818 - control flow inside the loop, never escapes
@@ -107,8 +119,10 @@ class Daemon:
     :param rng: jitter source of the reconnect backoff.
     :param wait_for_port: a port held by another process at start-up is waited for (retried
         with backoff) instead of being fatal.
-    :param stop_when: polled at every housekeeping tick, before the board checks; True stops
-        the daemon as :meth:`request_stop` does (``run --sim``: the scenario is complete).
+    :param stop_when: polled at every housekeeping tick, before the board checks; once True,
+        the loop processes what is left in the port's buffer (until a read times out empty, at
+        most :data:`DRAIN_MAX_S`) and stops as on :meth:`request_stop` (``run --sim``: the
+        scenario is complete).
     """
 
     def __init__(self, cfg: PsnConfig, port: str, *, sinks: Sequence[Sink] = (),
@@ -133,6 +147,7 @@ class Daemon:
         self.pipeline.health_check = self._health_now
         self.wait_for_port = wait_for_port
         self.stop_when = stop_when
+        self._drain_until: float | None = None
         rate = self.board.rate_hz if self.board.rate_hz is not None else cfg.filter.rate_hz
         self.rate_hz = rate
         stale_s = self.board.stale_periods / rate
@@ -172,7 +187,10 @@ class Daemon:
         self._stop = True
 
     def request_reload(self) -> None:
-        """Re-read the config file and apply its ``filter:`` section at the next tick."""
+        """Re-read the config file at the next tick and apply its ``filter:``, ``object:`` and
+        the sensors' poses, calibrations (its ``calibration:`` file re-read) and noise, the
+        filter state carried over; changes to ``board:`` and the sinks' sections need a restart
+        (a WARN event names them), and a changed set of sensors refuses the reload."""
         self._reload = True
 
     # -- main loop ------------------------------------------------------------------------------
@@ -287,20 +305,23 @@ class Daemon:
         now_ns = time.monotonic_ns
         timeout = self.read_timeout_s
         clock = time.monotonic
+        c = self.pipeline.counters
         backoff_reset = False
         while not self._stop:
             data = read(timeout)
             if data:
                 feed(data, now_ns())
-            t = clock()
-            if t >= self._tick_at:
-                self._tick(t)
-                if self._stop:
-                    break
-                c = self.pipeline.counters
                 if not backoff_reset and c.estimates > self._est_at_handshake:
                     self.backoff.reset()  # the first good frame after a (re)connect
                     backoff_reset = True
+            elif self._drain_until is not None:
+                self.request_stop()  # stop_when held and the port's buffer is empty
+                break
+            t = clock()
+            if t >= self._tick_at:
+                self._tick(t)
+                if self._stop or self._drain_until is not None:
+                    continue  # no board checks while draining: the board is done
                 self._check_board(t)
 
     def _check_board(self, t: float) -> None:
@@ -400,7 +421,10 @@ class Daemon:
         p = self.pipeline
         c = p.counters
         self._evaluate_health(t, self.link_state, self.handshake_error)
-        if self.stop_when is not None and not self._stop and self.stop_when():
+        if self._drain_until is None and self.stop_when is not None and self.stop_when():
+            self._drain_until = t + DRAIN_MAX_S
+        if self._drain_until is not None and (t >= self._drain_until
+                                              or self.link_state != "streaming"):
             self.request_stop()
         if self._reload:
             self._do_reload()
@@ -431,7 +455,12 @@ class Daemon:
         except ConfigError as exc:
             self.pipeline.event("ERROR", f"SIGHUP: config not reloaded, keeping the old tuning: {exc}")
             return
-        self.pipeline.set_filter_config(new)
+        old = self.cfg
+        try:
+            self.pipeline.set_filter_config(new)
+        except ConfigError as exc:
+            self.pipeline.event("ERROR", f"SIGHUP: config not reloaded, keeping the old one: {exc}")
+            return
         self.cfg = self.pipeline.cfg
         self.n_reloads += 1
         t = time.monotonic_ns()
@@ -442,7 +471,14 @@ class Daemon:
                     hook(t, new)
                 except Exception:
                     log.exception("sink %s failed in on_reconfig", getattr(s, "name", s))
-        self.pipeline.event("INFO", f"SIGHUP: filter tuning reloaded from {self.config_path}")
+        changed = [n.name for n, o in zip(new.sensors, old.sensors, strict=True) if n != o]
+        what = "filter tuning" + (f" and the sensor model of {', '.join(changed)}" if changed
+                                  else "") + (" and the object" if new.object != old.object else "")
+        self.pipeline.event("INFO", f"SIGHUP: {what} reloaded from {self.config_path}")
+        kept = restart_keys(old, new)
+        if kept:
+            self.pipeline.event("WARN", f"SIGHUP: {', '.join(kept)} changed in {self.config_path}; "
+                                        "not applied until the daemon restarts")
 
     def snapshot(self) -> dict[str, Any]:
         """Everything ``psn-daemon status`` prints, as a JSON-able dict."""
