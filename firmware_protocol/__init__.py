@@ -14,6 +14,7 @@ Typical host use::
             ...
 """
 
+from .clock import BoardClock, SeqEvent, SeqTracker, TimestampUnwrapper, wrap_delta
 from .commands import (
     BOARD_TO_HOST,
     HOST_TO_BOARD,
@@ -70,7 +71,7 @@ from .messages import (
     SimTruth,
     Status,
 )
-from .stream import DecoderStats, SeqTracker, StreamDecoder, TimestampUnwrapper
+from .stream import VERSION_RUN, DecoderStats, StreamDecoder
 
 __all__ = [
     "ALL_CHANNELS",
@@ -88,7 +89,9 @@ __all__ = [
     "MESSAGE_CLASSES",
     "PROTOCOL_VERSION",
     "US_TO_S",
+    "VERSION_RUN",
     "Ack",
+    "BoardClock",
     "BoardState",
     "ChannelFlag",
     "CobsError",
@@ -111,6 +114,7 @@ __all__ = [
     "ProtocolError",
     "ProtocolVersionError",
     "Samples",
+    "SeqEvent",
     "SeqTracker",
     "SetGain",
     "SimTruth",
@@ -125,4 +129,5 @@ __all__ = [
     "decode_segment",
     "encode_frame",
     "encode_raw",
+    "wrap_delta",
 ]

@@ -10,8 +10,9 @@ Two families:
 * :class:`FrameError` and its subclasses: *received bytes* are bad. The pure framer
   :func:`firmware_protocol.decode_frame` **returns** these as its typed "reason" result and never
   raises them; :class:`firmware_protocol.StreamDecoder` counts them in its stats. The single
-  exception is :class:`ProtocolVersionError`, which the stream decoder raises (a peer speaking
-  another protocol version is a configuration fault, not line noise).
+  exception is :class:`ProtocolVersionError`, which the stream decoder raises once a peer
+  speaking another protocol version is a fact (a configuration fault); a lone frame of another
+  version is line noise.
 """
 
 from __future__ import annotations
@@ -77,6 +78,8 @@ class ProtocolVersionError(FrameError):
     :ivar seq: the received frame's sequence number.
     :ivar frames: when raised by :meth:`StreamDecoder.feed`, the good frames decoded from the same
         call *before* the offending one (so nothing is lost); empty otherwise.
+    :ivar pieces: when raised by :meth:`StreamDecoder.segments`, the ``(piece, frames)`` pairs
+        completed in the same call, the offending piece last; empty otherwise.
     """
 
     def __init__(self, got: int, expected: int, msg_type: int = 0, seq: int = 0) -> None:
@@ -85,6 +88,7 @@ class ProtocolVersionError(FrameError):
         self.msg_type = msg_type
         self.seq = seq
         self.frames: list[Frame] = []
+        self.pieces: list[tuple[bytes, list[Frame]]] = []
         super().__init__(
             f"peer speaks protocol version {got}, this side speaks {expected} "
             f"(frame type 0x{msg_type:02X}, seq {seq}); update the firmware or the host"

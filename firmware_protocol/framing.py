@@ -24,11 +24,14 @@ the frames it touched.
 from __future__ import annotations
 
 import binascii
+import re
 import struct
-from dataclasses import dataclass
+from bisect import bisect_left, bisect_right
+from dataclasses import dataclass, field
 
 from cobs import cobs
 
+from .clock import SeqEvent
 from .commands import MESSAGE_CLASSES, Message
 from .errors import (
     CobsError,
@@ -41,7 +44,7 @@ from .errors import (
     TruncatedError,
     UnknownTypeError,
 )
-from .messages import PROTOCOL_VERSION, MsgType
+from .messages import MAX_LOG_BYTES, PROTOCOL_VERSION, MsgType
 
 HEADER = struct.Struct("<BBI")
 """ver u8, type u8, seq u32 (little-endian): the first 6 raw bytes of every frame."""
@@ -68,6 +71,16 @@ _SAMPLES, _INFO, _LOG = int(MsgType.SAMPLES), int(MsgType.INFO), int(MsgType.LOG
 _FIXED_RAW_LEN = {int(t): HEADER.size + n + 2 for t, n in (
     (MsgType.STATUS, 31), (MsgType.ACK, 9), (MsgType.NACK, 10), (MsgType.SIM_TRUTH, 44),
     (MsgType.GET_INFO, 0), (MsgType.START, 12), (MsgType.STOP, 0), (MsgType.SET_GAIN, 2), (MsgType.PING, 4))}
+_LOG_MIN_RAW = HEADER.size + 1 + 2
+_LOG_MAX_RAW = HEADER.size + 1 + MAX_LOG_BYTES + 2
+_LOG_MAX_WIRE = _LOG_MAX_RAW + 1  # a LOG is shorter than 254 raw bytes: one COBS overhead byte
+_LOG_TARGETS = 8
+SALVAGE_BYTES_PER_TRY = 8
+"""Salvage examines at most one candidate per this many bytes of a damaged segment (plus 4)."""
+"""Ends a LOG candidate is tried against per segment: the delimiter and a few hit starts."""
+_CANDIDATE = re.compile(rb"(?=[\x03-\xff]" + re.escape(bytes([PROTOCOL_VERSION]))
+                        + b"[" + b"".join(re.escape(bytes([t])) for t in _KNOWN_TYPES) + b"])", re.DOTALL)
+"""Where a frame can begin: a code byte >= 3 (ver and type are non-zero), the version, a known type."""
 _cobs_encode = cobs.encode
 _cobs_decode = cobs.decode
 _CobsDecodeError = cobs.DecodeError
@@ -76,10 +89,16 @@ _crc = binascii.crc_hqx
 
 @dataclass(frozen=True, slots=True)
 class Frame:
-    """A decoded frame: the sender's sequence number and the message it carried."""
+    """A decoded frame: the sender's sequence number and the message it carried.
+
+    ``event`` is what the stream decoder's sequence tracking made of ``seq``
+    (:class:`~firmware_protocol.clock.SeqEvent`: NEXT, or GAP / RESET / RESYNC right before this
+    frame); it is not part of the frame's identity (equality and hash ignore it).
+    """
 
     seq: int
     msg: Message
+    event: SeqEvent = field(default=SeqEvent.NEXT, compare=False, repr=False)
 
 
 def encode_raw(msg: Message, seq: int, *, version: int = PROTOCOL_VERSION) -> bytes:
@@ -131,78 +150,202 @@ def decode_segment(seg: bytes) -> Frame | FrameError:
         return exc
 
 
-def _expected_raw_len(raw: bytes) -> int:
-    """Raw length a frame starting like ``raw`` must have: -1 if variable (LOG), 0 if impossible."""
-    typ = raw[1]
-    if typ == _SAMPLES:
-        return HEADER.size + 5 + 6 * raw[10] + 2 if len(raw) > 10 else 0
-    if typ == _INFO:
-        return HEADER.size + 18 + 4 * raw[23] + 2 if len(raw) > 23 else 0
-    if typ == _LOG:
-        return -1
-    return _FIXED_RAW_LEN.get(typ, 0)
-
-
-def find_embedded(seg: bytes, start: int = 0, *, skip_whole: bool = False) -> tuple[int, int, Frame] | None:
-    """First complete frame embedded in ``seg[start:]``, as ``(begin, end, frame)``, or None.
-
-    A candidate begins where a COBS code byte >= 3 is followed by the version byte and a known
-    type byte (true of every valid frame). Its possible ends are the points its COBS chain lands
-    on; the header fixes the frame length (except for LOG), so usually one end is CRC-checked.
-    Work per candidate is bounded by a walk of at most MAX_ENCODED bytes: random noise is
-    scanned at tens of MB/s; the worst periodic patterns (``03 01 06`` repeated) at about
-    10 kB/s, hence salvage runs only on damaged segments. Only a
-    CRC-valid frame of a known type and valid payload is accepted, so random data passes with
-    probability about 2**-16 per checked end. ``skip_whole`` skips the candidate
-    ``(0, len(seg))`` that the caller already tried.
-    """
+def _raw_byte(seg: bytes, s: int, k: int) -> int:
+    """Raw (decoded) byte ``k`` of the COBS chain that starts at ``seg[s]``; -1 past its end."""
     n = len(seg)
-    find = seg.find
-    ver = PROTOCOL_VERSION
-    i = find(ver, start + 1)
-    while 0 < i < n - 1:
-        s = i - 1
-        if seg[s] >= 3 and seg[i + 1] in _KNOWN_TYPES:
-            # Walk the COBS chain; record each landing point and the decoded length up to it.
-            landings: list[tuple[int, int]] = []
-            limit = min(n, s + MAX_ENCODED)
-            e, length = s, 0
-            while True:
-                c = seg[e]
-                if e + c > limit:
-                    break
-                length += c - 1
-                e += c
-                landings.append((e, length))
-                if e >= limit:
-                    break
-                if c < 0xFF:
-                    length += 1  # the implied zero, present only if the chain continues
-            if landings:
-                raw = _cobs_decode(seg[s:landings[-1][0]])  # well-formed COBS by construction
-                want = _expected_raw_len(raw)
-                for e, length in landings:
-                    if length < _MIN_RAW or (want >= 0 and length != want):
-                        continue
-                    if (skip_whole and s == 0 and e == n) or _crc(raw[:length], CRC_INIT):
-                        continue
-                    res = decode_segment(seg[s:e])
-                    if type(res) is Frame:
-                        return s, e, res
-        i = find(ver, i + 1)
-    return None
+    p = s
+    while p < n:
+        c = seg[p]
+        if k < c - 1:
+            q = p + 1 + k
+            return seg[q] if q < n else -1
+        if c < 0xFF:
+            if k == c - 1:
+                return 0 if p + c < n else -1  # the implied zero exists only if the chain goes on
+            k -= c
+        else:
+            k -= c - 1
+        p += c
+    return -1
+
+
+def _header_raw_len(seg: bytes, s: int, typ: int) -> int:
+    """Raw length the frame starting at ``seg[s]`` must have: 0 if variable (LOG), -1 if none."""
+    if typ == _SAMPLES:
+        n_ch = _raw_byte(seg, s, 10)
+        return HEADER.size + 5 + 6 * n_ch + 2 if 1 <= n_ch <= 64 else -1
+    if typ == _INFO:
+        n_gains = _raw_byte(seg, s, 23)
+        return HEADER.size + 18 + 4 * n_gains + 2 if 1 <= n_gains <= 16 else -1
+    if typ == _LOG:
+        return 0
+    return _FIXED_RAW_LEN[typ]
+
+
+def _try(seg: bytes, s: int, e: int, want: int) -> Frame | None:
+    """The frame ``seg[s:e]`` if its COBS chain lands exactly at ``e`` and it decodes to a
+    CRC-valid frame of raw length ``want`` (0: any legal LOG length) with a valid payload."""
+    try:
+        raw = _cobs_decode(seg[s:e])
+    except _CobsDecodeError:
+        return None
+    n = len(raw)
+    if (n != want if want else not _LOG_MIN_RAW <= n <= _LOG_MAX_RAW) or _crc(raw, CRC_INIT):
+        return None
+    try:
+        return Frame(int.from_bytes(raw[2:6], "little"), MESSAGE_CLASSES[raw[1]].decode(raw[6:-2]))
+    except MalformedError:
+        return None
+
+
+def _chain_passes_over(seg: bytes, s: int, x: int) -> bool:
+    """Whether the COBS chain from ``seg[s]`` (s < x) steps over ``x`` without landing on it."""
+    p = s
+    while p < x:
+        p += seg[p]
+    return p > x and p <= len(seg)
 
 
 def salvage(seg: bytes) -> list[tuple[int, int, Frame]]:
-    """All frames embedded in a damaged segment, greedy left to right, non-overlapping."""
+    """Intact frames embedded in a damaged segment, as ``(begin, end, frame)`` in stream order
+    (see :func:`salvage_bounded`, whose work bound it applies)."""
+    return salvage_bounded(seg)[0]
+
+
+def salvage_bounded(seg: bytes) -> tuple[list[tuple[int, int, Frame]], bool]:
+    """Intact frames embedded in a damaged segment, and whether every candidate was examined.
+
+    A candidate begins where a COBS code byte >= 3 is followed by the version byte and a known
+    type byte (true of every valid frame). The header fixes the raw length L (SAMPLES and INFO
+    by their count byte, the others by type), and a COBS chain of raw length L spans L + 1 or
+    L + 2 bytes, so a candidate costs at most two C-level decodes. A LOG (variable length) is
+    tried only against the ends where a frame must end: the segment's end (its delimiter) and
+    the beginnings of other hits (a lost delimiter), at most ``_LOG_TARGETS`` of them. Only a
+    CRC-valid frame of a known type, legal length and valid payload is accepted.
+
+    Work bound: at most ``len(seg) // SALVAGE_BYTES_PER_TRY + 4`` candidates and LOG ends are
+    examined, the ones nearest the delimiter first (that is where an untouched frame ends), so
+    no input costs more than a few µs per byte. Real damage has a candidate or two per frame;
+    only candidate-dense noise (``03 01 06`` repeated) reaches the bound, and the second value
+    returned is then False.
+
+    Selection: hits are taken from the right, largest end first, never overlapping; the frame
+    that ends at the delimiter is what an untouched frame looks like, so it always wins. A hit
+    that does not end at the delimiter is also dropped when it lies inside a LOG that starts
+    earlier and whose COBS chain steps over the hit's first byte (a frame quoted in a damaged
+    LOG's text; PROTOCOL.md §6).
+    """
+    n = len(seg)
+    budget = n // SALVAGE_BYTES_PER_TRY + 4
+    complete = True
     hits: list[tuple[int, int, Frame]] = []
-    pos = 0
-    while True:
-        hit = find_embedded(seg, pos, skip_whole=True)
-        if hit is None:
-            return hits
-        hits.append(hit)
-        pos = hit[1]
+    logs: list[int] = []
+    seen: dict[bytes, Frame | None] = {}   # periodic input repeats the same candidate bytes
+    fixed = _FIXED_RAW_LEN
+    starts = [m.start() for m in _CANDIDATE.finditer(seg)]
+    for s in reversed(starts):            # nearest the delimiter first
+        if budget <= 0:
+            complete = False
+            break
+        budget -= 1
+        typ = seg[s + 2]
+        want = fixed.get(typ)
+        if want is None:
+            if typ == _LOG:
+                logs.append(s)
+                continue
+            want = _header_raw_len(seg, s, typ)
+            if want < 0:
+                continue
+        e = s + want + 1
+        if e > n or (s == 0 and e == n):   # (the whole segment already failed)
+            continue
+        # Follow the chain a few blocks: noise mostly overshoots at once, for free.
+        p, k = s, 0
+        while p < e and k < 8:
+            p += seg[p]
+            k += 1
+        if p > e + 1 or (p == e + 1 and (p > n or (s == 0 and p == n))):
+            continue
+        if p == e + 1:
+            e = p              # one 0xFF block on the way adds a byte
+        key = seg[s:e]
+        if key in seen:
+            fr = seen[key]
+        else:
+            fr = seen[key] = _try(seg, s, e, want)
+            if fr is None and p < e < n and 0xFF in key:
+                fr = _try(seg, s, e + 1, want)
+                if fr is not None:
+                    e += 1
+        if fr is not None:
+            hits.append((s, e, fr))
+    logs.reverse()
+    if logs:
+        targets = [n, *sorted({t for s0, _, _ in hits for t in (s0, s0 - 1)}, reverse=True)]
+        tried: set[int] = set()
+        for t in targets[:_LOG_TARGETS]:
+            if t in tried:
+                continue
+            tried.add(t)
+            for s in reversed(logs[bisect_left(logs, t - _LOG_MAX_WIRE):
+                                   bisect_right(logs, t - _LOG_MIN_RAW - 1)]):
+                if s == 0 and t == n:
+                    continue
+                if budget <= 0:
+                    complete = False
+                    break
+                budget -= 1
+                fr = _try(seg, s, t, 0)
+                if fr is not None:
+                    hits.append((s, t, fr))
+                    if len(targets) < _LOG_TARGETS:
+                        targets += (s, s - 1)
+    if not hits:
+        return hits, complete
+    # Right to left: the largest end first; among equal ends the later start (the shorter).
+    hits.sort(key=lambda h: (h[1], h[0]), reverse=True)
+    chosen: list[tuple[int, int, Frame]] = []
+    edge = n
+    for h in hits:
+        if h[1] <= edge:
+            chosen.append(h)
+            edge = h[0]
+    chosen.reverse()
+    if logs:
+        chosen = [h for h in chosen if h[1] == n or not _nested_in_log(seg, h[0], logs, chosen)]
+    return chosen, complete
+
+
+def _nested_in_log(seg: bytes, x: int, logs: list[int], chosen: list[tuple[int, int, Frame]]) -> bool:
+    """Whether a LOG candidate that starts before ``x`` (and outside every chosen frame) has a
+    COBS chain that steps over ``x``: the hit at ``x`` is then text of that LOG."""
+    for s in logs:
+        if s >= x:
+            break
+        if x - s > _LOG_MAX_WIRE or any(b <= s < e for b, e, _ in chosen):
+            continue
+        if _chain_passes_over(seg, s, x):
+            return True
+    return False
+
+
+def find_embedded(seg: bytes, start: int = 0, *, skip_whole: bool = False) -> tuple[int, int, Frame] | None:
+    """First frame :func:`salvage` takes from ``seg[start:]``, as ``(begin, end, frame)``, or None.
+
+    ``skip_whole`` leaves out the candidate spanning all of ``seg[start:]`` (the caller already
+    tried it); without it, an intact ``seg[start:]`` is returned whole.
+    """
+    part = seg[start:]
+    if not skip_whole:
+        res = decode_segment(part)
+        if type(res) is Frame:
+            return start, len(seg), res
+    hits = salvage(part)
+    if not hits:
+        return None
+    s, e, fr = hits[0]
+    return start + s, start + e, fr
 
 
 def decode_frame(buf: bytes) -> tuple[int, Frame | FrameError | None]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import binascii
+import dataclasses
 import struct
 from pathlib import Path
 
@@ -212,23 +213,55 @@ def test_decode_frame_reports_unknown_type_and_malformed_payload() -> None:
     assert isinstance(res, fp.MalformedError) and res.seq == 78 and "N=2" in str(res)
 
 
-def test_version_mismatch_raises_and_the_decoder_carries_on() -> None:
+def test_a_run_of_foreign_version_frames_raises_and_the_decoder_carries_on() -> None:
     good = [encode_frame(Ping(i), i) for i in range(4)]
-    alien = encode_frame(Ping(99), 2, version=2)
+    aliens = [encode_frame(Ping(99), 20 + k, version=2) for k in range(fp.VERSION_RUN)]
     dec = StreamDecoder()
     with pytest.raises(ProtocolVersionError) as info:
-        dec.feed(good[0] + good[1] + alien + good[2] + good[3])
+        dec.feed(good[0] + good[1] + b"".join(aliens) + good[2] + good[3])
     err = info.value
     assert isinstance(err, ValueError)
-    assert (err.got, err.expected, err.msg_type, err.seq) == (2, 1, int(MsgType.PING), 2)
+    assert (err.got, err.expected, err.msg_type, err.seq) == (2, 1, int(MsgType.PING), 22)
     assert [f.seq for f in err.frames] == [0, 1]
     assert "version 2" in str(err)
-    assert [f.seq for f in dec.feed(b"")] == [2, 3]  # buffered frames after the alien one
-    assert dec.stats.version_mismatches == 1
-    assert dec.stats.frames == 4 and dec.stats.seq_gaps == 0 and dec.stats.duplicates == 1
+    assert [f.seq for f in dec.feed(b"")] == [2, 3]  # buffered frames after the alien ones
+    assert dec.stats.version_mismatches == fp.VERSION_RUN
+    # The aliens' seqs never entered the tracker: 0, 1, 2, 3 is no gap and no reset.
+    assert dec.stats.frames == 4 and (dec.stats.seq_gaps, dec.stats.seq_resets) == (0, 0)
     quiet = StreamDecoder(raise_on_version_mismatch=False)
-    assert [f.seq for f in quiet.feed(good[0] + alien + good[3])] == [0, 3]
-    assert quiet.stats.version_mismatches == 1
+    assert [f.seq for f in quiet.feed(good[0] + b"".join(aliens) + good[3])] == [0, 3]
+    assert quiet.stats.version_mismatches == fp.VERSION_RUN
+
+
+def test_a_lone_foreign_version_frame_is_noise() -> None:
+    """Two foreign frames, a good one, two more: never VERSION_RUN in a row, so never raised."""
+    alien = [encode_frame(Status(k, 0, 0, 0, fp.BoardState.IDLE, 0, 1), 50 + k, version=2) for k in range(4)]
+    dec = StreamDecoder()
+    got = dec.feed(alien[0] + alien[1] + encode_frame(Ping(1), 1) + alien[2] + alien[3]
+                   + encode_frame(Ping(2), 2))
+    assert got == [Frame(1, Ping(1)), Frame(2, Ping(2))]
+    assert dec.stats.version_mismatches == 4 and dec.stats.seq_gaps == 0
+
+
+def test_line_noise_that_passes_the_crc_as_another_version_costs_nothing() -> None:
+    """Three noise bytes glued to a PING pass the CRC and read as version 210 of type 0x8E."""
+    dec = StreamDecoder()
+    assert dec.feed(bytes.fromhex("03d28e") + encode_frame(Ping(0xDEADBEEF), 41)) == [
+        Frame(41, Ping(0xDEADBEEF))]
+    assert dec.stats.version_mismatches == 1 and dec.stats.garbage_bytes == 3
+    assert dec.seq.last == 41                          # no phantom seq from the noise
+    assert dec.feed(encode_frame(Ping(1), 42))[0].event == fp.SeqEvent.NEXT
+
+
+def test_a_foreign_info_that_names_its_version_is_a_fact_at_once() -> None:
+    info = message_from("INFO", next(v for v in load_vectors() if v["name"] == "info_psn4")["fields"])
+    assert isinstance(info, Info)
+    alien = encode_frame(dataclasses.replace(info, protocol_version=2), 5, version=2)
+    with pytest.raises(ProtocolVersionError, match="version 2"):
+        StreamDecoder().feed(alien)
+    # An INFO whose payload disagrees with its header is not the board speaking: noise.
+    odd = encode_frame(info, 5, version=2)
+    assert StreamDecoder().feed(odd) == []
 
 
 def test_unknown_types_are_counted_and_keep_the_sequence() -> None:
@@ -240,11 +273,58 @@ def test_unknown_types_are_counted_and_keep_the_sequence() -> None:
 
 def test_seq_tracker_is_wrap_safe() -> None:
     t = SeqTracker()
-    assert [t.update(s) for s in (0xFFFFFFFE, 0xFFFFFFFF, 0, 1, 5, 5, 6)] == [0, 0, 0, 0, 3, 0, 0]
-    assert t.duplicates == 1
-    assert t.update(2) == 0 and t.resets == 1  # backwards: sender restarted
+    E = fp.SeqEvent
+    assert [t.update(s, b"%d" % s) for s in (0xFFFFFFFE, 0xFFFFFFFF, 0, 1, 5, 6)] == [
+        E.NEXT, E.NEXT, E.NEXT, E.NEXT, E.GAP, E.NEXT]
+    assert (t.gaps, t.lost) == (1, 3)
+    assert t.update(5, b"5") == E.DUPLICATE and t.duplicates == 1        # same seq, same bytes
+    assert t.update(5, b"other") == E.OUT_OF_ORDER and t.out_of_order == 1
+    assert t.update(2, b"2") == E.OUT_OF_ORDER                            # behind: not a reset
+    assert t.update(0, b"0") == E.RESET and t.resets == 1                # restarts at 0 (§3)
+    assert t.update(3, b"3", restarted=True) == E.RESET and t.resets == 2  # a STATUS said so
     t.reset()
-    assert t.update(1000) == 0
+    assert t.update(1000) == E.NEXT
+
+
+def test_a_replayed_older_frame_is_out_of_order_not_a_reset() -> None:
+    seqs = [100, 101, 102, 103, 101, 104, 105]
+    replay = encode_frame(Ping(7), 101)                   # different bytes from the first 101
+    wires = [encode_frame(Ping(s), s) for s in seqs]
+    wires[4] = replay
+    dec = StreamDecoder()
+    got = dec.feed(b"".join(wires))
+    assert [f.seq for f in got] == [100, 101, 102, 103, 104, 105]
+    st = dec.stats
+    assert (st.out_of_order, st.duplicates, st.seq_resets, st.seq_gaps, st.lost_frames) == (1, 0, 0, 0, 0)
+    assert all(f.event == fp.SeqEvent.NEXT for f in got)
+    dup = StreamDecoder()
+    assert [f.seq for f in dup.feed(b"".join(encode_frame(Ping(s), s) for s in seqs))] == [
+        100, 101, 102, 103, 104, 105]
+    assert (dup.stats.duplicates, dup.stats.out_of_order, dup.stats.seq_resets) == (1, 0, 0)
+
+
+def test_a_run_of_frames_counting_from_elsewhere_resyncs_the_tracker() -> None:
+    """The seq-0 frame of a board reset was lost: its next frames count up from 1, behind the
+    last seq; after RESYNC_RUN of them the tracker takes their count."""
+    dec = StreamDecoder()
+    before = [encode_frame(Ping(s), s) for s in range(500, 505)]
+    after = [encode_frame(Ping(s), s) for s in range(1, 10)]
+    got = dec.feed(b"".join(before + after))
+    run = SeqTracker.RESYNC_RUN
+    assert [f.seq for f in got] == [*range(500, 505), *range(run, 10)]
+    assert got[5].event == fp.SeqEvent.RESYNC
+    assert (dec.stats.seq_resyncs, dec.stats.out_of_order, dec.stats.seq_gaps) == (1, run - 1, 0)
+
+
+def test_a_status_whose_uptime_went_back_is_a_reset() -> None:
+    def status(up: int) -> Status:
+        return Status(up, 0, 0, 0, fp.BoardState.IDLE, 0, 1)
+
+    dec = StreamDecoder()
+    dec.feed(encode_frame(status(5_000_000), 700) + encode_frame(Ping(1), 701))
+    (fr,) = dec.feed(encode_frame(status(20_000), 3))      # seq 0..2 lost in the reboot
+    assert fr.event == fp.SeqEvent.RESET and dec.stats.seq_resets == 1
+    assert dec.stats.out_of_order == 0
 
 
 def test_stream_counts_gaps_across_the_wrap() -> None:

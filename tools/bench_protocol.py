@@ -9,7 +9,13 @@ median over ``--repeats`` runs. Peers measured in the same run:
 * ``decode_frame``: the pure framer called frame by frame on a buffer fed 4 kB reads (pymodbus
   style), without the stream decoder's split fast path.
 
-Usage: ``.venv/bin/python tools/bench_protocol.py [--repeats 7] [--frames 20000] [--markdown]``
+A second table gives the decoder's throughput in MB/s on hostile input families (random bytes,
+all zeros, no zeros, bad-CRC repeats, repeating short COBS prefixes, merged frames), fed in
+64 KiB reads as the daemon reads; its worst case must stay above ``MIN_MB_S`` so that no single
+read of line noise can hold the 1 kHz loop for more than a few ms.
+
+Usage: ``.venv/bin/python tools/bench_protocol.py [--repeats 7] [--frames 20000] [--hostile-kib 256]
+[--hostile-only] [--markdown]``
 """
 
 from __future__ import annotations
@@ -31,6 +37,12 @@ from psn_daemon.report_markdown import BENCHMARKS_PAGE, table, write_benchmark
 RATE_HZ = 1000.0
 """Board rate the headroom is measured against, Hz."""
 
+MIN_MB_S = 2.0
+"""Least decode rate on any input family, MB/s: twice what a full-speed USB CDC link carries."""
+
+READ = 65536
+"""Bytes per feed() in the hostile-input table: the daemon's largest read."""
+
 
 def make_stream(n_frames: int, n_channels: int, *, fault_rate: float = 0.0, seed: int = 1) -> bytes:
     """Wire bytes of ``n_frames`` SAMPLES frames; ``fault_rate`` of them get one bit flipped."""
@@ -48,6 +60,52 @@ def make_stream(n_frames: int, n_channels: int, *, fault_rate: float = 0.0, seed
             w = bytes(b)
         parts.append(w)
     return b"".join(parts)
+
+
+def hostile_inputs(size: int, seed: int = 3) -> dict[str, bytes]:
+    """Input families of about ``size`` bytes each that stress resynchronisation and salvage."""
+    rng = random.Random(seed)
+
+    def fill(unit: bytes) -> bytes:
+        return (unit * (size // len(unit) + 1))[:size]
+
+    bad = bytearray(encode_frame(Samples(1000, (0, 1, 2, 3), (0, 15, 30, 45), (1, 2, 3, 4),
+                                         (0, 0, 0, 0), (0, 0, 0, 0)), 7))
+    bad[-2] ^= 0x40                                       # a CRC byte: COBS-valid, CRC-bad
+    frames = make_stream(size // 39 + 1, 4).split(b"\x00")[:-1]
+    merged = b"".join(b"".join(frames[i:i + 10]) + b"\x00" for i in range(0, len(frames), 10))
+    nonzero = bytes(rng.randrange(1, 256) for _ in range(size))
+    out = {
+        "random bytes": rng.randbytes(size),
+        "all zeros": bytes(size),
+        "no zeros": nonzero,
+        "no zeros, 00 every 399 B": b"".join(nonzero[i:i + 399] + b"\x00" for i in range(0, size, 400)),
+        "bad-CRC repeats": fill(bytes(bad)),
+        "merged frames, 9 of 10 delimiters lost": merged[:size],
+    }
+    for unit in (b"\x03\x01\x06", b"\x03\x01\x02", b"\x04\x01\x06\x06", b"\xff\x01\x06"):
+        for seg in (16383, 399):     # one delimiter per 16 KiB (the daemon's read), or per frame
+            block = (unit * (seg // len(unit) + 1))[:seg] + b"\x00"
+            out[f"{unit.hex(' ')} repeated, 00 every {seg} B"] = fill(block)
+    return out
+
+
+def run_hostile(pieces: list[bytes]) -> int:
+    """Decode hostile input; returns the bytes consumed (a CRC-valid alien frame is only counted)."""
+    dec = StreamDecoder(raise_on_version_mismatch=False)
+    for p in pieces:
+        dec.feed(p)
+    return dec.stats.bytes
+
+
+def median_mb_s(pieces: list[bytes], repeats: int) -> tuple[float, float, float]:
+    """Median, min and max MB/s of :func:`run_hostile` over ``repeats`` runs."""
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        n = run_hostile(pieces)
+        rates.append(n / (time.perf_counter() - t0) / 1e6)
+    return statistics.median(rates), min(rates), max(rates)
 
 
 def chunks(data: bytes, size: int) -> list[bytes]:
@@ -107,8 +165,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
                     metavar="PATH", help="also write the table into this page's bench_protocol "
                     "section (default docs/benchmarks.md)")
+    ap.add_argument("--hostile-kib", type=int, default=256,
+                    help="KiB of each hostile input family (fed in 64 KiB reads)")
+    ap.add_argument("--hostile-only", action="store_true", help="only the hostile-input table")
     args = ap.parse_args(argv)
     md_rows: list[tuple[str, ...]] = []
+    hostile_rows, worst_mb_s, worst_name = hostile_table(args.hostile_kib * 1024, args.repeats)
+    if args.hostile_only:
+        return 0 if worst_mb_s >= MIN_MB_S else 1
 
     print(f"python {sys.version.split()[0]}, median of {args.repeats} runs, headroom = rate / {RATE_HZ:g} Hz")
     print(f"{'stream':<22}{'method':<30}{'frames/s':>12}{'headroom':>10}{'x floor':>9}")
@@ -139,13 +203,39 @@ def main(argv: list[str] | None = None) -> int:
     summary = (f"4-channel StreamDecoder worst case: {worst_4ch / RATE_HZ:.0f}x headroom at 1 kHz "
                f"({verdict} the 20x target)")
     print(summary)
+    hostile_summary = hostile_verdict(worst_mb_s, worst_name)
     if args.markdown is not None:
         body = (f"Decoded frames/s, median of {args.repeats} runs; headroom = rate / "
                 f"{RATE_HZ:g} Hz; `x floor` = rate / the floor's rate in the same run.\n\n"
                 + table(("stream", "method", "frames/s", "headroom", "x floor"), md_rows, "llrrr")
-                + f"\n\n{summary}.")
+                + f"\n\n{summary}.\n\nHostile input, {args.hostile_kib} KiB per family fed in "
+                f"{READ // 1024} KiB reads, MB/s (median, min-max of {args.repeats} runs):\n\n"
+                + table(("input", "MB/s", "min-max"), hostile_rows, "lrr")
+                + f"\n\n{hostile_summary}.")
         print(f"wrote {write_benchmark('bench_protocol', 'Protocol decode throughput', body, args.markdown)}")
-    return 0 if worst_4ch >= 20 * RATE_HZ else 1
+    return 0 if worst_4ch >= 20 * RATE_HZ and worst_mb_s >= MIN_MB_S else 1
+
+
+def hostile_verdict(worst: float, name: str) -> str:
+    verdict = "meets" if worst >= MIN_MB_S else "MISSES"
+    return f"hostile-input worst case: {worst:.2f} MB/s on {name} ({verdict} the {MIN_MB_S:g} MB/s target)"
+
+
+def hostile_table(size: int, repeats: int) -> tuple[list[tuple[str, ...]], float, str]:
+    """Print the MB/s of every hostile input family; return its rows and the worst case."""
+    print(f"StreamDecoder on hostile input, {size // 1024} KiB per family in {READ // 1024} KiB "
+          f"reads, median (min-max) of {repeats} runs")
+    print(f"{'input':<40}{'MB/s':>10}{'min-max':>18}")
+    rows: list[tuple[str, ...]] = []
+    worst, worst_name = float("inf"), ""
+    for name, data in hostile_inputs(size).items():
+        med, lo, hi = median_mb_s(chunks(data, READ), repeats)
+        print(f"{name:<40}{med:>10.2f}{f'{lo:.2f}-{hi:.2f}':>18}")
+        rows.append((name, f"{med:.2f}", f"{lo:.2f}-{hi:.2f}"))
+        if med < worst:
+            worst, worst_name = med, name
+    print(hostile_verdict(worst, worst_name))
+    return rows, worst, worst_name
 
 
 if __name__ == "__main__":
