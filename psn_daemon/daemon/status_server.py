@@ -181,7 +181,7 @@ def bind_private(path: str, group: str | int | None = None) -> socket.socket:
     if not os.path.isdir(parent):
         try:
             os.makedirs(parent, mode=0o750 if gid is not None else 0o700)
-            if gid is not None:
+            if gid is not None and os.stat(parent).st_gid != gid:
                 os.chown(parent, -1, gid)
         except OSError as exc:
             raise StatusSocketError(
@@ -198,7 +198,9 @@ def bind_private(path: str, group: str | int | None = None) -> socket.socket:
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     try:
         sock.bind(tmp)
-        if gid is not None:
+        # no chown(2) when the file has the group already (the daemon's own group): a unit whose
+        # SystemCallFilter= denies @chown still gets a group-readable socket that way
+        if gid is not None and os.stat(tmp).st_gid != gid:
             try:
                 os.chown(tmp, -1, gid)
             except PermissionError as exc:
