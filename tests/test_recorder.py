@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import math
 import os
 import signal
 import subprocess
@@ -59,7 +61,7 @@ def test_everything_recorded_reads_back_exactly(tmp_path: Path) -> None:
     # The file is a complete, indexed MCAP that standard tools read with the seeking reader.
     with open(rec.files[0], "rb") as f:
         r = make_reader(f)
-        assert r.get_summary().statistics.message_count == 1501
+        assert r.get_summary().statistics.message_count == 2001  # + 500 JSON estimates
         assert [a.name for a in r.iter_attachments()] == ["config.yaml"]
         assert {m.name for m in r.iter_metadata()} >= {"psn.config", "psn.recording"}
 
@@ -195,3 +197,42 @@ def test_reader_rejects_files_that_are_not_psn_recordings(tmp_path: Path) -> Non
         mcap_log.read_header(junk)
     with pytest.raises(InputError, match="cannot open"):
         mcap_log.read_header(tmp_path / "missing.mcap")
+
+
+def test_estimates_are_also_recorded_as_json_that_generic_mcap_readers_decode(
+        tmp_path: Path) -> None:
+    import json
+
+    import jsonschema
+
+    rec = McapRecorder(RecordConfig(enabled=True, path=str(tmp_path / "j.mcap")))
+    ests = [est(i, 1_000 + i) for i in range(50)]
+    ests[7] = dataclasses.replace(ests[7], nis=math.nan, flags=EstimateFlag.NO_UPDATE
+                                  | EstimateFlag.REINIT, index=7)
+    for i, e in enumerate(ests):
+        rec.on_estimate(dataclasses.replace(e, index=i))
+    rec.close()
+    with open(rec.files[0], "rb") as f:
+        r = make_reader(f)
+        chans = {c.topic: c for c in r.get_summary().channels.values()}
+        schemas = r.get_summary().schemas
+        ch = chans[recorder_mod.TOPIC_ESTIMATE_JSON]
+        sch = schemas[ch.schema_id]
+        assert ch.message_encoding == "json" and sch.encoding == "jsonschema"
+        schema = json.loads(sch.data)
+        jsonschema.Draft202012Validator.check_schema(schema)
+        msgs = [(m.log_time, json.loads(m.data)) for _, _, m in
+                r.iter_messages(topics=[recorder_mod.TOPIC_ESTIMATE_JSON])]
+        raw = [m.log_time for _, _, m in r.iter_messages(topics=[recorder_mod.TOPIC_ESTIMATE])]
+    assert len(msgs) == 50 and [t for t, _ in msgs] == raw  # each at its datagram's time
+    for i, (_, doc) in enumerate(msgs):
+        jsonschema.validate(doc, schema)
+        e = ests[i]
+        assert doc["index"] == i and doc["seq"] == e.seq and doc["t_board_us"] == e.t_board_us
+        assert [doc["x"][k] for k in ("q1_mm", "q1_dot_mm_s", "q2_mm", "q2_dot_mm_s",
+                                      "lambda")] == e.x.tolist()
+        assert doc["P"] == e.P.ravel().tolist() and doc["health"] == "OK"
+        assert doc["sigma"]["q2_mm"] == math.sqrt(e.P[2, 2])
+    assert msgs[7][1]["nis"] is None and msgs[7][1]["flag_names"] == ["REINIT", "NO_UPDATE"]
+    # The raw estimate datagrams are untouched: replay and its --verify read those.
+    assert [g.index for g in mcap_log.iter_estimates(rec.files)] == list(range(50))

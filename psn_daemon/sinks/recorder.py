@@ -8,6 +8,9 @@ Layout of a file (details in docs/recording.md)::
     channel    /psn/raw         wire bytes exactly as the daemon received them (per read)
     channel    /psn/estimate    the controller-stream datagram of each estimate
                                      (docs/controller-stream.md)
+    channel    /psn/estimate_json  the same estimate as JSON with a jsonschema schema
+                                     (:data:`ESTIMATE_SCHEMA`), which generic MCAP tools
+                                     (Foxglove, ``mcap cat --json``) decode and plot
     channel    /psn/event       JSON {"t_board_us", "level", "text"}
     channel    /psn/truth       simulator truth: u64 t_board_us + 5 f64 (SIM_TRUTH only)
     channel    /psn/resync      empty message: the loop reset the pipeline (a new connection)
@@ -18,9 +21,10 @@ loop saw it (so that replay reproduces the loop bit for bit); ``log_time`` is th
 on the wall clock (``publish_time + clock_offset_ns``) so that MCAP tools show real dates.
 
 The real-time loop only appends to a deque; a background thread polls it every 10 ms
-and owns the file. The MCAP Writer is not exception-safe, so every value is checked before a
-Writer call, and a write error (disk full...) stops the recorder with one logged error and
-counted drops instead of a corrupt file.
+and owns the file (it makes an estimate's JSON from its datagram, never the loop). The MCAP
+Writer is not exception-safe, so every value is checked before a Writer call, and a write
+error (disk full...) stops the recorder with one logged error and counted drops instead of a
+corrupt file.
 The thread closes the chunk in progress every ``flush_s`` seconds, so a crash of the daemon loses
 at most that much; such a file is read back by :mod:`psn_daemon.offline.mcap_log`. Past
 ``rotate_mb`` the file is finished and a new one started with everything registered again.
@@ -33,6 +37,7 @@ import dataclasses
 import datetime as _dt
 import json
 import logging
+import math
 import struct
 import threading
 import time
@@ -46,10 +51,10 @@ from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
 from psn_daemon import __version__ as psn_version
-from psn_daemon.client import DATAGRAM, VERSION
+from psn_daemon.client import DATAGRAM, VERSION, decode
 from psn_daemon.config.record import RecordConfig, check_template
 from psn_daemon.errors import ConfigError
-from psn_daemon.messages import Estimate
+from psn_daemon.messages import Estimate, EstimateFlag
 from psn_daemon.sinks.base import Sink
 from psn_daemon.sinks.udp_stream import DatagramPacker
 
@@ -57,6 +62,7 @@ log = logging.getLogger(__name__)
 
 TOPIC_RAW = "/psn/raw"
 TOPIC_ESTIMATE = "/psn/estimate"
+TOPIC_ESTIMATE_JSON = "/psn/estimate_json"
 TOPIC_EVENT = "/psn/event"
 TOPIC_TRUTH = "/psn/truth"
 TOPIC_RESYNC = "/psn/resync"
@@ -71,6 +77,58 @@ TRUTH = struct.Struct("<Q5d")
 
 _U32 = 0xFFFFFFFF
 _U64 = 1 << 64
+_FLAGS = tuple(f for f in EstimateFlag if f.value)
+_STATE_KEYS = ("q1_mm", "q1_dot_mm_s", "q2_mm", "q2_dot_mm_s", "lambda")
+_NUM = {"type": ["number", "null"]}
+#: JSON schema of :data:`TOPIC_ESTIMATE_JSON` messages (non-finite numbers are ``null``).
+ESTIMATE_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "psn.Estimate",
+    "description": "One EKF estimate of the object in the gripper frame G (mm, s; lambda "
+                   "dimensionless), as the controller stream carries it.",
+    "type": "object",
+    "properties": {
+        "index": {"type": "integer", "description": "estimate number in the daemon's output"},
+        "seq": {"type": "integer", "description": "the SAMPLES frame's board sequence number"},
+        "t_board_us": {"type": "integer", "description": "board time, µs (unwrapped)"},
+        "t_host_ns": {"type": "integer", "description": "host receive time, ns, monotonic"},
+        "x": {"type": "object", "properties": {k: _NUM for k in _STATE_KEYS},
+              "description": "state [q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]"},
+        "sigma": {"type": "object", "properties": {k: _NUM for k in _STATE_KEYS},
+                  "description": "square roots of P's diagonal, in the state's units"},
+        "P": {"type": "array", "items": _NUM, "minItems": 25, "maxItems": 25,
+              "description": "5x5 covariance, row-major"},
+        "nis": {**_NUM, "description": "normalised innovation squared (null: no update)"},
+        "n_used": {"type": "integer", "description": "sensors used in the update"},
+        "health": {"type": "string", "enum": ["OK", "WARN", "ERROR", "STALE"]},
+        "flags": {"type": "integer", "description": "EstimateFlag bits"},
+        "flag_names": {"type": "array", "items": {"type": "string"}},
+    },
+    "required": ["index", "seq", "t_board_us", "x", "P", "health", "flags"],
+}
+
+
+def _finite(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def estimate_json(datagram: bytes) -> bytes:
+    """The JSON message of one recorded estimate datagram (see :data:`ESTIMATE_SCHEMA`)."""
+    e = decode(datagram)
+    x = e.x.tolist()
+    p = e.P.ravel().tolist()
+    doc = {
+        "index": e.index, "seq": e.seq, "t_board_us": e.t_board_us, "t_host_ns": e.t_host_ns,
+        "x": {k: _finite(v) for k, v in zip(_STATE_KEYS, x, strict=True)},
+        "sigma": {k: _finite(math.sqrt(v)) if v >= 0 else None
+                  for k, v in zip(_STATE_KEYS, p[::6], strict=True)},
+        "P": [_finite(v) for v in p], "nis": _finite(e.nis), "n_used": e.n_used,
+        "health": e.health.name, "flags": int(e.flags),
+        "flag_names": [f.name for f in _FLAGS if int(e.flags) & f.value],
+    }
+    return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode()
+
+
 #: the writer thread looks for queued messages this often, s
 POLL_S = 0.01
 #: messages written between two yields of the GIL
@@ -245,6 +303,11 @@ class McapRecorder(Sink):
             self.n_raw += 1
         elif topic is TOPIC_ESTIMATE:
             self.n_estimates += 1
+            ch = self._channels[TOPIC_ESTIMATE_JSON]
+            seq = self._seq.get(ch, 0)
+            self._seq[ch] = (seq + 1) & _U32
+            self._w.add_message(channel_id=ch, log_time=log_time, data=estimate_json(data),
+                                publish_time=t_host_ns, sequence=seq)
 
     def _fail(self, exc: BaseException) -> None:
         self.failed = f"{type(exc).__name__}: {exc}"
@@ -287,6 +350,8 @@ class McapRecorder(Sink):
         s_raw = w.register_schema("psn.WireBytes", "", b"")
         s_est = w.register_schema("psn.StreamDatagram", "x-struct",
                                   f"{DATAGRAM.format} (psn controller stream, version {VERSION})".encode())
+        s_json = w.register_schema("psn.Estimate", "jsonschema",
+                                   json.dumps(ESTIMATE_SCHEMA).encode())
         s_evt = w.register_schema("psn.Event", "jsonschema", json.dumps({
             "type": "object", "properties": {"t_board_us": {"type": ["integer", "null"]},
                                              "level": {"type": "string"},
@@ -298,6 +363,7 @@ class McapRecorder(Sink):
             TOPIC_RAW: w.register_channel(TOPIC_RAW, "psn-wire", s_raw,
                                           {"content": "COBS-framed bytes as read, per read"}),
             TOPIC_ESTIMATE: w.register_channel(TOPIC_ESTIMATE, "x-struct", s_est),
+            TOPIC_ESTIMATE_JSON: w.register_channel(TOPIC_ESTIMATE_JSON, "json", s_json),
             TOPIC_EVENT: w.register_channel(TOPIC_EVENT, "json", s_evt),
             TOPIC_TRUTH: w.register_channel(TOPIC_TRUTH, "x-struct", s_tru),
             TOPIC_RESYNC: w.register_channel(TOPIC_RESYNC, "", s_rsy),
