@@ -22,16 +22,12 @@ object:
 #    of sight converging, the ratio of outer to inner signals changes with range (theta and d
 #    change differently per sensor), which separates q2 from lambda. Parallel sensors would
 #    leave q2 and lambda nearly collinear.
-#  - The two pairs must not "agree" anywhere in range. The first layout (inner pair tilted
-#    5 deg, alpha 85/95) had an exact singularity at q1 = 0, q2 = 125 mm, inside the working
-#    range: there dh/dq2 became parallel to dh/dlambda (H rank 2, smallest singular value
-#    0.0006 mV per unit, condition number 3536, one-frame CRLB of q2 731 mm), so range was
-#    unobservable there. With the inner pair at 10 deg (tools/observability.py, R = I, lambda
-#    = 1, lambda in % for the singular values, |q1| <= 12 mm, q2 = 40..150 mm): smallest
-#    singular value 0.017 mV per unit (at q2 = 150 mm), condition number <= 98, one-frame CRLB
-#    sd q1 <= 1.95 mm, sd q2 <= 0.35 mm at 70 mm, 2.3 mm at 100 mm, 26 mm at 150 mm; q2 and
-#    lambda stay strongly correlated (|corr| <= 0.9993), the weak direction of any intensity
-#    PSN, so at long range the filter leans on averaging over many frames.
+#  - The two pairs must not "agree" anywhere in range: where dh/dq2 becomes parallel to
+#    dh/dlambda, range is unobservable. With the inner pair at 10 deg that never happens in the
+#    working range; q2 and lambda stay strongly correlated there all the same (the weak
+#    direction of any intensity PSN), so at long range the filter leans on averaging over many
+#    frames. The map of how well this layout determines the state at each range:
+#    tools/observability.py.
 #  - Coverage: the tilts are small enough that all four lines of sight pass within r = 32.75 mm
 #    of the centre over the working range (|q1| <= 12 mm, q2 = 40 mm up to q2 = 150 mm), so
 #    no sensor leaves the model's domain (|u| < r) there. Measured: tools/observability.py.
@@ -79,11 +75,11 @@ filter:
   preset: default          # or: paper (Q = diag(1, 2, 0.1, 0.5, 0.001) per step at 1 kHz, R = I)
   rate_hz: 1000.0
   # Tuned on the paper's experiments in simulation against a truth that is not eq. (1)
-  # (`psn-daemon experiments`, docs/filter.md § The paper's experiments; results in docs/experiments.md), where it meets all their bounds.
+  # (`psn-daemon experiments`; docs/filter.md, results in docs/experiments.md).
   Q:
     model: cwna            # continuous white-noise acceleration, scaled by each step's tau
-    accel_psd: [500.0, 500.0]     # mm^2/s^3 for q1 and q2: tracks Sec. 4.3's 8 mm, 0.5 Hz swing
-                                  # (79 mm/s^2) with 0.6 mm RMS error; 2000 was too noisy at rest
+    accel_psd: [500.0, 500.0]     # mm^2/s^3 for q1 and q2: follows Sec. 4.3's 8 mm, 0.5 Hz
+                                  # swing (79 mm/s^2); larger values are noisier at rest
     lambda_psd: 0.001             # 1/s, random walk of the reflectance gain; the 0.2 -> 1 step
                                   # of Sec. 4.2 still reconverges in ~0.04 s
   x0: [0.0, 0.0, 80.0, 0.0, 1.0]  # q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda
@@ -93,8 +89,8 @@ filter:
   # takes nearly the full linearised Gauss-Newton step; with h ~ 1/d^2 that step from 20 mm
   # off overshoots out of the model's domain (|u| >= r for every sensor), where the plain EKF
   # stays lost. The iterated update below relinearises h at each iterate and halves steps that
-  # raise the MAP cost or leave the domain (IEKF, Bell & Cathey 1993; docs/filter.md § The iterated update), so the
-  # first frame already lands within ~1 mm of the truth (from 21/25 mm off in Sec. 4.1).
+  # raise the MAP cost or leave the domain (IEKF, Bell & Cathey 1993; docs/filter.md), so the
+  # first frame lands close to the truth even from 20 mm off.
   P0: [400.0, 400.0, 400.0, 400.0, 0.25]   # mm^2, (mm/s)^2, mm^2, (mm/s)^2, lambda^2
   # Gauss-Newton iterations of each update (1 = the paper's EKF exactly), stopping once a step
   # moves the position by < tol_mm. Only updates whose plain eq. (5) step moves the position by
