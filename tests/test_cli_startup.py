@@ -55,7 +55,12 @@ def test_help_of_every_command_imports_no_numerical_or_io_stack() -> None:
         "            main(argv)\n"
         "        except SystemExit as e:\n"
         "            assert e.code == 0, (argv, e.code)\n"
-        "    assert 'usage: psn-daemon' in out.getvalue(), argv\n"
+        "    text = out.getvalue()\n"
+        "    assert 'usage: psn-daemon' in text, argv\n"
+        "    if argv == ['--help']:\n"
+        "        assert all(c in text for c in COMMANDS), text\n"
+        "    if argv == ['run', '--help']:\n"
+        "        assert '--sim SCENARIO' in text and '--rrd' in text, text\n"
         f"print(json.dumps(sorted(m for m in {HEAVY!r} if m in sys.modules)))\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr

@@ -13,7 +13,7 @@ import contextlib
 import importlib
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 from psn_daemon.errors import PsnError
 
@@ -57,7 +57,9 @@ class _VersionAction(argparse.Action):
         parser.exit()
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(options_of: Collection[str] | None = None) -> argparse.ArgumentParser:
+    """The ``psn-daemon`` parser. ``options_of``: the commands whose options are added (the
+    others are listed with their help only); None: every command's."""
     parser = argparse.ArgumentParser(prog="psn-daemon", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action=_VersionAction, help="print the version and exit")
     parser.add_argument("-v", "--verbose", action="count", default=0,
@@ -72,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
-        mod.add_arguments(p)
+        if options_of is None or name in options_of:
+            mod.add_arguments(p)
         # Also after the command; SUPPRESS keeps the subparser from resetting a global -q.
         with contextlib.suppress(argparse.ArgumentError):  # the command has its own --quiet
             p.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
@@ -81,8 +84,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The command named in ``argv``: its first word that is not an option (the options before
+    the command take no value)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # Only the chosen command's options: some of them import config modules (YAML, ...), and
+    # `psn-daemon --help` should not wait for every command's.
+    command = _command_of(argv)
+    parser = build_parser(options_of=() if command is None else (command,))
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
