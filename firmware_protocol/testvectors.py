@@ -136,7 +136,7 @@ def _bad() -> list[dict[str, Any]]:
         {"name": "bad_cobs", "wire_hex": "05112200", "python": "CobsError", "c": "DROP"},
         {"name": "bad_too_short", "wire_hex": "03018200", "python": "TruncatedError", "c": "DROP"},
         {"name": "bad_version_ping", "wire_hex": craft_frame(2, 0x85, 9, b"\x01\x00\x00\x00").hex(),
-         "python": "ProtocolVersionError", "c": "REJECT 133 9 5 1"},
+         "python": "ProtocolVersionError", "c": "DROP"},
         {"name": "bad_unknown_type", "wire_hex": craft_frame(1, 0x99, 10, b"").hex(),
          "python": "UnknownTypeError", "c": "REJECT 153 10 1 0"},
         {"name": "bad_length_ping", "wire_hex": craft_frame(1, 0x85, 11, b"\x01\x02\x03").hex(),

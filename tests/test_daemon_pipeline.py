@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from test_daemon_fakes import X_TRUE, FakeBoard, make_info, psn4
 
-from firmware_protocol import StreamDecoder, encode_frame
+from firmware_protocol import VERSION_RUN, Ping, StreamDecoder, encode_frame
 from firmware_protocol.messages import Samples
 from psn_daemon.config.board import BoardConfig
 from psn_daemon.daemon.pipeline import NIS_BURN_IN, Pipeline
@@ -315,7 +315,11 @@ def test_protocol_version_mismatch_is_a_handshake_error() -> None:
     cfg = psn4()
     p = Pipeline(cfg)
     with pytest.raises(HandshakeError, match="version"):
-        p.feed(encode_frame(make_info(), 0, version=2), 0)
+        p.feed(encode_frame(make_info(protocol_version=2), 0, version=2), 0)
+    # A run of VERSION_RUN well-formed foreign frames is a fact as well.
+    run = b"".join(encode_frame(Ping(k), k, version=2) for k in range(VERSION_RUN))
+    with pytest.raises(HandshakeError, match="version 2"):
+        Pipeline(cfg).feed(run, 0)
     with pytest.raises(HandshakeError, match=r"host speaks protocol version 1.*reports version 3"):
         Pipeline(cfg).feed(encode_frame(make_info(protocol_version=3), 0), 0)
 
@@ -396,3 +400,66 @@ def test_reacquisition_disabled_by_null() -> None:
     ests = p.feed(b.info_frame() + b.samples(500), 0)
     assert sum(bool(e.flags & EstimateFlag.REINIT) for e in ests) == 1
     assert p.counters.reacquisitions == 0 and p.counters.no_update == 499
+
+
+def test_line_noise_of_another_version_does_not_stop_the_pipeline() -> None:
+    """Three noise bytes glued to a frame pass the CRC as version 210: noise, not a mismatch."""
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    p = Pipeline(cfg)
+    p.feed(b.info_frame() + b.samples(3), 0)
+    ests = p.feed(bytes.fromhex("03d28e") + b.frame(Ping(0xDEADBEEF)) + b.samples(3), 0)
+    assert len(ests) == 3 and not any(e.flags & EstimateFlag.SEQ_GAP for e in ests)
+    assert p.decoder_stats()["version_mismatches"] == 1
+
+
+def test_duplicates_and_replayed_frames_never_reach_the_filter() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg, seq=100)
+    sink = Collect()
+    p = Pipeline(cfg, sinks=[sink])
+    p.feed(b.info_frame(), 0)
+    frames = [b.samples(1) for _ in range(6)]          # seq 101..106
+    stream = [*frames[:3], frames[2], frames[3], frames[1], *frames[4:]]
+    ests = p.feed(b"".join(stream), 0)
+    assert [e.seq for e in ests] == [101, 102, 103, 104, 105, 106]   # each measurement once
+    assert p.counters.reinits == 1 and p.counters.reboots == 0     # only the INFO's
+    assert not any(e.flags & EstimateFlag.SEQ_GAP for e in ests)
+    st = p.decoder_stats()
+    assert (st["duplicates"], st["seq_resets"], st["seq_gaps"], st["lost_frames"]) == (2, 0, 0, 0)
+    # The filter stepped once per measurement: the same as a clean stream.
+    ref = Pipeline(cfg)
+    b2 = FakeBoard(cfg, seq=100)
+    clean = ref.feed(b2.info_frame() + b2.samples(6), 0)
+    assert all(np.array_equal(a.x, c.x) and np.array_equal(a.P, c.P)
+               for a, c in zip(ests, clean, strict=True))
+
+
+def test_an_older_frame_with_other_bytes_is_out_of_order_not_a_reboot() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg, seq=100)
+    p = Pipeline(cfg)
+    p.feed(b.info_frame() + b.samples(3), 0)          # seq 101..103
+    old = FakeBoard(cfg, seq=101, t_us=b.t_us - 2000).samples(1)   # a seq-101 frame, other time
+    ests = p.feed(old + b.samples(2), 0)
+    assert [e.seq for e in ests] == [104, 105]
+    assert p.counters.reboots == 0 and p.counters.reinits == 1
+    assert p.decoder_stats()["out_of_order"] == 1
+
+
+def test_the_pipeline_splits_on_delimiters_once_and_records_every_byte() -> None:
+    """The raw pieces the sinks get partition the input, overlong runs included, and feeding
+    them back gives the same estimates."""
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    sink = Collect()
+    p = Pipeline(cfg, sinks=[sink])
+    data = b.info_frame() + b.samples(5) + bytes(range(1, 256)) * 3 + b.samples(5)
+    ests = []
+    for i in range(0, len(data), 97):
+        ests += p.feed(data[i:i + 97], 0)
+    assert b"".join(sink.raw) == data
+    again = Pipeline(cfg)
+    replayed = [e for w in sink.raw for e in again.feed(w, 0)]
+    assert [e.seq for e in replayed] == [e.seq for e in ests] and len(ests) == 10
+    assert p.decoder_stats()["oversize"] == 1

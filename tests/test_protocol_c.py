@@ -140,6 +140,28 @@ def test_c_receiver_drops_frames_longer_than_its_buffer(harness: Path) -> None:
     assert out == ["DROP", expected_command(Ping(5), 2), "END"]
 
 
+def test_c_receiver_declares_a_version_mismatch_only_after_a_run(harness: Path) -> None:
+    """A lone CRC-valid frame of another version is noise (DROP); PSN_VERSION_RUN well-formed
+    ones of one version in a row get NACK VERSION_MISMATCH, as the Python decoder's
+    VERSION_RUN; an intact frame of this version in between starts the count again."""
+    from firmware_protocol import VERSION_RUN
+    from firmware_protocol.testvectors import craft_frame
+
+    def alien(seq: int, version: int = 2) -> bytes:
+        return craft_frame(version, int(MsgType.PING), seq, b"\x01\x00\x00\x00")
+
+    reject = [f"REJECT 133 {s} 5 1" for s in range(VERSION_RUN - 1, 5)]
+    run_only = b"".join(alien(s) for s in range(5))
+    out = run(harness, ["DECODE " + run_only.hex()])
+    assert out == ["DROP"] * (VERSION_RUN - 1) + reject + ["END"]
+    broken = alien(0) + alien(1) + encode_frame(Ping(7), 2) + alien(3) + alien(4, version=3) + alien(5)
+    out = run(harness, ["DECODE " + broken.hex()])
+    assert out == ["DROP", "DROP", expected_command(Ping(7), 2), "DROP", "DROP", "DROP", "END"]
+    # The line-noise frame of the issue (version 210, type 0x8E) is never a mismatch.
+    noise = bytes.fromhex("03d28e") + encode_frame(Ping(0xDEADBEEF), 41)
+    assert run(harness, ["DECODE " + (noise * 4).hex()]) == ["DROP"] * 4 + ["END"]
+
+
 def _random_board_msg(rng: random.Random) -> Message:
     kind = rng.randrange(7)
     if kind == 0:

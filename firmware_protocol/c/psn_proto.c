@@ -243,6 +243,8 @@ void psn_rx_init(psn_rx_t *rx)
 {
     rx->len = 0;
     rx->overflow = 0;
+    rx->foreign_ver = 0;
+    rx->foreign_run = 0;
 }
 
 static psn_rx_status reject(psn_cmd_t *cmd, psn_error e, uint32_t detail)
@@ -262,21 +264,26 @@ psn_rx_status psn_decode_command(const uint8_t *enc, size_t n, psn_cmd_t *cmd)
         return PSN_RX_DROP;
     memset(cmd, 0, sizeof *cmd);
     cmd->type = raw[1];
+    cmd->version = raw[0];
     cmd->seq = get32(raw + 2);
     cmd->error = PSN_OK;
-    if (raw[0] != PSN_PROTOCOL_VERSION)
-        return reject(cmd, PSN_VERSION_MISMATCH, PSN_PROTOCOL_VERSION);
     const uint8_t *p = raw + PSN_HEADER_BYTES;
     size_t plen = len - PSN_HEADER_BYTES - PSN_CRC_BYTES;
     size_t want;
+    int known = 1;
     switch (cmd->type) {
     case PSN_GET_INFO:
     case PSN_STOP: want = 0; break;
     case PSN_START: want = 12; break;
     case PSN_SET_GAIN: want = 2; break;
     case PSN_PING: want = 4; break;
-    default: return reject(cmd, PSN_UNKNOWN_COMMAND, 0);
+    default: known = 0; want = 0; break;
     }
+    if (raw[0] != PSN_PROTOCOL_VERSION) /* noise unless it is a well-formed command */
+        return known && plen == want ? reject(cmd, PSN_VERSION_MISMATCH, PSN_PROTOCOL_VERSION)
+                                     : PSN_RX_DROP;
+    if (!known)
+        return reject(cmd, PSN_UNKNOWN_COMMAND, 0);
     if (plen != want)
         return reject(cmd, PSN_BAD_LENGTH, (uint32_t)plen);
     switch (cmd->type) {
@@ -311,12 +318,26 @@ psn_rx_status psn_rx_push(psn_rx_t *rx, uint8_t byte, psn_cmd_t *cmd)
     }
     size_t n = rx->len;
     uint8_t overflow = rx->overflow;
-    psn_rx_init(rx);
+    rx->len = 0;
+    rx->overflow = 0;
     if (overflow)
         return PSN_RX_DROP;
     if (n == 0)
         return PSN_RX_NONE; /* idle delimiter */
-    return psn_decode_command(rx->buf, n, cmd);
+    psn_rx_status r = psn_decode_command(rx->buf, n, cmd);
+    if (r == PSN_RX_REJECT && cmd->error == PSN_VERSION_MISMATCH) {
+        /* A fact only after PSN_VERSION_RUN in a row of one version (PROTOCOL.md section 6). */
+        if (cmd->version != rx->foreign_ver || rx->foreign_run == 0) {
+            rx->foreign_ver = cmd->version;
+            rx->foreign_run = 0;
+        }
+        if (rx->foreign_run < PSN_VERSION_RUN)
+            rx->foreign_run++;
+        return rx->foreign_run >= PSN_VERSION_RUN ? PSN_RX_REJECT : PSN_RX_DROP;
+    }
+    if (r != PSN_RX_DROP)
+        rx->foreign_run = 0; /* an intact frame of this version ends the run */
+    return r;
 }
 
 psn_error psn_check_start(const psn_cmd_t *cmd, uint8_t n_channels, uint8_t n_gains, uint16_t max_rate_hz)

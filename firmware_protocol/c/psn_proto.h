@@ -50,6 +50,9 @@ extern "C" {
 #define PSN_MAX_WIRE (PSN_MAX_ENCODED + 1u)                             /* 400 */
 /* Receive buffer: commands are at most 20 raw / 21 COBS bytes; longer input is dropped. */
 #define PSN_RX_CAP 32u
+/* Consecutive well-formed command frames of one foreign version before the receiver answers
+ * them with NACK VERSION_MISMATCH; fewer are line noise (PROTOCOL.md section 6). */
+#define PSN_VERSION_RUN 3u
 #define PSN_ALL_CHANNELS 0xFFu
 #define PSN_GAIN_AUTO 0xFFu
 
@@ -119,6 +122,7 @@ typedef struct {
 /* A decoded host command. type/seq are valid for PSN_RX_COMMAND and PSN_RX_REJECT. */
 typedef struct {
     uint8_t type;   /* psn_msg_type as received */
+    uint8_t version;/* the frame's version byte as received */
     uint32_t seq;   /* the command frame's sequence number (echo it in ACK/NACK) */
     psn_error error;/* PSN_RX_REJECT: the NACK code */
     uint32_t detail;/* PSN_RX_REJECT: the NACK detail */
@@ -140,6 +144,8 @@ typedef struct {
     uint8_t buf[PSN_RX_CAP];
     size_t len;
     uint8_t overflow;
+    uint8_t foreign_ver; /* version byte of the current run of foreign frames */
+    uint8_t foreign_run; /* well-formed foreign frames since the last own-version frame */
 } psn_rx_t;
 
 /* CRC-16/CCITT-FALSE step: poly 0x1021, MSB first; start with crc = 0xFFFF. */
@@ -160,10 +166,14 @@ size_t psn_encode_nack(uint8_t *out, uint32_t seq, uint8_t cmd_type, uint32_t cm
 size_t psn_encode_log(uint8_t *out, uint32_t seq, uint8_t level, const char *text, size_t text_len);
 size_t psn_encode_sim_truth(uint8_t *out, uint32_t seq, const psn_sim_truth_t *t);
 
-/* Receiver. */
+/* Receiver. psn_rx_push answers a CRC-valid frame of another version with PSN_RX_REJECT
+ * (VERSION_MISMATCH) only when it is a well-formed command (known type, right length) and the
+ * PSN_VERSION_RUN-th such frame of that version in a row; before that, and for a malformed
+ * one, it is PSN_RX_DROP: line noise can pass the CRC, a host of another version repeats. */
 void psn_rx_init(psn_rx_t *rx);
 psn_rx_status psn_rx_push(psn_rx_t *rx, uint8_t byte, psn_cmd_t *cmd);
-/* Decode one COBS-encoded frame (delimiter removed). */
+/* Decode one COBS-encoded frame (delimiter removed), statelessly: a well-formed frame of
+ * another version is PSN_RX_REJECT with VERSION_MISMATCH, a malformed one PSN_RX_DROP. */
 psn_rx_status psn_decode_command(const uint8_t *enc, size_t n, psn_cmd_t *cmd);
 /* Check a decoded START against the board's limits: PSN_OK or PSN_BAD_ARGUMENT. */
 psn_error psn_check_start(const psn_cmd_t *cmd, uint8_t n_channels, uint8_t n_gains, uint16_t max_rate_hz);

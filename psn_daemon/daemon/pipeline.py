@@ -1,7 +1,7 @@
 """Wire bytes to estimates, with no I/O: the one path shared by the live loop and replay.
 
-``Pipeline(cfg).feed(chunk, t_host_ns)`` splits the bytes into delimited wire frames, decodes
-each, and for every SAMPLES frame converts counts to mV (:mod:`psn_daemon.daemon.convert`), steps
+``Pipeline(cfg).feed(chunk, t_host_ns)`` has the stream decoder split the bytes into delimited
+wire segments (once: :meth:`firmware_protocol.StreamDecoder.segments`) and decode each, and for every SAMPLES frame converts counts to mV (:mod:`psn_daemon.daemon.convert`), steps
 the EKF with tau taken from the **board's** timestamps and hands an
 :class:`~psn_daemon.messages.Estimate` to the sinks. Host receive times are carried along for
 latency measurement only; they never reach the filter (USB serial delivers in bursts), so a
@@ -13,10 +13,13 @@ Time and re-initialisation rules (board clock ``t_us`` is u32 µs, frame ``seq``
 - tau = the unwrapped difference of consecutive SAMPLES ``t_us``. A sequence gap (frames lost
   on the line) is simply a longer prediction, flagged ``SEQ_GAP``.
 - The filter re-initialises (flag ``REINIT``, an event, ``counters.reinits``) at the first
-  sample after INFO (each handshake), and when the board evidently rebooted: the sequence number
-  or the timestamp jumps backwards (by more than half the u32 range forward), or the timestamp
-  jumps forward by more than ``filter.max_gap_s``. After a reboot the unwrapped board time
-  restarts from the board's new clock.
+  sample after INFO (each handshake), and when the board evidently rebooted: the decoder's
+  sequence tracking says the board restarted (seq 0 out of turn, or a STATUS whose uptime went
+  back; :class:`firmware_protocol.clock.SeqTracker`), or the timestamp jumps backwards (by more
+  than half the u32 range forward), or it jumps forward by more than ``filter.max_gap_s``.
+  After a reboot the unwrapped board time restarts from the board's new clock
+  (:class:`firmware_protocol.clock.BoardClock`). Duplicate and out-of-order frames are counted
+  and dropped by the decoder: they never reach the filter and never re-initialise it.
 - A non-finite state or covariance (a diverged filter) is re-initialised the same way and
   counted in ``counters.diverged``.
 - Re-acquisition: when no sensor entered the update (all out of model, gated, missing or the
@@ -27,8 +30,8 @@ Time and re-initialisation rules (board clock ``t_us`` is u32 µs, frame ``seq``
   lost; further re-acquisitions are counted, not logged, until the filter has updated for
   ``reacquire_after`` consecutive estimates again.
 
-Sinks receive ``on_raw`` for every delimited wire segment (good or not, so a recording keeps
-everything that arrived), ``on_estimate`` per SAMPLES frame, ``on_truth`` per SIM_TRUTH and
+Sinks receive ``on_raw`` for every delimited wire segment (good or not, and the dropped head of
+an overlong run without a delimiter, so a recording keeps everything that arrived), ``on_estimate`` per SAMPLES frame, ``on_truth`` per SIM_TRUTH and
 ``on_event`` for state changes.
 """
 
@@ -43,9 +46,10 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from firmware_protocol import MAX_WIRE, ProtocolVersionError, StreamDecoder
+from firmware_protocol import ProtocolVersionError, StreamDecoder
+from firmware_protocol.clock import BoardClock, SeqEvent
+from firmware_protocol.framing import Frame
 from firmware_protocol.messages import Ack, Info, Log, Nack, Samples, SimTruth, Status
-from firmware_protocol.stream import wrap_delta
 from psn_daemon.config.board import BoardConfig, board_config
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.daemon.convert import Converter, check_info, sensor_channels
@@ -59,11 +63,6 @@ from psn_daemon.sinks.base import DetailSchedule, Sink, StepDetail
 log = logging.getLogger(__name__)
 board_log = logging.getLogger("psn_daemon.board")
 
-_U32 = 1 << 32
-_HALF = 1 << 31
-#: longest run of bytes without a 0x00 delimiter held back; a longer run cannot be a frame and
-#: goes to the decoder (which counts it as oversize garbage) and to ``on_raw`` at once.
-MAX_PENDING = MAX_WIRE
 #: EWMA weight of the running NIS average (about the last 200 estimates)
 NIS_ALPHA = 1.0 / 200.0
 #: estimates after each re-initialisation left out of the NIS average: the convergence from x0
@@ -133,10 +132,9 @@ class Pipeline:
         self.replies: deque[object] = deque(maxlen=64)
         self._decoder = StreamDecoder()
         self._stats_base: dict[str, int] = {}
-        self._pending = bytearray()
         self._sink_warned: set[tuple[int, str]] = set()
-        self._last_seq: int | None = None
-        self._t_raw: int | None = None
+        #: the board's clock at the last SAMPLES (unwrapped µs in ``_t_us``)
+        self._clock = BoardClock()
         self._t_us = 0
         self._reinit = True
         self._reinit_reason = "start"
@@ -221,9 +219,7 @@ class Pipeline:
                     self._sink_failed(s, "on_resync", exc)
         self._fold_stats()
         self._decoder = StreamDecoder()
-        self._pending.clear()
-        self._last_seq = None
-        self._t_raw = None
+        self._clock.reset()
         self.request_reinit("reconnected")
 
     # -- input --------------------------------------------------------------------------------
@@ -237,52 +233,38 @@ class Pipeline:
         """
         self.counters.bytes += len(chunk)
         out: list[Estimate] = []
-        pend = self._pending
-        start = 0
-        while True:
-            end = chunk.find(0, start)
-            if end < 0:
-                break
-            if pend:
-                pend += chunk[start:end + 1]
-                wire = bytes(pend)
-                pend.clear()
-            else:
-                wire = chunk[start:end + 1]
-            start = end + 1
-            self._frame(wire, t_host_ns, out)
-        if start < len(chunk):
-            pend += chunk[start:]
-            if len(pend) > MAX_PENDING:
-                wire = bytes(pend)
-                pend.clear()
-                self._frame(wire, t_host_ns, out)
+        try:
+            pieces = self._decoder.segments(chunk)
+        except ProtocolVersionError as exc:
+            self._pieces(exc.pieces, t_host_ns, out)
+            raise HandshakeError(f"protocol version mismatch: {exc}") from exc
+        self._pieces(pieces, t_host_ns, out)
         return out
 
-    def _frame(self, wire: bytes, t_host_ns: int, out: list[Estimate]) -> None:
-        for s in self._raw_sinks:
-            try:
-                s.on_raw(wire, t_host_ns)
-            except Exception as exc:
-                self._sink_failed(s, "on_raw", exc)
-        try:
-            frames = self._decoder.feed(wire)
-        except ProtocolVersionError as exc:
-            raise HandshakeError(f"protocol version mismatch: {exc}") from exc
-        for fr in frames:
-            self._message(fr.seq, fr.msg, t_host_ns, out)
+    def _pieces(self, pieces: list[tuple[bytes, list[Frame]]], t_host_ns: int,
+                out: list[Estimate]) -> None:
+        """Each wire piece to the raw sinks, then its frames in order."""
+        raw = self._raw_sinks
+        for wire, frames in pieces:
+            for s in raw:
+                try:
+                    s.on_raw(wire, t_host_ns)
+                except Exception as exc:
+                    self._sink_failed(s, "on_raw", exc)
+            for fr in frames:
+                self._message(fr, t_host_ns, out)
 
-    def _message(self, seq: int, msg: object, t_host_ns: int, out: list[Estimate]) -> None:
+    def _message(self, fr: Frame, t_host_ns: int, out: list[Estimate]) -> None:
         c = self.counters
         c.frames += 1
-        last = self._last_seq
-        if last is not None:
-            d = (seq - last) % _U32
-            if d >= _HALF:
-                self._reboot(f"sequence number went back from {last} to {seq}")
-            elif d != 1:
+        seq, msg = fr.seq, fr.msg
+        ev = fr.event
+        if ev:
+            # The decoder's sequence tracking (duplicates and out-of-order frames never arrive).
+            if ev == SeqEvent.RESET:
+                self._reboot(f"sequence number restarted at {seq}")
+            else:
                 self._gap = True
-        self._last_seq = seq
         if type(msg) is Samples:
             est = self._samples(seq, msg, t_host_ns)
             if est is not None:
@@ -291,7 +273,7 @@ class Pipeline:
             c.truth += 1
             if self._truth_sinks:
                 x = np.array((msg.q1, msg.q1_dot, msg.q2, msg.q2_dot, msg.lam))
-                t_us = self._unwrap_other(msg.t_us)
+                t_us = self._clock.at(msg.t_us)   # relative to the last SAMPLES time
                 for s in self._truth_sinks:
                     try:
                         s.on_truth(t_us, x)
@@ -314,15 +296,9 @@ class Pipeline:
             board_log.log(int(msg.level) if msg.level in (10, 20, 30, 40) else logging.INFO,
                           "board: %s", msg.text)
 
-    def _unwrap_other(self, t_raw: int) -> int:
-        """Unwrapped µs of a non-SAMPLES board time, relative to the last SAMPLES time."""
-        if self._t_raw is None:
-            return t_raw
-        return self._t_us + wrap_delta(t_raw, self._t_raw)
-
     def _reboot(self, why: str) -> None:
         self.counters.reboots += 1
-        self._t_raw = None
+        self._clock.reset()
         self.request_reinit(f"board reboot detected ({why})")
 
     def _samples(self, seq: int, s: Samples, t_host_ns: int) -> Estimate | None:
@@ -335,22 +311,21 @@ class Pipeline:
             return None
         flags = EstimateFlag.NONE
         # Board time: unwrap u32 µs; a backwards step or a gap beyond max_gap_s re-initialises.
-        if self._t_raw is None:
-            self._t_us = s.t_us
+        clk = self._clock
+        d = clk.step(s.t_us)
+        if d is None:
+            self._t_us = clk.restart(s.t_us)
+        elif d < 0:
+            c.reboots += 1
+            self.request_reinit(f"board reboot detected (time went back from "
+                                f"{clk.raw} to {s.t_us} µs)")
+            self._t_us = clk.restart(s.t_us)
         else:
-            d = (s.t_us - self._t_raw) % _U32
-            if d >= _HALF:
-                c.reboots += 1
-                self.request_reinit(f"board reboot detected (time went back from "
-                                    f"{self._t_raw} to {s.t_us} µs)")
-                self._t_us = s.t_us
-            else:
-                if d > self.max_gap_us and not self._reinit:
-                    c.time_gaps += 1
-                    self.request_reinit(f"gap of {d * 1e-6:.3f} s in board time "
-                                        f"(max_gap_s {self.cfg.filter.max_gap_s:g})")
-                self._t_us += d
-        self._t_raw = s.t_us
+            if d > self.max_gap_us and not self._reinit:
+                c.time_gaps += 1
+                self.request_reinit(f"gap of {d * 1e-6:.3f} s in board time "
+                                    f"(max_gap_s {self.cfg.filter.max_gap_s:g})")
+            self._t_us = clk.advance(s.t_us, d)
         if self._reinit:
             self.ekf.reset()
             self.estimates_at_reinit = c.estimates

@@ -32,9 +32,9 @@ import struct
 import numpy as np
 
 from firmware_protocol import ProtocolVersionError, StreamDecoder
-from firmware_protocol.framing import Frame, decode_segment
+from firmware_protocol.clock import BoardClock
+from firmware_protocol.framing import Frame
 from firmware_protocol.messages import Info, Samples, SimTruth
-from firmware_protocol.stream import wrap_delta
 from psn_daemon.client import DATAGRAM, FLOATS_OFFSET, HEADER, N_FLOATS
 from psn_daemon.config.board import board_config
 from psn_daemon.config.types import PsnConfig
@@ -86,7 +86,8 @@ class WireReplay:
         self._sig: list[float] = []
         #: the previous estimate's datagram (its board time, x and P: the filter's state)
         self._prev: bytes | None = None
-        self._last_t_us: int | None = None
+        #: the board clock, anchored at each estimate's board time (the loop's at its SAMPLES)
+        self._clock = BoardClock()
         self._lat_max_us = math.nan
         self._pack = struct.Struct(detail_format(m)).pack
         self._no_detail = self._pack(False, math.nan, *([0] * (2 * m)), *([math.nan] * (3 * m)),
@@ -100,14 +101,10 @@ class WireReplay:
 
     def raw(self, wire: bytes) -> None:
         """One wire segment as the loop received it (good or not): INFO configures the
-        conversion, SAMPLES waits for its estimate, SIM_TRUTH becomes a truth row."""
-        if wire[-1:] == b"\x00" and wire.find(0) == len(wire) - 1:
-            res = decode_segment(wire[:-1])      # the usual case: one whole, good frame
-            if type(res) is Frame:
-                self._frame(res)
-                return
+        conversion, SAMPLES waits for its estimate, SIM_TRUTH becomes a truth row. The same
+        stream decoder as the loop's: it salvages, and drops duplicates and out-of-order frames,
+        exactly as the loop's does."""
         try:
-            # Damaged or cut: the stream decoder salvages what the loop's own decoder does.
             frames = self._decoder.feed(wire)
         except ProtocolVersionError:       # the loop refuses such a board; nothing to show
             return
@@ -135,7 +132,7 @@ class WireReplay:
         _, _, _, seq, flags, _, _, t_us, t_host, t_send = HEADER.unpack_from(datagram, 0)
         self.est += datagram
         prev, self._prev = self._prev, datagram       # unpacked only where a detail is due
-        self._last_t_us = t_us
+        self._clock.anchor(t_us)
         if not self.detail:
             return
         if t_send and t_host and t_send >= t_host:
@@ -216,8 +213,7 @@ class WireReplay:
     def _add_truth(self, msg: SimTruth) -> None:
         """A truth row on the board's unwrapped time: relative to the last estimate's (the loop
         unwraps SIM_TRUTH against the last SAMPLES time, which is the same instant mod 2**32)."""
-        last = self._last_t_us
-        t = msg.t_us if last is None else last + wrap_delta(msg.t_us, last)
+        t = self._clock.at(msg.t_us)
         kk = (t // TRUTH_PERIOD_US, t // self._geom_period_us)
         if kk == self._last_truth_kk:
             return
