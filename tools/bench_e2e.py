@@ -86,6 +86,10 @@ TARGET_ADDED_US = 150.0
 TARGET_CPU = 0.20
 #: a sink (rerun) moves the loop's p99 by at most 10 %
 TARGET_SINK_P99 = 1.10
+#: the loop drains a backlog at least this many times the board's rate
+TARGET_CATCHUP = 3.0
+#: an estimate is caught up when its lag is within this of the lag before the stall, ms
+CAUGHT_LAG_MS = 2.0
 #: seconds of streaming before the measurement window opens (imports, handshake, caches)
 WARMUP_S = 2.0
 #: seconds after the window for the last estimates to arrive
@@ -95,12 +99,13 @@ TAIL_S = 0.5
 # -- helper processes -------------------------------------------------------------------------
 
 def _role_client(out: str) -> None:
-    """Receive estimates until SIGTERM; save seq, receive/host/send times (ns)."""
+    """Receive estimates until SIGTERM; save seq, receive/host/send times (ns), board time
+    (µs)."""
     from psn_daemon.client import EstimateClient
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    rows: list[tuple[int, int, int, int]] = []
+    rows: list[tuple[int, int, int, int, int]] = []
     with EstimateClient(port=0) as c:
         print(c.port, flush=True)
         while not stop.is_set():
@@ -108,8 +113,8 @@ def _role_client(out: str) -> None:
                 e = c.recv(timeout_s=0.05)
             except TimeoutError:
                 continue
-            rows.append((e.seq, e.t_recv_ns, e.t_host_ns, e.t_send_ns))
-    arr = np.array(rows, dtype=np.int64).reshape(-1, 4)
+            rows.append((e.seq, e.t_recv_ns, e.t_host_ns, e.t_send_ns, e.t_board_us))
+    arr = np.array(rows, dtype=np.int64).reshape(-1, 5)
     np.save(out, arr)
 
 
@@ -243,7 +248,8 @@ def write_config(tmp: Path, sensors: int, rate_hz: int, stream_port: int,
     return p
 
 
-def write_scenario(tmp: Path, config: Path, duration_s: float, sensors: int, rate_hz: int) -> Path:
+def write_scenario(tmp: Path, config: Path, duration_s: float, sensors: int, rate_hz: int,
+                   tx_buffer_bytes: int | None = None) -> Path:
     # The mux must fit a sweep of all channels into one period.
     slot_us = min(50.0, 0.8e6 / rate_hz / sensors)
     text = f"""spec: psn-scenario/1
@@ -268,6 +274,8 @@ board:
   electronics:
     mux_slot_us: {slot_us:g}
 """
+    if tx_buffer_bytes is not None:  # --catchup: the board holds the daemon's whole backlog
+        text += f"  tx_buffer_bytes: {tx_buffer_bytes}\n"
     p = tmp / f"bench-{sensors}.scenario.yaml"
     p.write_text(text)
     return p
@@ -344,6 +352,12 @@ class Result:
     helpers_cpu: float = 0.0
     #: the control's load process: the CPU share it was told to burn (0: no control load)
     control_cpu: float = 0.0
+    #: --catchup: the daemon's stall, s, and its drain rate after it (estimates/s), how many
+    #: estimates it drained until caught up and in how long, s (see :func:`catchup`)
+    stall_s: float = 0.0
+    catchup_hz: float = math.nan
+    catchup_n: int = 0
+    catchup_s: float = math.nan
 
     def lines(self) -> list[str]:
         loop = ("" if self.loop_p99_us is None else
@@ -373,6 +387,12 @@ class Result:
         ]
         if loop:
             out.append(loop)
+        if self.stall_s:
+            ratio = self.catchup_hz / self.rate_hz
+            out.append(f"   catch-up after a {self.stall_s:g} s stall of the daemon: "
+                       f"{self.catchup_n} estimates in {self.catchup_s:.3f} s = "
+                       f"{self.catchup_hz:.0f}/s, {ratio:.2f}x the board's {self.rate_hz} Hz "
+                       f"(target >= {TARGET_CATCHUP:g}x: {'ok' if ratio >= TARGET_CATCHUP else 'MISSED'})")
         return out
 
 
@@ -549,12 +569,38 @@ def set_rt(pid: int, prio: int) -> None:
         os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(prio))
 
 
+def catchup(client_rows: np.ndarray, t_stop_ns: int, t_cont_ns: int, rate_hz: int
+            ) -> tuple[float, int, float]:
+    """How fast the daemon drained its backlog after a stall: (estimates per second received
+    from the end of the stall until it was caught up, estimates drained, seconds it took).
+
+    Caught up = the first estimate after the stall whose lag (client receive time minus board
+    time, less the median lag of the second before the stall) is under :data:`CAUGHT_LAG_MS`.
+    The rate counts every estimate received meanwhile, the new ones included, so it is the
+    drain rate itself (backlog / time + board rate)."""
+    t_recv = client_rows[:, 1]
+    t_board_ns = client_rows[:, 4] * 1000
+    pre = (t_recv < t_stop_ns) & (t_recv >= t_stop_ns - 1_000_000_000)
+    if not pre.any():
+        return math.nan, 0, math.nan
+    lag = t_recv - t_board_ns - int(np.median((t_recv - t_board_ns)[pre]))
+    after = np.flatnonzero(t_recv >= t_cont_ns)
+    ok = after[lag[after] < CAUGHT_LAG_MS * 1e6]
+    if len(after) == 0 or len(ok) == 0:
+        return math.nan, 0, math.nan
+    n = int(ok[0] - after[0] + 1)
+    dt = (t_recv[ok[0]] - t_cont_ns) * 1e-9
+    return n / dt, n, dt
+
+
 def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Path,
              extra_yaml: str = "", verbose: bool = False, rt: int = 0,
-             base_config: Path | None = None, burn: tuple[float, float, str] | None = None
-             ) -> Result:
+             base_config: Path | None = None, burn: tuple[float, float, str] | None = None,
+             stall_s: float = 0.0) -> Result:
     """One phase: board, daemon, client and baseline reader; ``burn`` = (share of a CPU,
-    period s, kind) adds the control's load process."""
+    period s, kind) adds the control's load process; ``stall_s`` stops the daemon (SIGSTOP)
+    that long after the warm-up, with a board transmit buffer that holds the whole backlog,
+    and measures its catch-up (:func:`catchup`)."""
     from psn_daemon.sim.board import SimBoard
 
     me = [sys.executable, str(Path(__file__).resolve())]
@@ -572,7 +618,8 @@ def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Pat
         assert client.stdout is not None
         port = int(client.stdout.readline())
         cfg = write_config(tmp, sensors, rate_hz, port, extra_yaml, base_config)
-        scen = write_scenario(tmp, cfg, duration_s + WARMUP_S + 30.0, sensors, rate_hz)
+        scen = write_scenario(tmp, cfg, duration_s + WARMUP_S + stall_s + 30.0, sensors, rate_hz,
+                              tx_buffer_bytes=64 << 20 if stall_s else None)
         master, slave = pty.openpty()
         tty.setraw(slave)
         reader = subprocess.Popen([*me, "--_role", "reader", "--_path", os.ttyname(slave),
@@ -607,6 +654,13 @@ def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Pat
                                    f"rerun with -v: {' '.join(cmd)}")
             time.sleep(0.05)
         time.sleep(WARMUP_S)
+        t_stop = t_cont = 0
+        if stall_s:
+            t_stop = time.monotonic_ns()
+            daemon.send_signal(signal.SIGSTOP)
+            time.sleep(stall_s)
+            t_cont = time.monotonic_ns()
+            daemon.send_signal(signal.SIGCONT)
         t0, cpu0, hc0 = time.monotonic_ns(), proc_cpu_s(daemon.pid), children_cpu_s(daemon.pid)
         time.sleep(duration_s)
         t1, cpu1, hc1 = time.monotonic_ns(), proc_cpu_s(daemon.pid), children_cpu_s(daemon.pid)
@@ -628,6 +682,9 @@ def run_once(label: str, sensors: int, rate_hz: int, duration_s: float, tmp: Pat
                 os.close(fd)
     res = analyse(label, sensors, rate_hz, tap, out_c, out_r, t0, t1, cpu1 - cpu0, st,
                   board_stats)
+    if stall_s:
+        hz, n, dt = catchup(np.load(out_c), t_stop, t_cont, rate_hz)
+        res = dataclasses.replace(res, catchup_hz=hz, catchup_n=n, catchup_s=dt, stall_s=stall_s)
     return dataclasses.replace(res, helpers_cpu=(hc1 - hc0) / ((t1 - t0) * 1e-9))
 
 
@@ -642,7 +699,7 @@ def analyse(label: str, sensors: int, rate_hz: int, tap: Tap, out_c: Path, out_r
     read_chunks = [(int(t), raw[pos[i]:pos[i + 1]]) for i, t in enumerate(z["times"])]
     read_b = samples_times(read_chunks)
     cl = np.load(out_c)
-    recv = {int(s): (int(tr), int(th), int(ts)) for s, tr, th, ts in cl}
+    recv = {int(s): (int(tr), int(th), int(ts)) for s, tr, th, ts in cl[:, :4]}
     window = sorted(s for s, t in written_d.items() if t0 <= t <= t1)
     got = [s for s in window if s in recv]
     lat = np.array([recv[s][0] - written_d[s] for s in got]) * 1e-3
@@ -665,6 +722,30 @@ def analyse(label: str, sensors: int, rate_hz: int, tap: Tap, out_c: Path, out_r
                   proc_med_us=q(proc, 50), inproc_med_us=q(inproc, 50),
                   inproc_p99_us=q(inproc, 99), cpu=cpu_s / ((t1 - t0) * 1e-9),
                   loop_p50_us=loop.get("p50"), loop_p99_us=loop.get("p99"))
+
+
+def run_catchup(a: argparse.Namespace, modes: list[tuple[int, int]]) -> int:
+    """``--catchup S``: the drain rate after a stall of the daemon, per mode, over the rounds."""
+    ok = True
+    with tempfile.TemporaryDirectory(prefix="psn-bench-") as td:
+        for m, r in modes:
+            rs = []
+            for _ in range(a.rounds):
+                res = run_once(f"{m}x{r}Hz+catchup", m, r, a.duration, Path(td), "", a.verbose,
+                               a.rt, a.config.resolve() if a.config else None, None,
+                               stall_s=a.catchup)
+                rs.append(res)
+                print("\n".join(res.lines()), flush=True)
+            ratios = sorted(x.catchup_hz / r for x in rs)
+            med = float(np.median(ratios))
+            ok = ok and med >= TARGET_CATCHUP
+            print(f"catch-up {m}x{r}Hz after {a.catchup:g} s stalls: median {med:.2f}x the "
+                  f"board's rate over {len(rs)} rounds (min {ratios[0]:.2f}, max "
+                  f"{ratios[-1]:.2f}; target >= {TARGET_CATCHUP:g}x: "
+                  f"{'ok' if med >= TARGET_CATCHUP else 'MISSED'})", flush=True)
+    load = os.getloadavg()
+    print(f"host: {os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    return 0 if ok else 1
 
 
 # -- main -------------------------------------------------------------------------------------
@@ -707,6 +788,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
                     metavar="PATH", help="also write the table into this page's bench_e2e "
                     "section (default docs/benchmarks.md)")
+    ap.add_argument("--catchup", type=float, default=None, metavar="S",
+                    help="run nothing else: stop the daemon (SIGSTOP) for S seconds after the "
+                         "warm-up, the board buffering everything, and measure how fast it "
+                         f"drains the backlog against the board's rate (target >= "
+                         f"{TARGET_CATCHUP:g}x); with --rounds, the median over the rounds")
     ap.add_argument("-v", "--verbose", action="store_true", help="show the daemon's log")
     ap.add_argument("--_role", help=argparse.SUPPRESS)
     ap.add_argument("--_out", help=argparse.SUPPRESS)
@@ -736,6 +822,8 @@ def main(argv: list[str] | None = None) -> int:
     modes = [(4, 1000), (64, 500)] if a.all else [(64, 500)] if a.big else [(4, 1000)]
     if a.rate or a.sensors:
         modes = [(a.sensors or m, a.rate or r) for m, r in modes[:1]]
+    if a.catchup is not None:
+        return run_catchup(a, modes)
     results: list[Result] = []
     all_rounds: list[Result] = []         # every round of every phase, for --json
     sinks_ok = True
