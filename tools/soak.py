@@ -51,6 +51,7 @@ sys.path.insert(0, str(ROOT))
 from psn_daemon.client import EstimateClient, StreamFormatError  # noqa: E402
 from psn_daemon.daemon.status_server import query  # noqa: E402
 from psn_daemon.messages import Health  # noqa: E402
+from psn_daemon.progress import progress, set_quiet  # noqa: E402
 
 #: the fault kinds, in the order they are injected
 KINDS = ("corrupt", "stall", "disconnect", "reboot", "garbage")
@@ -292,6 +293,9 @@ def run_soak(minutes: float, fault_every_s: float, sample_every_s: float, warmup
     th.start()
     samples: list[dict[str, Any]] = []
     exit_code: int | None = None
+    # On a terminal (and without --verbose's lines): seconds soaked, rate and time left.
+    bar = progress(total_s, desc="soak", unit="s", unit_scale=True, quiet=True if verbose else None)
+    shown_s = 0.0
     try:
         deadline = time.monotonic() + 60.0
         while rx.t_first is None:
@@ -307,6 +311,9 @@ def run_soak(minutes: float, fault_every_s: float, sample_every_s: float, warmup
                 break
             while (dt := t_next - time.monotonic()) > 0:
                 time.sleep(min(dt, 1.0))
+                done_s = min(time.monotonic() - t0, total_s)
+                bar.update(done_s - shown_s)
+                shown_s = done_s
                 if proc.poll() is not None:
                     raise RuntimeError(f"the daemon exited early (code {proc.returncode}); "
                                        "its log:\n" + (tmp / "daemon.log").read_text()[-3000:])
@@ -329,6 +336,7 @@ def run_soak(minutes: float, fault_every_s: float, sample_every_s: float, warmup
         proc.send_signal(signal.SIGTERM)
         exit_code = proc.wait(20)
     finally:
+        bar.close()
         if proc.poll() is None:
             proc.kill()
             proc.wait()
@@ -415,7 +423,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", nargs="?", const="", default=None, metavar="PATH",
                     help="write the tables into their section of docs/benchmarks.md (or PATH)")
     ap.add_argument("-v", "--verbose", action="store_true", help="print each sample as taken")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar on a terminal")
     a = ap.parse_args(argv)
+    set_quiet(a.quiet)
     every = a.fault_every_s
     sample_every = a.sample_every_s or every
     warmup_s = min(a.warmup_minutes * 60.0, a.minutes * 30.0)
