@@ -25,7 +25,7 @@ from .errors import (
     TruncatedError,
     UnknownTypeError,
 )
-from .framing import MAX_ENCODED, Frame, decode_segment, salvage_bounded
+from .framing import HEADER, MAX_ENCODED, Frame, decode_segment, salvage_bounded
 from .messages import Info, Status
 
 __all__ = [
@@ -46,9 +46,12 @@ VERSION_RUN = 3
 
 A damaged segment passes the CRC with probability 2**-16, and as a frame of a known type and
 exactly its length with about 2**-22; three of them in a row, with no frame of this version in
-between and the same version byte, are beyond any line noise (< 2**-70), while a board that
+between and the same version byte, come from noise with about 2**-66, while a board that
 speaks another version sends that many within its first second (its NACK of GET_INFO and its
 STATUS). An INFO of another version whose payload names the same version is a fact at once."""
+
+_MIN_WIRE = HEADER.size + 2 + 1
+"""Shortest COBS-encoded frame (header, CRC and one code byte): shorter segments are noise."""
 
 _SALVAGE_CACHE = 64
 """Damaged segments whose salvage result is remembered (repeated noise is decoded once)."""
@@ -215,7 +218,9 @@ class StreamDecoder:
                     seg = seg[cut:]
                 if pieces is not None:
                     pieces.append((part + b"\x00", frames))
-                if not seg:
+                if len(seg) < _MIN_WIRE:
+                    if seg:
+                        self._short(seg)
                     continue
                 res = decode_segment(seg)
                 if type(res) is Frame:
@@ -277,6 +282,17 @@ class StreamDecoder:
         self._foreign_run += 1
         log.debug("%s (%d in a row)", res, self._foreign_run)
         return self._foreign_run >= VERSION_RUN
+
+    def _short(self, seg: bytes) -> None:
+        """Count a segment too short to be or hold a frame (no salvage: it cannot hold one)."""
+        st = self.stats
+        try:
+            cobs.decode(seg)
+        except cobs.DecodeError:
+            st.cobs_errors += 1
+        else:
+            st.truncated += 1
+        st.garbage_bytes += len(seg)
 
     def _sync_stats(self) -> None:
         st, t = self.stats, self.seq

@@ -31,7 +31,7 @@ from pathlib import Path
 
 from cobs import cobs
 
-from firmware_protocol import Frame, Samples, StreamDecoder, decode_frame, encode_frame
+from firmware_protocol import MESSAGE_CLASSES, Frame, Samples, StreamDecoder, decode_frame, encode_frame
 from psn_daemon.report_markdown import BENCHMARKS_PAGE, table, write_benchmark
 
 RATE_HZ = 1000.0
@@ -62,6 +62,9 @@ def make_stream(n_frames: int, n_channels: int, *, fault_rate: float = 0.0, seed
     return b"".join(parts)
 
 
+_KNOWN_TYPES = sorted(MESSAGE_CLASSES)
+
+
 def hostile_inputs(size: int, seed: int = 3) -> dict[str, bytes]:
     """Input families of about ``size`` bytes each that stress resynchronisation and salvage."""
     rng = random.Random(seed)
@@ -77,6 +80,11 @@ def hostile_inputs(size: int, seed: int = 3) -> dict[str, bytes]:
     nonzero = bytes(rng.randrange(1, 256) for _ in range(size))
     out = {
         "random bytes": rng.randbytes(size),
+        "random bytes, 1 in 4 is 00": bytes(b if rng.random() < 0.75 else 0 for b in rng.randbytes(size)),
+        "random frame-like headers, 00 every 399 B": b"".join(
+            bytes(rng.choice((3, 4, rng.randrange(3, 256))) if k % 3 == 0 else 1 if k % 3 == 1
+                  else rng.choice(_KNOWN_TYPES) for k in range(399)) + b"\x00"
+            for _ in range(size // 400 + 1))[:size],
         "all zeros": bytes(size),
         "no zeros": nonzero,
         "no zeros, 00 every 399 B": b"".join(nonzero[i:i + 399] + b"\x00" for i in range(0, size, 400)),
