@@ -8,14 +8,25 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from psn_daemon.cli.main import main
-from psn_daemon.config import STATE_NAMES, load_config
+from psn_daemon.config import STATE_NAMES, load_config, loads_config
 from psn_daemon.errors import InputError
 from psn_daemon.estimation.ekf import Ekf
-from psn_daemon.model.layouts import signals_for, trajectory
+from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
+from psn_daemon.model.layouts import fan_config, signals_for, synthetic_signals, trajectory
+from psn_daemon.offline import estimate as estimate_mod
+from psn_daemon.offline import signals_csv
 from psn_daemon.offline.estimate import estimate_csv
-from psn_daemon.offline.signals_csv import ESTIMATE_COLUMNS, iter_signals
+from psn_daemon.offline.rows_writer import ChildRowWriter
+from psn_daemon.offline.signals_csv import (
+    ESTIMATE_COLUMNS,
+    EstimateWriter,
+    iter_signal_blocks,
+    iter_signals,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config" / "psn4.yaml"
@@ -67,19 +78,186 @@ def test_estimate_cli_writes_the_documented_columns_and_tracks_the_object(tmp_pa
     assert ((data[:, 12] >= 0) & (data[:, 12] <= 4)).all() and (data[:, 12] < 4).any()
 
 
-def test_output_is_exactly_the_reference_filter(tmp_path: Path) -> None:
-    inp, out = tmp_path / "signals.csv", tmp_path / "est.csv"
-    t, y = _write_signals(inp)
-    estimate_csv(CFG, inp, out)
+def _write_messy(path: Path, n: int = 3000) -> None:
+    """A signals CSV with every kind of trouble a file can have and still be valid: shuffled
+    columns, a BOM, CRLF line ends, spaces and tabs around cells, empty and blank cells, blank
+    lines and rows of blank cells, repeated times, gaps beyond max_gap_s (re-initialisation),
+    stretches of saturated, dark and negative signals (out of model), a huge outlier."""
+    rng = np.random.default_rng(15)
+    t = np.cumsum(rng.uniform(0.0005, 0.0015, n))
+    t[700:] += 0.8                                     # > max_gap_s: re-initialisation
+    t[2200:] += 3.0
+    t[1000:1006] = t[1000]                             # tau = 0
+    y = signals_for(CFG, trajectory(t), rng=rng)
+    y[rng.random(y.shape) < 0.15] = np.nan
+    y[400:420] = np.nan                                # rows without any sample
+    y[1300:1330] = 4999.75                             # saturated
+    y[1330:1500, :2] = 0.0                             # dark left pair
+    y[1600:1604] = -50.0
+    y[1800, 1] = 1e300
+    order = [2, 0, 3, 1]
+    lines = [" , ".join(["t", *(NAMES[i] for i in order)])]
+    for k in range(n):
+        cells = [repr(float(t[k])), *("" if math.isnan(y[k, i]) else repr(float(y[k, i]))
+                                      for i in order)]
+        if k % 7 == 3:
+            cells = [f" {c}\t" if c else " " for c in cells]
+        lines.append(",".join(cells))
+        if k % 250 == 11:
+            lines += ["", " , ,\t, , "]
+    path.write_bytes(("\ufeff" + "\r\n".join(lines) + "\r\n").encode())
+
+
+def _rows_read_by_the_row_reader(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    rows = list(iter_signals(path, NAMES))
+    return np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
+
+
+def _the_same_floats(a: np.ndarray, b: np.ndarray) -> bool:
+    """Bit for bit (NaN in the same places, -0.0 apart from 0.0)."""
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+def test_bulk_reader_reads_a_messy_file_as_the_row_reader_does(tmp_path: Path,
+                                                                monkeypatch) -> None:
+    inp = tmp_path / "messy.csv"
+    _write_messy(inp)
+    t, y = _rows_read_by_the_row_reader(inp)
+    assert len(t) == 3000 and np.isnan(y).any()
+
+    def no_row_reader(*args: object, **kw: object) -> None:
+        raise AssertionError("the bulk reader handed a plain block to the row reader")
+
+    monkeypatch.setattr(signals_csv, "_rows", no_row_reader)
+    for block_bytes in (4096, 1 << 20):               # many blocks, and one
+        blocks = list(iter_signal_blocks(inp, NAMES, block_bytes))
+        assert len(blocks) > 1 or block_bytes > inp.stat().st_size
+        assert _the_same_floats(np.concatenate([b.t for b in blocks]), t)
+        assert _the_same_floats(np.concatenate([b.y for b in blocks]), y)
+        assert blocks[-1].bytes_read == inp.stat().st_size
+
+
+_CELL = st.one_of(
+    st.text(alphabet="0123456789eE+-. \t", max_size=7),
+    st.sampled_from(["", " ", "1e400", "-1e400", "nan", "inf", "1_0", "0x1", '"7"', "\u0661", "5\r",
+                     "1.5", "-0.0", "+.5e-3", "1.", "e5", "1e", "--1"]),
+)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(rows=st.lists(st.lists(_CELL, min_size=4, max_size=6), max_size=12),
+       times=st.lists(st.floats(0.0, 1.0), min_size=12, max_size=12),
+       block_bytes=st.sampled_from([1, 16, 64, 1 << 20]), crlf=st.booleans(),
+       ordered=st.booleans())
+def test_bulk_and_row_readers_accept_the_same_cells_as_the_same_floats(
+        tmp_path: Path, rows: list[list[str]], times: list[float], block_bytes: int,
+        crlf: bool, ordered: bool) -> None:
+    """Whatever the cells hold, both readers give the same rows bit for bit, or the same
+    error (file, line and wording)."""
+    if ordered:
+        times.sort()
+    lines = ["s2,t,s1,s3,s4"]
+    for k, cells in enumerate(rows):
+        lines.append(",".join([cells[0], repr(times[k]), *cells[1:]]))  # usually 5 cells
+    inp = tmp_path / "cells.csv"
+    inp.write_bytes((("\r\n" if crlf else "\n").join(lines) + "\n").encode())
+
+    def read(f: object) -> tuple[str, object]:
+        try:
+            return "ok", f()
+        except InputError as exc:
+            return "error", str(exc)
+
+    ref = read(lambda: _rows_read_by_the_row_reader(inp))
+    got = read(lambda: list(iter_signal_blocks(inp, NAMES, block_bytes)))
+    assert ref[0] == got[0], (ref, got)
+    if ref[0] == "error":
+        assert ref[1] == got[1]
+        return
+    t, y = ref[1]
+    blocks = got[1]
+    t2 = np.concatenate([b.t for b in blocks]) if blocks else np.empty(0)
+    y2 = np.concatenate([b.y for b in blocks]) if blocks else np.empty((0, 4))
+    assert _the_same_floats(t2, t.reshape(-1)) and _the_same_floats(y2, y.reshape(-1, 4))
+
+
+def _estimates_of_the_step_path(cfg, inp: Path, out: Path) -> None:
+    """The estimates CSV as the daemon's step path gives it, row by row: FastEkf.step_into on
+    the row reader's rows, each written by EstimateWriter.write."""
+    ekf = FastEkf(cfg)
+    so = StepOut(ekf.m)
+    with EstimateWriter(out) as w:
+        for _line, t, y in iter_signals(inp, cfg.sensor_names):
+            ekf.step_into(t, y, so)
+            w.write(t, so.x, np.diag(so.P), so.nis, so.n_used)
+
+
+@pytest.mark.parametrize("child", [False, True])
+@pytest.mark.parametrize("variant", ["psn4", "plain", "gate"])
+def test_estimate_writes_the_step_paths_estimates_byte_for_byte(tmp_path: Path, child: bool,
+                                                                 variant: str) -> None:
+    text = CONFIG.read_text()
+    text = {"psn4": text, "plain": text.replace("iterations: 5", "iterations: 1"),
+            "gate": text.replace("gate_mahalanobis2: null", "gate_mahalanobis2: 16.0")}[variant]
+    cfg = loads_config(text, source=variant, base_dir=CONFIG.parent)
+    inp = tmp_path / "messy.csv"
+    _write_messy(inp)
+    estimate_csv(cfg, inp, tmp_path / "bulk.csv", child=child)
+    _estimates_of_the_step_path(cfg, inp, tmp_path / "rows.csv")
+    assert (tmp_path / "bulk.csv").read_bytes() == (tmp_path / "rows.csv").read_bytes()
+
+
+def test_estimate_writes_the_vector_paths_estimates_byte_for_byte(tmp_path: Path) -> None:
+    cfg = fan_config(64)
+    t, y, _ = synthetic_signals(cfg, 600, seed=3)
+    y[np.random.default_rng(2).random(y.shape) < 0.1] = np.nan
+    inp = tmp_path / "fan.csv"
+    with inp.open("w") as fh:
+        fh.write(",".join(["t", *cfg.sensor_names]) + "\n")
+        for k in range(len(t)):
+            fh.write(",".join([repr(float(t[k])), *("" if math.isnan(v) else repr(float(v))
+                                                    for v in y[k])]) + "\n")
+    s = estimate_csv(cfg, inp, tmp_path / "bulk.csv", child=True)
+    _estimates_of_the_step_path(cfg, inp, tmp_path / "rows.csv")
+    assert s.rows == 600
+    assert (tmp_path / "bulk.csv").read_bytes() == (tmp_path / "rows.csv").read_bytes()
+
+
+#: One step of the reference filter from the same prior as the fast one: they round
+#: differently (operation order, numpy's kernels), by up to ~1e-11 of each quantity's scale
+#: at the worst-conditioned steps of these files (acquisition from the wide P0); a different
+#: model (Q, R, h, H, an update's decisions) moves the step by orders of magnitude more.
+STEP_RTOL = 1e-8
+
+
+def test_estimates_are_the_reference_filters_step_by_step(tmp_path: Path) -> None:
+    """Each estimate is what the reference Ekf computes from the same prior (the posterior of
+    the row before, as the fast filter holds it), so rounding cannot compound over the run."""
+    inp, out = tmp_path / "messy.csv", tmp_path / "est.csv"
+    _write_messy(inp)
+    s = estimate_csv(CFG, inp, out)
     _, data = _read(out)
-    ref = Ekf(CFG)
-    for k in range(len(t)):
-        r = ref.step(float(t[k]), y[k])
-        assert np.allclose(data[k, 1:6], r.x, rtol=1e-9, atol=1e-9)
-        assert np.allclose(data[k, 6:11], np.diag(r.P), rtol=1e-9, atol=1e-12)
-        assert data[k, 12] == r.n_used
-        assert (math.isnan(data[k, 11]) and math.isnan(r.nis)) or math.isclose(
-            data[k, 11], r.nis, rel_tol=1e-8, abs_tol=1e-9)
+    fast, ref = FastEkf(CFG), Ekf(CFG)
+    so = StepOut(fast.m)
+    n_reinit = 0
+    for k, (_line, t, y) in enumerate(iter_signals(inp, NAMES)):
+        if fast.t is not None:
+            ref.reset(x0=fast.x, P0=fast.P)
+            ref.t = fast.t
+        r = ref.step(t, y)
+        fast.step_into(t, y, so)
+        assert np.array_equal(data[k, 1:6], so.x) and data[k, 12] == so.n_used, k
+        sig = np.sqrt(np.diag(r.P_prior))
+        assert np.all(np.abs(data[k, 1:6] - r.x) <= STEP_RTOL * (np.abs(r.x) + sig)), k
+        assert np.all(np.abs(data[k, 6:11] - np.diag(r.P)) <= STEP_RTOL * sig**2), k
+        assert data[k, 12] == r.n_used, k
+        if math.isnan(r.nis):
+            assert math.isnan(data[k, 11]), k
+        else:
+            assert abs(data[k, 11] - r.nis) <= STEP_RTOL * (r.nis + r.n_used), k
+        n_reinit += r.reinit
+    assert n_reinit == 3 and s.n_resets == 2                # the start and the two gaps
+    assert s.n_out_of_model > 0 and s.no_update_rows > 0
 
 
 def test_empty_cells_are_missing_samples(tmp_path: Path) -> None:
@@ -161,3 +339,50 @@ def test_bad_config_is_reported_by_the_cli(tmp_path: Path, capsys) -> None:
     err = capsys.readouterr().err
     assert rc == 2 and "object.radius" in err and "metres" in err
     assert not (tmp_path / "o.csv").exists()
+
+
+def test_a_bad_row_after_many_blocks_writes_nothing_and_stops_the_formatting_child(
+        tmp_path: Path, monkeypatch) -> None:
+    inp, out = tmp_path / "signals.csv", tmp_path / "est.csv"
+    _write_signals(inp, 2000, holes=True)
+    with inp.open("a") as fh:
+        fh.write("99.0,1,2,3,x\n")
+    out.write_text("previous results\n")
+    monkeypatch.setattr(signals_csv, "BLOCK_BYTES", 4096)
+    with pytest.raises(InputError, match=r"line 2002: column 's2': not a number: 'x'"):
+        estimate_csv(CFG, inp, out, child=True)
+    assert out.read_text() == "previous results\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["est.csv", "signals.csv"]
+
+
+def test_a_failing_formatting_child_is_an_oserror(tmp_path: Path) -> None:
+    w = ChildRowWriter(str(tmp_path / "no" / "such" / "dir.csv"), len(ESTIMATE_COLUMNS))
+    w.put([0.0] * len(ESTIMATE_COLUMNS))
+    with pytest.raises(OSError, match="CSV writer process failed: No such file or directory"):
+        w.close()
+
+
+def test_progress_counts_the_whole_input(tmp_path: Path, monkeypatch) -> None:
+    inp = tmp_path / "signals.csv"
+    _write_signals(inp, 2000)
+    seen: dict[str, float] = {"done": 0.0}
+
+    class Bar:
+        def __init__(self, total: float | None, **kw: object) -> None:
+            seen["total"] = total
+            seen.update(kw)
+
+        def update(self, n: float = 1) -> None:
+            seen["done"] += n
+
+        def __enter__(self) -> Bar:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            pass
+
+    monkeypatch.setattr(signals_csv, "BLOCK_BYTES", 4096)
+    monkeypatch.setattr(estimate_mod, "progress", Bar)
+    estimate_csv(CFG, inp, tmp_path / "est.csv", quiet=True)
+    assert seen["total"] == seen["done"] == inp.stat().st_size
+    assert seen["quiet"] is True and seen["desc"] == "estimate"

@@ -15,7 +15,12 @@ from pathlib import Path
 
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.estimation.fast_ekf import FastEkf
-from psn_daemon.offline.signals_csv import ESTIMATE_COLUMNS, EstimateWriter, iter_signal_blocks
+from psn_daemon.offline.signals_csv import (
+    BLOCK_BYTES,
+    ESTIMATE_COLUMNS,
+    EstimateWriter,
+    iter_signal_blocks,
+)
 from psn_daemon.progress import progress
 
 _N_USED = len(ESTIMATE_COLUMNS) - 1      # index of n_used in a row
@@ -34,11 +39,13 @@ class EstimateSummary:
 
 
 def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path, *,
-                 quiet: bool | None = None) -> EstimateSummary:
+                 quiet: bool | None = None, child: bool | None = None) -> EstimateSummary:
     """Run the EKF over every row of ``input_path``; write one estimate per row.
 
     On a terminal a progress bar counts the input's bytes (``quiet``: as
-    :func:`psn_daemon.progress.progress`).
+    :func:`psn_daemon.progress.progress`). An input of more than one block, on a machine with
+    a second core for this process, has its estimates formatted by a second process while the
+    filter runs (``child``: force that on or off).
 
     :raises InputError: for a malformed input (nothing is written to ``output_path`` then).
     :raises OSError: when the output cannot be written.
@@ -50,8 +57,10 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
         size: int | None = os.stat(input_path).st_size
     except OSError:
         size = None                       # the reader reports it
-    with EstimateWriter(output_path) as w, progress(size, desc="estimate", unit="B",
-                                                    unit_scale=True, quiet=quiet) as bar:
+    if child is None:
+        child = size is not None and size > BLOCK_BYTES and _usable_cpus() > 1
+    bar = progress(size, desc="estimate", unit="B", unit_scale=True, quiet=quiet)
+    with EstimateWriter(output_path, child=child) as w, bar:
         done = 0
         for block in iter_signal_blocks(input_path, cfg.sensor_names):
             flat: list[float] = []
@@ -68,3 +77,10 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
     return EstimateSummary(rows=rows, n_out_of_model=ekf.n_out_of_model, n_gated=ekf.n_gated,
                            n_rejected=ekf.n_rejected, n_resets=ekf.n_resets,
                            no_update_rows=no_update)
+
+
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1

@@ -32,6 +32,7 @@ import contextlib
 import csv
 import io
 import itertools
+import logging
 import math
 import os
 import re
@@ -47,6 +48,9 @@ from numpy.typing import NDArray
 
 from psn_daemon.config.types import STATE_NAMES
 from psn_daemon.errors import InputError
+from psn_daemon.offline.rows_writer import ChildRowWriter, format_rows
+
+log = logging.getLogger(__name__)
 
 TIME_COLUMN = "t"
 
@@ -54,9 +58,10 @@ TIME_COLUMN = "t"
 ESTIMATE_COLUMNS: tuple[str, ...] = (TIME_COLUMN, *STATE_NAMES,
                                      *(f"var_{n}" for n in STATE_NAMES), "nis", "n_used")
 
-#: Bytes of input per block of :func:`iter_signal_blocks` (about 30 000 rows of 4 sensors):
-#: large enough that numpy's per-call cost vanishes, small enough to bound memory for any file.
-BLOCK_BYTES = 1 << 20
+#: Bytes of input per block of :func:`iter_signal_blocks` (about 7 500 rows of 4 sensors):
+#: large enough that numpy's per-call cost vanishes, small enough to bound memory for any file
+#: and to keep a formatting child process (:class:`EstimateWriter`) busy early.
+BLOCK_BYTES = 1 << 18
 
 # A block is parsed in bulk only when it holds nothing but these characters.
 _NOT_PLAIN = re.compile(rb"[^0-9eE+\-., \t\n]")
@@ -240,14 +245,15 @@ class _NotPlainError(Exception):
 
 
 def iter_signal_blocks(path: str | Path, sensor_names: Sequence[str],
-                       block_bytes: int = BLOCK_BYTES) -> Iterator[SignalBlock]:
-    """The data rows of a signals CSV in blocks of about ``block_bytes`` of text: the rows, values
-    and errors of :func:`iter_signals` (see the module docstring), at numpy's speed for plain
-    files.
+                       block_bytes: int | None = None) -> Iterator[SignalBlock]:
+    """The data rows of a signals CSV in blocks of about ``block_bytes`` (default
+    :data:`BLOCK_BYTES`) of text: the rows, values and errors of :func:`iter_signals` (see the
+    module docstring), at numpy's speed for plain files.
 
     :raises InputError: as :func:`iter_signals`, for the same line.
     """
     names = _check_names(sensor_names)
+    block_bytes = BLOCK_BYTES if block_bytes is None else block_bytes
     with _open(path) as fh:
         raw = iter(fh.readline, b"")
         lines = _Lines(raw, path, 0)
@@ -326,22 +332,21 @@ def _blocks_of_rows(rows: Iterable[tuple[int, float, NDArray[np.float64]]], fh: 
 
 # -- writing ------------------------------------------------------------------------------------
 
-#: One estimates row as ``%``-format: ``repr`` of each float (time, state, variances, NIS), the
-#: count of sensors used as an integer: what ``csv.writer`` makes of those cells.
-_ROW_FORMAT = ",".join(["%r"] * (len(ESTIMATE_COLUMNS) - 1) + ["%d"]) + "\n"
-
-
 class EstimateWriter:
     """Context manager writing the estimates CSV atomically (temp file, then rename).
 
     On leaving the ``with`` block normally the file is renamed over ``path``; on an exception
-    the temporary file is removed and ``path`` is left as it was.
+    the temporary file is removed and ``path`` is left as it was. With ``child=True`` the rows
+    of :meth:`write_rows` are formatted in a second process
+    (:class:`~psn_daemon.offline.rows_writer.ChildRowWriter`), in this one when it cannot start.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, child: bool = False) -> None:
         self.path = Path(path)
         self._fh: TextIO | None = None
         self._tmp: str | None = None
+        self._want_child = child
+        self._child: ChildRowWriter | None = None
         self.rows = 0
 
     def __enter__(self) -> EstimateWriter:
@@ -350,11 +355,19 @@ class EstimateWriter:
         self._fh = os.fdopen(fd, "w", newline="", encoding="utf-8")
         self._w = csv.writer(self._fh, lineterminator="\n")
         self._w.writerow(ESTIMATE_COLUMNS)
+        if self._want_child:
+            self._fh.flush()                   # the child appends after the header
+            try:
+                self._child = ChildRowWriter(self._tmp, len(ESTIMATE_COLUMNS))
+            except OSError as exc:
+                log.info("formatting the estimates in this process: %s", exc)
         return self
 
     def write(self, t: float, x: Sequence[float], p_diag: Sequence[float], nis: float,
               n_used: int) -> None:
         """One row: time (s), state (mm, mm/s, lambda), the variances, NIS and n_used."""
+        if self._child is not None:
+            raise RuntimeError("write() with child=True: use write_rows()")
         self._w.writerow([repr(float(t)), *(repr(float(v)) for v in x),
                           *(repr(float(v)) for v in p_diag), repr(float(nis)), int(n_used)])
         self.rows += 1
@@ -362,19 +375,25 @@ class EstimateWriter:
     def write_rows(self, flat: Sequence[float]) -> None:
         """Many rows at once, the same text as :meth:`write` row by row: ``flat`` holds each
         row's 13 numbers in :data:`ESTIMATE_COLUMNS` order, row after row, as Python floats
-        (``n_used`` may be an int)."""
-        n, rest = divmod(len(flat), len(ESTIMATE_COLUMNS))
-        if rest:
-            raise ValueError(f"{len(flat)} values are not rows of {len(ESTIMATE_COLUMNS)}")
-        assert self._fh is not None
-        self._fh.write((_ROW_FORMAT * n) % tuple(flat))
-        self.rows += n
+        (``n_used`` may be an int or an integral float)."""
+        ncol = len(ESTIMATE_COLUMNS)
+        if self._child is not None:
+            self._child.put(flat)
+        else:
+            assert self._fh is not None
+            self._fh.write(format_rows(flat, ncol))
+        self.rows += len(flat) // ncol
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         assert self._fh is not None and self._tmp is not None
         try:
             self._fh.close()
+            if self._child is not None:
+                if exc_type is None:
+                    self._child.close()
+                else:
+                    self._child.abort()
             if exc_type is None:
                 os.replace(self._tmp, self.path)
                 self._tmp = None
