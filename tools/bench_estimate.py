@@ -1,0 +1,250 @@
+#!/usr/bin/env python3
+"""Offline estimation as a whole process: ``psn-daemon estimate`` against a filterpy script.
+
+Both read the same signals CSV and write an estimates CSV of the same columns, each started as
+a fresh process, so the figures include start-up, reading, the filter and writing:
+
+* ``psn-daemon estimate --config config/psn4.yaml`` (the shipped config);
+* ``peer``: a plain script a user would write, with the :mod:`csv` module in and out and
+  filterpy's ``ExtendedKalmanFilter`` with the same model, eqs. (1)-(5): h and H of eqs. (1),
+  (2) through ^Si T_G in numpy, Phi of eq. (3) and the config's Q (``cwna``) for each row's tau,
+  R = the sensors' noise_var, the config's x0 and P0. It does not iterate the update (psn4
+  iterates only its acquisition steps) and needs every cell filled, as the input is.
+
+The input is the simulated world (``psn_daemon.sim.world``, the paper's Sec. 4.3 sinusoid
+scenario stretched to ``--rows`` rows at a jittered 1 kHz, the truth model of Fig. 2 with noise
+and ADC steps), 4 sensors. The two take turns for ``--repeats`` rounds (the order alternates
+each round) after one untimed run each; the tool prints median wall times, the per-row time,
+and the median of the per-round ratios peer/psn with their range. It also checks that the two
+outputs agree once both have converged. Target: ratio >= 5.
+
+    .venv/bin/python tools/bench_estimate.py [--rows 60000] [--repeats 5] [--markdown [PATH]]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from psn_daemon.config import load_config
+from psn_daemon.config.types import PsnConfig
+from psn_daemon.progress import progress
+from psn_daemon.report_markdown import BENCHMARKS_PAGE, table, write_benchmark
+from psn_daemon.sim.scenario import loads_scenario
+from psn_daemon.sim.world import World
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config" / "psn4.yaml"
+SCENARIO = ROOT / "config" / "scenarios" / "paper_4_3_sinusoid.yaml"
+TARGET = 5.0
+
+PEER = r'''
+"""filterpy EKF over a signals CSV, csv module in and out: eqs. (1)-(5) of the paper."""
+import csv
+import json
+import sys
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+params_path, in_path, out_path = sys.argv[1:4]
+with open(params_path) as fh:
+    P = json.load(fh)
+names = P["names"]
+m = len(names)
+sx, sy = np.array(P["x"]), np.array(P["y"])
+ca, sa = np.cos(P["alpha"]), np.sin(P["alpha"])
+b1, b2, b3, b4 = (np.array(v) for v in zip(*P["beta"]))
+r = P["radius"]
+qa, qb, ql = P["accel_psd"][0], P["accel_psd"][1], P["lambda_psd"]
+
+
+def h_and_H(x):
+    """Eqs. (1), (2) through ^Si T_G: h (mV) and its Jacobian H (m x 5) at the state x."""
+    dx, dy = x[0] - sx, x[2] - sy
+    u = -sa * dx + ca * dy                     # lateral offset in each sensor's frame
+    w = ca * dx + sa * dy                      # range along each line of sight
+    root = np.sqrt(r * r - u * u)
+    theta = np.arcsin(u / r)
+    base = w - root + b4                       # d + beta4
+    g = b1 * base ** -b2
+    c = np.cos(b3 * theta)
+    h = x[4] * g * c
+    dh_dd = -b2 * h / base
+    dh_du = -x[4] * g * b3 * np.sin(b3 * theta) / root + dh_dd * u / root
+    H = np.zeros((m, 5))
+    H[:, 0] = -sa * dh_du + ca * dh_dd
+    H[:, 2] = ca * dh_du + sa * dh_dd
+    H[:, 4] = g * c
+    return h, H
+
+
+ekf = ExtendedKalmanFilter(dim_x=5, dim_z=m)
+ekf.x = np.array(P["x0"], dtype=float)
+ekf.P = np.diag(P["P0"])
+ekf.R = np.diag(P["R"])
+with open(in_path, newline="") as fi, open(out_path, "w", newline="") as fo:
+    rows = csv.reader(fi)
+    head = [c.strip() for c in next(rows)]
+    ti = head.index("t")
+    ci = [head.index(n) for n in names]
+    out = csv.writer(fo, lineterminator="\n")
+    out.writerow(["t", "q1", "q1_dot", "q2", "q2_dot", "lambda", "var_q1", "var_q1_dot",
+                  "var_q2", "var_q2_dot", "var_lambda", "nis", "n_used"])
+    t_prev = None
+    for row in rows:
+        t = float(row[ti])
+        z = np.array([float(row[c]) for c in ci])
+        if t_prev is not None and t > t_prev:  # eq. (3): constant velocity over tau, CWNA Q
+            tau = t - t_prev
+            F = np.eye(5)
+            F[0, 1] = F[2, 3] = tau
+            t2 = tau * tau
+            blk = np.array([[t2 * tau / 3, t2 / 2], [t2 / 2, tau]])
+            Q = np.zeros((5, 5))
+            Q[0:2, 0:2] = qa * blk
+            Q[2:4, 2:4] = qb * blk
+            Q[4, 4] = ql * tau
+            ekf.F, ekf.Q = F, Q
+            ekf.predict()
+        t_prev = t
+        h, H = h_and_H(ekf.x)                  # eq. (5), linearised at the prior
+        ekf.update(z, lambda x, H=H: H, lambda x, h=h: h)
+        nis = float(ekf.y @ ekf.SI @ ekf.y)
+        out.writerow([repr(t), *map(repr, ekf.x.tolist()), *map(repr, np.diag(ekf.P).tolist()),
+                      repr(nis), m])
+'''
+
+
+def write_signals(path: Path, rows: int) -> None:
+    """``rows`` rows of the 4 sensors' signals (mV) at a jittered 1 kHz from the simulated world."""
+    text = re.sub(r"(?m)^duration_s: .*$", f"duration_s: {rows / 1000.0 + 1.0}",
+                  SCENARIO.read_text())
+    world = World(loads_scenario(text, source=str(SCENARIO), base_dir=SCENARIO.parent))
+    rng = world.rng()
+    t = np.round(np.arange(rows) * 1e-3 + rng.uniform(0.0, 5e-5, rows), 7)
+    y = world.sample(t[:, None], rng)
+    with path.open("w") as fh:
+        fh.write(",".join(["t", *world.sensor_names]) + "\n")
+        fh.writelines(",".join(map(repr, r)) + "\n" for r in np.column_stack((t, y)).tolist())
+
+
+def peer_params(cfg: PsnConfig) -> dict[str, object]:
+    """What the peer script needs of the config (mm, rad, mV)."""
+    pn = cfg.filter.process_noise
+    if pn.model != "cwna":
+        raise SystemExit(f"the peer implements Q model cwna, the config has {pn.model}")
+    return {"names": list(cfg.sensor_names), "x": [s.x for s in cfg.sensors],
+            "y": [s.y for s in cfg.sensors], "alpha": [s.alpha for s in cfg.sensors],
+            "beta": [[float(b) for b in s.beta] for s in cfg.sensors],
+            "radius": cfg.object.radius, "accel_psd": list(pn.accel_psd),
+            "lambda_psd": pn.lambda_psd, "x0": [float(v) for v in cfg.filter.x0],
+            "P0": [float(v) for v in cfg.filter.p0], "R": cfg.r_diag().tolist()}
+
+
+def psn_command() -> list[str]:
+    exe = Path(sys.executable).with_name("psn-daemon")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "psn_daemon.cli.main"]
+
+
+def timed(cmd: list[str]) -> float:
+    """Run ``cmd`` to completion; its wall time (s). Exits on failure."""
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    dt = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed ({p.returncode}):\n{p.stderr}")
+    return dt
+
+
+def agreement(a: Path, b: Path) -> float:
+    """Largest |q1| or |q2| difference (mm) between two estimates CSVs over their second half."""
+    x = np.loadtxt(a, delimiter=",", skiprows=1, usecols=(1, 3))
+    y = np.loadtxt(b, delimiter=",", skiprows=1, usecols=(1, 3))
+    half = len(x) // 2
+    return float(np.abs(x[half:] - y[half:]).max())
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", type=int, default=60000, help="rows of the signals CSV")
+    ap.add_argument("--repeats", type=int, default=5, help="timed rounds (each runs both)")
+    ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
+                    metavar="PATH", help="also write the table into this page's bench_estimate "
+                    "section (default docs/benchmarks.md)")
+    a = ap.parse_args(argv)
+    cfg = load_config(CONFIG)
+    with tempfile.TemporaryDirectory(prefix="bench_estimate.") as tmp:
+        d = Path(tmp)
+        inp, peer = d / "signals.csv", d / "peer.py"
+        write_signals(inp, a.rows)
+        peer.write_text(PEER)
+        (d / "params.json").write_text(json.dumps(peer_params(cfg)))
+        cmds = {
+            "psn-daemon estimate": [*psn_command(), "--quiet", "estimate", "-c", str(CONFIG),
+                                    "-i", str(inp), "-o", str(d / "psn.csv")],
+            "filterpy + csv (peer)": [sys.executable, str(peer), str(d / "params.json"),
+                                      str(inp), str(d / "peer.csv")],
+        }
+        names = list(cmds)
+        print(f"{a.rows} rows of {len(cfg.sensors)} sensors ({inp.stat().st_size / 1e6:.1f} MB); load "
+              f"average at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+        for cmd in cmds.values():                            # warm-up: caches, .pyc files
+            timed(cmd)
+        diff_mm = agreement(d / "psn.csv", d / "peer.csv")
+        times: dict[str, list[float]] = {n: [] for n in names}
+        with progress(a.repeats, desc="bench_estimate", unit="round") as bar:
+            for k in range(a.repeats):
+                for n in names if k % 2 == 0 else names[::-1]:
+                    times[n].append(timed(cmds[n]))
+                bar.update(1)
+    psn, ref = names
+    ratios = [p / s for p, s in zip(times[ref], times[psn], strict=True)]
+    ratio = statistics.median(ratios)
+    rows: list[tuple[object, ...]] = []
+    for n in names:
+        med = statistics.median(times[n])
+        rows.append((f"`{n}`", f"{med:.2f}", f"{min(times[n]):.2f}-{max(times[n]):.2f}",
+                     f"{med / a.rows * 1e6:.1f}",
+                     f"{statistics.median(times[ref]) / med:.2f}x"))
+    verdict = "met" if ratio >= TARGET else "NOT met"
+    summary = (f"peer/psn per round: median {ratio:.2f}x (range {min(ratios):.2f}x-"
+               f"{max(ratios):.2f}x over {a.repeats} rounds); target >= {TARGET:g}x: {verdict}")
+    agree = (f"the two outputs agree to {diff_mm:.3g} mm in q1 and q2 over the second half "
+             "of the rows")
+    header = ("process", "median s", "range s", "µs per row", "peer/this")
+    print(f"{header[0]:<24} {header[1]:>9} {header[2]:>12} {header[3]:>11} {header[4]:>10}")
+    for r in rows:
+        print(f"{str(r[0]).strip('`'):<24} {r[1]:>9} {r[2]:>12} {r[3]:>11} {r[4]:>10}")
+    print(summary)
+    print(agree)
+    print(f"load average at end {os.getloadavg()[0]:.2f}")
+    if a.markdown is not None:
+        body = "\n".join([
+            f"Whole processes on {a.rows} rows of {len(cfg.sensors)} sensors (simulated world, "
+            "Sec. 4.3 sinusoid, jittered 1 kHz): start-up, reading, the filter and writing. "
+            f"Wall times over {a.repeats} interleaved rounds after one untimed run each; "
+            "peer/this is the ratio of the medians, the summary the median of the per-round "
+            f"ratios. Target: >= {TARGET:g}x.", "",
+            table(header, rows, align="lrrrr"), "", f"- {summary}.", f"- {agree}."])
+        path = write_benchmark("bench_estimate", "Offline estimation: psn-daemon estimate "
+                               "against filterpy", body, a.markdown)
+        print(f"wrote {path}")
+    return 0 if math.isfinite(ratio) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
