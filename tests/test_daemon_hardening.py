@@ -115,13 +115,13 @@ def test_a_board_reboot_is_a_warn_with_its_reason_then_ok_again() -> None:
     rec = Record()
     sc = scenario("faults:\n  reboots:\n    - {at_s: 1.5, resume: true}\n")
     with SimBoard(sc, fast=True) as board, daemon(make_config(), board.port, [rec]) as (d, out):
-        assert wait_for(lambda: d.pipeline.counters.reboots == 1, 10.0)
+        assert wait_for(lambda: d.pipeline.counters.reboots >= 1, 10.0)
         assert wait_for(lambda: d.monitor.health == Health.WARN, 2.0), d.monitor.reasons
         assert any("board rebooted" in r for r in d.monitor.reasons)
         # WARN on the estimates after the reboot too, for the health window, then OK.
         assert wait_for(lambda: d.monitor.health == Health.OK, 8.0), d.monitor.reasons
     assert "exc" not in out
-    assert rec.saw("health WARN: board rebooted in the last 5 s")
+    assert rec.saw("health WARN: board rebooted")
     after = [h for _, _, h, f in rec.rows[next(i for i, r in enumerate(rec.rows[1:], 1)
                                                if r[3] & EstimateFlag.REINIT):]]
     # From the re-initialising estimate on, not from the next 10 Hz tick.

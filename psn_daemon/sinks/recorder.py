@@ -263,25 +263,27 @@ class McapRecorder(Sink):
         q = self._q
         while True:
             stopping = self._stop.wait(POLL_S)
-            n = 0
-            while q:
-                item = q.popleft()
-                if self.failed is None:
+            while True:
+                # The flush (and the rotation) is also due while a long backlog drains, so a
+                # file never grows much past rotate_mb however far behind the writer is.
+                if self.failed is None and time.monotonic() >= next_flush:
+                    next_flush = time.monotonic() + flush_s
                     try:
-                        self._write(*item)
-                    except Exception as exc:  # the file is now in an unknown state: stop it
+                        self._w.flush()
+                        if rotate and self._f is not None and self._f.tell() >= rotate:
+                            self._rotate()
+                    except Exception as exc:
                         self._fail(exc)
-                n += 1
-                if n % SLICE == 0:
-                    time.sleep(0)  # let the real-time loop have the GIL
-            if self.failed is None and time.monotonic() >= next_flush:
-                next_flush = time.monotonic() + flush_s
-                try:
-                    self._w.flush()
-                    if rotate and self._f is not None and self._f.tell() >= rotate:
-                        self._rotate()
-                except Exception as exc:
-                    self._fail(exc)
+                if not q:
+                    break
+                for _ in range(min(SLICE, len(q))):
+                    item = q.popleft()
+                    if self.failed is None:
+                        try:
+                            self._write(*item)
+                        except Exception as exc:  # the file is in an unknown state: stop it
+                            self._fail(exc)
+                time.sleep(0)  # let the real-time loop have the GIL
             if stopping and not q:
                 break
         if self.failed is None:
