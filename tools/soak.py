@@ -171,6 +171,31 @@ class Receiver:
         self._stop.set()
 
 
+class StatusPoller:
+    """Asks the status socket twice a second; keeps each change of (health, reasons)."""
+
+    def __init__(self, path: str, period_s: float = 0.5) -> None:
+        self.path = path
+        self.period_s = period_s
+        self.changes: list[tuple[float, str, str]] = []  # (monotonic s, health, reasons)
+        self._stop = threading.Event()
+
+    def run(self) -> None:
+        last: tuple[str, str] | None = None
+        while not self._stop.wait(self.period_s):
+            try:
+                doc = query(self.path, timeout_s=1.0)
+            except (OSError, ValueError):
+                continue
+            cur = (str(doc.get("health")), "; ".join(doc.get("reasons") or []))
+            if cur != last:
+                self.changes.append((time.monotonic(), *cur))
+                last = cur
+
+    def stop(self) -> None:
+        self._stop.set()
+
+
 # -- /proc ------------------------------------------------------------------------------------
 
 
@@ -194,6 +219,7 @@ class FaultResult:
     left_ok: bool               # health left OK at all
     lost_in_window: int
     window_s: float
+    reasons: str = ""           # what the status socket gave as reasons while not OK
 
 
 @dataclass
@@ -215,7 +241,8 @@ class Report:
 
 
 def analyse(rx: Receiver, faults: list[Fault], samples: list[dict[str, Any]], warmup_s: float,
-            exit_code: int | None, end_mono: float) -> Report:
+            exit_code: int | None, end_mono: float,
+            status_changes: list[tuple[float, str, str]] | None = None) -> Report:
     t0 = rx.t_first or 0.0
     changes = rx.health_changes
     results: list[FaultResult] = []
@@ -238,7 +265,10 @@ def analyse(rx: Receiver, faults: list[Fault], samples: list[dict[str, Any]], wa
         end = max(start + NOMINAL_S[f.kind], start + (recovered or 0.0)) + GRACE_S
         windows.append((start - 0.05, end))
         lost = sum(n for t, n in rx.sample_gaps if start - 0.05 <= t < end)
-        results.append(FaultResult(f, start, recovered, left_ok, lost, end - start))
+        why = dict.fromkeys(f"{h}: {r}" for t, h, r in status_changes or ()
+                            if start <= t < nxt and h != "OK")
+        results.append(FaultResult(f, start, recovered, left_ok, lost, end - start,
+                                   " | ".join(why)))
 
     def outside(t: float) -> bool:
         return not any(a <= t < b for a, b in windows)
@@ -291,6 +321,9 @@ def run_soak(minutes: float, fault_every_s: float, sample_every_s: float, warmup
     rx = Receiver(client)
     th = threading.Thread(target=rx.run, name="soak-receiver", daemon=True)
     th.start()
+    poller = StatusPoller(status)
+    pth = threading.Thread(target=poller.run, name="soak-status", daemon=True)
+    pth.start()
     samples: list[dict[str, Any]] = []
     exit_code: int | None = None
     # On a terminal (and without --verbose's lines): seconds soaked, rate and time left.
@@ -342,21 +375,28 @@ def run_soak(minutes: float, fault_every_s: float, sample_every_s: float, warmup
             proc.wait()
         time.sleep(0.3)
         rx.stop()
+        poller.stop()
         th.join(2.0)
+        pth.join(2.0)
         client.close()
         log.close()
-    return analyse(rx, faults, samples, warmup_s, exit_code, end_mono)
+    return analyse(rx, faults, samples, warmup_s, exit_code, end_mono, poller.changes)
 
 
 # -- output -----------------------------------------------------------------------------------
 
 
-def _table(header: list[str], rows: list[list[str]]) -> str:
+def _table(header: list[str], rows: list[list[str]], left_last: bool = False) -> str:
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h)
               for i, h in enumerate(header)]
-    line = "  ".join(h.rjust(w) for h, w in zip(header, widths, strict=True))
-    return "\n".join([line] + ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True))
-                               for r in rows])
+
+    def line(cells: list[str]) -> str:
+        out = [c.rjust(w) for c, w in zip(cells, widths, strict=True)]
+        if left_last:
+            out[-1] = cells[-1]
+        return "  ".join(out)
+
+    return "\n".join([line(header)] + [line(r) for r in rows])
 
 
 SAMPLE_HEADER = ["t (min)", "RSS (MB)", "dRSS", "fds", "threads", "health", "estimates",
@@ -376,18 +416,20 @@ def format_sample(s: dict[str, Any]) -> str:
 
 
 FAULT_HEADER = ["#", "fault", "at (s)", "left OK", "OK again after (s)", "lost in window",
-                "window (s)"]
+                "window (s)", "status while not OK"]
 
 
 def fault_rows(faults: list[FaultResult]) -> list[list[str]]:
     return [[str(i + 1), r.fault.kind, f"{r.fault.at_s:g}", "yes" if r.left_ok else "no",
              "never" if r.recovered_s is None else f"{r.recovered_s:.2f}",
-             str(r.lost_in_window), f"{r.window_s:.1f}"] for i, r in enumerate(faults)]
+             str(r.lost_in_window), f"{r.window_s:.1f}",
+             (r.reasons[:77] + "...") if len(r.reasons) > 80 else r.reasons or "-"]
+            for i, r in enumerate(faults)]
 
 
 def render(rep: Report) -> str:
     out = ["Process samples (the daemon):", _table(SAMPLE_HEADER, sample_rows(rep.samples)), "",
-           "Faults:", _table(FAULT_HEADER, fault_rows(rep.faults)), "",
+           "Faults:", _table(FAULT_HEADER, fault_rows(rep.faults), left_last=True), "",
            f"datagrams received: {rep.received}; estimates lost outside fault windows: "
            f"{rep.lost_outside}" + (f" at {', '.join(f'{t:.1f}' for t in rep.lost_outside_at[:10])} s"
                                     if rep.lost_outside_at else ""), ""]
@@ -401,7 +443,7 @@ def render_markdown(rep: Report) -> str:
     from psn_daemon.report_markdown import table
 
     lines = [table(SAMPLE_HEADER, sample_rows(rep.samples), "r" * len(SAMPLE_HEADER)), "",
-             table(FAULT_HEADER, fault_rows(rep.faults), "rlrlrrr"), "",
+             table(FAULT_HEADER, fault_rows(rep.faults), "rlrlrrrl"), "",
              f"Datagrams received: {rep.received}; estimates lost outside fault windows: "
              f"{rep.lost_outside}.", ""]
     lines += [f"- {'PASS' if ok else 'FAIL'} {name}: {detail}" for name, ok, detail in rep.checks]
@@ -444,7 +486,8 @@ def main(argv: list[str] | None = None) -> int:
             "samples": rep.samples, "checks": rep.checks, "received": rep.received,
             "lost_outside": rep.lost_outside,
             "faults": [{"kind": r.fault.kind, "at_s": r.fault.at_s, "recovered_s": r.recovered_s,
-                        "left_ok": r.left_ok, "lost_in_window": r.lost_in_window}
+                        "left_ok": r.left_ok, "lost_in_window": r.lost_in_window,
+                        "status_while_not_ok": r.reasons}
                        for r in rep.faults]}, indent=1))
     if a.markdown is not None:
         from psn_daemon.report_markdown import write_benchmark
