@@ -49,8 +49,9 @@ class SeqTracker:
 
     A step of ``d`` (mod 2**32) from the last accepted seq: ``d == 1`` is the next frame;
     ``2 <= d <= FORWARD_WINDOW`` a gap of ``d - 1`` lost frames. ``seq == 0`` otherwise is the
-    sender restarting (§3: a board that is reset restarts its seq at 0), as is a frame the caller
-    marks with ``restarted`` (a STATUS whose uptime went back). Anything else is not taken: a
+    sender restarting (§3: a board that is reset restarts its seq at 0), as is a frame out of
+    turn that the caller marks ``restarted`` (a STATUS whose uptime went back). Anything else
+    is not taken: a
     seq seen among the last ``RECENT`` accepted frames with the same bytes is a duplicate, the
     rest (an older frame replayed, or a jump beyond the window) is out of order. Neither moves
     the tracker, so the next in-order frame is no gap.
@@ -96,7 +97,7 @@ class SeqTracker:
         ev = SeqEvent.NEXT
         if last is not None:
             d = (seq - last) & _MASK
-            if restarted:
+            if restarted and d != 1:     # (in turn, the count itself says it did not restart)
                 ev = SeqEvent.RESET
                 self.resets += 1
                 self._run_len = 0

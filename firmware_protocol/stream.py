@@ -257,6 +257,8 @@ class StreamDecoder:
             if ev >= SeqEvent.DUPLICATE:
                 log.debug("dropped %s frame seq %d (%s)", type(msg).__name__, fr.seq, ev.name)
                 return
+            if ev >= SeqEvent.RESET:
+                self._uptime = None     # a new count: the old uptime says nothing about it
             fr = Frame(fr.seq, msg, ev)
         if uptime is not None:
             self._uptime = uptime
