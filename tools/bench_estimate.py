@@ -28,6 +28,7 @@ import json
 import math
 import os
 import re
+import resource
 import statistics
 import subprocess
 import sys
@@ -160,14 +161,17 @@ def psn_command() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "psn_daemon.cli.main"]
 
 
-def timed(cmd: list[str]) -> float:
-    """Run ``cmd`` to completion; its wall time (s). Exits on failure."""
+def timed(cmd: list[str]) -> tuple[float, float]:
+    """Run ``cmd`` to completion: its wall time and the CPU time (user + system) of it and
+    every process it waited for (s). Exits on failure."""
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True)
     dt = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({p.returncode}):\n{p.stderr}")
-    return dt
+    return dt, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
 def agreement(a: Path, b: Path) -> float:
@@ -206,29 +210,35 @@ def main(argv: list[str] | None = None) -> int:
             timed(cmd)
         diff_mm = agreement(d / "psn.csv", d / "peer.csv")
         times: dict[str, list[float]] = {n: [] for n in names}
+        cpu: dict[str, list[float]] = {n: [] for n in names}
         with progress(a.repeats, desc="bench_estimate", unit="round") as bar:
             for k in range(a.repeats):
                 for n in names if k % 2 == 0 else names[::-1]:
-                    times[n].append(timed(cmds[n]))
+                    wall, used = timed(cmds[n])
+                    times[n].append(wall)
+                    cpu[n].append(used)
                 bar.update(1)
     psn, ref = names
     ratios = [p / s for p, s in zip(times[ref], times[psn], strict=True)]
     ratio = statistics.median(ratios)
+    cpu_ratio = statistics.median(cpu[ref]) / statistics.median(cpu[psn])
     rows: list[tuple[object, ...]] = []
     for n in names:
         med = statistics.median(times[n])
         rows.append((f"`{n}`", f"{med:.2f}", f"{min(times[n]):.2f}-{max(times[n]):.2f}",
-                     f"{med / a.rows * 1e6:.1f}",
-                     f"{statistics.median(times[ref]) / med:.2f}x"))
+                     f"{med / a.rows * 1e6:.1f}", f"{statistics.median(times[ref]) / med:.2f}x",
+                     f"{statistics.median(cpu[n]):.2f}"))
     verdict = "met" if ratio >= TARGET else "NOT met"
-    summary = (f"peer/psn per round: median {ratio:.2f}x (range {min(ratios):.2f}x-"
-               f"{max(ratios):.2f}x over {a.repeats} rounds); target >= {TARGET:g}x: {verdict}")
+    summary = (f"peer/psn wall time per round: median {ratio:.2f}x (range {min(ratios):.2f}x-"
+               f"{max(ratios):.2f}x over {a.repeats} rounds); target >= {TARGET:g}x: {verdict}; "
+               f"CPU time (psn's includes its formatting child): {cpu_ratio:.2f}x")
     agree = (f"the two outputs agree to {diff_mm:.3g} mm in q1 and q2 over the second half "
              "of the rows")
-    header = ("process", "median s", "range s", "µs per row", "peer/this")
-    print(f"{header[0]:<24} {header[1]:>9} {header[2]:>12} {header[3]:>11} {header[4]:>10}")
+    header = ("process", "median s", "range s", "µs per row", "peer/this", "CPU s")
+    print(f"{header[0]:<24} {header[1]:>9} {header[2]:>12} {header[3]:>11} {header[4]:>10} "
+          f"{header[5]:>6}")
     for r in rows:
-        print(f"{str(r[0]).strip('`'):<24} {r[1]:>9} {r[2]:>12} {r[3]:>11} {r[4]:>10}")
+        print(f"{str(r[0]).strip('`'):<24} {r[1]:>9} {r[2]:>12} {r[3]:>11} {r[4]:>10} {r[5]:>6}")
     print(summary)
     print(agree)
     print(f"load average at end {os.getloadavg()[0]:.2f}")
@@ -238,8 +248,9 @@ def main(argv: list[str] | None = None) -> int:
             "Sec. 4.3 sinusoid, jittered 1 kHz): start-up, reading, the filter and writing. "
             f"Wall times over {a.repeats} interleaved rounds after one untimed run each; "
             "peer/this is the ratio of the medians, the summary the median of the per-round "
-            f"ratios. Target: >= {TARGET:g}x.", "",
-            table(header, rows, align="lrrrr"), "", f"- {summary}.", f"- {agree}."])
+            "ratios; CPU s is user + system time, a formatting child's included (it runs "
+            f"beside the filter when a second core is free). Target: >= {TARGET:g}x.", "",
+            table(header, rows, align="lrrrrr"), "", f"- {summary}.", f"- {agree}."])
         path = write_benchmark("bench_estimate", "Offline estimation: psn-daemon estimate "
                                "against filterpy", body, a.markdown)
         print(f"wrote {path}")
