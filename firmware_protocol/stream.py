@@ -207,6 +207,10 @@ class StreamDecoder:
         n0 = len(out)
         try:
             for i, part in enumerate(parts):
+                if not part:                      # idle filler between delimiters
+                    if pieces is not None:
+                        pieces.append((b"\x00", []))
+                    continue
                 frames: list[Frame] = out if pieces is None else []
                 seg = part
                 if len(seg) > MAX_ENCODED:
@@ -219,8 +223,7 @@ class StreamDecoder:
                 if pieces is not None:
                     pieces.append((part + b"\x00", frames))
                 if len(seg) < _MIN_WIRE:
-                    if seg:
-                        self._short(seg)
+                    self._short(seg)
                     continue
                 res = decode_segment(seg)
                 if type(res) is Frame:
