@@ -355,11 +355,23 @@ def test_a_bad_row_after_many_blocks_writes_nothing_and_stops_the_formatting_chi
     assert sorted(p.name for p in tmp_path.iterdir()) == ["est.csv", "signals.csv"]
 
 
-def test_a_failing_formatting_child_is_an_oserror(tmp_path: Path) -> None:
-    w = ChildRowWriter(str(tmp_path / "no" / "such" / "dir.csv"), len(ESTIMATE_COLUMNS))
+def test_a_failing_formatting_child_is_an_oserror_and_leaves_no_output(tmp_path: Path,
+                                                                       monkeypatch) -> None:
+    bad = str(tmp_path / "no" / "such" / "dir.csv")
+    w = ChildRowWriter(bad, len(ESTIMATE_COLUMNS))
     w.put([0.0] * len(ESTIMATE_COLUMNS))
     with pytest.raises(OSError, match="CSV writer process failed: No such file or directory"):
         w.close()
+    # In a run: the child fails at its first write; the run stops with its message.
+    inp, out = tmp_path / "signals.csv", tmp_path / "est.csv"
+    _write_signals(inp, 2000)
+    out.write_text("previous results\n")
+    monkeypatch.setattr(signals_csv, "BLOCK_BYTES", 4096)
+    monkeypatch.setattr(signals_csv, "ChildRowWriter", lambda _path, n: ChildRowWriter(bad, n))
+    with pytest.raises(OSError, match="No such file or directory"):
+        estimate_csv(CFG, inp, out, child=True)
+    assert out.read_text() == "previous results\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["est.csv", "signals.csv"]
 
 
 def test_progress_counts_the_whole_input(tmp_path: Path, monkeypatch) -> None:

@@ -58,13 +58,19 @@ class ChildRowWriter:
                                       stdin=subprocess.PIPE, stderr=subprocess.PIPE)
         self._queue: queue.Queue[array[float] | None] = queue.Queue(maxsize=2)
         self._broken = False
+        self._err = b""
         self._pump = threading.Thread(target=self._run, name="rows-writer", daemon=True)
         self._pump.start()
 
     def put(self, flat: Sequence[float]) -> None:
-        """Queue rows (``ncol`` values each, row after row) to be formatted and appended."""
+        """Queue rows (``ncol`` values each, row after row) to be formatted and appended.
+
+        :raises OSError: as :meth:`close`, once the child has failed.
+        """
         if len(flat) % self.ncol:
             raise ValueError(f"{len(flat)} values are not rows of {self.ncol}")
+        if self._broken:
+            self.close()                  # raises with the child's message
         if flat:
             self._queue.put(array("d", flat))
 
@@ -91,19 +97,23 @@ class ChildRowWriter:
 
         :raises OSError: with the child's message when it could not write them.
         """
-        self._queue.put(None)
-        self._pump.join()
-        _, err = self._proc.communicate()
+        self._finish()
         if self._proc.returncode != 0:
-            msg = err.decode("utf-8", "replace").strip() or f"exit status {self._proc.returncode}"
+            msg = self._err.decode("utf-8", "replace").strip() or \
+                f"exit status {self._proc.returncode}"
             raise OSError(f"the CSV writer process failed: {msg}")
 
     def abort(self) -> None:
         """Stop the child now (its output is to be discarded)."""
         self._proc.kill()
-        self._queue.put(None)
-        self._pump.join()
-        self._proc.communicate()
+        self._finish()
+
+    def _finish(self) -> None:
+        if self._pump.is_alive():
+            self._queue.put(None)
+            self._pump.join()
+        if self._proc.returncode is None:
+            self._err = self._proc.communicate()[1]
 
 
 def _read_exact(f: BinaryIO, n: int) -> bytes | None:
