@@ -110,6 +110,10 @@ def check_spec(node: Node) -> None:
                          "upgrade psn")
 
 
+#: the longest scenario, s: a day, so that a soak of several hours fits in one scenario
+MAX_DURATION_S = 86_400.0
+
+
 def parse_scenario(raw: Any, *, source: str, base_dir: Path) -> Scenario:
     root = Node(raw, source)
     f = root.mapping(required=("spec", "name", "duration_s", "trajectory"),
@@ -118,8 +122,8 @@ def parse_scenario(raw: Any, *, source: str, base_dir: Path) -> Scenario:
     name = f.get("name").as_str()
     description = str(f.get("description").value) if f.opt("description") is not None else ""
     duration = f.get("duration_s").as_float(lo=0.0, lo_open=True, unit="s")
-    if duration > 3600.0:
-        raise f.get("duration_s").error(f"expected at most 3600 s, got {duration}")
+    if duration > MAX_DURATION_S:
+        raise f.get("duration_s").error(f"expected at most {MAX_DURATION_S:g} s, got {duration}")
     seed = f.get("seed").as_int(lo=0) if "seed" in f else 0
     cfg_rel = f.get("config").as_str() if "config" in f else DEFAULT_CONFIG
     cfg_path = Path(cfg_rel)
