@@ -43,9 +43,9 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
     """Run the EKF over every row of ``input_path``; write one estimate per row.
 
     On a terminal a progress bar counts the input's bytes (``quiet``: as
-    :func:`psn_daemon.progress.progress`). An input of more than one block, on a machine with
-    a second core for this process, has its estimates formatted by a second process while the
-    filter runs (``child``: force that on or off).
+    :func:`psn_daemon.progress.progress`). An input of more than one block, when the load
+    average leaves room for this process and another, has its estimates formatted by a second
+    process while the filter runs (``child``: force that on or off).
 
     :raises InputError: for a malformed input (nothing is written to ``output_path`` then).
     :raises OSError: when the output cannot be written.
@@ -58,7 +58,8 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
     except OSError:
         size = None                       # the reader reports it
     if child is None:
-        child = size is not None and size > BLOCK_BYTES and _usable_cpus() > 1
+        # The filter takes one core; the child needs most of another.
+        child = size is not None and size > BLOCK_BYTES and _idle_cpus() >= 1.5
     bar = progress(size, desc="estimate", unit="B", unit_scale=True, quiet=quiet)
     with EstimateWriter(output_path, child=child) as w, bar:
         done = 0
@@ -79,8 +80,16 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
                            no_update_rows=no_update)
 
 
-def _usable_cpus() -> int:
+def _idle_cpus() -> float:
+    """CPUs this process may use, less the load average of the last minute: whether a core is
+    free for the formatting child (on a busy machine it would only take turns with the filter
+    and cost the pipe on top)."""
     try:
-        return len(os.sched_getaffinity(0))
+        usable = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
-        return os.cpu_count() or 1
+        usable = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        load = 0.0
+    return usable - load
