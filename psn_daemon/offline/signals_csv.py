@@ -11,7 +11,7 @@ file and the line.
 
 Two readers accept the same files, with the same values and the same errors:
 :func:`iter_signals` checks row by row with the :mod:`csv` module; :func:`iter_signal_blocks`
-parses blocks of about a megabyte with :func:`numpy.loadtxt` and hands any block it cannot vouch
+parses blocks of :data:`BLOCK_BYTES` with :func:`numpy.loadtxt` and hands any block it cannot vouch
 for (quotes, lone CR line ends, characters other than digits, signs, ``.``, ``e``, commas and
 blanks, or any error) to the row reader from that block's first line on, so the row reader
 alone decides what is accepted and words every error. Both parse numbers with CPython's
