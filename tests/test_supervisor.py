@@ -103,7 +103,9 @@ def test_an_object_entering_is_acquired_without_x0(q1: float, lam: float) -> Non
     t, Y, X = _sample(w)
     sup = Supervisor(CFG, use_x0=False)
     st, err = _run(sup, t, Y, X)
-    seen = _first(st == TrackState.ACQUIRING)
+    # a white object is seen from far beyond the field (q2 <= 120 mm); time runs from when it
+    # is both seen and in the field
+    seen = max(_first(st == TrackState.ACQUIRING), _first(X[:, 2] <= 120.0))
     locked = _first(st == TrackState.TRACKING, seen)
     assert (locked - seen) / RATE <= 0.3, sup.events
     # once the object has stopped, the lock holds and is accurate
@@ -154,3 +156,48 @@ def test_restart_drops_the_track_with_an_event() -> None:
     assert sup.events[-1].reason == "board reboot detected"
     st, _ = _run(sup, t[500:], Y[500:])
     assert st[-1] == TrackState.TRACKING
+
+
+def test_published_state_says_what_is_known() -> None:
+    w = _world([(0.0, 5.0, 80.0), (1.0, 5.0, 80.0), (1.6, 5.0, 330.0), (2.5, 5.0, 330.0)],
+               lam=1.0, dur=2.5)
+    t, Y, _ = _sample(w)
+    sup = Supervisor(CFG)
+    x, P = sup.published()
+    assert np.isnan(x).all() and np.isnan(P).all()          # nothing seen yet
+    last_track = None
+    frozen = None
+    for k in range(len(t)):
+        st = sup.step(float(t[k]), Y[k])
+        if st == TrackState.TRACKING:
+            last_track = sup.published()
+            frozen = None
+        elif st == TrackState.LOST:
+            x, P = sup.published()
+            assert last_track is not None and np.isfinite(x).all()
+            if frozen is None:      # the lock of the sample that lost it, close to the last one
+                frozen = (x, P)
+                assert np.hypot(x[0] - last_track[0][0], x[2] - last_track[0][2]) < 5.0
+            np.testing.assert_array_equal(x, frozen[0])     # and frozen from then on
+            np.testing.assert_array_equal(P, frozen[1])
+    assert frozen is not None
+    assert sup.state == TrackState.NO_OBJECT
+    assert np.isnan(sup.published()[0]).all()
+
+
+def test_covariance_covers_the_error_while_tracking_a_moving_object() -> None:
+    """Enter, stop, swing sideways, leave: while TRACKING the error lies within 3 sigma of the
+    published P on at least 99 % of samples, per axis."""
+    w = _world([(0.0, 10.0, 300.0), (0.8, 10.0, 300.0), (1.6, 0.0, 90.0), (2.4, 0.0, 90.0),
+                (3.0, -12.0, 75.0), (3.6, 12.0, 75.0), (4.2, 0.0, 90.0), (5.0, 10.0, 300.0),
+                (5.5, 10.0, 300.0)], lam=0.7, dur=5.5)
+    t, Y, X = _sample(w)
+    sup = Supervisor(CFG)
+    inside = []
+    for k in range(len(t)):
+        if sup.step(float(t[k]), Y[k]) == TrackState.TRACKING:
+            x, P = sup.published()
+            inside.append(abs(x[0] - X[k, 0]) <= 3.0 * np.sqrt(P[0, 0])
+                          and abs(x[2] - X[k, 2]) <= 3.0 * np.sqrt(P[2, 2]))
+    assert len(inside) > 2500
+    assert np.mean(inside) >= 0.99

@@ -64,8 +64,8 @@ class Hypothesis:
 class GridSearch:
     """The precomputed grid of :class:`FieldOfView` for one sensor array (see module doc)."""
 
-    def __init__(self, arr: SensorArray, fov: FieldOfView = FieldOfView()) -> None:
-        self.fov = fov
+    def __init__(self, arr: SensorArray, fov: FieldOfView | None = None) -> None:
+        self.fov = fov = fov or FieldOfView()
         q1 = np.arange(fov.q1_range[0], fov.q1_range[1] + 1e-9, fov.step)
         q2 = np.arange(fov.q2_range[0], fov.q2_range[1] + 1e-9, fov.step)
         self.shape = (q1.size, q2.size)

@@ -72,6 +72,8 @@ class SupervisorConfig:
         baseline by this many noise sigmas (sqrt of its R entry).
     :param presence_window: samples averaged for presence (an EWMA of this span).
     :param min_sensors: sensors that must see the object to acquire or keep a track.
+    :param min_used: sensors that must enter the update to take or keep a lock: q1, q2 and
+        lambda are three unknowns, which fewer sensors cannot determine.
     :param confirm: consecutive samples with enough sensors before an acquisition starts.
     :param stuck_after: identical readings in a row that mark a sensor as stuck.
     :param common_mode: at least this many sensors crossing their threshold in one sample, from
@@ -92,6 +94,8 @@ class SupervisorConfig:
     :param lock_nis_dof: a lock also needs the hypothesis's recent NIS per sensor (an EWMA
         over about 10 samples) at or below this: its P is believed only where its
         predictions fit (far away, q2 and lambda trade off and P can be overconfident).
+    :param fade_nis_dof: while tracking, a recent NIS per sensor (EWMA over about 10 samples)
+        above this widens the kinematic part of P by their ratio (at most 4x per sample).
     :param lost_sigma_mm: position sigma above which a track is lost.
     :param nis_window: samples in the windowed NIS.
     :param nis_p: upper tail of the windowed NIS's chi-square band (probability).
@@ -101,24 +105,33 @@ class SupervisorConfig:
         lose a track.
     :param no_object_after_s: silence after which LOST becomes NO_OBJECT.
     :param baseline_tau_s: time constant of the baseline learned in NO_OBJECT.
+    :param model_error_mm: sigma added to each published position component, mm: eq. (1) is a
+        fit with systematic errors (the paper's Fig. 2) that averaging over frames does not
+        remove, so P alone would claim more than the filter knows.
+    :param lag_s: per axis, the published position sigma also holds the estimated speed times
+        this, s: the constant-velocity model of eq. (3) lags an object that brakes or speeds
+        up, and along the range the lag hides in the reflectance (q2 against lambda), where
+        the innovations do not show it.
     :param field_of_view: the region searched when acquiring.
     """
 
     presence_sigma: float = 6.0
     presence_window: int = 4
     min_sensors: int = 2
+    min_used: int = 3
     confirm: int = 3
     stuck_after: int = 50
     common_mode: int = 3
     hypotheses: int = 3
-    dominance: float = 9.0
+    dominance: float = 16.0
     speed_sigma: float = 300.0
     start_sigma_mm: float = 15.0
     acquire_min: int = 10
     acquire_max: int = 250
     track_sigma_mm: float = 2.0
-    track_range_mm: float = 160.0
+    track_range_mm: float = 130.0
     lock_nis_dof: float = 2.0
+    fade_nis_dof: float = 1.3
     lost_sigma_mm: float = 10.0
     nis_window: int = 100
     nis_p: float = 0.999
@@ -126,6 +139,8 @@ class SupervisorConfig:
     lost_after: int = 10
     no_object_after_s: float = 0.3
     baseline_tau_s: float = 1.0
+    model_error_mm: float = 0.5
+    lag_s: float = 0.015
     field_of_view: FieldOfView = field(default_factory=FieldOfView)
 
 
@@ -226,6 +241,7 @@ class Supervisor:
         self._inv_r = [1.0 / v for v in self.r.tolist()]
         self._grid = GridSearch(SensorArray.from_config(cfg), scfg.field_of_view)
         self._use_x0 = use_x0
+        self._floor2 = scfg.model_error_mm * scfg.model_error_mm
         self._alpha = 2.0 / (scfg.presence_window + 1.0)
         self._thr = [scfg.presence_sigma * s for s in self._sigma]
         self._nis_ring = [0.0] * scfg.nis_window
@@ -239,6 +255,8 @@ class Supervisor:
         self.t = _NAN
         self.n_present = 0
         self.reacquisitions = 0
+        #: samples at which a track's covariance was widened (see :meth:`_fade`)
+        self.fades = 0
         #: common-mode steps taken into the baselines (see :meth:`_presence`)
         self.common_mode_steps = 0
         self._samples = 0
@@ -248,6 +266,7 @@ class Supervisor:
         self._last = [_NAN] * m
         self._same = [0] * m
         self.stuck = [False] * m
+        self._blind_name = ""
         self._restart_state()
 
     # -- public ---------------------------------------------------------------------------------
@@ -261,8 +280,30 @@ class Supervisor:
 
     @property
     def track(self) -> _Track | None:
-        """The hypothesis whose state is published (None in NO_OBJECT)."""
-        return self._best
+        """The hypothesis that stepped on the last sample and is published: the best one
+        while ACQUIRING, the track while TRACKING; None in NO_OBJECT and LOST."""
+        st = self.state
+        return self._best if st == TrackState.TRACKING or st == TrackState.ACQUIRING else None
+
+    def published(self) -> tuple[FloatArray, FloatArray]:
+        """The state and covariance to publish for the last sample (new arrays).
+
+        ACQUIRING and TRACKING: the stepped filter's, with the model's error floor
+        (``model_error_mm``) and the lag at the estimated speed (``lag_s``) added to the
+        position variances; LOST: the last lock, as it was;
+        NO_OBJECT: NaN.
+        """
+        tr = self.track
+        if tr is not None:
+            x = tr.out.x.copy()
+            P = tr.out.P.copy()
+            lag = self.scfg.lag_s
+            P[0, 0] += self._floor2 + (lag * x[1]) ** 2
+            P[2, 2] += self._floor2 + (lag * x[3]) ** 2
+            return x, P
+        if self.state == TrackState.LOST and self._lock is not None:
+            return self._lock[0].copy(), self._lock[1].copy()
+        return np.full(5, _NAN), np.full((5, 5), _NAN)
 
     def time_in_state(self) -> float:
         """Seconds since the last transition (board time; NaN before the first sample)."""
@@ -360,6 +401,9 @@ class Supervisor:
         for h in hyps:
             starts.append((np.array([h.q1, 0.0, h.q2, 0.0, h.lam]),
                            np.diag([s2, v2, s2, v2, (0.5 * h.lam) ** 2 + 1e-4])))
+        if self.state == TrackState.ACQUIRING and self._best is not None and _finite(self._best.out):
+            # searching again: the best hypothesis so far goes on as one of the starts
+            starts.append((self._best.out.x.copy(), self._best.out.P.copy()))
         if self._lock is not None:
             x, P = self._lock
             starts.append((x.copy(), P + np.diag([s2, v2, s2, v2, 0.01])))
@@ -368,6 +412,7 @@ class Supervisor:
             starts.append((np.array(f.x0, dtype=float), np.diag(f.p0).astype(float)))
         self._hyps = [_Track(self.cfg, x, P) for x, P in starts]
         self._acq_steps = 0
+        self._acq_present = self.n_present
         self._seen = 0
         self._best = self._hyps[0]
         if self.state == TrackState.LOST:
@@ -382,6 +427,11 @@ class Supervisor:
 
     def _acquiring(self, t: float, y: list[float], n: int) -> None:
         sc = self.scfg
+        if n >= self._acq_present + 2 and self._acq_steps:
+            # Two more sensors see the object than when the search started (an occlusion
+            # ended): search again with what they add.
+            self._start_acquisition(t, y)
+            return
         if n < sc.min_sensors:
             self._gone += 1
             if self._gone >= sc.lost_after:
@@ -416,6 +466,7 @@ class Supervisor:
             return
         lead = kept[1].score - best.score if len(kept) > 1 else math.inf
         if (lead >= sc.dominance and best.position_sigma() <= sc.track_sigma_mm
+                and best.out.n_used >= sc.min_used
                 and best.nis_dof <= sc.lock_nis_dof and best.out.x[2] <= sc.track_range_mm):
             self._hyps = [best]
             self._reset_nis()
@@ -446,7 +497,7 @@ class Supervisor:
         o = tr.ekf.step_into(t, y, tr.out)
         if not _finite(o):
             self.diverged += 1
-            self._lose(t, "filter diverged (non-finite state)", keep_lock=True)
+            self._lose(t, "filter diverged (non-finite state)")
             return
         if n < sc.min_sensors:
             self._gone += 1
@@ -455,13 +506,28 @@ class Supervisor:
                 return
         else:
             self._gone = 0
-        if o.n_used == 0:
+        if n < self.m and self._contradicted(tr):
+            self._blind += 1
+            if self._blind >= sc.lost_after:
+                self._lose(t, f"sensor {self._blind_name} sees nothing where the track should be "
+                              f"(an occlusion, or the track is wrong)")
+                return
+        else:
+            self._blind = 0
+        if o.n_used < sc.min_used:
             self._no_update += 1
             if self._no_update >= sc.lost_after:
-                self._lose(t, f"no sensor in the model's domain for {sc.lost_after} samples")
+                self._lose(t, f"fewer than {sc.min_used} sensors in the update for "
+                              f"{sc.lost_after} samples")
                 return
         else:
             self._no_update = 0
+        if o.n_used:
+            r = o.nis / o.n_used
+            e = tr.nis_dof
+            tr.nis_dof = e = r if e != e else e + 0.2 * (r - e)
+            if e > sc.fade_nis_dof:
+                self._fade(tr, min(e / sc.fade_nis_dof, 4.0))
         i = self._nis_i
         self._nis_sum += (o.nis if o.n_used else 0.0) - self._nis_ring[i]
         self._dof_sum += o.n_used - self._dof_ring[i]
@@ -487,10 +553,36 @@ class Supervisor:
         if sig > sc.lost_sigma_mm:
             self._lose(t, f"position sigma {sig:.1f} mm above {sc.lost_sigma_mm:g} mm")
 
-    def _lose(self, t: float, reason: str, *, keep_lock: bool = True) -> None:
+    def _contradicted(self, tr: _Track) -> bool:
+        """Whether a sensor that sees nothing is predicted, at the track's prior, a signal of
+        at least twice its presence threshold: the track and that sensor disagree."""
+        h_pred, _, _ = tr.ekf.detail_lists()
+        avg, base, thr = self._avg, self.baseline, self._thr
+        for i in range(self.m):
+            if (not self.stuck[i] and avg[i] - base[i] <= thr[i]
+                    and h_pred[i] > 2.0 * thr[i]):
+                self._blind_name = self.cfg.sensors[i].name
+                return True
+        return False
+
+    def _fade(self, tr: _Track, factor: float) -> None:
+        """Scale the track's kinematic covariance by ``factor`` (fading memory): a manoeuvre the
+        constant-velocity model of eq. (3) does not follow shows as innovations larger than S
+        says; widening P lets the update follow it and keeps P honest meanwhile."""
+        P = tr.out.P.copy()
+        P[:4, :] *= math.sqrt(factor)
+        P[:, :4] *= math.sqrt(factor)
+        t = tr.ekf.t
+        tr.ekf.reset(x0=tr.out.x, P0=P)
+        tr.ekf.t = t
+        tr.out.P[:] = P
+        self.fades += 1
+
+    def _lose(self, t: float, reason: str) -> None:
+        """TRACKING to LOST, keeping the last finite lock for publication and re-acquisition."""
         tr = self._best
-        if tr is not None and keep_lock and _finite(tr.out):
-            self._lock = (tr.out.x.copy(), tr.out.P.copy())
+        if tr is not None and _finite(tr.out):
+            self._lock = self.published()
         self._hyps = []
         self._seen = 0
         self._go(t, TrackState.LOST, reason)
@@ -510,6 +602,7 @@ class Supervisor:
         self._gone = 0
         self._no_update = 0
         self._acq_steps = 0
+        self._acq_present = 0
         self._beta = 1.0 / max(self.scfg.baseline_tau_s * self.cfg.filter.rate_hz, 1.0)
         self._reset_nis()
 
@@ -523,6 +616,7 @@ class Supervisor:
         self._nis_over = 0
         self._gone = 0
         self._no_update = 0
+        self._blind = 0
 
 
 def _finite(o: StepOut) -> bool:
