@@ -1,7 +1,8 @@
 """Wire bytes to estimates, with no I/O: the one path shared by the live loop and replay.
 
 ``Pipeline(cfg).feed(chunk, t_host_ns)`` has the stream decoder split the bytes into delimited
-wire segments (once: :meth:`firmware_protocol.StreamDecoder.segments`) and decode each, and for every SAMPLES frame converts counts to mV (:mod:`psn_daemon.daemon.convert`), steps
+wire segments (once: :meth:`firmware_protocol.StreamDecoder.segments`) and decode each, and for
+every SAMPLES frame converts counts to mV (:mod:`psn_daemon.daemon.convert`), steps
 the EKF with tau taken from the **board's** timestamps and hands an
 :class:`~psn_daemon.messages.Estimate` to the sinks. Host receive times are carried along for
 latency measurement only; they never reach the filter (USB serial delivers in bursts), so a
@@ -31,8 +32,9 @@ Time and re-initialisation rules (board clock ``t_us`` is u32 µs, frame ``seq``
   ``reacquire_after`` consecutive estimates again.
 
 Sinks receive ``on_raw`` for every delimited wire segment (good or not, and the dropped head of
-an overlong run without a delimiter, so a recording keeps everything that arrived), ``on_estimate`` per SAMPLES frame, ``on_truth`` per SIM_TRUTH and
-``on_event`` for state changes.
+an overlong run without a delimiter, so a recording keeps everything that arrived),
+``on_estimate`` per SAMPLES frame, ``on_truth`` per SIM_TRUTH and ``on_event`` for state
+changes.
 """
 
 from __future__ import annotations
