@@ -117,11 +117,19 @@ def test_analyse_passes_a_clean_run_and_fails_each_missed_target() -> None:
 
 # -- two minutes of the real thing ----------------------------------------------------------------
 
+def realtime_permitted() -> bool:
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0
+
+
 @pytest.mark.slow
 def test_two_minute_soak_meets_every_target(tmp_path: Path) -> None:
+    """As the systemd unit runs it (SCHED_FIFO) where allowed: the soak is about leaks and
+    recovery, not about how the loop fares against other jobs on a busy test machine."""
     out = tmp_path / "soak.json"
+    rt = ["--realtime"] if realtime_permitted() else []
     proc = subprocess.run([sys.executable, str(SOAK), "--minutes", "2", "--fault-every-s", "20",
-                           "--warmup-minutes", "0.5", "--json", str(out)],
+                           "--warmup-minutes", "0.5", "--json", str(out), *rt],
                           capture_output=True, text=True, timeout=240, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     rep = json.loads(out.read_text())

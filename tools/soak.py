@@ -19,15 +19,22 @@ streaming in real time), with the UDP controller stream as the only sink, and:
 - checks each fault recovers to health OK before the next one (the health each datagram
   carries; more than :data:`SILENT_S` without a datagram counts as not OK).
 
-A fault's window runs from the fault to the later of its nominal end plus
-:data:`GRACE_S` and the first OK datagram after it plus :data:`GRACE_S`; losses outside every
-window fail the run.
+A fault's window runs from the fault to its nominal end plus :data:`SETTLE_S`, or to the end
+of an outage (no datagrams) that began inside that span plus :data:`GRACE_S` if later; losses
+outside every window fail the run, even while health still reports the fault (its WARN rules
+look back over seconds).
 
 Targets (exit code 1 if one is missed, 2 if the daemon could not be run):
 RSS grows at most 5 MB after the warm-up (default 5 minutes); open fds and threads are the
 same at every sample after the warm-up; 0 estimates lost outside the fault windows; every fault
 recovers to OK; the daemon exits 0 on SIGTERM at the end.
 ``--markdown [PATH]`` writes the tables into their section of ``docs/benchmarks.md``.
+
+``--realtime`` runs the daemon, its board and the receiver at ``SCHED_FIFO`` priority 20, as
+the shipped systemd unit runs the daemon (it needs root or CAP_SYS_NICE). Without it, on a
+machine busy with other work, the daemon can fall behind the board (the board's transmit buffer
+overflows): the soak counts those losses too, as it should, but they say more about the
+neighbours than about leaks or recovery.
 """
 
 from __future__ import annotations
@@ -57,7 +64,10 @@ from psn_daemon.progress import progress, set_quiet  # noqa: E402
 KINDS = ("corrupt", "stall", "disconnect", "reboot", "garbage")
 #: how long each fault lasts on the line, s (its nominal window before recovery)
 NOMINAL_S = {"corrupt": 2.0, "stall": 0.5, "disconnect": 1.0, "reboot": 0.0, "garbage": 0.0}
-#: added to a fault's window after its nominal end and after its recovery to OK, s
+#: a fault's window: its nominal length plus this long for the daemon to handle it (reconnect
+#: backoff, re-handshake, the first estimate), s
+SETTLE_S = 3.0
+#: added to the end of an outage (no datagrams) that began inside a fault's window, s
 GRACE_S = 1.0
 RATE_HZ = 1000
 #: no datagram for this long counts as a health change at the client (to SILENT), s
@@ -262,7 +272,11 @@ def analyse(rx: Receiver, faults: list[Fault], samples: list[dict[str, Any]], wa
                     recovered = None
                 elif recovered is None:
                     recovered = t - start
-        end = max(start + NOMINAL_S[f.kind], start + (recovered or 0.0)) + GRACE_S
+        end = start + NOMINAL_S[f.kind] + SETTLE_S
+        silent = [t for t, hh in changes if start <= t < end and hh == "SILENT"]
+        if silent:  # the outage lasts until the next datagram, whenever that is
+            back = next((t for t, hh in changes if t > silent[-1] and hh != "SILENT"), nxt)
+            end = max(end, back + GRACE_S)
         windows.append((start - 0.05, end))
         lost = sum(n for t, n in rx.sample_gaps if start - 0.05 <= t < end)
         why = dict.fromkeys(f"{h}: {r}" for t, h, r in status_changes or ()
@@ -303,9 +317,23 @@ def analyse(rx: Receiver, faults: list[Fault], samples: list[dict[str, Any]], wa
                   exit_code, warmup_s, rx.v1, checks)
 
 
+def set_realtime(priority: int = 20) -> None:
+    """SCHED_FIFO for this thread and so for the threads and processes it starts from now on.
+
+    :raises OSError: not permitted (needs root or CAP_SYS_NICE, and an RT budget in its cgroup).
+    """
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+
+
 def run_soak(minutes: float, fault_every_s: float, sample_every_s: float, warmup_s: float,
-             verbose: bool = False) -> Report:
+             verbose: bool = False, realtime: bool = False) -> Report:
     total_s = minutes * 60.0
+    if realtime:
+        try:
+            set_realtime()
+        except OSError as exc:
+            raise RuntimeError(f"--realtime: SCHED_FIFO is not permitted here ({exc.strerror}); "
+                               "run as root, or without --realtime") from exc
     faults = schedule(total_s, fault_every_s)
     tmp = Path(tempfile.mkdtemp(prefix="psn-soak-"))
     client = EstimateClient(port=0)
@@ -464,6 +492,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write the report as JSON here")
     ap.add_argument("--markdown", nargs="?", const="", default=None, metavar="PATH",
                     help="write the tables into their section of docs/benchmarks.md (or PATH)")
+    ap.add_argument("--realtime", action="store_true",
+                    help="run the daemon (and board, receiver) at SCHED_FIFO 20, as the systemd "
+                         "unit does; needs root or CAP_SYS_NICE")
     ap.add_argument("-v", "--verbose", action="store_true", help="print each sample as taken")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar on a terminal")
     a = ap.parse_args(argv)
@@ -474,9 +505,11 @@ def main(argv: list[str] | None = None) -> int:
     if a.minutes * 60.0 < every:
         ap.error("--minutes must cover at least one --fault-every-s")
     print(f"soak: {a.minutes:g} min at {RATE_HZ} Hz, a fault every {every:g} s "
-          f"({', '.join(KINDS)}), samples every {sample_every:g} s", flush=True)
+          f"({', '.join(KINDS)}), samples every {sample_every:g} s"
+          + (", SCHED_FIFO 20" if a.realtime else ""), flush=True)
     try:
-        rep = run_soak(a.minutes, every, sample_every, warmup_s, verbose=a.verbose)
+        rep = run_soak(a.minutes, every, sample_every, warmup_s, verbose=a.verbose,
+                       realtime=a.realtime)
     except (RuntimeError, OSError, subprocess.TimeoutExpired) as exc:
         print(f"soak: could not run the daemon: {exc}", file=sys.stderr)
         return 2
@@ -492,7 +525,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.markdown is not None:
         from psn_daemon.report_markdown import write_benchmark
 
-        title = f"Soak: {a.minutes:g} min at {RATE_HZ} Hz, a fault every {every:g} s"
+        title = (f"Soak: {a.minutes:g} min at {RATE_HZ} Hz, a fault every {every:g} s"
+                 + (", SCHED_FIFO" if a.realtime else ""))
         path = write_benchmark("soak", title, render_markdown(rep), a.markdown or None)
         print(f"soak: wrote {path}")
     return 0 if rep.ok else 1
