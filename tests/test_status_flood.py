@@ -56,6 +56,8 @@ def test_100_clients_that_never_read_do_not_stall_the_daemon(tmp_path: Path) -> 
                         s.send(b"status\n")  # ask, never read; the rest never even ask
                 except (BlockingIOError, ConnectionRefusedError):
                     pass  # the backlog is full: that is the kernel saying no, not the daemon
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # beyond the server's client limit: answered busy and closed
                 stuck.append(s)
             time.sleep(1.0)
         elapsed = time.monotonic() - t0

@@ -3,6 +3,7 @@ replace, and its answers to malformed, oversized, incomplete and unread requests
 
 from __future__ import annotations
 
+import contextlib
 import grp
 import json
 import os
@@ -233,7 +234,9 @@ def test_100_clients_that_never_read_cannot_hold_the_server(tmp_path: Path) -> N
             s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
             s.connect(srv.path)
-            s.sendall(b"status\n")
+            # beyond MAX_CLIENTS a client may be answered busy and closed before it asks
+            with contextlib.suppress(BrokenPipeError, ConnectionResetError):
+                s.sendall(b"status\n")
             stuck.append(s)
         time.sleep(0.3)
         # the server is not blocked on any of them: a newcomer is answered at once (busy,
