@@ -17,7 +17,9 @@ from test_sim_board import SCEN, Host, make_scenario
 import firmware_protocol as fp
 from psn_daemon.errors import ConfigError
 from psn_daemon.sim.board import SimBoard
+from psn_daemon.sim.electronics import ElectronicsConfig, counts_to_mv
 from psn_daemon.sim.faults import FaultsConfig
+from psn_daemon.sim.world import World
 
 
 def _wait_idle(host: Host, timeout_s: float = 20.0) -> None:
@@ -196,7 +198,116 @@ def test_reboot_with_resume_keeps_streaming() -> None:
      r"faults\.drop\.types\[0\]: expected one of"),
     ("faults: {drop: {frame_rate: 0.1, from_s: 2, until_s: 1}}\n", r"until_s > from_s"),
     ("faults: {reboot: []}\n", r"did you mean 'reboots'"),
+    ("faults: {stuck: [{at_s: 1.0}]}\n", r"faults\.stuck\[0\]\.channel: missing required key"),
+    ("faults: {stuck: [{channel: 16, at_s: 1.0}]}\n",
+     r"faults\.stuck\[0\]\.channel: expected an integer <= 15"),
+    ("faults: {stuck: [{channel: 1, at_s: 2.0, until_s: 1.0}]}\n", r"until_s > at_s"),
+    ("faults: {stuck: [{channel: 1, at_s: 1.0, value: 3}]}\n",
+     r"faults\.stuck\[0\]\.value: unknown key.*use value_mv"),
+    ("faults: {ambient_steps: [{at_s: 1.0, ambient: 300}]}\n", r"ambient_steps\[0\]"),
+    ("faults: {ambient_steps: [{at_s: 1.0, ambient_mv: -3}]}\n", r"ambient_mv: expected a value >= 0"),
+    ("faults: {ambient_steps: [{at_s: 1.0, ambient_mv: 3, channels: [1, 1]}]}\n", r"distinct"),
+    ("faults: {occlusions: [{channels: [0], from_s: 1.0}]}\n", r"until_s: missing required key"),
 ])
 def test_fault_section_errors_name_the_key(yaml_text: str, fragment: str) -> None:
     with pytest.raises(ConfigError, match=fragment):
         make_scenario(extra=yaml_text)
+
+
+def test_fault_channels_beyond_the_board_are_refused() -> None:
+    sc = make_scenario(extra="faults: {occlusions: [{channels: [0, 4], from_s: 1, until_s: 2}]}\n")
+    with pytest.raises(ConfigError, match=r"faults\.occlusions\[0\]\.channels.*4 sensors"):
+        SimBoard(sc, fast=True)
+
+
+def _signals(host: Host) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Board time (s), counts, gain indices and flags of every SAMPLES frame received."""
+    rx = host.samples()
+    t = np.array([s.t_us for s in rx], dtype=float) * 1e-6
+    return (t - t[0], np.array([s.counts for s in rx]), np.array([s.gain_idx for s in rx]),
+            np.array([s.flags for s in rx]))
+
+
+def _stream(scenario_extra: str, duration_s: float) -> tuple[Host, dict]:
+    with SimBoard(make_scenario(duration_s, extra=scenario_extra), fast=True) as board:
+        host = Host(board.port)
+        _start(host)
+        _wait_idle(host)
+        host.close()
+        return host, board.stats()
+
+
+def test_a_stuck_channel_repeats_one_reading_on_the_wire() -> None:
+    host, stats = _stream("faults: {stuck: [{channel: 1, at_s: 0.5, until_s: 1.2}, "
+                          "{channel: 3, at_s: 0.8, value_mv: 37.0}]}\n", 1.6)
+    t, counts, gains, _ = _signals(host)
+    e = ElectronicsConfig()
+    mv = counts_to_mv(counts, gains, e.full_scale_mv, e.adc_bits, e.gains)
+    before, during, after = t < 0.49, (t > 0.51) & (t < 1.19), t > 1.21
+    # channel 1: live (noisy) before, one count at one gain during, live again after
+    assert len(np.unique(counts[before, 1])) > 5 and len(np.unique(counts[after, 1])) > 5
+    assert len(np.unique(counts[during, 1])) == 1 and len(np.unique(gains[during, 1])) == 1
+    # frozen near what it read then: the object's signal at 70 mm (well above the noise)
+    assert abs(mv[during, 1][0] - np.median(mv[before, 1])) < 5.0
+    # channel 3 reads the given value, to within half an LSB of its gain, for good
+    late = t > 0.81
+    assert np.ptp(mv[late, 3]) == 0.0
+    assert mv[late, 3][0] == pytest.approx(37.0, abs=0.5 * e.lsb_mv(int(gains[late, 3][0])))
+    # the other channels are untouched
+    assert len(np.unique(counts[during, 0])) > 5
+    # 0.7 s of channel 1 and 0.8 s of channel 3 at 1 kHz
+    assert stats["fault_stuck_readings"] == pytest.approx(1500, abs=3)
+
+
+def test_ambient_steps_move_the_residual_and_overload_is_flagged() -> None:
+    # 400 -> 2400 mV on every channel (+4 mV after the demodulator), then 6000 mV on channel 0
+    host, _ = _stream("faults: {ambient_steps: [{at_s: 0.6, ambient_mv: 2400.0}, "
+                      "{at_s: 1.2, ambient_mv: 6000.0, channels: [0]}]}\n", 1.8)
+    t, counts, gains, flags = _signals(host)
+    e = ElectronicsConfig()
+    mv = counts_to_mv(counts, gains, e.full_scale_mv, e.adc_bits, e.gains)
+    a, b, c = (t > 0.1) & (t < 0.59), (t > 0.61) & (t < 1.19), t > 1.21
+    step = mv[b].mean(axis=0) - mv[a].mean(axis=0)
+    np.testing.assert_allclose(step, e.ambient_rejection * 2000.0, atol=0.4)
+    overload = int(fp.ChannelFlag.AMBIENT_OVERLOAD)
+    assert not (flags[a | b] & overload).any()
+    assert (flags[c, 0] & overload).all() and not (flags[c, 1:] & overload).any()
+
+
+def test_an_occlusion_leaves_the_noise_on_the_board() -> None:
+    host, _ = _stream("faults: {occlusions: [{channels: [0, 2], from_s: 0.5, until_s: 1.0}]}\n", 1.5)
+    t, counts, gains, _ = _signals(host)
+    e = ElectronicsConfig()
+    mv = counts_to_mv(counts, gains, e.full_scale_mv, e.adc_bits, e.gains)
+    occ, clear = (t > 0.52) & (t < 0.98), (t > 1.02) | (t < 0.48)
+    # ambient residual (0.8 mV) and noise only, against tens of mV from the object at 70 mm
+    assert np.abs(mv[occ][:, [0, 2]].mean(axis=0) - 0.8).max() < 0.5
+    assert (mv[clear][:, [0, 2]].mean(axis=0) > 20.0).all()
+    assert (mv[occ][:, [1, 3]].mean(axis=0) > 20.0).all()
+
+
+def test_the_offline_world_has_the_same_signal_faults() -> None:
+    sc = make_scenario(2.0, extra=(
+        "faults:\n"
+        "  stuck: [{channel: 1, at_s: 0.5}, {channel: 2, at_s: 1.0, until_s: 1.5, value_mv: 9.5}]\n"
+        "  ambient_steps: [{at_s: 0.5, ambient_mv: 2400.0, channels: [3]},\n"
+        "                  {at_s: 1.5, ambient_mv: 6000.0, channels: [0]}]\n"
+        "  occlusions: [{channels: [0], from_s: 0.2, until_s: 0.4}]\n"))
+    w = World(sc)
+    t = np.arange(0.0, 2.0, 1e-3)
+    y = w.sample(t[:, None], w.rng())
+    clean = World(make_scenario(2.0))
+    y0 = clean.sample(t[:, None], clean.rng())
+    h = w.response(t[:, None])
+    # stuck: channel 1 holds its noiseless sample at 0.5 s, channel 2 holds 9.5 mV in its window
+    assert np.ptp(y[t >= 0.5, 1]) == 0.0
+    assert y[t >= 0.5, 1][0] == pytest.approx(h[500, 1], abs=0.125)
+    assert (y[(t >= 1.0) & (t < 1.5), 2] == 9.5).all()
+    np.testing.assert_array_equal(y[t >= 1.5, 2], y0[t >= 1.5, 2])
+    # ambient: channel 3 steps by rejection x 2000 mV; channel 0 is overloaded (NaN) from 1.5 s
+    np.testing.assert_allclose(y[t >= 0.5, 3] - y0[t >= 0.5, 3], 0.002 * 2000.0, atol=0.13)
+    assert np.isnan(y[t >= 1.5, 0]).all() and not np.isnan(y[t < 1.5]).any()
+    # occlusion: the true signal is 0, the sample is noise
+    occ = (t >= 0.2) & (t < 0.4)
+    assert (h[occ, 0] == 0.0).all() and (h[~occ, 0] > 20.0).all()
+    assert y[occ, 0].mean() < 1.0

@@ -84,9 +84,9 @@ class SimBoard:
         psn = load_config(sc.config_path) if cfg is None else cfg
         sc = apply_sweep(sc, psn)
         self.scenario = sc
-        self.world = World(sc, psn)
         self.board_cfg = board or sc.sections.get("board") or BoardSimConfig()
         self.faults_cfg = faults or sc.sections.get("faults") or FaultsConfig()
+        self.world = World(sc, psn, self.faults_cfg)
         seed = sc.seed if seed is None else seed
         n_slots = self.world.m * self.board_cfg.electronics.mux_slot_us
         if n_slots * self.board_cfg.max_rate_hz > 1e6:

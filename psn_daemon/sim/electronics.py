@@ -7,6 +7,7 @@ one frame of ``m`` channels::
 
     truth h_i(t_i)  (mV, World.response at each channel's multiplexed instant t_i)
       + ambient residual  rejection * (ambient_mv + flicker_mv * sin(2 pi f_flicker t_i))
+                          (ambient_mv changes at the ``faults.ambient_steps`` of the scenario)
       + input-referred noise  N(0, noise_mv_rms)
       * gains[g_i]                      (programmable amplifier, g_i = the channel's gain index)
       -> ADC: count = round(v / full_scale_mv * 2**adc_bits) + N(0, adc_noise_lsb_rms),
@@ -147,16 +148,51 @@ def counts_to_mv(counts: ArrayLike, gain_idx: ArrayLike, full_scale_mv: float, a
     return np.asarray(counts, dtype=float) * (full_scale_mv / (1 << adc_bits)) / g
 
 
-def ambient_mv(t: ArrayLike, cfg: ElectronicsConfig) -> FloatArray:
-    """Ambient light's photo signal at the receiver, before the band-pass, at ``t`` (s), mV."""
+@dataclass(frozen=True)
+class AmbientStep:
+    """From scenario time ``at_s`` (s) on, the steady ambient light is ``ambient_mv`` (mV, the
+    photo signal before the band-pass, in place of :attr:`ElectronicsConfig.ambient_mv`) on
+    ``channels`` (indices; None: every channel): a lamp switched on or off, a shadow, the sun.
+    The flicker stays as configured. Later steps override earlier ones."""
+
+    at_s: float
+    ambient_mv: float
+    channels: tuple[int, ...] | None = None
+
+
+def ambient_level_mv(t: ArrayLike, cfg: ElectronicsConfig,
+                     steps: tuple[AmbientStep, ...] = ()) -> FloatArray:
+    """The steady ambient light (no flicker) at ``t`` (s), mV: ``cfg.ambient_mv`` changed by
+    ``steps`` (sorted by time). With a step that names ``channels``, ``t``'s last axis is the
+    channel axis."""
     t = np.asarray(t, dtype=float)
-    amb = cfg.ambient_mv + cfg.ambient_flicker_mv * np.sin(2.0 * math.pi * cfg.ambient_flicker_hz * t)
+    level = np.full(t.shape, cfg.ambient_mv)
+    for s in steps:
+        on = t >= s.at_s
+        if s.channels is not None:
+            if t.ndim == 0:
+                raise ValueError("an ambient step on some channels needs per-channel times")
+            sel = np.zeros(t.shape[-1], dtype=bool)
+            sel[[c for c in s.channels if c < t.shape[-1]]] = True
+            on &= sel
+        level = np.where(on, s.ambient_mv, level)
+    return level
+
+
+def ambient_mv(t: ArrayLike, cfg: ElectronicsConfig,
+               steps: tuple[AmbientStep, ...] = ()) -> FloatArray:
+    """Ambient light's photo signal at the receiver, before the band-pass, at ``t`` (s), mV:
+    the steady level (:func:`ambient_level_mv`) plus the lamps' flicker."""
+    t = np.asarray(t, dtype=float)
+    level = cfg.ambient_mv if not steps else ambient_level_mv(t, cfg, steps)
+    amb = level + cfg.ambient_flicker_mv * np.sin(2.0 * math.pi * cfg.ambient_flicker_hz * t)
     return np.maximum(amb, 0.0)
 
 
-def ambient_residual_mv(t: ArrayLike, cfg: ElectronicsConfig) -> FloatArray:
+def ambient_residual_mv(t: ArrayLike, cfg: ElectronicsConfig,
+                        steps: tuple[AmbientStep, ...] = ()) -> FloatArray:
     """What ambient light leaves after the 50 kHz band-pass at time(s) ``t`` (s), mV (>= 0)."""
-    return cfg.ambient_rejection * ambient_mv(t, cfg)
+    return cfg.ambient_rejection * ambient_mv(t, cfg, steps)
 
 
 def quantise(v_adc_mv: ArrayLike, cfg: ElectronicsConfig,
@@ -215,12 +251,15 @@ class FrontEnd:
     :param cfg: the electronics parameters.
     :param m: number of channels.
     :param rng: the noise source (seed it for reproducible runs).
+    :param ambient_steps: changes of the ambient light over scenario time (fault injection).
     """
 
-    def __init__(self, cfg: ElectronicsConfig, m: int, rng: np.random.Generator) -> None:
+    def __init__(self, cfg: ElectronicsConfig, m: int, rng: np.random.Generator,
+                 ambient_steps: tuple[AmbientStep, ...] = ()) -> None:
         self.cfg = cfg
         self.m = m
         self.rng = rng
+        self.ambient_steps = tuple(sorted(ambient_steps, key=lambda s: s.at_s))
         self._gain = np.full(m, cfg.initial_gain_idx, dtype=np.int64)
         self._fixed = np.full(m, -1, dtype=np.int64)   # -1: auto-ranging, else a fixed index
         if not cfg.auto_gain:
@@ -277,7 +316,7 @@ class FrontEnd:
         h = np.asarray(truth_mv, dtype=float)
         t = np.asarray(t_s, dtype=float)
         n, m = h.shape
-        amb = ambient_mv(t, cfg)
+        amb = ambient_mv(t, cfg, self.ambient_steps)
         overload = amb > cfg.ambient_overload_mv
         if overload.any():
             # The saturated receiver passes only part of the modulated signal.

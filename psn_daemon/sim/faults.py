@@ -26,6 +26,13 @@ START, the clock of the scenario's trajectory); durations carry their unit.
       garbage_at_boot_bytes: 64   # random bytes sent before the first frame after each boot
       garbage:                    # line noise: random bytes between two frames
         - {at_s: 9.0, bytes: 512}
+      stuck:                      # a channel's reading freezes (a dead head, a broken wire)
+        - {channel: 2, at_s: 1.0, until_s: null, value_mv: 37.0}  # value_mv absent: as read at at_s
+      ambient_steps:              # the steady ambient light changes (a lamp, a shadow, the sun)
+        - {at_s: 2.0, ambient_mv: 2800.0}                 # every channel
+        - {at_s: 4.0, ambient_mv: 400.0, channels: [0, 1]}
+      occlusions:                 # something blocks the lines of sight: no signal from the object
+        - {channels: [0, 1], from_s: 1.0, until_s: 1.2}
 
 Semantics, each visible on the wire:
 
@@ -46,6 +53,24 @@ Semantics, each visible on the wire:
   boot (at first power-up: before the reply to the host's first command).
 - ``garbage``: ``bytes`` random bytes (zeros included) queued after the frames already in the
   transmit buffer at ``at_s``; the frame after them is usually lost with them.
+
+The last three change the signals rather than the link, and the offline world
+(:meth:`psn_daemon.sim.world.World.sample`) has them too:
+
+- ``stuck``: from ``at_s`` to ``until_s`` (null or absent: for good) channel ``channel``
+  (0-based, the config's sensor order) sends the same count, gain and flags in every SAMPLES
+  frame: the count that reads ``value_mv`` (mV at the demodulator output, converted at the gain
+  in use at ``at_s``, no flags) or, without ``value_mv``, its first conversion at or after
+  ``at_s``.
+  Offline the sample is ``value_mv`` (without it: the noiseless sample at ``at_s``).
+- ``ambient_steps``: from ``at_s`` the steady ambient light of ``channels`` (default every
+  channel) is ``ambient_mv`` (the photo signal before the band-pass, as
+  ``board.electronics.ambient_mv``), so the demodulator's residual steps by
+  ``ambient_rejection`` times the change; above ``ambient_overload_mv`` the channel is
+  overloaded. Offline (no front end, no steady residual) the sample gets that change of the
+  residual, and is NaN while overloaded (the daemon drops a channel flagged AMBIENT_OVERLOAD).
+- ``occlusions``: from ``from_s`` to ``until_s`` the object's true signal on ``channels`` is 0
+  (the sensors see noise and ambient only), on the board and offline alike.
 """
 
 from __future__ import annotations
@@ -54,8 +79,10 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
 from psn_daemon.config.validate import Fields, Node
+from psn_daemon.sim.electronics import AmbientStep, ElectronicsConfig
 
 log = logging.getLogger(__name__)
 
@@ -125,6 +152,30 @@ class GarbageFault:
 
 
 @dataclass(frozen=True)
+class StuckFault:
+    """Channel ``channel`` reads a constant from scenario time ``at_s`` to ``until_s`` (s; None:
+    for good): ``value_mv`` (mV) or, when None, what it read at ``at_s``."""
+
+    channel: int
+    at_s: float
+    until_s: float | None = None
+    value_mv: float | None = None
+
+    def active(self, t_s: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Where scenario time(s) ``t_s`` (s) lie in the fault's window."""
+        on = t_s >= self.at_s
+        return on if self.until_s is None else on & (t_s < self.until_s)
+
+
+@dataclass(frozen=True)
+class Occlusion:
+    """No signal from the object on ``channels`` during ``window`` (scenario time, s)."""
+
+    channels: tuple[int, ...]
+    window: Window
+
+
+@dataclass(frozen=True)
 class FaultsConfig:
     """The parsed ``faults:`` section; the default injects nothing."""
 
@@ -136,11 +187,25 @@ class FaultsConfig:
     reboots: tuple[RebootFault, ...] = ()
     garbage_at_boot_bytes: int = 0
     garbage: tuple[GarbageFault, ...] = ()
+    stuck: tuple[StuckFault, ...] = ()
+    ambient_steps: tuple[AmbientStep, ...] = ()
+    occlusions: tuple[Occlusion, ...] = ()
 
     @property
     def any(self) -> bool:
         return bool(self.corrupt or self.drop or self.stalls or self.disconnects or self.reboots
-                    or self.garbage_at_boot_bytes or self.garbage)
+                    or self.garbage_at_boot_bytes or self.garbage or self.stuck
+                    or self.ambient_steps or self.occlusions)
+
+    def channels(self) -> list[tuple[str, int]]:
+        """Every channel index the section names, with its key path (for checks against the
+        board's channel count)."""
+        out = [(f"faults.stuck[{i}].channel", f.channel) for i, f in enumerate(self.stuck)]
+        for i, a in enumerate(self.ambient_steps):
+            out += [(f"faults.ambient_steps[{i}].channels", c) for c in a.channels or ()]
+        for i, o in enumerate(self.occlusions):
+            out += [(f"faults.occlusions[{i}].channels", c) for c in o.channels]
+        return out
 
 
 # -- parsing --------------------------------------------------------------------------------------
@@ -154,7 +219,8 @@ def parse_faults(node: Node) -> FaultsConfig:
     if node.value is None:
         return FaultsConfig()
     f = node.mapping(optional=("seed", "corrupt", "drop", "stalls", "disconnects", "reboots",
-                               "garbage_at_boot_bytes", "garbage"))
+                               "garbage_at_boot_bytes", "garbage", "stuck", "ambient_steps",
+                               "occlusions"))
     kw: dict[str, object] = {}
     if (n := f.opt("seed")) is not None:
         kw["seed"] = n.as_int(lo=0)
@@ -202,7 +268,52 @@ def parse_faults(node: Node) -> FaultsConfig:
             gf = it.mapping(required=("at_s", "bytes"))
             outg.append(GarbageFault(at_s=_at(gf), n_bytes=gf.get("bytes").as_int(lo=1, hi=1 << 20)))
         kw["garbage"] = tuple(sorted(outg, key=lambda g: g.at_s))
+    if (n := f.opt("stuck")) is not None:
+        kw["stuck"] = tuple(_stuck(it) for it in n.sequence())
+    if (n := f.opt("ambient_steps")) is not None:
+        outa = []
+        for it in n.sequence():
+            af = it.mapping(required=("at_s", "ambient_mv"), optional=("channels",))
+            outa.append(AmbientStep(
+                at_s=_at(af), ambient_mv=af.get("ambient_mv").as_float(lo=0.0, hi=1e6, unit="mV"),
+                channels=_channels(af.get("channels")) if af.opt("channels") is not None else None))
+        kw["ambient_steps"] = tuple(sorted(outa, key=lambda a: a.at_s))
+    if (n := f.opt("occlusions")) is not None:
+        outo = []
+        for it in n.sequence():
+            of = it.mapping(required=("channels", "from_s", "until_s"))
+            outo.append(Occlusion(channels=_channels(of.get("channels")), window=_window(of)))
+        kw["occlusions"] = tuple(outo)
     return FaultsConfig(**kw)  # type: ignore[arg-type]
+
+
+#: channel indices the protocol can carry (SAMPLES' 16-bit channel mask)
+MAX_CHANNEL = 15
+
+
+def _channel(node: Node) -> int:
+    return node.as_int(lo=0, hi=MAX_CHANNEL)
+
+
+def _channels(node: Node) -> tuple[int, ...]:
+    chans = tuple(_channel(it) for it in node.sequence(min_len=1))
+    if len(set(chans)) != len(chans):
+        raise node.error(f"expected distinct channel indices, got {list(chans)}")
+    return chans
+
+
+def _stuck(node: Node) -> StuckFault:
+    sf = node.mapping(required=("channel", "at_s"), optional=("until_s", "value_mv"))
+    at = _at(sf)
+    until = None
+    if (un := sf.opt("until_s")) is not None:
+        until = un.as_float(lo=0.0, unit="s, scenario time")
+        if until <= at:
+            raise un.error(f"expected until_s > at_s ({at} s), got {until}")
+    value = None
+    if (vn := sf.opt("value_mv")) is not None:
+        value = vn.as_float(lo=0.0, hi=1e6, unit="mV")
+    return StuckFault(channel=_channel(sf.get("channel")), at_s=at, until_s=until, value_mv=value)
 
 
 def _corrupt(node: Node) -> CorruptFault:
@@ -240,6 +351,7 @@ class FaultCounters:
     reconnects: int = 0
     reboots: int = 0
     garbage_bytes: int = 0
+    stuck_readings: int = 0
 
 
 Event = StallFault | DisconnectFault | RebootFault | GarbageFault
@@ -260,6 +372,8 @@ class FaultInjector:
         events: list[Event] = [*cfg.stalls, *cfg.disconnects, *cfg.reboots, *cfg.garbage]
         self._events = sorted(events, key=lambda e: e.at_s)
         self._next = 0
+        #: each stuck fault's frozen (count, gain index, flags), once its first conversion was taken
+        self._held: dict[int, tuple[int, int, int]] = {}
 
     def next_event_s(self) -> float | None:
         """Scenario time of the next timed event not yet fired, s, or None."""
@@ -318,3 +432,36 @@ class FaultInjector:
             return b""
         self.counters.garbage_bytes += n
         return self.rng.integers(0, 256, size=n, dtype=np.uint8).tobytes()
+
+    def stick(self, counts: NDArray[np.int64], gain_idx: NDArray[np.int64],
+              flags: NDArray[np.int64], t_s: NDArray[np.float64], elec: ElectronicsConfig) -> None:
+        """Freeze the stuck channels of a batch of conversions, in place.
+
+        ``counts``, ``gain_idx``, ``flags`` and the conversion times ``t_s`` (scenario time, s)
+        have shape (n, m), frames in order. A frozen channel repeats one reading: count, gain
+        and flags (see the module docstring for which).
+        """
+        for i, f in enumerate(self.cfg.stuck):
+            ch = f.channel
+            if ch >= counts.shape[1]:
+                continue
+            on = f.active(t_s[:, ch])
+            if not on.any():
+                continue
+            held = self._held.get(i)
+            if held is None:
+                k = int(np.argmax(on))
+                g = int(gain_idx[k, ch])
+                if f.value_mv is None:
+                    c = int(counts[k, ch])
+                else:
+                    c = int(np.clip(round(f.value_mv * elec.gains[g] / elec.full_scale_mv
+                                          * (1 << elec.adc_bits)), 0, elec.max_count))
+                fl = int(flags[k, ch]) if f.value_mv is None else 0
+                held = self._held[i] = (c, g, fl)
+                log.info("fault at t=%.3f s: channel %d stuck at count %d (gain index %d)",
+                         float(t_s[k, ch]), ch, c, g)
+            counts[on, ch] = held[0]
+            gain_idx[on, ch] = held[1]
+            flags[on, ch] = held[2]
+            self.counters.stuck_readings += int(on.sum())

@@ -80,7 +80,7 @@ class Firmware:
         self.m = world.m
         if self.m > fp.MAX_CHANNELS:
             raise ValueError(f"{self.m} sensors; the protocol carries at most {fp.MAX_CHANNELS} channels")
-        self.front = FrontEnd(cfg.electronics, self.m, rng)
+        self.front = FrontEnd(cfg.electronics, self.m, rng, faults.cfg.ambient_steps)
         self.faults = faults
         self.limit_tx = limit_tx
         self.counters = FirmwareCounters()
@@ -372,11 +372,13 @@ class Firmware:
         sel = np.asarray(chans)
         offsets = self.offsets_us
         conv = self.front.convert_batch(truth, t_world)
-        flags = (conv.saturated[:, sel].astype(np.int64) * int(fp.ChannelFlag.SATURATED)
-                 | conv.overload[:, sel].astype(np.int64) * int(fp.ChannelFlag.AMBIENT_OVERLOAD))
+        flags = (conv.saturated.astype(np.int64) * int(fp.ChannelFlag.SATURATED)
+                 | conv.overload.astype(np.int64) * int(fp.ChannelFlag.AMBIENT_OVERLOAD))
+        if self.faults.cfg.stuck:
+            self.faults.stick(conv.counts, conv.gain_idx, flags, t_world, self.cfg.electronics)
         counts_l = conv.counts[:, sel].tolist()
         gains_l = conv.gain_idx[:, sel].tolist()
-        flags_l = flags.tolist()
+        flags_l = flags[:, sel].tolist()
         ups_l = ups.tolist()
         sim_l = sim[:, chans[0]].tolist()
         truth_l = st.tolist() if every else None

@@ -8,6 +8,11 @@
   :mod:`psn_daemon.sim.truth`, evaluated through ^Si T_G and eq. (2));
 - :meth:`World.sample`: those signals with noise and ADC quantisation, for offline runs.
 
+The scenario's ``faults:`` that change signals (:mod:`psn_daemon.sim.faults`) act here too:
+occlusions zero the true response (board and offline alike); stuck channels and ambient-light
+steps, which the board's firmware and front end model for the daemon path, are applied by
+:meth:`World.sample` for the offline path.
+
 Time arguments broadcast against the sensor axis (the last axis, length m), so each channel
 can be sampled at its own multiplexed instant:
 
@@ -34,6 +39,9 @@ from psn_daemon.config.types import PsnConfig
 from psn_daemon.errors import ConfigError
 from psn_daemon.model.geometry import sensor_frame
 from psn_daemon.model.measurement import SensorArray
+from psn_daemon.sim.board_config import BoardSimConfig
+from psn_daemon.sim.electronics import ElectronicsConfig, ambient_level_mv, ambient_mv
+from psn_daemon.sim.faults import FaultsConfig, StuckFault
 from psn_daemon.sim.scenario import Scenario, load_scenario
 from psn_daemon.sim.truth import TruthModel
 
@@ -58,9 +66,11 @@ class ObjectState:
 
 
 class World:
-    """A scenario's truth in front of a PSN. ``cfg`` defaults to the scenario's ``config``."""
+    """A scenario's truth in front of a PSN. ``cfg`` defaults to the scenario's ``config``,
+    ``faults`` to its ``faults:`` section."""
 
-    def __init__(self, scenario: Scenario, cfg: PsnConfig | None = None) -> None:
+    def __init__(self, scenario: Scenario, cfg: PsnConfig | None = None,
+                 faults: FaultsConfig | None = None) -> None:
         self.scenario = scenario
         self.cfg = load_config(scenario.config_path) if cfg is None else cfg
         self.sensors = SensorArray.from_config(self.cfg)
@@ -73,6 +83,16 @@ class World:
                                   path=scenario.source, key=f"truth.betas.{name}")
             beta[names.index(name)] = b
         self.truth = TruthModel(scenario.truth, beta, self.cfg.object.radius)
+        self.faults = faults or scenario.sections.get("faults") or FaultsConfig()
+        for key, ch in self.faults.channels():
+            if ch >= self.m:
+                raise ConfigError(f"channel {ch} does not exist: {self.cfg.source} has "
+                                  f"{self.m} sensors (channels 0..{self.m - 1})",
+                                  path=scenario.source, key=key)
+        board = scenario.sections.get("board")
+        #: the front end whose ambient model the offline ambient steps follow
+        self.electronics: ElectronicsConfig = (board.electronics if isinstance(board, BoardSimConfig)
+                                               else ElectronicsConfig())
 
     @classmethod
     def from_file(cls, scenario_path: str | Path, cfg: PsnConfig | None = None) -> World:
@@ -120,11 +140,56 @@ class World:
         st = self.object_state(tb)
         s = self.sensors
         u, w = sensor_frame(st.q1, st.q2, s.sx, s.sy, s.cos_a, s.sin_a)  # ^Si T_G, Sec. 3
-        return self.truth.response_uw(u, w, st.lam)
+        h = self.truth.response_uw(u, w, st.lam)
+        for occ in self.faults.occlusions:
+            ch = list(occ.channels)
+            tc = tb[..., ch]
+            blocked = tc >= occ.window.from_s
+            if occ.window.until_s is not None:
+                blocked &= tc < occ.window.until_s
+            if blocked.any():
+                h[..., ch] = np.where(blocked, 0.0, h[..., ch])
+        return h
 
     def sample(self, t: ArrayLike, rng: np.random.Generator) -> FloatArray:
-        """Noisy, quantised samples (mV) at ``t`` (s): :meth:`response` through the offline ADC."""
-        return self.truth.digitise(self.response(t), rng)
+        """Noisy, quantised samples (mV) at ``t`` (s): :meth:`response` through the offline ADC,
+        with the scenario's stuck channels and ambient-light steps."""
+        tb = self._channel_times(t)
+        h = self._with_ambient(self.response(tb), tb)
+        y = self.truth.digitise(np.nan_to_num(h), rng)
+        if self.faults.ambient_steps:
+            y[np.isnan(h)] = np.nan
+        for f in self.faults.stuck:
+            on = f.active(tb[..., f.channel])
+            if np.any(on):
+                y[..., f.channel] = np.where(on, self._stuck_mv(f), y[..., f.channel])
+        return y
+
+    def _with_ambient(self, h: FloatArray, tb: FloatArray) -> FloatArray:
+        """Offline, the change of the demodulator's ambient residual that the scenario's
+        ambient steps cause (against ``board.electronics.ambient_mv``); NaN where the ambient
+        light overloads the front end, as the daemon drops a channel flagged AMBIENT_OVERLOAD
+        (:mod:`psn_daemon.daemon.convert`)."""
+        steps = self.faults.ambient_steps
+        if not steps:
+            return h
+        e = self.electronics
+        h = h + e.ambient_rejection * (ambient_level_mv(tb, e, steps) - e.ambient_mv)
+        return np.where(ambient_mv(tb, e, steps) > e.ambient_overload_mv, np.nan, h)
+
+    def _stuck_mv(self, f: StuckFault) -> float:
+        """What a stuck channel reads offline: its ``value_mv``, else its noiseless sample at
+        the fault's start (NaN if the channel was overloaded then)."""
+        if f.value_mv is not None:
+            return f.value_mv
+        tb = np.full(self.m, f.at_s)
+        h = float(self._with_ambient(self.response(tb), tb)[f.channel])
+        if h != h:
+            return h
+        p = self.truth.params
+        if p.adc_lsb_mv > 0.0:
+            h = round(h / p.adc_lsb_mv) * p.adc_lsb_mv
+        return min(max(h, 0.0), p.adc_full_scale_mv)
 
     # -- sensor-frame helpers (calibration sweeps) ------------------------------------------------
 

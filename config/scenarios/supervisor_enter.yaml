@@ -1,0 +1,20 @@
+# An object enters from out of range at a lateral offset and stops in the field (the supervisor
+# must find it with no filter.x0: psn-daemon experiments runs this path on a grid of offsets,
+# reflectances and stopping ranges, see docs/experiments.md). At q2 = 320 mm the lines of sight
+# have crossed and no sensor sees the object above its noise floor.
+spec: psn-scenario/1
+name: supervisor_enter
+description: An object enters from out of range at q1 = -15 mm and stops at q2 = 90 mm
+config: ../psn4.yaml
+duration_s: 3.0
+seed: 171
+trajectory:
+  kind: piecewise
+  interpolation: smooth
+  waypoints:
+    - {t: 0.0, q1: -15.0, q2: 320.0}
+    - {t: 0.5, q1: -15.0, q2: 320.0}
+    - {t: 1.5, q1: -15.0, q2: 90.0}
+    - {t: 3.0, q1: -15.0, q2: 90.0}
+reflectance: {kind: constant, value: 0.5}
+truth: {kind: fig2, noise_rms_mv: 1.0, adc_lsb_mv: 0.25}
