@@ -17,10 +17,16 @@ between the estimated and the true centre, mm):
   convergence); after the step, the lambda reconvergence time (to 5 %) and the max position
   error over the last 5 s.
 - 4.3: RMS position error from the convergence time (to 2 mm) to the end.
+
+``supervised=True`` runs the same experiment through the supervisor
+(:class:`~psn_daemon.estimation.supervisor.Supervisor`, with the experiment's initial state as
+its ``filter.x0`` prior) instead of the bare EKF, and scores what it publishes, so the bounds
+are checked with the supervisor starting the filter.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -163,17 +169,26 @@ EXPERIMENTS: dict[str, Experiment] = {
 
 def run_experiment(key: str, *, tuning: str = "default", cfg: PsnConfig | None = None,
                    duration_s: float | None = None, seed: int | None = None,
-                   scenario_dir: Path = SCENARIO_DIR) -> ExperimentResult:
+                   scenario_dir: Path = SCENARIO_DIR, supervised: bool = False) -> ExperimentResult:
     """Run experiment ``key`` ("4.1", "4.2", "4.3") offline and score it.
 
     ``cfg`` defaults to the scenario's config; ``tuning`` is ``default`` (the config's filter)
     or ``paper`` (Sec. 3's Q and R); ``duration_s`` shortens the run (the scorers adapt their
-    windows to it, except 4.2's step at 10 s, which needs more than 15 s).
+    windows to it, except 4.2's step at 10 s, which needs more than 15 s). ``supervised``: through
+    the supervisor (module docstring), with the default tuning; the run's tuning reads
+    ``supervised``.
     """
     ex = EXPERIMENTS[key]
     sc = load_scenario(scenario_dir / ex.scenario)
     cfg = load_config(sc.config_path) if cfg is None else cfg
     world = World(sc, cfg)
     dur = sc.duration_s if duration_s is None else min(duration_s, sc.duration_s)
-    run = run_offline(world, cfg, x0=np.array(ex.x0), duration_s=dur, seed=seed, tuning=tuning)
+    if supervised:
+        from psn_daemon.experiments.supervisor import as_run_result, supervised_run
+
+        prior = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, x0=ex.x0))
+        srun = supervised_run(world, prior, use_x0=True, duration_s=dur, seed=seed)
+        run = as_run_result(srun, "supervised", world.sensor_names)
+    else:
+        run = run_offline(world, cfg, x0=np.array(ex.x0), duration_s=dur, seed=seed, tuning=tuning)
     return ExperimentResult(key=key, title=ex.title, run=run, metrics=ex.score(run, dur))

@@ -1,0 +1,165 @@
+"""The supervisor's checks (psn_daemon.experiments.supervisor): the metrics measure what they
+claim on synthetic state sequences, and a short run of the supervisor scenarios meets the
+bounds users rely on."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from psn_daemon.cli.experiments import _write_supervisor_markdown
+from psn_daemon.experiments.paper import run_experiment
+from psn_daemon.experiments.supervisor import (
+    Check,
+    SupervisorReport,
+    acquisition_latency,
+    leave_latency,
+    noise_floor_index,
+    outside_3sigma,
+    reacquisition_latency,
+    run_checks,
+    tracking_entries,
+)
+from psn_daemon.messages import TrackState
+
+NO, ACQ, TRK, LOST = (int(s) for s in (TrackState.NO_OBJECT, TrackState.ACQUIRING,
+                                        TrackState.TRACKING, TrackState.LOST))
+T = np.arange(200) / 1000.0
+THR = np.array([6.0, 6.0])
+
+
+def _states(*spans: tuple[int, int]) -> np.ndarray:
+    """A state sequence of len(T) from (state, up to index) spans."""
+    out = np.empty(len(T), dtype=np.int8)
+    k = 0
+    for st, end in spans:
+        out[k:end] = st
+        k = end
+    assert k == len(T)
+    return out
+
+
+def _signal(floor_at: int) -> np.ndarray:
+    """Two sensors well above the threshold until ``floor_at``, one of them just above it
+    for a while longer before it, then both at the noise floor."""
+    s = np.full((len(T), 2), 50.0)
+    s[floor_at - 10:floor_at, 0] = 1.0
+    s[floor_at - 10:floor_at, 1] = 6.5
+    s[floor_at:] = 0.5
+    return s
+
+
+def test_noise_floor_needs_every_sensor_below_its_threshold() -> None:
+    assert noise_floor_index(_signal(80), THR) == 80
+    assert noise_floor_index(_signal(80), THR, start=120) == 120
+    assert noise_floor_index(np.full((len(T), 2), 9.0), THR) == -1
+
+
+def test_leave_latency_counts_from_the_floor_to_the_last_drop() -> None:
+    sig = _signal(80)
+    # dropped 15 ms after the floor
+    assert leave_latency(T, _states((TRK, 95), (LOST, 200)), sig, THR) == pytest.approx(0.015)
+    # dropped before the floor: no latency
+    assert leave_latency(T, _states((TRK, 60), (LOST, 200)), sig, THR) == 0.0
+    # a false re-lock after the drop counts: latency runs to the drop after it
+    st = _states((TRK, 85), (LOST, 100), (TRK, 130), (NO, 200))
+    assert leave_latency(T, st, sig, THR) == pytest.approx(0.050)
+    # still tracking at the end, or the signals never reach the floor: never
+    assert leave_latency(T, _states((TRK, 200)), sig, THR) == math.inf
+    assert leave_latency(T, _states((LOST, 200)), np.full((200, 2), 9.0), THR) == math.inf
+    # the search starts at t_from: an earlier floor does not count
+    sig2 = sig.copy()
+    sig2[20:30] = 0.0
+    assert leave_latency(T, _states((TRK, 95), (LOST, 200)), sig2, THR, t_from=0.05) == \
+        pytest.approx(0.015)
+
+
+def test_acquisition_latency_runs_from_seen_and_in_field_to_an_accurate_lock() -> None:
+    q2 = np.linspace(300.0, 100.0, len(T))           # inside 120 mm from index 180
+    inside = int(np.flatnonzero(q2 <= 120.0)[0])
+    err = np.full(len(T), 5.0)
+    err[inside + 7:] = 0.5
+    # seen (ACQUIRING) long before the field: time runs from entering the field; TRACKING
+    # with a large error does not count
+    st = _states((NO, 50), (ACQ, inside + 3), (TRK, 200))
+    assert acquisition_latency(T, st, err, q2) == pytest.approx(0.007)
+    # in the field before it is seen: time runs from being seen
+    q2b = np.full(len(T), 90.0)
+    errb = np.where(np.arange(len(T)) >= 100, 0.2, 3.0)
+    stb = _states((NO, 60), (ACQ, 90), (TRK, 200))
+    assert acquisition_latency(T, stb, errb, q2b) == pytest.approx(0.040)
+    # never seen, or never an accurate lock
+    assert acquisition_latency(T, _states((NO, 200)), errb, q2b) == math.inf
+    assert acquisition_latency(T, stb, np.full(len(T), 2.0), q2b) == math.inf
+
+
+def test_reacquisition_latency() -> None:
+    err = np.where(np.arange(len(T)) >= 150, 0.3, 4.0)
+    st = _states((TRK, 100), (LOST, 140), (TRK, 200))
+    assert reacquisition_latency(T, st, err, t_back=0.120) == pytest.approx(0.030)
+    assert reacquisition_latency(T, _states((LOST, 200)), err, t_back=0.120) == math.inf
+
+
+def test_outside_3sigma_counts_tracking_steps_only() -> None:
+    n = len(T)
+    truth = np.zeros((n, 5))
+    var = np.full((n, 5), 1.0)                       # sigma 1 mm: 3 sigma is 3 mm
+    x = np.zeros((n, 5))
+    x[:10, 0] = 3.5                                  # q1 outside on 10 steps
+    x[10:14, 2] = -3.01                              # q2 outside on 4 steps
+    x[14:20, 2] = 2.99                               # inside
+    x[150:, 0] = 50.0                                # outside but not TRACKING
+    st = _states((TRK, 150), (LOST, 200))
+    assert outside_3sigma(st, x, var, truth) == (10, 4, 150)
+    x[20, 0] = np.nan                                # a NaN while TRACKING is outside
+    assert outside_3sigma(st, x, var, truth)[0] == 11
+
+
+def test_tracking_entries() -> None:
+    assert tracking_entries(_states((TRK, 10), (LOST, 20), (TRK, 30), (NO, 200))) == 2
+    assert tracking_entries(_states((NO, 200))) == 0
+
+
+def test_the_paper_experiment_4_1_meets_its_bounds_through_the_supervisor() -> None:
+    res = run_experiment("4.1", supervised=True)
+    assert res.run.tuning == "supervised"
+    assert res.passed, res.metrics
+
+
+def test_a_short_run_of_the_supervisor_scenarios() -> None:
+    rep = run_checks(grid=False, no_object_s=5.0)
+    by = {(c.check.split(":")[0], c.scenario.split(" (")[0]): c for c in rep.checks}
+    assert by["leave", "supervisor_leave"].passed
+    assert by["leave", "supervisor_pass_by"].passed
+    assert by["re-acquire", "supervisor_occlusion"].passed
+    assert by["stuck sensor", "supervisor_stuck"].passed
+    for name in ("supervisor_no_object", "supervisor_ambient_steps", "supervisor_no_object_10min"):
+        c = next(c for c in rep.checks if c.scenario.startswith(name))
+        assert c.value == 0.0 and c.passed
+    enter = {c.scenario: c for c in rep.enter_cases}
+    assert enter["supervisor_enter"].passed
+    q1 = next(c for c in rep.checks if c.check.startswith("3 sigma: q1"))
+    assert q1.passed and "TRACKING steps" in q1.scenario
+    assert {name for name, *_ in rep.coverage} >= {"supervisor_leave", "supervisor_stuck"}
+
+
+def test_the_supervisor_section_is_written_into_the_page(tmp_path: Path) -> None:
+    page = tmp_path / "experiments.md"
+    page.write_text("# The paper's experiments in simulation\n\nhand-written intro\n")
+    rep = SupervisorReport(
+        checks=(Check("leave: LOST/NO_OBJECT after the noise floor", "supervisor_leave", 0.011,
+                      0.05, "s"),
+                Check("enter (no x0), worst of 2 cases", "enter q1=0", math.inf, 0.3, "s")),
+        enter_cases=(Check("enter", "enter q1=0", math.inf, 0.3, "s"),),
+        coverage=(("supervisor_leave", 1, 3, 1000),))
+    _write_supervisor_markdown(page, rep, None)
+    text = page.read_text()
+    assert "hand-written intro" in text
+    assert "<!-- BEGIN supervisor" in text and "<!-- END supervisor -->" in text
+    assert ("| leave: LOST/NO_OBJECT after the noise floor | supervisor_leave | 0.011 s "
+            "| <= 0.05 s | pass |") in text
+    assert "| enter q1=0 | never | <= 0.3 s | FAIL |" in text
+    assert "| supervisor_leave | 1000 | 0.10 % | 0.30 % |" in text
