@@ -15,8 +15,19 @@ convergence from x0, are dropped as warm-up, as for every row): there the plain 
 below ``iterate_above_mm`` and the IEKF costs what the plain filter does. The mean number of
 linearisations per step and the share of iterated steps are printed below the table.
 
+The supervisor (``psn_daemon.estimation.supervisor``) is measured beside the fast filter's own
+step, on config/psn4.yaml's 4 sensors watching the paper's Sec. 4.3 scenario (sampled offline
+by the simulated world): per frame, in one process and in alternating order, one
+``Supervisor.step`` (its filter's step included) with what the daemon reads after it
+(``published()``, ``time_in_state()``), and one ``FastEkf.step_into`` of a bare filter with the
+same tuning on the same frame. Only frames the supervisor spends in TRACKING count. The
+supervisor's cost is its time less the bare step's, per frame (paired); target: at most 40 %
+of the bare step (median). ``--supervisor-only`` runs just that, ``--profile`` adds a cProfile
+of the supervisor's frames.
+
     .venv/bin/python tools/bench_ekf.py [--steps 2000] [--rounds 5] [--m 4 16 64] [--markdown]
     .venv/bin/python tools/bench_ekf.py --soak 1000000      # P symmetric and PD after 1e6 steps
+    .venv/bin/python tools/bench_ekf.py --supervisor-only [--profile]
 """
 
 from __future__ import annotations
@@ -28,6 +39,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 # One BLAS thread for every implementation: with more, small numpy products sometimes wait a
 # scheduler quantum for a helper thread on a busy 2-core machine (multi-ms p99 for everyone).
@@ -39,6 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from filterpy.kalman import ExtendedKalmanFilter
 
+from psn_daemon.config.loader import load_config
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.estimation.ekf import Ekf
 from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
@@ -158,18 +171,183 @@ def soak(n: int, m: int = 4) -> int:
     return 0 if ok else 1
 
 
+#: the supervisor's budget over the fast filter's own step (median of the paired differences)
+SUPERVISOR_BOUND = 0.40
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _supervisor_setup(steps: int, rounds: int) -> tuple[Any, FastEkf, list[float], np.ndarray, int, int]:
+    """A supervisor that has tracked for 500 frames of the paper's Sec. 4.3 world at psn4, a
+    bare fast filter started from its track, the frames, and the range of frames to time."""
+    from psn_daemon.estimation.supervisor import Supervisor
+    from psn_daemon.messages import TrackState
+    from psn_daemon.sim.scenario import load_scenario
+    from psn_daemon.sim.world import World
+
+    cfg = load_config(ROOT / "config" / "psn4.yaml")
+    world = World(load_scenario(ROOT / "config" / "scenarios" / "paper_4_3_sinusoid.yaml"), cfg)
+    rate = cfg.filter.rate_hz
+    t = np.arange(round(world.duration_s * rate)) / rate
+    y = world.sample(t[:, None], world.rng())
+    sup = Supervisor(cfg)
+    # warm-up: until the supervisor has tracked for 500 frames (the object starts beyond range)
+    warm = tracked = 0
+    while warm < len(t) // 2 and tracked < 500:
+        sup.step(float(t[warm]), y[warm])
+        warm += 1
+        tracked = tracked + 1 if sup.state == TrackState.TRACKING else 0
+    n = min(len(t), warm + steps * rounds)
+    tr = sup.track
+    if tr is None or sup.state != TrackState.TRACKING or n - warm < 1000:
+        raise RuntimeError(f"the supervisor is {sup.state.name} after {warm} frames")
+    bare = FastEkf(cfg)
+    bare.reset(x0=tr.out.x.copy(), P0=tr.out.P.copy())
+    bare.t = tr.ekf.t
+    return sup, bare, t.tolist(), y, warm, n
+
+
+def bench_supervisor(steps: int, rounds: int, profile: bool = False) -> dict[str, np.ndarray]:
+    """Per-frame times (µs) over the frames the supervisor spent TRACKING.
+
+    Pass 1 (paired, alternating order): ``frame`` (the supervisor's step, ``published()`` and
+    ``time_in_state()``) and ``bare`` (a bare fast step on the same frame). Pass 2 (a fresh
+    supervisor on the same frames): ``frame2`` and ``inner``, its own filter's step_into timed
+    from inside (through a wrapper, which adds its call to ``frame2``), so ``frame2 - inner``
+    is the supervisor's bookkeeping alone, whatever work its filter does.
+    """
+    from psn_daemon.messages import TrackState
+
+    TRK = TrackState.TRACKING
+    clock = time.perf_counter_ns
+    sup, bare, tl, y, warm, n = _supervisor_setup(steps, rounds)
+    out = StepOut(bare.m)
+    frame, bare_t = [], []
+    prof = None
+    if profile:
+        import cProfile
+        prof = cProfile.Profile()
+    for k in range(warm, n):
+        tk, yk = tl[k], y[k]
+        was = sup.state == TRK
+        if k & 1:
+            a = clock()
+            bare.step_into(tk, yk, out)
+            b = clock()
+            if prof is not None:
+                prof.enable()
+            sup.step(tk, yk)
+            sup.published()
+            sup.time_in_state()
+            if prof is not None:
+                prof.disable()
+            c = clock()
+            fk, sk = b - a, c - b
+        else:
+            a = clock()
+            if prof is not None:
+                prof.enable()
+            sup.step(tk, yk)
+            sup.published()
+            sup.time_in_state()
+            if prof is not None:
+                prof.disable()
+            b = clock()
+            bare.step_into(tk, yk, out)
+            c = clock()
+            sk, fk = b - a, c - b
+        if was and sup.state == TRK:
+            frame.append(sk)
+            bare_t.append(fk)
+    if prof is not None:
+        import io
+        import pstats
+        buf = io.StringIO()
+        pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(15)
+        print(buf.getvalue())
+    sup2, _, tl, y, warm, n = _supervisor_setup(steps, rounds)
+    tr = sup2.track
+    assert tr is not None
+    orig = tr.ekf.step_into
+    inner_last = [0]
+
+    def timed(t: float, yy: Any, o: StepOut) -> StepOut:
+        a = clock()
+        r = orig(t, yy, o)
+        inner_last[0] = clock() - a
+        return r
+
+    tr.ekf.step_into = timed        # the instance's, for pass 2 only
+    frame2, inner = [], []
+    for k in range(warm, n):
+        tk, yk = tl[k], y[k]
+        was = sup2.state == TRK and sup2.track is tr
+        a = clock()
+        sup2.step(tk, yk)
+        sup2.published()
+        sup2.time_in_state()
+        b = clock()
+        if was and sup2.state == TRK and sup2.track is tr:
+            frame2.append(b - a)
+            inner.append(inner_last[0])
+    us = {"frame": frame, "bare": bare_t, "frame2": frame2, "inner": inner}
+    return {k: np.asarray(v, dtype=float) * 1e-3 for k, v in us.items()}
+
+
+def supervisor_report(steps: int, rounds: int, profile: bool) -> tuple[list[tuple[object, ...]], str, bool]:
+    """Print the supervisor's cost beside the bare fast step; rows and a note for markdown."""
+    r = bench_supervisor(steps, rounds, profile)
+    if r["frame"].size == 0 or r["frame2"].size == 0:
+        raise RuntimeError("no frame was spent TRACKING")
+    over = r["frame"] - r["bare"]
+    own = r["frame2"] - r["inner"]
+    med_b, med_o, med_own = (float(np.median(v)) for v in (r["bare"], over, own))
+    q = np.percentile(over, [25, 75])
+    ratio = med_o / med_b
+    ok = ratio <= SUPERVISOR_BOUND
+    print(f"\nsupervisor at m=4 (psn4.yaml, paper_4_3 world), {over.size} frames TRACKING "
+          f"(pass 1, paired and interleaved with the bare step), {own.size} (pass 2):")
+    print(f"  {'':<58} {'median µs':>10} {'p99 µs':>9}")
+    rows: list[tuple[object, ...]] = []
+    for name, v in (("bare fast step_into", r["bare"]),
+                     ("supervisor frame (step + published + time_in_state)", r["frame"]),
+                     ("supervisor frame - bare step (paired)", over),
+                     ("pass 2: its own filter's step_into", r["inner"]),
+                     ("pass 2: supervisor frame - its own filter's step", own)):
+        med, p99 = float(np.median(v)), float(np.percentile(v, 99))
+        print(f"  {name:<58} {med:>10.1f} {p99:>9.1f}")
+        rows.append((name, f"{med:.1f}", f"{p99:.1f}"))
+    verdict = "OK" if ok else "OVER"
+    note = (f"supervisor frame - bare step = {ratio * 100:.0f} % of the bare step (median of the "
+            f"paired differences {med_o:.1f} µs, interquartile {q[0]:.1f} to {q[1]:.1f} µs; bare "
+            f"step median {med_b:.1f} µs); its bookkeeping alone (pass 2) {med_own:.1f} µs = "
+            f"{med_own / med_b * 100:.0f} % of the bare step; target <= "
+            f"{SUPERVISOR_BOUND * 100:.0f} %: {verdict}")
+    print(f"  {note}")
+    return rows, note, ok
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=2000, help="steps per round")
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--m", type=int, nargs="+", default=[4, 16, 64])
     ap.add_argument("--soak", type=int, default=0, help="instead: run N steps and check P")
+    ap.add_argument("--supervisor-only", action="store_true",
+                    help="only the supervisor's cost beside the fast step")
+    ap.add_argument("--profile", action="store_true",
+                    help="with the supervisor's row: a cProfile of its frames")
     ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
                     metavar="PATH", help="also write the table into this page's bench_ekf "
                     "section (default docs/benchmarks.md)")
     a = ap.parse_args(argv)
     if a.soak:
         return soak(a.soak)
+    if a.supervisor_only:
+        print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+        srows, snote, ok = supervisor_report(a.steps, a.rounds, a.profile)
+        if a.markdown is not None:
+            print(f"wrote {_write_supervisor(srows, snote, a)}")
+        return 0 if ok else 1
     rows: list[tuple[object, ...]] = []
     notes: list[str] = []
     # p99 is sensitive to other processes on the machine (the medians much less): show the load.
@@ -191,8 +369,10 @@ def main(argv: list[str] | None = None) -> int:
                 f"{np.mean(its > 1) * 100:.2f} % of the steps iterated")
         print(f"{m:>3} {iekf}")
         notes.append(f"m = {m}: {iekf}.")
+    srows, snote, _ = supervisor_report(a.steps, a.rounds, a.profile)
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
     if a.markdown is not None:
+        print(f"wrote {_write_supervisor(srows, snote, a)}")
         body = "\n".join([
             f"One predict+update per step, µs; medians and p99 over {a.rounds} rounds of "
             f"{a.steps} steps (the first 10 % dropped as warm-up); ratios are filterpy's time "
@@ -202,6 +382,20 @@ def main(argv: list[str] | None = None) -> int:
                    "(p99)"), rows, align="lrrrrr"), "", *(f"- {n}" for n in notes)])
         print(f"wrote {write_benchmark('bench_ekf', 'EKF step: psn against filterpy', body, a.markdown)}")
     return 0
+
+
+def _write_supervisor(rows: list[tuple[object, ...]], note: str, a: argparse.Namespace) -> Path:
+    body = "\n".join([
+        f"The supervisor's frame beside the fast filter's own step, µs, at m = 4 (config/psn4.yaml, "
+        f"the paper's Sec. 4.3 scenario sampled offline): per frame, in one process and in "
+        f"alternating order, one `Supervisor.step` (its filter's step included) with "
+        f"`published()` and `time_in_state()`, and one `FastEkf.step_into` of a bare filter on "
+        f"the same frame; only frames the supervisor spent TRACKING, up to {a.rounds} x {a.steps} "
+        f"frames after the warm-up (until it has tracked for 500 frames). The supervisor's own cost "
+        f"is the paired difference.", "",
+        table(("frame", "median µs", "p99 µs"), rows, align="lrr"), "", f"- {note}."])
+    return write_benchmark("bench_ekf_supervisor", "Supervisor: its cost beside the fast step",
+                           body, a.markdown)
 
 
 if __name__ == "__main__":
