@@ -71,6 +71,17 @@ sensors:
     beta4: 4.9
     noise_var: 1.0
 
+# The supervisor over the filter: whether an object is there, acquisition from nothing (a grid
+# over the field of view; filter.x0 below is one more start), loss and re-acquisition
+# (docs/filter.md). Every key is optional; these are the defaults that matter most.
+supervisor:
+  presence_sigma: 6.0      # a sensor sees the object this many noise sigmas above its baseline
+  min_sensors: 2           # sensors that must see it to acquire or keep a track
+  track_range_mm: 130.0    # farthest q2 at which a track is taken or kept
+  lost_after: 10           # samples of too few sensors (or too few in the model) that lose a track
+  no_object_after_s: 0.3   # silence after which a lost track becomes "no object"
+  model_error_mm: 0.5      # sigma added to the published position: eq. (1)'s own fit error
+
 filter:
   preset: default          # or: paper (Q = diag(1, 2, 0.1, 0.5, 0.001) per step at 1 kHz, R = I)
   rate_hz: 1000.0
@@ -100,11 +111,8 @@ filter:
     iterations: 5
     tol_mm: 1.0e-3
     iterate_above_mm: 0.5
-  # Re-initialise from x0, P0 after this many consecutive estimates (0.2 s at 1 kHz) in which
-  # no sensor entered the update (all out of model, gated or rejected) while samples arrive:
-  # a filter that has lost the object does not find it again on its own. null disables.
-  reacquire_after: 200
   # No Mahalanobis gate: the legitimate large innovations (initial error, a reflectance step
   # of 0.2 -> 1, ~190 mV against S of ~2 mV^2) would be gated out and the filter locked out.
   gate_mahalanobis2: null
   max_gap_s: 0.5
+

@@ -23,6 +23,21 @@ class Health(enum.IntEnum):
     STALE = 3
 
 
+class TrackState(enum.IntEnum):
+    """What the supervisor knows of the object (:mod:`psn_daemon.estimation.supervisor`).
+
+    NO_OBJECT: too few sensors see anything; the state is NaN. ACQUIRING: something is seen
+    and hypotheses are being tested; the state is the best one's, not yet to be trusted.
+    TRACKING: a lock; the state and its covariance are the filter's. LOST: the lock was lost;
+    the state is the last lock, frozen (``track_age_s`` says for how long).
+    """
+
+    NO_OBJECT = 0
+    ACQUIRING = 1
+    TRACKING = 2
+    LOST = 3
+
+
 class EstimateFlag(enum.IntFlag):
     """Per-estimate flags carried to the controller."""
 
@@ -48,6 +63,8 @@ class Estimate:
     :param n_used: how many sensors entered the update.
     :param health: overall daemon health at this estimate.
     :param flags: :class:`EstimateFlag` bits.
+    :param track: the supervisor's :class:`TrackState` at this estimate.
+    :param track_age_s: board time spent in that state, s.
     :param index: the estimate's number in the daemon's output (0, 1, 2, ...; consecutive across
         reconnects and re-initialisations), the counter by which a controller sees a lost
         datagram (``seq`` counts every frame type of the board).
@@ -63,6 +80,8 @@ class Estimate:
     health: Health
     flags: EstimateFlag
     index: int = field(default=0, kw_only=True)
+    track: TrackState = field(default=TrackState.TRACKING, kw_only=True)
+    track_age_s: float = field(default=0.0, kw_only=True)
 
     @property
     def t_board_s(self) -> float:

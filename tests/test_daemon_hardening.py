@@ -264,14 +264,16 @@ def test_sighup_reloads_a_changed_calibration_into_the_sensor_model(tmp_path: Pa
     with SimBoard(scenario(), fast=True) as board, \
             daemon(make_config(), board.port, [rec], config_path=path) as (d, out):
         assert wait_for(lambda: len(rec.rows) > 500)
-        assert d.pipeline.ekf.cfg.sensors[1].beta[0] == 438000.0
-        path.write_text(src.replace("beta1: 438000.0", "beta1: 401000.0")
+        assert d.pipeline.cfg.sensors[1].beta[0] == 438000.0
+        path.write_text(src.replace("beta1: 438000.0", "beta1: 433000.0")
                         + "\nstream:\n  destinations: [127.0.0.1:6001]\n")
         d.request_reload()
         assert wait_for(lambda: d.n_reloads == 1, 3.0)
         # The running filter uses the new eq. (1) gain of s2; the other sensors are unchanged.
-        assert d.pipeline.ekf.cfg.sensors[1].beta[0] == 401000.0
-        assert d.pipeline.ekf.cfg.sensors[0] == load_config(PSN4).sensors[0]
+        assert d.pipeline.cfg.sensors[1].beta[0] == 433000.0
+        assert d.pipeline.cfg.sensors[0] == load_config(PSN4).sensors[0]
+        trk = d.pipeline.estimator.sup.track       # the running filter itself
+        assert trk is not None and trk.ekf.cfg.sensors[1].beta[0] == 433000.0
         assert rec.saw("filter tuning and the sensor model of s2 reloaded")
         # (board: too, since make_config() tuned the running one)
         assert rec.saw("stream changed in") and rec.saw("not applied until the daemon restarts")
@@ -281,6 +283,6 @@ def test_sighup_reloads_a_changed_calibration_into_the_sensor_model(tmp_path: Pa
         path.write_text(src.replace("name: s2", "name: s2b"))
         d.request_reload()
         assert wait_for(lambda: rec.saw("the sensors changed"), 3.0)
-        assert d.n_reloads == 1 and d.pipeline.ekf.cfg.sensors[1].name == "s2"
+        assert d.n_reloads == 1 and d.pipeline.cfg.sensors[1].name == "s2"
     assert "exc" not in out
     assert sum(1 for r in rec.rows if r[3] & EstimateFlag.REINIT) == 1  # the state carried over

@@ -13,11 +13,21 @@ from test_daemon_fakes import X_TRUE, FakeBoard, make_info, psn4
 from firmware_protocol import VERSION_RUN, Ping, StreamDecoder, encode_frame
 from firmware_protocol.messages import Samples
 from psn_daemon.config.board import BoardConfig
-from psn_daemon.daemon.pipeline import NIS_BURN_IN, Pipeline
+from psn_daemon.daemon.pipeline import Pipeline
 from psn_daemon.errors import ConfigError, HandshakeError
-from psn_daemon.estimation.fast_ekf import make_ekf
-from psn_daemon.messages import EstimateFlag
+from psn_daemon.estimation.fast_ekf import FastEkf
+from psn_daemon.estimation.tuning import transition
+from psn_daemon.messages import EstimateFlag, TrackState
+from psn_daemon.model.measurement import SensorArray, measure
 from psn_daemon.sinks.base import Sink
+
+
+def _same(a: object, c: object) -> bool:
+    """Two estimates bit for bit (NaN where the supervisor publishes no state)."""
+    return (np.array_equal(a.x, c.x, equal_nan=True)  # type: ignore[attr-defined]
+            and np.array_equal(a.P, c.P, equal_nan=True)  # type: ignore[attr-defined]
+            and np.array_equal(a.nis, c.nis, equal_nan=True)  # type: ignore[attr-defined]
+            and a.track == c.track)  # type: ignore[attr-defined]
 
 
 class Collect(Sink):
@@ -59,14 +69,19 @@ def test_converges_to_the_true_state_and_first_is_reinit() -> None:
     assert math.isfinite(p.counters.nis_avg) and p.counters.dof_avg == 4.0
 
 
-def test_nis_average_skips_the_convergence_burn_in() -> None:
+def test_nis_average_skips_the_burn_in_after_the_lock() -> None:
     cfg = psn4()
     b = FakeBoard(cfg)
     p = Pipeline(cfg)
-    p.feed(b.info_frame() + b.samples(NIS_BURN_IN), 0)
+    burn_in = p.estimator.sup.scfg.nis_burn_in
+    ests = p.feed(b.info_frame(), 0)
+    while not ests or ests[-1].track != TrackState.TRACKING:
+        ests = p.feed(b.samples(1), 0)
+        assert math.isnan(p.counters.nis_avg)
+    p.feed(b.samples(burn_in), 0)
     assert math.isnan(p.counters.nis_avg)
     p.feed(b.samples(1), 0)
-    assert math.isfinite(p.counters.nis_avg)
+    assert math.isfinite(p.counters.nis_avg) and p.counters.dof_avg == 4.0
 
 
 def test_result_does_not_depend_on_chunking() -> None:
@@ -83,7 +98,7 @@ def test_result_does_not_depend_on_chunking() -> None:
         i += n
     assert len(pieces) == len(whole)
     for a, c in zip(whole, pieces, strict=True):
-        assert np.array_equal(a.x, c.x) and np.array_equal(a.P, c.P) and a.seq == c.seq
+        assert _same(a, c) and a.seq == c.seq
 
 
 def test_raw_frames_reach_sinks_and_replay_bit_for_bit() -> None:
@@ -96,8 +111,7 @@ def test_raw_frames_reach_sinks_and_replay_bit_for_bit() -> None:
     again = Pipeline(cfg, sinks=[Collect(detail=True)])
     replayed = [e for w in sink.raw for e in again.feed(w, 123)]
     assert [e.seq for e in replayed] == [e.seq for e in live]
-    assert all(np.array_equal(a.x, c.x) and np.array_equal(a.P, c.P) and a.nis == c.nis
-               for a, c in zip(live, replayed, strict=True))
+    assert all(_same(a, c) for a, c in zip(live, replayed, strict=True))
 
 
 def test_detail_sinks_get_step_detail() -> None:
@@ -145,11 +159,12 @@ def test_detail_at_the_sinks_rate_and_on_every_notable_step() -> None:
     assert all(d is not None for d in every.details) and len(every.details) == 121
 
 
-def test_step_detail_is_the_ekf_steps_detail_and_leaves_estimates_unchanged() -> None:
-    """The detail built after ``step_into`` (no StepResult, no numpy) is what ``step`` reports
-    on the same signals: h_pred and innovation bit for bit, the masks equal, counts and gains
-    those on the wire; each detail owns its values; the estimates are those of a pipeline
-    without detail sinks, bit for bit."""
+def test_step_detail_is_the_filters_own_and_leaves_estimates_unchanged() -> None:
+    """While tracking, a step's detail is the EKF's at its prior: h_pred is eq. (4)'s h at the
+    previous posterior predicted over the step (eq. (3)), the innovation is the signal less it
+    for the used sensors, the masks agree with n_used; counts and gains are those on the wire;
+    each detail owns its values; the estimates equal those of a pipeline without detail sinks,
+    bit for bit."""
     cfg = psn4()
     b = FakeBoard(cfg)
     wire = b.info_frame() + b.samples(300)
@@ -158,19 +173,25 @@ def test_step_detail_is_the_ekf_steps_detail_and_leaves_estimates_unchanged() ->
     live = p.feed(wire, 0)
     plain = Pipeline(cfg).feed(wire, 0)
     assert len(live) == len(plain) == 300
-    for a, c in zip(live, plain, strict=True):
-        assert np.array_equal(a.x, c.x) and np.array_equal(a.P, c.P) and a.nis == c.nis
-    ref = make_ekf(cfg)
-    for est, d in zip(sink.est, sink.details, strict=True):
-        r = ref.step(est.t_board_us * 1e-6, d.signal)  # type: ignore[union-attr]
-        assert np.array_equal(r.x, est.x)  # type: ignore[union-attr]
-        assert np.array_equal(d.h_pred, r.h_pred, equal_nan=True)  # type: ignore[union-attr]
-        assert np.array_equal(d.innovation, r.innovation, equal_nan=True)  # type: ignore[union-attr]
-        for name in ("used", "out_of_model", "gated"):
-            assert np.array_equal(getattr(d, name), getattr(r, name)), name
+    assert all(_same(a, c) for a, c in zip(live, plain, strict=True))
+    arr = SensorArray.from_config(cfg)
+    checked = 0
+    for prev, est, d in zip(sink.est, sink.est[1:], sink.details[1:], strict=False):
+        assert d is not None
+        if prev.track != TrackState.TRACKING or est.track != TrackState.TRACKING:  # type: ignore[attr-defined]
+            continue
+        tau = (est.t_board_us - prev.t_board_us) * 1e-6  # type: ignore[attr-defined]
+        meas = measure(transition(tau) @ prev.x, arr)  # type: ignore[attr-defined]
+        np.testing.assert_allclose(d.h_pred, meas.h, rtol=1e-9)
+        used = np.asarray(d.used)
+        assert used.sum() == est.n_used  # type: ignore[attr-defined]
+        np.testing.assert_allclose(np.asarray(d.innovation)[used],
+                                   (np.asarray(d.signal) - np.asarray(d.h_pred))[used], rtol=1e-12)
+        checked += 1
+    assert checked > 250
     d0, d1 = sink.details[0], sink.details[1]
-    assert d0.h_pred is not d1.h_pred and not np.array_equal(d0.h_pred, d1.h_pred)  # type: ignore[union-attr]
-    assert d0.status is not d1.status and d0.signal is not d1.signal  # type: ignore[union-attr]
+    assert d0.h_pred is not d1.h_pred and d0.status is not d1.status  # type: ignore[union-attr]
+    assert d0.signal is not d1.signal  # type: ignore[union-attr]
     wire_samples = [f.msg for f in StreamDecoder().feed(wire) if isinstance(f.msg, Samples)]
     assert [list(d.counts) for d in sink.details] == [list(s.counts) for s in wire_samples]  # type: ignore[union-attr]
     assert [list(d.gain_idx) for d in sink.details] == [list(s.gain_idx) for s in wire_samples]  # type: ignore[union-attr]
@@ -191,21 +212,27 @@ def test_sequence_gap_is_a_longer_prediction() -> None:
 
 
 def test_gap_prediction_matches_the_filter_stepped_over_the_real_tau() -> None:
-    """Independent check of tau: the same EKF stepped by hand at the board times."""
+    """Independent check of tau: the tracking EKF, copied before a gap, stepped by hand at the
+    board times, gives the same states bit for bit."""
     cfg = psn4()
     b = FakeBoard(cfg)
     p = Pipeline(cfg)
-    ests = p.feed(b.info_frame() + b.samples(20), 0)
+    p.feed(b.info_frame() + b.samples(200), 0)
+    trk = p.estimator.sup.track
+    assert trk is not None and p.estimator.sup.state == TrackState.TRACKING
+    ref = FastEkf(cfg)
+    ref.reset(x0=trk.ekf.x, P0=trk.ekf.P)
+    ref.t = trk.ekf.t
     b.t_us += 7 * b.period_us
     b.seq += 7
-    ests += p.feed(b.samples(5), 0)
-    ref = make_ekf(cfg)
-    y = [b.info.count_to_mv(c, 0) for c in b.counts()]
-    times = [1_000_000 + 1000 * i for i in range(20)] + [1_027_000 + 1000 * i for i in range(5)]
+    ests = p.feed(b.samples(5), 0)
+    y = np.array([b.info.count_to_mv(c, 0) for c in b.counts()])
+    times = [1_207_000 + 1000 * i for i in range(5)]
     for e, t_us in zip(ests, times, strict=True):
-        r = ref.step(t_us * 1e-6, np.array(y))
-        assert e.t_board_us == t_us
-        assert np.array_equal(e.x, r.x) and np.array_equal(e.P, r.P)
+        r = ref.step(t_us * 1e-6, y)
+        assert e.t_board_us == t_us and e.track == TrackState.TRACKING
+        assert np.array_equal(e.x, r.x)
+    assert np.array_equal(trk.ekf.P, r.P)
 
 
 def test_board_time_wraps_without_reinit() -> None:
@@ -237,7 +264,7 @@ def test_reboot_or_long_gap_reinitialises(how: str) -> None:
     assert p.counters.reinits == 2
     assert p.counters.reboots == (0 if how == "big_gap" else 1)
     assert p.counters.time_gaps == (1 if how == "big_gap" else 0)
-    assert any("initialised" in t for _, t in sink.events)
+    assert any("supervisor restarted" in t for _, t in sink.events)
     if how != "big_gap":
         assert ests[0].t_board_us == 500
 
@@ -324,82 +351,57 @@ def test_protocol_version_mismatch_is_a_handshake_error() -> None:
         Pipeline(cfg).feed(encode_frame(make_info(protocol_version=3), 0), 0)
 
 
-def test_a_diverged_filter_is_reinitialised_and_counted() -> None:
+def test_a_diverged_filter_is_lost_counted_and_reacquired() -> None:
     cfg = psn4()
     b = FakeBoard(cfg)
     sink = Collect()
     p = Pipeline(cfg, sinks=[sink])
-    p.feed(b.info_frame() + b.samples(5), 0)
-    real = p.ekf.step_into
+    p.feed(b.info_frame() + b.samples(100), 0)
+    trk = p.estimator.sup.track
+    assert trk is not None and p.estimator.sup.state == TrackState.TRACKING
+    real = trk.ekf.step_into
 
     def poisoned(t, y, out):  # type: ignore[no-untyped-def]
         real(t, y, out)
         out.P[1, 3] = math.nan
         return out
 
-    p.ekf.step_into = poisoned  # type: ignore[method-assign]
-    assert p.feed(b.samples(1), 0) == []
-    p.ekf.step_into = real  # type: ignore[method-assign]
+    trk.ekf.step_into = poisoned  # type: ignore[method-assign]
     (e,) = p.feed(b.samples(1), 0)
-    assert p.counters.diverged == 1 and e.flags & EstimateFlag.REINIT
-    assert ("ERROR", "filter diverged: non-finite state or covariance") in sink.events
+    assert e.track == TrackState.LOST and np.isnan(e.x).all()   # no finite lock to publish
+    assert p.counters.diverged == 1
+    assert any(lv == "ERROR" and "diverged" in t for lv, t in sink.events)
+    ests = p.feed(b.samples(200), 0)
+    assert ests[0].flags & EstimateFlag.REINIT and ests[-1].track == TrackState.TRACKING
+    assert p.counters.reacquisitions == 1
 
 
-def _with_filter(cfg, **kw):  # type: ignore[no-untyped-def]
-    return dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, **kw))
-
-
-def test_lost_filter_is_reacquired_from_x0() -> None:
-    """Knocked out of the model's domain (no sensor usable), the filter predicts without
-    updates; after ``reacquire_after`` such estimates it restarts from x0, P0 (REINIT, counted,
-    one WARN event) and, with the iterated update, finds the object again."""
+def test_a_track_knocked_out_of_the_model_is_lost_and_reacquired() -> None:
+    """Knocked out of the model's domain (no sensor usable), the track is LOST within
+    ``lost_after`` samples with a WARN event, published frozen; the object still seen, the
+    next sample starts an acquisition (REINIT, counted) that finds it again."""
     cfg = psn4()
-    n = cfg.filter.reacquire_after
-    assert n == 200 and cfg.filter.update_iterations > 1
     b = FakeBoard(cfg)
     sink = Collect()
     p = Pipeline(cfg, sinks=[sink])
     p.feed(b.info_frame() + b.samples(300), 0)
-    assert p.counters.reacquisitions == 0 and p.counters.reinits == 1
-    p.ekf.reset(x0=np.array([200.0, 0.0, 80.0, 0.0, 1.0]))    # lost: every sensor |u| >= r
-    p.ekf.t = (b.t_us - b.period_us) * 1e-6
+    sup = p.estimator.sup
+    n = sup.scfg.lost_after
+    trk = sup.track
+    assert trk is not None and p.counters.reinits == 1
+    t = trk.ekf.t
+    trk.ekf.reset(x0=np.array([200.0, 0.0, 80.0, 0.0, 1.0]), P0=trk.ekf.P)  # every |u| >= r
+    trk.ekf.t = t
     ests = p.feed(b.samples(n + 300), 0)
-    lost = [bool(e.flags & EstimateFlag.NO_UPDATE) for e in ests]
-    assert all(lost[:n]) and not any(e.flags & EstimateFlag.REINIT for e in ests[:n])
-    assert ests[n].flags & EstimateFlag.REINIT                  # the next sample restarts
-    assert not any(e.flags & EstimateFlag.REINIT for e in ests[n + 1:])
+    assert all(e.flags & EstimateFlag.NO_UPDATE for e in ests[:n])
+    assert ests[n - 1].track == TrackState.LOST
+    assert ests[n].flags & EstimateFlag.REINIT and ests[n].track == TrackState.ACQUIRING
     assert p.counters.reacquisitions == 1 and p.counters.reinits == 2
-    assert p.counters.no_update == n
     x = ests[-1].x
     assert abs(x[0] - X_TRUE[0]) < 0.5 and abs(x[2] - X_TRUE[2]) < 0.5 and ests[-1].n_used == 4
+    assert ests[-1].track == TrackState.TRACKING
     warns = [t for lv, t in sink.events if lv == "WARN"]
-    assert len(warns) == 1 and "re-acquisition" in warns[0]
-    assert not any("initialised: re-acquisition" in t for _, t in sink.events)
-
-
-def test_repeated_reacquisition_is_counted_and_logged_once() -> None:
-    """The paper's plain EKF with an honest P0 overshoots out of the domain from 21/25 mm off
-    at every restart: each restart is counted, only the first loss is logged."""
-    cfg = _with_filter(psn4(), update_iterations=1, reacquire_after=50,
-                       x0=(-16.0, 0.0, 95.0, 0.0, 0.6))
-    b = FakeBoard(cfg)
-    sink = Collect()
-    p = Pipeline(cfg, sinks=[sink])
-    ests = p.feed(b.info_frame() + b.samples(51 * 4), 0)
-    reinit_at = [i for i, e in enumerate(ests) if e.flags & EstimateFlag.REINIT]
-    assert reinit_at == [0, 51, 102, 153]
-    assert p.counters.reacquisitions == 4 and p.counters.reinits == 4
-    assert sum(lv == "WARN" for lv, _ in sink.events) == 1
-
-
-def test_reacquisition_disabled_by_null() -> None:
-    cfg = _with_filter(psn4(), update_iterations=1, reacquire_after=None,
-                       x0=(-16.0, 0.0, 95.0, 0.0, 0.6))
-    b = FakeBoard(cfg)
-    p = Pipeline(cfg)
-    ests = p.feed(b.info_frame() + b.samples(500), 0)
-    assert sum(bool(e.flags & EstimateFlag.REINIT) for e in ests) == 1
-    assert p.counters.reacquisitions == 0 and p.counters.no_update == 499
+    assert len(warns) == 1 and "TRACKING -> LOST" in warns[0]
 
 
 def test_line_noise_of_another_version_does_not_stop_the_pipeline() -> None:
@@ -431,8 +433,7 @@ def test_duplicates_and_replayed_frames_never_reach_the_filter() -> None:
     ref = Pipeline(cfg)
     b2 = FakeBoard(cfg, seq=100)
     clean = ref.feed(b2.info_frame() + b2.samples(6), 0)
-    assert all(np.array_equal(a.x, c.x) and np.array_equal(a.P, c.P)
-               for a, c in zip(ests, clean, strict=True))
+    assert all(_same(a, c) for a, c in zip(ests, clean, strict=True))
 
 
 def test_an_older_frame_with_other_bytes_is_out_of_order_not_a_reboot() -> None:

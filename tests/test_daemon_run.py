@@ -260,7 +260,7 @@ def test_sighup_reload_applies_filter_tuning_without_dropping_the_link(tmp_path:
         d.request_reload()
         assert wait_for(lambda: d.n_reloads == 1, 3.0)
         assert d.pipeline.cfg.filter.gate_mahalanobis2 == 16.0
-        assert d.pipeline.ekf.cfg.filter.max_gap_s == 0.25
+        assert d.pipeline.cfg.filter.max_gap_s == 0.25
         assert len(tap.reconfigs) == 1 and "gate_mahalanobis2: 16.0" in tap.reconfigs[0].text
         n = len(tap.flags)
         assert wait_for(lambda: len(tap.flags) > n + 500)

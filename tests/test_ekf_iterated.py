@@ -332,22 +332,20 @@ _UPDATE = "  update:\n    iterations: 5\n    tol_mm: 1.0e-3\n    iterate_above_m
     ("  update: {iterate_above_mm: -0.1}\n", "filter.update.iterate_above_mm", ">= 0.0"),
     ("  update: {iterate_above_mm: big}\n", "filter.update.iterate_above_mm",
      "expected a number"),
-    ("  reacquire_after: 0\n", "filter.reacquire_after", "integer >= 1"),
+    ("  reacquire_after: 200\n", "filter.reacquire_after", "supervisor.lost_after"),
 ])
-def test_update_and_reacquire_keys_are_validated(snippet: str, key: str, msg: str) -> None:
+def test_update_keys_are_validated(snippet: str, key: str, msg: str) -> None:
     assert _UPDATE in _BASE
     text = _BASE.replace(_UPDATE, "")
-    text = text.replace("  reacquire_after: 200\n", "") + snippet
+    text += snippet
     with pytest.raises(ConfigError) as ei:
         loads_config(text, base_dir=ROOT / "config")
     assert key in str(ei.value) and msg in str(ei.value)
 
 
-def test_update_defaults_and_null_reacquire() -> None:
+def test_update_defaults() -> None:
     text = _BASE.replace(_UPDATE, "")
-    text = text.replace("  reacquire_after: 200\n", "  reacquire_after: null\n")
     f = loads_config(text, base_dir=ROOT / "config").filter
-    assert (f.update_iterations, f.update_tol_mm, f.reacquire_after) == (1, 1e-3, None)
+    assert (f.update_iterations, f.update_tol_mm) == (1, 1e-3)
     assert f.update_iterate_above_mm == DEFAULT_ITERATE_ABOVE_MM == 0.5
-    assert (PSN4.filter.update_iterations, PSN4.filter.update_tol_mm,
-            PSN4.filter.reacquire_after) == (5, 1e-3, 200)
+    assert (PSN4.filter.update_iterations, PSN4.filter.update_tol_mm) == (5, 1e-3)

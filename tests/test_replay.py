@@ -85,9 +85,11 @@ def test_verify_detects_a_different_estimator(tmp_path: Path) -> None:
     _, files = live_run(tmp_path, n=300)
     cfg = load_config(ROOT / "config" / "psn4.yaml")
     assert replay(files, cfg, verify=True).mismatches == 0
-    f2 = dataclasses.replace(cfg.filter, p0=tuple(2 * v for v in cfg.filter.p0))
+    q = dataclasses.replace(cfg.filter.process_noise,
+                            accel_psd=tuple(2 * v for v in cfg.filter.process_noise.accel_psd))
+    f2 = dataclasses.replace(cfg.filter, process_noise=q)
     s = replay(files, dataclasses.replace(cfg, filter=f2), verify=True)
-    assert s.mismatches > 0 and "P differs" in s.first_mismatch
+    assert s.mismatches > 0 and "differs" in s.first_mismatch
 
 
 def test_replay_spans_rotated_files_given_in_any_order(tmp_path: Path) -> None:

@@ -84,7 +84,8 @@ def test_stream_estimates_are_all_in_the_rrd_and_replay_writes_the_same(tmp_path
     for e in got:
         i = by_t[e.t_board_us * 1000]
         for j, n in enumerate(STATE_NAMES):
-            assert X[n][i] == e.x[j], (n, e.seq)                 # the same float64, bit for bit
+            # the same float64, bit for bit (NaN where no object is tracked)
+            assert X[n][i].tobytes() == e.x[j].tobytes(), (n, e.seq)
     assert len(t_rrd) == len(got)                                  # and nothing else
     assert len(data[style.truth_path("q2")]["t"]) > 400           # SIM_TRUTH made it too (200 Hz)
     assert len(data[style.TRUTH]["t"]) > 30

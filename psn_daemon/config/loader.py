@@ -41,6 +41,7 @@ SECTION_PARSERS: dict[str, str] = {
     "stream": "psn_daemon.config.stream:parse_stream",
     "record": "psn_daemon.config.record:parse_record",
     "rerun": "psn_daemon.config.rerun:parse_rerun",
+    "supervisor": "psn_daemon.config.supervisor:parse_supervisor",
 }
 
 _CORE_KEYS = ("spec", "object", "sensors", "filter", "calibration")
@@ -163,6 +164,9 @@ def _parse_sensor(f: Fields, name: str, cal: dict[str, float]) -> SensorConfig:
 
 _FILTER_KEYS = ("preset", "rate_hz", "Q", "R", "x0", "P0", "gate_mahalanobis2", "max_gap_s",
                 "update", "reacquire_after")
+#: filter keys whose work the ``supervisor:`` section does: named in the error, with what to use
+_MOVED_KEYS = {"reacquire_after": "supervisor.lost_after (the supervisor acquires the object "
+                                  "again from the data)"}
 
 
 def _parse_filter(node: Node, sensor_names: tuple[str, ...]) -> FilterConfig:
@@ -204,14 +208,13 @@ def _parse_filter(node: Node, sensor_names: tuple[str, ...]) -> FilterConfig:
             tol_mm = uf.get("tol_mm").as_float(lo=0.0, lo_open=True, unit="mm")
         if "iterate_above_mm" in uf:
             iterate_above = uf.get("iterate_above_mm").as_float(lo=0.0, unit="mm")
-    reacquire = None
-    if (ra := f.opt("reacquire_after")) is not None:
-        reacquire = ra.as_int(lo=1)
+    for key, instead in _MOVED_KEYS.items():
+        if key in f:
+            raise f.get(key).error(f"not a filter key; use {instead}")
     return FilterConfig(rate_hz=rate_hz, process_noise=q, r=r, x0=x0, p0=p0,  # type: ignore[arg-type]
                         gate_mahalanobis2=gate, max_gap_s=max_gap, preset=preset,
                         update_iterations=iterations, update_tol_mm=tol_mm,
-                        update_iterate_above_mm=iterate_above,
-                        reacquire_after=reacquire)
+                        update_iterate_above_mm=iterate_above)
 
 
 def _parse_q(node: Node) -> ProcessNoise:

@@ -106,9 +106,6 @@ class FilterConfig:
         the answer when it moves (q1, q2) by less than this, mm (YAML
         ``update.iterate_above_mm``); only larger steps are iterated (docs/filter.md § The iterated
         update).
-    :param reacquire_after: the daemon re-initialises the filter from ``x0, P0`` after this
-        many consecutive estimates without any sensor used in the update (all out of model,
-        gated or rejected) while samples arrive; None disables it.
     """
 
     rate_hz: float
@@ -122,7 +119,6 @@ class FilterConfig:
     update_iterations: int = 1
     update_tol_mm: float = 1e-3
     update_iterate_above_mm: float = DEFAULT_ITERATE_ABOVE_MM
-    reacquire_after: int | None = None
 
 
 @dataclass(frozen=True)

@@ -35,8 +35,7 @@ class PipelineCounters:
     gated: int = 0
     saturated: int = 0
     no_update: int = 0
-    #: re-initialisations because no sensor entered the update for ``filter.reacquire_after``
-    #: consecutive estimates (also counted in ``reinits``)
+    #: acquisitions that followed a lost track (also counted in ``reinits``)
     reacquisitions: int = 0
     samples_before_info: int = 0
     nacks: int = 0

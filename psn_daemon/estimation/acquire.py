@@ -28,27 +28,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from psn_daemon.config.supervisor import FieldOfView
 from psn_daemon.model.geometry import sensor_frame
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.model.sensor import sensor_response
 
 FloatArray = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class FieldOfView:
-    """The region of G searched for an object, mm, and the grid step.
-
-    :param q1_range: lateral extent (min, max), mm.
-    :param q2_range: range extent (min, max), mm (in front of the palm).
-    :param step: grid step, mm; the hypotheses' initial sigma follows from it.
-    :param lam_range: reflectance gains considered (min, max), dimensionless.
-    """
-
-    q1_range: tuple[float, float] = (-60.0, 60.0)
-    q2_range: tuple[float, float] = (15.0, 200.0)
-    step: float = 4.0
-    lam_range: tuple[float, float] = (0.05, 2.0)
 
 
 @dataclass(frozen=True)

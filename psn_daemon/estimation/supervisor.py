@@ -29,7 +29,8 @@ The paper's EKF, eqs. (3)-(5), assumes an object in front of the sensors and a s
 
 Per sensor, "sees" means its signal, averaged over ``presence_window`` samples, exceeds its
 baseline by ``presence_sigma`` noise sigmas. A sensor whose reading does not change for
-``stuck_after`` samples in a row (impossible with real noise and a 12-bit ADC) is stuck: it is
+``stuck_after`` samples in a row while another's does (impossible with real noise and a 12-bit
+ADC) is stuck: it is
 ignored for presence and handed to the filter as missing.
 
 Every transition is a :class:`Transition` with its reason, collected in :attr:`Supervisor.events`
@@ -39,119 +40,35 @@ for the caller to publish. Units: mm, s, mV; frame G.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from enum import IntEnum
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from psn_daemon.config.supervisor import SupervisorConfig
 from psn_daemon.config.types import PsnConfig
-from psn_daemon.estimation.acquire import FieldOfView, GridSearch
+from psn_daemon.estimation.acquire import GridSearch
 from psn_daemon.estimation.ekf import OUT_OF_MODEL, StepOut
 from psn_daemon.estimation.fast_ekf import FastEkf
+from psn_daemon.messages import TrackState
 from psn_daemon.model.measurement import SensorArray
 
 FloatArray = NDArray[np.float64]
 _NAN = math.nan
-
-
-class TrackState(IntEnum):
-    """What the supervisor knows of the object (the datagram's ``track_state``)."""
-
-    NO_OBJECT = 0
-    ACQUIRING = 1
-    TRACKING = 2
-    LOST = 3
-
-
-@dataclass(frozen=True)
-class SupervisorConfig:
-    """Thresholds of :class:`Supervisor` (YAML ``supervisor:``). Counts are samples, times s.
-
-    :param presence_sigma: a sensor sees the object when its averaged signal exceeds its
-        baseline by this many noise sigmas (sqrt of its R entry).
-    :param presence_window: samples averaged for presence (an EWMA of this span).
-    :param min_sensors: sensors that must see the object to acquire or keep a track.
-    :param min_used: sensors that must enter the update to take or keep a lock: q1, q2 and
-        lambda are three unknowns, which fewer sensors cannot determine.
-    :param confirm: consecutive samples with enough sensors before an acquisition starts.
-    :param stuck_after: identical readings in a row that mark a sensor as stuck.
-    :param common_mode: at least this many sensors crossing their threshold in one sample, from
-        below, is a step common to all channels (ambient light), taken into
-        the baselines rather than seen as an object.
-    :param hypotheses: grid starts run side by side while acquiring.
-    :param dominance: score lead (a chi-square difference) that decides among hypotheses.
-    :param speed_sigma: prior sigma of each velocity component of a grid start, mm/s (an
-        object may enter at a few hundred mm/s).
-    :param start_sigma_mm: prior sigma of each position component of a grid start, mm.
-    :param acquire_min: samples every acquisition runs before it may decide.
-    :param acquire_max: samples after which an undecided acquisition starts over.
-    :param track_sigma_mm: position sigma, sqrt(P_q1 + P_q2), below which a track is a lock.
-    :param track_range_mm: the farthest q2 at which a track is taken or kept, mm. Beyond it
-        range and reflectance trade off almost exactly (``tools/observability.py``): an object
-        far away and a small offset on every sensor (ambient light) look alike, and P cannot
-        be trusted there.
-    :param lock_nis_dof: a lock also needs the hypothesis's recent NIS per sensor (an EWMA
-        over about 10 samples) at or below this: its P is believed only where its
-        predictions fit (far away, q2 and lambda trade off and P can be overconfident).
-    :param fade_nis_dof: while tracking, a recent NIS per sensor (EWMA over about 10 samples)
-        above this widens the kinematic part of P by their ratio (at most 4x per sample).
-    :param lost_sigma_mm: position sigma above which a track is lost.
-    :param nis_window: samples in the windowed NIS.
-    :param nis_p: upper tail of the windowed NIS's chi-square band (probability).
-    :param nis_scale: the band's bound is multiplied by this, for the model's own error
-        against a real sensor (eq. (1) is a fit, Fig. 2).
-    :param lost_after: consecutive samples with too few sensors (or none in the model) that
-        lose a track.
-    :param no_object_after_s: silence after which LOST becomes NO_OBJECT.
-    :param baseline_tau_s: time constant of the baseline learned in NO_OBJECT.
-    :param model_error_mm: sigma added to each published position component, mm: eq. (1) is a
-        fit with systematic errors (the paper's Fig. 2) that averaging over frames does not
-        remove, so P alone would claim more than the filter knows.
-    :param lag_s: per axis, the published position sigma also holds the estimated speed times
-        this, s: the constant-velocity model of eq. (3) lags an object that brakes or speeds
-        up, and along the range the lag hides in the reflectance (q2 against lambda), where
-        the innovations do not show it.
-    :param field_of_view: the region searched when acquiring.
-    """
-
-    presence_sigma: float = 6.0
-    presence_window: int = 4
-    min_sensors: int = 2
-    min_used: int = 3
-    confirm: int = 3
-    stuck_after: int = 50
-    common_mode: int = 3
-    hypotheses: int = 3
-    dominance: float = 16.0
-    speed_sigma: float = 300.0
-    start_sigma_mm: float = 15.0
-    acquire_min: int = 10
-    acquire_max: int = 250
-    track_sigma_mm: float = 2.0
-    track_range_mm: float = 130.0
-    lock_nis_dof: float = 2.0
-    fade_nis_dof: float = 1.3
-    lost_sigma_mm: float = 10.0
-    nis_window: int = 100
-    nis_p: float = 0.999
-    nis_scale: float = 2.0
-    lost_after: int = 10
-    no_object_after_s: float = 0.3
-    baseline_tau_s: float = 1.0
-    model_error_mm: float = 0.5
-    lag_s: float = 0.015
-    field_of_view: FieldOfView = field(default_factory=FieldOfView)
+#: EWMA weight of the running NIS average (about the last 200 samples)
+_NIS_ALPHA = 1.0 / 200.0
 
 
 @dataclass(frozen=True)
 class Transition:
-    """A change of track state at board time ``t`` (s), with why."""
+    """A change of track state at board time ``t`` (s), with why, and how loud it is
+    (``INFO``; ``WARN`` when a lock is lost; ``ERROR`` when a filter diverged)."""
 
     t: float
     old: TrackState
     new: TrackState
     reason: str
+    level: str = "INFO"
 
 
 def chi2_upper(dof: float, p: float) -> float:
@@ -205,6 +122,15 @@ class _Track:
         #: EWMA of NIS per degree of freedom (about the last 10 samples; 1 when consistent)
         self.nis_dof = math.nan
 
+    def rebuild(self, cfg: PsnConfig) -> None:
+        """A new filter from ``cfg`` continuing from this one's x, P, time and counters."""
+        old = self.ekf
+        self.ekf = FastEkf(cfg)
+        self.ekf.reset(x0=old.x, P0=old.P)
+        self.ekf.t = old.t
+        for name in ("n_out_of_model", "n_gated", "n_steps", "n_rejected", "n_resets"):
+            setattr(self.ekf, name, getattr(old, name))
+
     def step(self, t: float, y: FloatArray | list[float], y2r: list[float]) -> StepOut:
         o = self.ekf.step_into(t, y, self.out)
         s = o.nis if o.n_used else 0.0
@@ -227,14 +153,16 @@ class Supervisor:
     """Track state over the EKF (see the module docstring).
 
     :param cfg: the loaded config: sensors, filter tuning (its ``x0`` is an optional prior).
-    :param scfg: the supervisor's thresholds.
+    :param scfg: the supervisor's thresholds (default: the config's ``supervisor:`` section).
     :param use_x0: try ``cfg.filter.x0`` as one of the acquisition's starts.
     """
 
     def __init__(self, cfg: PsnConfig, scfg: SupervisorConfig | None = None, *,
                  use_x0: bool = True) -> None:
         self.cfg = cfg
-        self.scfg = scfg = scfg or SupervisorConfig()
+        if scfg is None:
+            scfg = cfg.sections.get("supervisor") or SupervisorConfig()
+        self.scfg = scfg
         self.m = m = len(cfg.sensors)
         self.r = cfg.r_diag()
         self._sigma = [math.sqrt(v) for v in self.r.tolist()]
@@ -255,11 +183,20 @@ class Supervisor:
         self.t = _NAN
         self.n_present = 0
         self.reacquisitions = 0
+        #: acquisitions started (each starts new filters: the estimate's REINIT)
+        self.acquisitions = 0
+        #: samples since the last lock; EWMAs of the NIS and of the sensors used while
+        #: tracking, after ``nis_burn_in`` samples (NaN before): consistent when they agree
+        self.tracked = 0
+        self.nis_avg = _NAN
+        self.dof_avg = _NAN
         #: samples at which a track's covariance was widened (see :meth:`_fade`)
         self.fades = 0
         #: common-mode steps taken into the baselines (see :meth:`_presence`)
         self.common_mode_steps = 0
         self._samples = 0
+        #: samples since any sensor's reading last changed
+        self._quiet = 0
         self.diverged = 0
         self.baseline = [0.0] * m
         self._avg = [0.0] * m
@@ -271,10 +208,27 @@ class Supervisor:
 
     # -- public ---------------------------------------------------------------------------------
 
+    def reconfigure(self, cfg: PsnConfig) -> None:
+        """Take a re-read config (same sensors; new poses, calibration, noise, object or
+        tuning) without losing the state: every running filter is rebuilt from ``cfg`` and
+        continues from its own x, P and time."""
+        self.cfg = cfg
+        self.r = cfg.r_diag()
+        self._sigma = [math.sqrt(v) for v in self.r.tolist()]
+        self._inv_r = [1.0 / v for v in self.r.tolist()]
+        self._thr = [self.scfg.presence_sigma * s for s in self._sigma]
+        self._grid = GridSearch(SensorArray.from_config(cfg), self.scfg.field_of_view)
+        for h in self._hyps:
+            h.rebuild(cfg)
+
     def restart(self, t: float, reason: str) -> None:
         """Drop every track and hypothesis (new board, reboot, gap in time): NO_OBJECT, and
         an acquisition starts again from the data. The baseline and stuck flags are kept."""
+        seen = (self.scfg.confirm if self.state in (TrackState.ACQUIRING, TrackState.TRACKING)
+                else self._seen)
         self._restart_state()
+        # an object seen all along is searched for again at once, not after a new `confirm`
+        self._seen = seen
         if self.state != TrackState.NO_OBJECT:
             self._go(t, TrackState.NO_OBJECT, reason)
 
@@ -290,8 +244,8 @@ class Supervisor:
 
         ACQUIRING and TRACKING: the stepped filter's, with the model's error floor
         (``model_error_mm``) and the lag at the estimated speed (``lag_s``) added to the
-        position variances; LOST: the last lock, as it was;
-        NO_OBJECT: NaN.
+        position variances; LOST: the last lock, as it was (NaN when the track ended in a
+        divergence); NO_OBJECT: NaN.
         """
         tr = self.track
         if tr is not None:
@@ -339,18 +293,22 @@ class Supervisor:
         learn = self.state == TrackState.NO_OBJECT
         n = 0
         jumped = 0
+        changed = False
         for i in range(self.m):
             v = y[i]
             if v != v:  # missing
                 continue
             if v == last[i]:
                 same[i] += 1
-                if same[i] >= self.scfg.stuck_after:
+                # stuck: frozen while another sensor still changes (all frozen together is a
+                # noise-free source or a frozen board, which the link's checks handle)
+                if same[i] >= self.scfg.stuck_after and self._quiet < same[i] - 1:
                     stuck[i] = True
             else:
                 same[i] = 0
                 stuck[i] = False
                 last[i] = v
+                changed = True
             was = avg[i] - base[i] > thr[i]
             avg[i] += a * (v - avg[i])
             if stuck[i]:
@@ -369,6 +327,7 @@ class Supervisor:
                     base[i] = avg[i] = y[i]
             self.common_mode_steps += 1
             n = 0
+        self._quiet = 0 if changed else self._quiet + 1
         self._samples += 1
         self.n_present = n
         return n
@@ -447,7 +406,7 @@ class Supervisor:
                 alive.append(h)
         if not alive:
             self.diverged += 1
-            self._abandon(t, "every hypothesis diverged")
+            self._abandon(t, "every hypothesis diverged", "ERROR")
             return
         alive.sort(key=lambda h: h.score)
         # Hypotheses that converged onto a better one are the same basin: keep one.
@@ -479,16 +438,13 @@ class Supervisor:
         if self._acq_steps >= sc.acquire_max:
             self._abandon(t, f"no hypothesis dominated within {sc.acquire_max} samples")
 
-    def _abandon(self, t: float, reason: str) -> None:
+    def _abandon(self, t: float, reason: str, level: str = "INFO") -> None:
         """An acquisition that does not lock: back to waiting (LOST if there was a lock)."""
         self._hyps = []
         self._seen = 0
-        if self._lock is not None:
-            self._best = None
-            self._go(t, TrackState.LOST, reason)
-        else:
-            self._best = None
-            self._go(t, TrackState.NO_OBJECT, reason)
+        self._best = None
+        self._go(t, TrackState.LOST if self._lock is not None else TrackState.NO_OBJECT, reason,
+                 level)
 
     def _tracking(self, t: float, y: list[float], n: int) -> None:
         sc = self.scfg
@@ -497,7 +453,7 @@ class Supervisor:
         o = tr.ekf.step_into(t, y, tr.out)
         if not _finite(o):
             self.diverged += 1
-            self._lose(t, "filter diverged (non-finite state)")
+            self._lose(t, "filter diverged (non-finite state)", "ERROR")
             return
         if n < sc.min_sensors:
             self._gone += 1
@@ -528,6 +484,13 @@ class Supervisor:
             tr.nis_dof = e = r if e != e else e + 0.2 * (r - e)
             if e > sc.fade_nis_dof:
                 self._fade(tr, min(e / sc.fade_nis_dof, 4.0))
+        self.tracked += 1
+        if o.n_used and self.tracked > sc.nis_burn_in:
+            if self.nis_avg != self.nis_avg:
+                self.nis_avg, self.dof_avg = o.nis, float(o.n_used)
+            else:
+                self.nis_avg += _NIS_ALPHA * (o.nis - self.nis_avg)
+                self.dof_avg += _NIS_ALPHA * (o.n_used - self.dof_avg)
         i = self._nis_i
         self._nis_sum += (o.nis if o.n_used else 0.0) - self._nis_ring[i]
         self._dof_sum += o.n_used - self._dof_ring[i]
@@ -578,19 +541,24 @@ class Supervisor:
         tr.out.P[:] = P
         self.fades += 1
 
-    def _lose(self, t: float, reason: str) -> None:
+    def _lose(self, t: float, reason: str, level: str = "WARN") -> None:
         """TRACKING to LOST, keeping the last finite lock for publication and re-acquisition."""
         tr = self._best
         if tr is not None and _finite(tr.out):
             self._lock = self.published()
         self._hyps = []
         self._seen = 0
-        self._go(t, TrackState.LOST, reason)
+        self._go(t, TrackState.LOST, reason, level)
 
     # -- bookkeeping ----------------------------------------------------------------------------
 
-    def _go(self, t: float, new: TrackState, reason: str) -> None:
-        self.events.append(Transition(t=t, old=self.state, new=new, reason=reason))
+    def _go(self, t: float, new: TrackState, reason: str, level: str = "INFO") -> None:
+        if new == TrackState.ACQUIRING:
+            self.acquisitions += 1
+        elif new == TrackState.TRACKING:
+            self.tracked = 0
+            self.nis_avg = self.dof_avg = _NAN
+        self.events.append(Transition(t=t, old=self.state, new=new, reason=reason, level=level))
         self.state = new
         self.t_state = t
 
