@@ -3,19 +3,29 @@
 Usage::
 
     from psn_daemon.client import EstimateClient
+    from psn_daemon.messages import TrackState
 
     with EstimateClient(port=47600) as c:
         for est in c.iter(timeout_s=1.0):      # ends quietly after 1 s without a datagram
-            print(est.seq, est.x[0], est.P[0, 0])
+            if est.track is TrackState.TRACKING:   # act on a lock only
+                print(est.seq, est.x[0], est.P[0, 0])
 
         est = c.recv(timeout_s=0.5)            # raises StreamTimeoutError after 0.5 s
 
 A datagram with a wrong magic, an unknown version or a wrong length raises
 :class:`StreamFormatError` (both from :meth:`EstimateClient.recv` and from
-:meth:`EstimateClient.iter`), so that a controller never acts on a misread state. Versions 1 and
-2 are read; the daemon sends version 2.
+:meth:`EstimateClient.iter`), so that a controller never acts on a misread state. Versions 1, 2
+and 3 are read; the daemon sends version 3.
 
-Lost datagrams: ``index`` (version 2) counts the daemon's estimates, one per datagram, so a
+Track state (version 3): ``track`` is the supervisor's
+:class:`~psn_daemon.messages.TrackState` and ``track_age_s`` the board time spent in it. Act on
+``x`` and ``P`` only when ``track is TrackState.TRACKING``: while NO_OBJECT they are NaN, while
+LOST the last lock, frozen (NaN when the track ended in a divergence), while ACQUIRING the best
+hypothesis so far, not to be trusted. Versions 1 and 2 come from a daemon without a supervisor,
+whose filter publishes whether or not an object is there: their ``track`` is None and
+``track_age_s`` NaN, so a controller that gates on TRACKING does not act on them.
+
+Lost datagrams: ``index`` (version 2 on) counts the daemon's estimates, one per datagram, so a
 datagram was lost exactly when ``index`` differs from the previous one + 1 (:class:`GapCounter`
 does the bookkeeping). ``seq`` is the board's counter over every frame type (SAMPLES, SIM_TRUTH,
 STATUS, LOG...), so consecutive estimates' ``seq`` normally steps by more than 1 and says
@@ -28,36 +38,37 @@ This module is also the single definition of the datagram layout: the daemon's s
 from __future__ import annotations
 
 import logging
+import math
 import socket
 import struct
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import TracebackType
 
 import numpy as np
 
 from psn_daemon.config.stream import DEFAULT_STREAM_HOST, DEFAULT_STREAM_PORT
 from psn_daemon.errors import PsnError
-from psn_daemon.messages import Estimate, EstimateFlag, Health
+from psn_daemon.messages import Estimate, EstimateFlag, Health, TrackState
 
 log = logging.getLogger(__name__)
 
 #: First four bytes of every datagram.
 MAGIC = b"PSNE"
 #: Format version the daemon sends; bumped on any change of the layout.
-VERSION = 2
-#: Versions :func:`decode` reads (1: without ``index``, 288 bytes).
-READ_VERSIONS = (1, 2)
+VERSION = 3
+#: Versions :func:`decode` reads (1: without ``index``, 288 bytes; 2: without the track, 296).
+READ_VERSIONS = (1, 2, 3)
 
-#: The whole datagram, little-endian, 296 bytes, no padding:
+#: The whole datagram, little-endian, 312 bytes, every field at a multiple of its size:
 #:
 #: ====== ==== ======== ========================================================
 #: offset size type     field
 #: ====== ==== ======== ========================================================
 #: 0      4    char[4]  magic ``b"PSNE"``
-#: 4      2    u16      version (2)
-#: 6      2    u16      total length in bytes (296)
+#: 4      2    u16      version (3)
+#: 6      2    u16      total length in bytes (312)
 #: 8      4    u32      seq: the frame's board sequence number
 #: 12     2    u16      flags: :class:`~psn_daemon.messages.EstimateFlag` bits
 #: 14     1    u8       health: :class:`~psn_daemon.messages.Health` (0 OK .. 3 STALE)
@@ -71,10 +82,15 @@ READ_VERSIONS = (1, 2)
 #: 288    8    u64      index: the estimate's number in the daemon's output, 0, 1, 2, ... (one
 #:                      per datagram, across reconnects and re-initialisations; restarts at 0
 #:                      with the daemon)
+#: 296    1    u8       track: :class:`~psn_daemon.messages.TrackState` (0 NO_OBJECT,
+#:                      1 ACQUIRING, 2 TRACKING, 3 LOST)
+#: 297    7    u8[7]    reserved, zero
+#: 304    8    f64      track_age_s: board time spent in that state, s
 #: ====== ==== ======== ========================================================
 #:
-#: Version 1 is the same without ``index`` (288 bytes).
-DATAGRAM = struct.Struct("<4sHHIHBBQQQ5d25ddQ")
+#: Version 2 is the same up to ``index`` (296 bytes), version 1 up to ``nis`` (288 bytes).
+DATAGRAM = struct.Struct("<4sHHIHBBQQQ5d25ddQB7xd")
+DATAGRAM_V2 = struct.Struct("<4sHHIHBBQQQ5d25ddQ")
 DATAGRAM_V1 = struct.Struct("<4sHHIHBBQQQ5d25dd")
 HEADER = struct.Struct("<4sHHIHBBQQQ")
 #: Byte offset of ``x``; ``x``, ``P`` and ``nis`` are 31 contiguous little-endian f64.
@@ -82,16 +98,24 @@ FLOATS_OFFSET = HEADER.size
 N_FLOATS = 31
 #: Byte offset of ``index`` (u64), right after the floats.
 INDEX_OFFSET = FLOATS_OFFSET + 8 * N_FLOATS
+#: ``index``, ``track`` (and the reserved bytes) and ``track_age_s``, from :data:`INDEX_OFFSET`.
+TAIL = struct.Struct("<QB7xd")
+#: Byte offsets of ``track`` (u8) and ``track_age_s`` (f64).
+TRACK_OFFSET = INDEX_OFFSET + 8
+TRACK_AGE_OFFSET = TRACK_OFFSET + 8
 #: The same layout as a numpy record, for reading many datagrams at once (``np.frombuffer``).
 DATAGRAM_DTYPE = np.dtype([("magic", "S4"), ("version", "<u2"), ("size", "<u2"), ("seq", "<u4"),
                            ("flags", "<u2"), ("health", "u1"), ("n_used", "u1"),
                            ("t_board_us", "<u8"), ("t_host_ns", "<u8"), ("t_send_ns", "<u8"),
                            ("x", "<f8", (5,)), ("P", "<f8", (25,)), ("nis", "<f8"),
-                           ("index", "<u8")])
-assert DATAGRAM.size == 296 == DATAGRAM_DTYPE.itemsize and FLOATS_OFFSET == 40
-assert INDEX_OFFSET == 288 == DATAGRAM_V1.size
-_SIZES = {1: DATAGRAM_V1.size, 2: DATAGRAM.size}
+                           ("index", "<u8"), ("track", "u1"), ("reserved", "V7"),
+                           ("track_age_s", "<f8")])
+assert DATAGRAM.size == 312 == DATAGRAM_DTYPE.itemsize and FLOATS_OFFSET == 40
+assert INDEX_OFFSET == 288 == DATAGRAM_V1.size and DATAGRAM_V2.size == 296 == TRACK_OFFSET
+assert TRACK_AGE_OFFSET == 304 and INDEX_OFFSET + TAIL.size == DATAGRAM.size
+_SIZES = {1: DATAGRAM_V1.size, 2: DATAGRAM_V2.size, 3: DATAGRAM.size}
 _INDEX = struct.Struct("<Q")
+_TRACKS = {int(s): s for s in TrackState}
 
 
 class StreamFormatError(PsnError, ValueError):
@@ -113,17 +137,20 @@ class StreamEstimate(Estimate):
     :param t_recv_ns: this client's receive time, ns, same clock (0 if not known).
     :param version: format version of the datagram.
 
-    ``index`` is -1 for a version 1 datagram (which has no counter).
+    ``index`` is -1 for a version 1 datagram (which has no counter); ``track`` is None and
+    ``track_age_s`` NaN for versions 1 and 2 (a daemon without a supervisor: not a lock).
     """
 
     t_send_ns: int
     t_recv_ns: int
     version: int = VERSION
+    track: TrackState | None = field(default=None, kw_only=True)  # type: ignore[assignment]
+    track_age_s: float = field(default=math.nan, kw_only=True)
 
 
 def decode(data: bytes | bytearray | memoryview, t_recv_ns: int = 0) -> StreamEstimate:
-    """Decode one datagram (version 1 or 2); raises :class:`StreamFormatError` if it is not
-    one."""
+    """Decode one datagram (version 1, 2 or 3); raises :class:`StreamFormatError` if it is not
+    one (an unknown health or track value included)."""
     if len(data) < 8:
         raise StreamFormatError(f"datagram of {len(data)} bytes is too short for a psn header")
     magic, version, length = struct.unpack_from("<4sHH", data, 0)
@@ -144,11 +171,20 @@ def decode(data: bytes | bytearray | memoryview, t_recv_ns: int = 0) -> StreamEs
         h = Health(health)
     except ValueError:
         raise StreamFormatError(f"unknown health value {health}") from None
-    index = _INDEX.unpack_from(data, INDEX_OFFSET)[0] if version >= 2 else -1
+    track: TrackState | None = None
+    age = math.nan
+    if version >= 3:
+        index, code, age = TAIL.unpack_from(data, INDEX_OFFSET)
+        track = _TRACKS.get(code)
+        if track is None:
+            raise StreamFormatError(f"unknown track state value {code}")
+    else:
+        index = _INDEX.unpack_from(data, INDEX_OFFSET)[0] if version >= 2 else -1
     return StreamEstimate(seq=seq, t_board_us=t_board, t_host_ns=t_host, t_send_ns=t_send,
                           t_recv_ns=t_recv_ns, x=floats[0:5], P=floats[5:30].reshape(5, 5),
                           nis=float(floats[30]), n_used=n_used, health=h,
-                          flags=EstimateFlag(flags), version=version, index=index)
+                          flags=EstimateFlag(flags), version=version, index=index, track=track,
+                          track_age_s=age)
 
 
 class GapCounter:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import socket
 import struct
 import time
@@ -10,6 +11,7 @@ import pytest
 
 from psn_daemon.client import (
     DATAGRAM_V1,
+    DATAGRAM_V2,
     EstimateClient,
     GapCounter,
     StreamFormatError,
@@ -17,14 +19,15 @@ from psn_daemon.client import (
     decode,
 )
 from psn_daemon.errors import PsnError
-from psn_daemon.messages import Estimate, EstimateFlag, Health
+from psn_daemon.messages import Estimate, EstimateFlag, Health, TrackState
 from psn_daemon.sinks.udp_stream import encode
 
 
-def _datagram(seq: int = 1, index: int = 0) -> bytes:
+def _datagram(seq: int = 1, index: int = 0, track: TrackState = TrackState.TRACKING) -> bytes:
     import numpy as np
     return encode(Estimate(seq=seq, t_board_us=5, t_host_ns=6, x=np.zeros(5), P=np.eye(5), nis=0.5,
-                           n_used=2, health=Health.OK, flags=EstimateFlag.NONE, index=index))
+                           n_used=2, health=Health.OK, flags=EstimateFlag.NONE, index=index,
+                           track=track, track_age_s=0.25))
 
 
 def _send(port: int, data: bytes) -> None:
@@ -34,11 +37,13 @@ def _send(port: int, data: bytes) -> None:
 
 @pytest.mark.parametrize(("mutate", "needle"), [
     (lambda d: b"XXXX" + d[4:], "bad magic"),
-    (lambda d: d[:4] + struct.pack("<H", 3) + d[6:], "version 3"),
-    (lambda d: d[:-8], "expected 296"),
+    (lambda d: d[:4] + struct.pack("<H", 4) + d[6:], "version 4"),
+    (lambda d: d[:-8], "expected 312"),
+    (lambda d: d[:4] + struct.pack("<H", 2) + d[6:], "expected 296"),
     (lambda d: d[:4] + struct.pack("<H", 1) + d[6:], "expected 288"),
     (lambda d: d[:5], "too short"),
     (lambda d: d[:14] + bytes([9]) + d[15:], "unknown health"),
+    (lambda d: d[:296] + bytes([7]) + d[297:], "unknown track state value 7"),
 ])
 def test_malformed_datagrams_raise_a_clear_format_error(mutate, needle: str) -> None:
     with pytest.raises(StreamFormatError, match=needle):
@@ -47,7 +52,7 @@ def test_malformed_datagrams_raise_a_clear_format_error(mutate, needle: str) -> 
 
 def test_recv_raises_format_error_and_iter_does_too() -> None:
     with EstimateClient(port=0) as c:
-        _send(c.port, b"PSNE" + struct.pack("<HH", 9, 296) + bytes(288))
+        _send(c.port, b"PSNE" + struct.pack("<HH", 9, 312) + bytes(304))
         with pytest.raises(StreamFormatError, match="version 9"):
             c.recv(timeout_s=1.0)
         _send(c.port, b"hello")
@@ -102,17 +107,21 @@ def test_timeout_zero_polls_none_waits_and_a_stream_estimate_is_an_estimate() ->
         assert c.recv(timeout_s=0).seq == 8  # timeout 0 with a datagram queued returns it
         # The decoded datagram is the daemon's Estimate plus the stream's own fields.
         assert isinstance(e, Estimate)
-        assert e.t_board_s == 5 * 1e-6 and e.t_host_ns == 6 and e.version == 2
+        assert e.t_board_s == 5 * 1e-6 and e.t_host_ns == 6 and e.version == 3
         assert e.P.shape == (5, 5) and not e.P.flags.writeable
 
 
-def test_a_version_1_datagram_still_decodes_without_an_index() -> None:
-    v2 = _datagram(seq=9, index=77)
-    v1 = v2[:4] + struct.pack("<HH", 1, DATAGRAM_V1.size) + v2[8:DATAGRAM_V1.size]
-    e1, e2 = decode(v1), decode(v2)
-    assert (e1.version, e1.index, e2.version, e2.index) == (1, -1, 2, 77)
-    assert e1.seq == e2.seq == 9 and e1.nis == e2.nis == 0.5
-    assert e1.x.tobytes() == e2.x.tobytes() and e1.P.tobytes() == e2.P.tobytes()
+def test_version_1_and_2_datagrams_decode_with_no_track_state() -> None:
+    v3 = _datagram(seq=9, index=77, track=TrackState.ACQUIRING)
+    v2 = v3[:4] + struct.pack("<HH", 2, DATAGRAM_V2.size) + v3[8:DATAGRAM_V2.size]
+    v1 = v3[:4] + struct.pack("<HH", 1, DATAGRAM_V1.size) + v3[8:DATAGRAM_V1.size]
+    e1, e2, e3 = decode(v1), decode(v2), decode(v3)
+    assert [(e.version, e.index) for e in (e1, e2, e3)] == [(1, -1), (2, 77), (3, 77)]
+    assert e1.seq == e2.seq == e3.seq == 9 and e1.nis == e2.nis == e3.nis == 0.5
+    assert e1.x.tobytes() == e3.x.tobytes() and e1.P.tobytes() == e3.P.tobytes()
+    # An older daemon has no supervisor: its state is never presented as a lock.
+    assert e1.track is None and e2.track is None and e3.track is TrackState.ACQUIRING
+    assert math.isnan(e1.track_age_s) and math.isnan(e2.track_age_s) and e3.track_age_s == 0.25
 
 
 def test_index_reveals_exactly_the_lost_datagrams_whatever_seq_does() -> None:

@@ -21,7 +21,7 @@ from mcap.reader import make_reader
 from psn_daemon.config.record import RecordConfig, parse_record
 from psn_daemon.config.validate import Node
 from psn_daemon.errors import ConfigError, InputError
-from psn_daemon.messages import Estimate, EstimateFlag, Health
+from psn_daemon.messages import Estimate, EstimateFlag, Health, TrackState
 from psn_daemon.offline import mcap_log
 from psn_daemon.sinks import recorder as recorder_mod
 from psn_daemon.sinks.recorder import McapRecorder, create
@@ -209,6 +209,9 @@ def test_estimates_are_also_recorded_as_json_that_generic_mcap_readers_decode(
     ests = [est(i, 1_000 + i) for i in range(50)]
     ests[7] = dataclasses.replace(ests[7], nis=math.nan, flags=EstimateFlag.NO_UPDATE
                                   | EstimateFlag.REINIT, index=7)
+    ests[8] = dataclasses.replace(ests[8], x=np.full(5, math.nan), P=np.full((5, 5), math.nan),
+                                  track=TrackState.NO_OBJECT, track_age_s=2.5)
+    ests[9] = dataclasses.replace(ests[9], track=TrackState.LOST, track_age_s=0.031)
     for i, e in enumerate(ests):
         rec.on_estimate(dataclasses.replace(e, index=i))
     rec.close()
@@ -229,10 +232,24 @@ def test_estimates_are_also_recorded_as_json_that_generic_mcap_readers_decode(
         jsonschema.validate(doc, schema)
         e = ests[i]
         assert doc["index"] == i and doc["seq"] == e.seq and doc["t_board_us"] == e.t_board_us
+        assert doc["track"] == e.track.name and doc["track_age_s"] == e.track_age_s
+        if i == 8:                # NO_OBJECT: no state, as null (JSON has no NaN)
+            assert set(doc["x"].values()) == {None} and set(doc["P"]) == {None}
+            continue
         assert [doc["x"][k] for k in ("q1_mm", "q1_dot_mm_s", "q2_mm", "q2_dot_mm_s",
                                       "lambda")] == e.x.tolist()
         assert doc["P"] == e.P.ravel().tolist() and doc["health"] == "OK"
         assert doc["sigma"]["q2_mm"] == math.sqrt(e.P[2, 2])
+    assert msgs[9][1]["track"] == "LOST" and msgs[0][1]["track"] == "TRACKING"
+    # A datagram of stream format 2 (a recording of a daemon without a supervisor): null.
+    from psn_daemon.client import DATAGRAM_V2
+    from psn_daemon.sinks.udp_stream import encode
+    v3 = encode(ests[0])
+    doc2 = json.loads(recorder_mod.estimate_json(
+        v3[:4] + (2).to_bytes(2, "little") + DATAGRAM_V2.size.to_bytes(2, "little")
+        + v3[8:DATAGRAM_V2.size]))
+    jsonschema.validate(doc2, schema)
+    assert doc2["track"] is None and doc2["track_age_s"] is None
     assert msgs[7][1]["nis"] is None and msgs[7][1]["flag_names"] == ["REINIT", "NO_UPDATE"]
     # The raw estimate datagrams are untouched: replay and its --verify read those.
     assert [g.index for g in mcap_log.iter_estimates(rec.files)] == list(range(50))

@@ -18,17 +18,18 @@ from psn_daemon.client import DATAGRAM, EstimateClient, decode
 from psn_daemon.config.stream import DEFAULT_STREAM_PORT, Destination, StreamConfig, parse_stream
 from psn_daemon.config.validate import Node
 from psn_daemon.errors import ConfigError
-from psn_daemon.messages import Estimate, EstimateFlag, Health
+from psn_daemon.messages import Estimate, EstimateFlag, Health, TrackState
 from psn_daemon.sinks.udp_stream import UdpStreamSink, encode
 
 
-def make_est(seq: int, *, nis: float = 2.5) -> Estimate:
+def make_est(seq: int, *, nis: float = 2.5, track: TrackState = TrackState.TRACKING,
+             track_age_s: float = 0.75) -> Estimate:
     rng = np.random.default_rng(seq)
     a = rng.normal(size=(5, 5))
     return Estimate(seq=seq, t_board_us=1_000_000 + 1000 * seq, t_host_ns=time.monotonic_ns(),
                     x=rng.normal(size=5) * 100, P=a @ a.T, nis=nis, n_used=4,
                     health=Health.WARN, flags=EstimateFlag.GATED | EstimateFlag.SEQ_GAP,
-                    index=1000 + seq)
+                    index=1000 + seq, track=track, track_age_s=track_age_s)
 
 
 # -- config --------------------------------------------------------------------------------------
@@ -76,17 +77,35 @@ def test_stream_section_loads_through_the_config_loader() -> None:
 # -- datagram layout -----------------------------------------------------------------------------
 
 def test_datagram_layout_is_the_documented_little_endian_struct() -> None:
-    est = make_est(7)
+    est = make_est(7, track=TrackState.LOST, track_age_s=0.125)
     data = encode(est, t_send_ns=123456789)
-    assert len(data) == DATAGRAM.size == 296
+    assert len(data) == DATAGRAM.size == 312
     assert data[0:4] == b"PSNE"
-    assert struct.unpack_from("<HHI", data, 4) == (2, 296, 7)
+    assert struct.unpack_from("<HHI", data, 4) == (3, 312, 7)
     assert struct.unpack_from("<HBB", data, 12) == (int(est.flags), int(Health.WARN), 4)
     assert struct.unpack_from("<QQQ", data, 16) == (est.t_board_us, est.t_host_ns, 123456789)
     assert struct.unpack_from("<5d", data, 40) == tuple(est.x)
     assert struct.unpack_from("<25d", data, 80) == tuple(est.P.ravel())
     assert struct.unpack_from("<d", data, 280) == (est.nis,)
     assert struct.unpack_from("<Q", data, 288) == (est.index,)
+    assert data[296] == 3 and data[297:304] == bytes(7)        # LOST, reserved bytes zero
+    assert struct.unpack_from("<d", data, 304) == (0.125,)
+
+
+@pytest.mark.parametrize("track", list(TrackState))
+def test_every_track_state_and_its_age_roundtrip(track: TrackState) -> None:
+    got = decode(encode(make_est(2, track=track, track_age_s=12345.678901)))
+    assert got.track is track and got.track_age_s == 12345.678901
+
+
+def test_a_no_object_estimate_reaches_the_controller_as_nan_with_its_state() -> None:
+    nan = np.full(5, math.nan)
+    est = Estimate(seq=1, t_board_us=10, t_host_ns=11, x=nan, P=np.full((5, 5), math.nan),
+                   nis=math.nan, n_used=0, health=Health.OK, flags=EstimateFlag.NO_UPDATE,
+                   track=TrackState.NO_OBJECT, track_age_s=3.5)
+    got = decode(encode(est))
+    assert got.track is TrackState.NO_OBJECT and got.track_age_s == 3.5
+    assert np.isnan(got.x).all() and np.isnan(got.P).all() and got.n_used == 0
 
 
 def test_decode_roundtrips_every_field_bit_for_bit() -> None:
@@ -97,7 +116,8 @@ def test_decode_roundtrips_every_field_bit_for_bit() -> None:
     assert np.array_equal(got.x, est.x) and np.array_equal(got.P, est.P)
     assert got.P.shape == (5, 5) and math.isnan(got.nis)
     assert got.health is Health.WARN and got.flags == est.flags and got.n_used == 4
-    assert got.index == est.index and got.version == 2
+    assert got.index == est.index and got.version == 3
+    assert got.track is TrackState.TRACKING and got.track_age_s == 0.75
     with pytest.raises(ValueError):
         got.x[0] = 1.0  # read-only: a controller cannot corrupt a shared estimate
 

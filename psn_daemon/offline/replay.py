@@ -78,7 +78,8 @@ def _reloaded(data: bytes, h: mcap_log.LogHeader) -> PsnConfig:
 
 
 def same_estimate(live: StreamEstimate, rep: Estimate) -> str:
-    """"" when ``rep`` equals ``live`` bit for bit (health excepted), else what differs."""
+    """"" when ``rep`` equals ``live`` bit for bit (health excepted; the track state and its
+    age where the recording carries them), else what differs."""
     diffs = []
     if live.seq != (rep.seq & 0xFFFFFFFF):
         diffs.append(f"seq {live.seq} vs {rep.seq}")
@@ -95,6 +96,10 @@ def same_estimate(live: StreamEstimate, rep: Estimate) -> str:
         diffs.append(f"nis {live.nis!r} vs {rep.nis!r}")
     if live.n_used != rep.n_used or int(live.flags) != int(rep.flags):
         diffs.append(f"n_used/flags {live.n_used}/{live.flags!r} vs {rep.n_used}/{rep.flags!r}")
+    if live.track is not None:    # stream format 3 on: the supervisor's state, bit for bit too
+        a, b = live.track_age_s, rep.track_age_s
+        if live.track != rep.track or not (a == b or (math.isnan(a) and math.isnan(b))):
+            diffs.append(f"track {live.track!r} {a!r} s vs {rep.track!r} {b!r} s")
     return "; ".join(diffs)
 
 

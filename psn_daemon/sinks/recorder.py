@@ -54,7 +54,7 @@ from psn_daemon import __version__ as psn_version
 from psn_daemon.client import DATAGRAM, VERSION, decode
 from psn_daemon.config.record import RecordConfig, check_template
 from psn_daemon.errors import ConfigError
-from psn_daemon.messages import Estimate, EstimateFlag
+from psn_daemon.messages import Estimate, EstimateFlag, TrackState
 from psn_daemon.sinks.base import Sink
 from psn_daemon.sinks.udp_stream import DatagramPacker
 
@@ -103,8 +103,14 @@ ESTIMATE_SCHEMA: dict[str, Any] = {
         "health": {"type": "string", "enum": ["OK", "WARN", "ERROR", "STALE"]},
         "flags": {"type": "integer", "description": "EstimateFlag bits"},
         "flag_names": {"type": "array", "items": {"type": "string"}},
+        "track": {"type": ["string", "null"], "enum": [*(s.name for s in TrackState), None],
+                  "description": "the supervisor's track state; x and P are a lock only when "
+                                 "TRACKING (NaN, i.e. null, while NO_OBJECT; the last lock, "
+                                 "frozen, while LOST); null for a datagram of stream format 1 "
+                                 "or 2, which has none"},
+        "track_age_s": {**_NUM, "description": "board time spent in that state, s"},
     },
-    "required": ["index", "seq", "t_board_us", "x", "P", "health", "flags"],
+    "required": ["index", "seq", "t_board_us", "x", "P", "health", "flags", "track"],
 }
 
 
@@ -125,6 +131,7 @@ def estimate_json(datagram: bytes) -> bytes:
         "P": [_finite(v) for v in p], "nis": _finite(e.nis), "n_used": e.n_used,
         "health": e.health.name, "flags": int(e.flags),
         "flag_names": [f.name for f in _FLAGS if int(e.flags) & f.value],
+        "track": None if e.track is None else e.track.name, "track_age_s": _finite(e.track_age_s),
     }
     return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode()
 

@@ -1,6 +1,6 @@
 """Controller stream: every estimate goes out as one UDP datagram to each destination.
 
-The datagram layout (296 bytes, little-endian, versioned) is defined once in
+The datagram layout (312 bytes, little-endian, versioned) is defined once in
 :mod:`psn_daemon.client` and documented in docs/controller-stream.md.
 
 The send happens inline in the real-time loop, because handing the estimate to a thread would
@@ -31,6 +31,7 @@ from psn_daemon.client import (
     INDEX_OFFSET,
     MAGIC,
     N_FLOATS,
+    TAIL,
     VERSION,
 )
 from psn_daemon.config.stream import Destination, StreamConfig
@@ -48,10 +49,10 @@ class DatagramPacker:
     """Packs estimates into one reusable datagram buffer (not thread-safe; one per sender).
 
     The header is one ``struct.pack_into``; x, P and nis are three copies into a float64 view of
-    the buffer's tail (cheaper than passing 31 floats through ``struct``), and ``index`` one
-    store into a u64 view. ``flags`` and
-    ``health`` go through ``int()`` before masking: ``&`` on an ``IntFlag`` builds a new flag
-    member, ten times the cost of the int operation.
+    the buffer (cheaper than passing 31 floats through ``struct``); ``index``, ``track`` and
+    ``track_age_s`` one more ``pack_into`` (which writes the reserved bytes as zeros).
+    ``flags`` and ``health`` go through ``int()`` before masking: ``&`` on an ``IntFlag``
+    builds a new flag member, ten times the cost of the int operation.
     """
 
     def __init__(self) -> None:
@@ -59,7 +60,7 @@ class DatagramPacker:
         self._floats = np.frombuffer(self.buf, dtype="<f8", count=N_FLOATS, offset=FLOATS_OFFSET)
         self._x = self._floats[0:5]
         self._p = self._floats[5:30].reshape(5, 5)
-        self._index = np.frombuffer(self.buf, dtype="<u8", count=1, offset=INDEX_OFFSET)
+        self._tail = partial(TAIL.pack_into, self.buf, INDEX_OFFSET)
         self._head = partial(HEADER.pack_into, self.buf, 0, MAGIC, VERSION, DATAGRAM.size)
 
     def pack(self, est: Estimate, t_send_ns: int) -> bytearray:
@@ -71,7 +72,7 @@ class DatagramPacker:
         self._x[:] = est.x
         self._p[:] = est.P
         self._floats[30] = est.nis
-        self._index[0] = est.index & _U64
+        self._tail(est.index & _U64, est.track, est.track_age_s)
         return self.buf
 
 
