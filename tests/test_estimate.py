@@ -15,7 +15,8 @@ from psn_daemon.cli.main import main
 from psn_daemon.config import STATE_NAMES, load_config, loads_config
 from psn_daemon.errors import InputError
 from psn_daemon.estimation.ekf import Ekf
-from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
+from psn_daemon.estimation.supervisor import Supervisor
+from psn_daemon.messages import TrackState
 from psn_daemon.model.layouts import fan_config, signals_for, synthetic_signals, trajectory
 from psn_daemon.offline import estimate as estimate_mod
 from psn_daemon.offline import signals_csv
@@ -67,15 +68,27 @@ def test_estimate_cli_writes_the_documented_columns_and_tracks_the_object(tmp_pa
                  "--output", str(out)]) == 0
     assert "300 estimates written" in capsys.readouterr().err
     header, data = _read(out)
-    assert header == ["t", *STATE_NAMES, *(f"var_{n}" for n in STATE_NAMES), "nis", "n_used"]
+    assert header == ["t", *STATE_NAMES, *(f"var_{n}" for n in STATE_NAMES), "nis", "n_used",
+                      "track", "track_age_s"]
     assert tuple(header) == ESTIMATE_COLUMNS
-    assert data.shape == (300, 13)
+    assert data.shape == (300, 15)
     assert np.array_equal(data[:, 0], t)                 # exact round trip of the times
+    track, age = data[:, 13], data[:, 14]
+    assert set(track.tolist()) <= {int(s) for s in TrackState}
+    assert (track[-200:] == TrackState.TRACKING).all()  # locked within the first 0.1 s
     truth = trajectory(t)
     assert np.abs(data[-50:, 0 + 1] - truth[-50:, 0]).max() < 1.0      # q1 within 1 mm
     assert np.abs(data[-50:, 3] - truth[-50:, 2]).max() < 2.0          # q2 within 2 mm
-    assert (data[:, 6:11] > 0).all()
+    no_obj = track == TrackState.NO_OBJECT
+    assert np.isnan(data[no_obj, 1:12]).all() and (data[no_obj, 12] == 0).all()
+    assert (data[~no_obj, 6:11] > 0).all()
     assert ((data[:, 12] >= 0) & (data[:, 12] <= 4)).all() and (data[:, 12] < 4).any()
+    # the age counts board time since the last transition (a new search while ACQUIRING is
+    # one too): 0 at a change of state, else the previous row's plus the step
+    same = np.flatnonzero(track[1:] == track[:-1]) + 1
+    grows = np.abs(age[same] - age[same - 1] - (t[same] - t[same - 1])) < 1e-12
+    assert (grows | (age[same] == 0.0)).all() and grows.mean() > 0.95
+    assert (age[np.flatnonzero(track[1:] != track[:-1]) + 1] == 0.0).all()
 
 
 def _write_messy(path: Path, n: int = 3000) -> None:
@@ -182,14 +195,21 @@ def test_bulk_and_row_readers_accept_the_same_cells_as_the_same_floats(
 
 
 def _estimates_of_the_step_path(cfg, inp: Path, out: Path) -> None:
-    """The estimates CSV as the daemon's step path gives it, row by row: FastEkf.step_into on
-    the row reader's rows, each written by EstimateWriter.write."""
-    ekf = FastEkf(cfg)
-    so = StepOut(ekf.m)
+    """The estimates CSV as the daemon's step path gives it, row by row: Supervisor.step on the
+    row reader's rows (restarted at a gap beyond max_gap_s, as the daemon is), each written by
+    EstimateWriter.write."""
+    sup = Supervisor(cfg)
+    t_prev = None
     with EstimateWriter(out) as w:
         for _line, t, y in iter_signals(inp, cfg.sensor_names):
-            ekf.step_into(t, y, so)
-            w.write(t, so.x, np.diag(so.P), so.nis, so.n_used)
+            if t_prev is not None and t - t_prev > cfg.filter.max_gap_s:
+                sup.restart(t, "gap")
+            t_prev = t
+            state = sup.step(t, y)
+            x, P = sup.published()
+            trk = sup.track
+            nis, n_used = (math.nan, 0) if trk is None else (trk.out.nis, trk.out.n_used)
+            w.write(t, x, np.diag(P), nis, n_used, state, sup.time_in_state())
 
 
 @pytest.mark.parametrize("child", [False, True])
@@ -230,33 +250,50 @@ def test_estimate_writes_the_vector_paths_estimates_byte_for_byte(tmp_path: Path
 STEP_RTOL = 1e-8
 
 
-def test_estimates_are_the_reference_filters_step_by_step(tmp_path: Path) -> None:
-    """Each estimate is what the reference Ekf computes from the same prior (the posterior of
-    the row before, as the fast filter holds it), so rounding cannot compound over the run."""
+def test_estimates_are_the_supervisors_and_its_tracks_steps_the_reference_filters(
+        tmp_path: Path) -> None:
+    """Each row is the supervisor's, stepped row by row, bit for bit; and at each TRACKING row
+    the track's step is what the reference Ekf computes from the same prior (the track's
+    posterior of the row before), so rounding cannot compound over the run."""
     inp, out = tmp_path / "messy.csv", tmp_path / "est.csv"
     _write_messy(inp)
     s = estimate_csv(CFG, inp, out)
     _, data = _read(out)
-    fast, ref = FastEkf(CFG), Ekf(CFG)
-    so = StepOut(fast.m)
-    n_reinit = 0
+    sup, ref = Supervisor(CFG), Ekf(CFG)
+    t_prev = None
+    compared = 0
+    states = []
     for k, (_line, t, y) in enumerate(iter_signals(inp, NAMES)):
-        if fast.t is not None:
-            ref.reset(x0=fast.x, P0=fast.P)
-            ref.t = fast.t
-        r = ref.step(t, y)
-        fast.step_into(t, y, so)
-        assert np.array_equal(data[k, 1:6], so.x) and data[k, 12] == so.n_used, k
+        if t_prev is not None and t - t_prev > CFG.filter.max_gap_s:
+            sup.restart(t, "gap")
+        t_prev = t
+        before = sup.track if sup.state == TrackState.TRACKING else None
+        prior = None if before is None else (before.ekf.x, before.ekf.P, before.ekf.t)
+        fades = sup.fades
+        state = sup.step(t, y)
+        states.append(state)
+        x, P = sup.published()
+        assert data[k, 13] == state and data[k, 14] == sup.time_in_state(), k
+        assert data[k, 1:6].tobytes() == x.tobytes(), k                  # NaN in place too
+        assert data[k, 6:11].tobytes() == np.diag(P).tobytes(), k
+        if (state != TrackState.TRACKING or sup.track is not before or prior is None
+                or sup.fades != fades):    # a faded step's P was widened after the filter's
+            continue
+        so = before.out
+        ref.reset(x0=prior[0], P0=prior[1])
+        ref.t = prior[2]
+        r = ref.step(t, np.where(sup.stuck, np.nan, y))
         sig = np.sqrt(np.diag(r.P_prior))
-        assert np.all(np.abs(data[k, 1:6] - r.x) <= STEP_RTOL * (np.abs(r.x) + sig)), k
-        assert np.all(np.abs(data[k, 6:11] - np.diag(r.P)) <= STEP_RTOL * sig**2), k
-        assert data[k, 12] == r.n_used, k
+        assert np.array_equal(data[k, 1:6], so.x) and data[k, 12] == so.n_used == r.n_used, k
+        assert np.all(np.abs(so.x - r.x) <= STEP_RTOL * (np.abs(r.x) + sig)), k
+        assert np.all(np.abs(np.diag(so.P) - np.diag(r.P)) <= STEP_RTOL * sig**2), k
         if math.isnan(r.nis):
             assert math.isnan(data[k, 11]), k
         else:
             assert abs(data[k, 11] - r.nis) <= STEP_RTOL * (r.nis + r.n_used), k
-        n_reinit += r.reinit
-    assert n_reinit == 3 and s.n_resets == 2                # the start and the two gaps
+        compared += 1
+    assert compared > 2000 and s.tracking_rows == states.count(TrackState.TRACKING)
+    assert s.n_resets == 2 and s.acquisitions >= 3                    # the start and two gaps
     assert s.n_out_of_model > 0 and s.no_update_rows > 0
 
 
@@ -367,7 +404,8 @@ def test_a_failing_formatting_child_is_an_oserror_and_leaves_no_output(tmp_path:
     _write_signals(inp, 2000)
     out.write_text("previous results\n")
     monkeypatch.setattr(signals_csv, "BLOCK_BYTES", 4096)
-    monkeypatch.setattr(signals_csv, "ChildRowWriter", lambda _path, n: ChildRowWriter(bad, n))
+    monkeypatch.setattr(signals_csv, "ChildRowWriter",
+                        lambda _path, n, ints: ChildRowWriter(bad, n, ints))
     with pytest.raises(OSError, match="No such file or directory"):
         estimate_csv(CFG, inp, out, child=True)
     assert out.read_text() == "previous results\n"
@@ -398,3 +436,35 @@ def test_progress_counts_the_whole_input(tmp_path: Path, monkeypatch) -> None:
     estimate_csv(CFG, inp, tmp_path / "est.csv", quiet=True)
     assert seen["total"] == seen["done"] == inp.stat().st_size
     assert seen["quiet"] is True and seen["desc"] == "estimate"
+
+
+def test_an_object_that_leaves_is_lost_then_gone_with_the_documented_cells(tmp_path: Path) -> None:
+    """The object sits in front for 1.5 s, then is far out of range (the sensors see noise):
+    TRACKING, then LOST (within 50 ms) with the last lock frozen in every row, then NO_OBJECT
+    with NaN cells."""
+    rng = np.random.default_rng(8)
+    t = np.cumsum(rng.uniform(0.0009, 0.0011, 3000))
+    x = trajectory(t)
+    left = t > 1.5
+    x[left, 2] = 2000.0
+    y = signals_for(CFG, x, rng=rng)
+    inp, out = tmp_path / "leave.csv", tmp_path / "est.csv"
+    with inp.open("w") as fh:
+        fh.write(",".join(["t", *NAMES]) + "\n")
+        fh.writelines(",".join(map(repr, r)) + "\n" for r in np.column_stack((t, y)).tolist())
+    estimate_csv(CFG, inp, out)
+    text = out.read_text().splitlines()
+    _, data = _read(out)
+    track = data[:, 13]
+    assert (track[(t > 0.5) & ~left] == TrackState.TRACKING).all()
+    assert not (track[t > 1.55] == TrackState.TRACKING).any()      # within 50 ms
+    lost = np.flatnonzero(track == TrackState.LOST)
+    gone = np.flatnonzero(left & (track == TrackState.NO_OBJECT))
+    assert len(lost) and len(gone) and lost[0] < gone[0] and t[lost[0]] - 1.5 < 0.05
+    frozen = data[lost, 1:11]
+    assert np.isfinite(frozen).all() and (frozen == frozen[0]).all()
+    assert np.isnan(data[gone, 1:12]).all() and (data[gone, 12] == 0).all()
+    # a NaN cell reads "nan"; finite ones keep their repr
+    cells = text[1 + gone[0]].split(",")
+    assert cells[1:12] == ["nan"] * 11 and cells[13] == "0"
+    assert text[1 + lost[0]].split(",")[1] == repr(float(data[lost[0], 1]))

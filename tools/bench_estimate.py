@@ -1,15 +1,24 @@
 #!/usr/bin/env python3
 """Offline estimation as a whole process: ``psn-daemon estimate`` against a filterpy script.
 
-Both read the same signals CSV and write an estimates CSV of the same columns, each started as
-a fresh process, so the figures include start-up, reading, the filter and writing:
+Both read the same signals CSV and write an estimates CSV, each started as a fresh process, so
+the figures include start-up, reading, the filter and writing. They do not do the same work:
 
-* ``psn-daemon estimate --config config/psn4.yaml`` (the shipped config);
+* ``psn-daemon estimate --config config/psn4.yaml`` (the shipped config) runs the supervisor
+  over every row: per-sensor presence, the acquisition (a grid search and a few EKFs side by
+  side until one dominates), then one EKF while TRACKING with its consistency checks; it writes
+  the state, P's diagonal, NIS, n_used, the track state and its age (15 columns);
 * ``peer``: a plain script a user would write, with the :mod:`csv` module in and out and
   filterpy's ``ExtendedKalmanFilter`` with the same model, eqs. (1)-(5): h and H of eqs. (1),
   (2) through ^Si T_G in numpy, Phi of eq. (3) and the config's Q (``cwna``) for each row's tau,
-  R = the sensors' noise_var, the config's x0 and P0. It does not iterate the update (psn4
-  iterates only its acquisition steps) and needs every cell filled, as the input is.
+  R = the sensors' noise_var, the config's x0 and P0: one filter from x0, no supervision (it
+  reports a state whether or not an object is there). It does not iterate the update (psn4
+  iterates only its acquisition steps), needs every cell filled, as the input is, and writes
+  the 13 columns it has (no track state).
+
+So the ratio counts psn's supervision against a peer that has none; the object is in front
+from the first row, so the supervisor spends almost every row TRACKING (one EKF step plus its
+checks), which is its steady-state cost.
 
 The input is the simulated world (``psn_daemon.sim.world``, the paper's Sec. 4.3 sinusoid
 scenario stretched to ``--rows`` rows at a jittered 1 kHz, the truth model of Fig. 2 with noise
@@ -174,12 +183,18 @@ def timed(cmd: list[str]) -> tuple[float, float]:
     return dt, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
-def agreement(a: Path, b: Path) -> float:
-    """Largest |q1| or |q2| difference (mm) between two estimates CSVs over their second half."""
-    x = np.loadtxt(a, delimiter=",", skiprows=1, usecols=(1, 3))
+def agreement(a: Path, b: Path) -> tuple[float, float]:
+    """Largest |q1| or |q2| difference (mm) between psn's estimates CSV ``a`` and the peer's
+    ``b`` over their second half, at psn's TRACKING rows; and the share of those rows that
+    are TRACKING."""
+    x = np.loadtxt(a, delimiter=",", skiprows=1, usecols=(1, 3, 13))
     y = np.loadtxt(b, delimiter=",", skiprows=1, usecols=(1, 3))
     half = len(x) // 2
-    return float(np.abs(x[half:] - y[half:]).max())
+    tracking = x[half:, 2] == 2                        # TrackState.TRACKING
+    if not tracking.any():
+        return math.nan, 0.0
+    d = np.abs(x[half:, :2] - y[half:])[tracking]
+    return float(d.max()), float(tracking.mean())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -208,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
               f"average at start {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
         for cmd in cmds.values():                            # warm-up: caches, .pyc files
             timed(cmd)
-        diff_mm = agreement(d / "psn.csv", d / "peer.csv")
+        diff_mm, tracked = agreement(d / "psn.csv", d / "peer.csv")
         times: dict[str, list[float]] = {n: [] for n in names}
         cpu: dict[str, list[float]] = {n: [] for n in names}
         with progress(a.repeats, desc="bench_estimate", unit="round") as bar:
@@ -233,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
                f"{max(ratios):.2f}x over {a.repeats} rounds); target >= {TARGET:g}x: {verdict}; "
                f"CPU time (psn's includes its formatting child): {cpu_ratio:.2f}x")
     agree = (f"the two outputs agree to {diff_mm:.3g} mm in q1 and q2 over the second half "
-             "of the rows")
+             f"of the rows, where psn is TRACKING ({100 * tracked:.1f} % of them)")
     header = ("process", "median s", "range s", "µs per row", "peer/this", "CPU s")
     print(f"{header[0]:<24} {header[1]:>9} {header[2]:>12} {header[3]:>11} {header[4]:>10} "
           f"{header[5]:>6}")
@@ -246,6 +261,9 @@ def main(argv: list[str] | None = None) -> int:
         body = "\n".join([
             f"Whole processes on {a.rows} rows of {len(cfg.sensors)} sensors (simulated world, "
             "Sec. 4.3 sinusoid, jittered 1 kHz): start-up, reading, the filter and writing. "
+            "psn runs the supervisor (presence, acquisition, the track's checks) around its "
+            "EKF and writes the track state; the filterpy peer runs one unsupervised EKF "
+            "from x0. "
             f"Wall times over {a.repeats} interleaved rounds after one untimed run each; "
             "peer/this is the ratio of the medians, the summary the median of the per-round "
             "ratios; CPU s is user + system time, a formatting child's included (it runs "

@@ -1,7 +1,8 @@
 """``psn-daemon estimate --config C --input signals.csv --output estimates.csv``.
 
-Runs the paper's EKF (eqs. (3)-(5)) offline over a CSV of calibrated signals and writes one
-estimate per input row. Formats: docs/filter.md § Offline estimation.
+Runs the supervisor and its EKFs (eqs. (3)-(5)) offline over a CSV of calibrated signals and
+writes one estimate per input row, with its track state. Formats: docs/filter.md § Offline
+estimation.
 """
 
 from __future__ import annotations
@@ -10,7 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
-HELP = "run the EKF offline over a CSV of calibrated signals and write the estimates as CSV"
+HELP = ("run the supervised EKF offline over a CSV of calibrated signals and write the "
+        "estimates and track states as CSV")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -33,7 +35,9 @@ def run(args: argparse.Namespace) -> int:
               f"{exc.strerror or exc}", file=sys.stderr)
         return 2
     print(f"psn-daemon estimate: {s.rows} estimates written to {args.output} "
-          f"(out of model: {s.n_out_of_model} sensor-samples, gated: {s.n_gated}, "
-          f"rows without update: {s.no_update_rows}, rejected updates: {s.n_rejected}, "
-          f"re-initialisations after gaps: {s.n_resets})", file=sys.stderr)
+          f"({s.tracking_rows} TRACKING; track changes: {s.transitions}, acquisitions: "
+          f"{s.acquisitions}, reacquisitions: {s.reacquisitions}; out of model: "
+          f"{s.n_out_of_model} sensor-samples, gated: {s.n_gated}, rows without update: "
+          f"{s.no_update_rows}, rejected updates: {s.n_rejected}, restarts after gaps: "
+          f"{s.n_resets})", file=sys.stderr)
     return 0

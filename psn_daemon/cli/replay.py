@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
                 def on_est(e: Estimate) -> None:
                     P = e.P
                     w.write(e.t_board_us * 1e-6, e.x, (P[0, 0], P[1, 1], P[2, 2], P[3, 3], P[4, 4]),
-                            e.nis, e.n_used)
+                            e.nis, e.n_used, e.track, e.track_age_s)
 
             summary = replay(list(args.logs), cfg, verify=args.verify, sinks=sinks,
                              on_estimate=on_est, follow_reloads=args.config is None,

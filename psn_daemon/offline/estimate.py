@@ -1,34 +1,52 @@
-"""Offline estimation: a signals CSV through the EKF (eqs. (3)-(5)) into an estimates CSV.
+"""Offline estimation: a signals CSV through the supervisor and its EKFs (eqs. (3)-(5)) into an
+estimates CSV.
 
-Wiring only: reading and writing live in :mod:`psn_daemon.offline.signals_csv`, the filter in
-:mod:`psn_daemon.estimation`. The time column is the filter's only clock (tau between rows).
+Wiring only: reading and writing live in :mod:`psn_daemon.offline.signals_csv`, the supervisor
+in :mod:`psn_daemon.estimation.supervisor`. The time column is the only clock (tau between
+rows); a step longer than ``filter.max_gap_s`` restarts the supervisor, as a gap in board time
+does in the daemon, and the data acquire the object again. Each row gets what the daemon's
+estimate carries: :meth:`Supervisor.published
+<psn_daemon.estimation.supervisor.Supervisor.published>` (NaN while NO_OBJECT, the last lock
+while LOST), the stepped filter's NIS and sensors used, the track state and the time in it.
 The input is read and the output written a block of rows at a time; in between, each row goes
-through :meth:`FastEkf.step_row <psn_daemon.estimation.fast_ekf.FastEkf.step_row>`, the same
-arithmetic as the daemon's ``step_into``, so the numbers are those of a row-by-row run.
+through :meth:`Supervisor.step <psn_daemon.estimation.supervisor.Supervisor.step>`, so the
+numbers are those of a row-by-row run.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from psn_daemon.config.types import PsnConfig
-from psn_daemon.estimation.fast_ekf import FastEkf
+from psn_daemon.estimation.supervisor import Supervisor
+from psn_daemon.messages import TrackState
 from psn_daemon.offline.signals_csv import (
     BLOCK_BYTES,
-    ESTIMATE_COLUMNS,
     EstimateWriter,
     iter_signal_blocks,
 )
 from psn_daemon.progress import progress
 
-_N_USED = len(ESTIMATE_COLUMNS) - 1      # index of n_used in a row
+log = logging.getLogger(__name__)
+_NAN = math.nan
+_TRACKING = TrackState.TRACKING
 
 
 @dataclass(frozen=True)
 class EstimateSummary:
-    """What an offline run did: rows written and the EKF's counters."""
+    """What an offline run did: rows written, the stepped filters' counters (summed over the
+    rows, as the daemon's status counts them) and the supervisor's.
+
+    :param n_resets: supervisor restarts at a gap in the time column beyond ``max_gap_s``.
+    :param acquisitions: acquisitions started (new filters from the data).
+    :param reacquisitions: locks regained after a loss.
+    :param tracking_rows: rows whose state is TRACKING.
+    :param transitions: track state changes.
+    """
 
     rows: int
     n_out_of_model: int
@@ -36,11 +54,15 @@ class EstimateSummary:
     n_rejected: int
     n_resets: int
     no_update_rows: int
+    acquisitions: int = 0
+    reacquisitions: int = 0
+    tracking_rows: int = 0
+    transitions: int = 0
 
 
 def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path, *,
                  quiet: bool | None = None, child: bool | None = None) -> EstimateSummary:
-    """Run the EKF over every row of ``input_path``; write one estimate per row.
+    """Run the supervisor over every row of ``input_path``; write one estimate per row.
 
     On a terminal a progress bar counts the input's bytes (``quiet``: as
     :func:`psn_daemon.progress.progress`). An input of more than one block, when the load
@@ -50,9 +72,12 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
     :raises InputError: for a malformed input (nothing is written to ``output_path`` then).
     :raises OSError: when the output cannot be written.
     """
-    ekf = FastEkf(cfg)
-    step = ekf.step_row
-    no_update = 0
+    sup = Supervisor(cfg, use_x0=cfg.filter.x0 is not None)
+    step, published, age = sup.step, sup.published, sup.time_in_state
+    events = sup.events
+    max_gap = cfg.filter.max_gap_s
+    t_prev = _NAN
+    no_update = tracking = out_of_model = gated = rejected = gaps = transitions = 0
     try:
         size: int | None = os.stat(input_path).st_size
     except OSError:
@@ -68,16 +93,46 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
             add = flat.append
             extend = flat.extend
             for t, y in zip(block.t.tolist(), block.y.tolist(), strict=True):
+                if t - t_prev > max_gap:
+                    gaps += 1
+                    sup.restart(t, f"gap of {t - t_prev:.3f} s in the time column "
+                                   f"(max_gap_s {max_gap:g})")
+                t_prev = t
+                state = step(t, y)
+                x, P = published()
                 add(t)
-                extend(step(t, y))
-            no_update += flat[_N_USED::len(ESTIMATE_COLUMNS)].count(0)
+                extend(x.tolist())
+                extend(P.diagonal().tolist())
+                trk = sup.track
+                if trk is None:
+                    add(_NAN)
+                    add(0)
+                    no_update += 1
+                else:
+                    o = trk.out
+                    add(o.nis)
+                    add(o.n_used)
+                    no_update += o.n_used == 0
+                    out_of_model += o.n_out_of_model
+                    gated += o.n_gated
+                    rejected += o.rejected
+                tracking += state is _TRACKING
+                add(state)
+                add(age())
+            if events:
+                transitions += len(events)
+                for tr in events:
+                    log.debug("t = %.6f s: track %s -> %s: %s", tr.t, tr.old.name, tr.new.name,
+                              tr.reason)
+                events.clear()
             w.write_rows(flat)
             bar.update(block.bytes_read - done)
             done = block.bytes_read
         rows = w.rows
-    return EstimateSummary(rows=rows, n_out_of_model=ekf.n_out_of_model, n_gated=ekf.n_gated,
-                           n_rejected=ekf.n_rejected, n_resets=ekf.n_resets,
-                           no_update_rows=no_update)
+    return EstimateSummary(rows=rows, n_out_of_model=out_of_model, n_gated=gated,
+                           n_rejected=rejected, n_resets=gaps, no_update_rows=no_update,
+                           acquisitions=sup.acquisitions, reacquisitions=sup.reacquisitions,
+                           tracking_rows=tracking, transitions=transitions)
 
 
 def _idle_cpus() -> float:

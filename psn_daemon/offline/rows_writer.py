@@ -7,6 +7,10 @@ float64 values through a pipe, and this file, run as a script (``python -I -S ro
 PATH NCOL``, standard library only, so the child starts in milliseconds), formats them with
 the same ``%``-format the parent would use and appends them to ``PATH``.
 
+Every column is a float written with ``%r`` but the integer counts, written with ``%d``: the
+last column by default, or those listed (0-based) in ``INTS`` (``python -I -S rows_writer.py
+PATH NCOL INTS``, comma-separated).
+
 Protocol on the child's stdin: blocks of ``<q count>`` (native 8-byte int: the number of
 values) followed by ``count`` native float64 values, row after row, ``NCOL`` per row; a count
 of 0 ends the stream. The child exits 0 once all is written; on a write error it prints
@@ -27,18 +31,21 @@ from typing import BinaryIO
 _COUNT = struct.Struct("=q")
 
 
-def row_format(ncol: int) -> str:
-    """``%``-format of one row of ``ncol`` numbers: ``repr`` of each but the last, which is an
-    integer count (``n_used``): what ``csv.writer`` makes of those cells, with a LF."""
-    return ",".join(["%r"] * (ncol - 1) + ["%d"]) + "\n"
+def row_format(ncol: int, ints: Sequence[int] | None = None) -> str:
+    """``%``-format of one row of ``ncol`` numbers: ``repr`` of each but the integer counts at
+    the 0-based columns ``ints`` (default: the last): what ``csv.writer`` makes of those cells,
+    with a LF."""
+    int_cols = {ncol - 1} if ints is None else set(ints)
+    return ",".join("%d" if i in int_cols else "%r" for i in range(ncol)) + "\n"
 
 
-def format_rows(flat: Sequence[float], ncol: int) -> str:
-    """The CSV text of the rows in ``flat`` (``ncol`` values per row, row after row)."""
+def format_rows(flat: Sequence[float], ncol: int, ints: Sequence[int] | None = None) -> str:
+    """The CSV text of the rows in ``flat`` (``ncol`` values per row, row after row; the
+    columns ``ints`` are integers, as :func:`row_format`)."""
     n, rest = divmod(len(flat), ncol)
     if rest:
         raise ValueError(f"{len(flat)} values are not rows of {ncol}")
-    return (row_format(ncol) * n) % tuple(flat)
+    return (row_format(ncol, ints) * n) % tuple(flat)
 
 
 class ChildRowWriter:
@@ -52,10 +59,12 @@ class ChildRowWriter:
     :raises OSError: when the child cannot be started.
     """
 
-    def __init__(self, path: str, ncol: int) -> None:
+    def __init__(self, path: str, ncol: int, ints: Sequence[int] | None = None) -> None:
         self.ncol = ncol
-        self._proc = subprocess.Popen([sys.executable, "-I", "-S", __file__, path, str(ncol)],
-                                      stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+        argv = [sys.executable, "-I", "-S", __file__, path, str(ncol)]
+        if ints is not None:
+            argv.append(",".join(str(int(i)) for i in ints))
+        self._proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
         self._queue: queue.Queue[array[float] | None] = queue.Queue(maxsize=2)
         self._broken = False
         self._err = b""
@@ -122,8 +131,10 @@ def _read_exact(f: BinaryIO, n: int) -> bytes | None:
 
 
 def main(argv: Sequence[str]) -> int:
-    """The child: format the blocks on stdin into ``argv[0]`` (appended), ``argv[1]`` columns."""
+    """The child: format the blocks on stdin into ``argv[0]`` (appended), ``argv[1]`` columns,
+    the integer ones listed in ``argv[2]`` (default: the last)."""
     path, ncol = argv[0], int(argv[1])
+    ints = [int(v) for v in argv[2].split(",") if v] if len(argv) > 2 else None
     src = sys.stdin.buffer
     try:
         with open(path, "a", encoding="utf-8", newline="") as out:
@@ -136,7 +147,7 @@ def main(argv: Sequence[str]) -> int:
                     return 1
                 block = array("d")
                 block.frombytes(data)
-                out.write(format_rows(block.tolist(), ncol))
+                out.write(format_rows(block.tolist(), ncol, ints))
     except OSError as exc:
         print(exc.strerror or exc, file=sys.stderr)
         return 1

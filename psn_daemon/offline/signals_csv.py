@@ -19,9 +19,12 @@ alone decides what is accepted and words every error. Both parse numbers with CP
 
 Estimates (written by ``psn-daemon estimate``, and by ``replay --output``)::
 
-    t,q1,q1_dot,q2,q2_dot,lambda,var_q1,...,var_lambda,nis,n_used
+    t,q1,q1_dot,q2,q2_dot,lambda,var_q1,...,var_lambda,nis,n_used,track,track_age_s
 
-Floats are written with ``repr`` (the shortest text that reads back to the same float).
+``track`` is the supervisor's :class:`~psn_daemon.messages.TrackState` as its number (0
+NO_OBJECT, 1 ACQUIRING, 2 TRACKING, 3 LOST) and ``track_age_s`` the time in it (s). Floats are
+written with ``repr`` (the shortest text that reads back to the same float; ``nan`` where the
+state has none, as while NO_OBJECT).
 :class:`EstimateWriter` writes to a temporary file next to the target and renames it over the
 target only on success, so a failed run leaves no partial output.
 """
@@ -54,9 +57,14 @@ log = logging.getLogger(__name__)
 
 TIME_COLUMN = "t"
 
-#: Header of the estimates CSV: board time (s), the state, the diagonal of P, NIS and n_used.
+#: Header of the estimates CSV: board time (s), the state, the diagonal of P, NIS, n_used, the
+#: track state's number and the time in it (s).
 ESTIMATE_COLUMNS: tuple[str, ...] = (TIME_COLUMN, *STATE_NAMES,
-                                     *(f"var_{n}" for n in STATE_NAMES), "nis", "n_used")
+                                     *(f"var_{n}" for n in STATE_NAMES), "nis", "n_used",
+                                     "track", "track_age_s")
+#: The integer columns of :data:`ESTIMATE_COLUMNS` (0-based): ``n_used`` and ``track``.
+ESTIMATE_INT_COLUMNS: tuple[int, ...] = (ESTIMATE_COLUMNS.index("n_used"),
+                                         ESTIMATE_COLUMNS.index("track"))
 
 #: Bytes of input per block of :func:`iter_signal_blocks` (about 7 500 rows of 4 sensors):
 #: large enough that numpy's per-call cost vanishes, small enough to bound memory for any file
@@ -358,30 +366,33 @@ class EstimateWriter:
         if self._want_child:
             self._fh.flush()                   # the child appends after the header
             try:
-                self._child = ChildRowWriter(self._tmp, len(ESTIMATE_COLUMNS))
+                self._child = ChildRowWriter(self._tmp, len(ESTIMATE_COLUMNS),
+                                             ESTIMATE_INT_COLUMNS)
             except OSError as exc:
                 log.info("formatting the estimates in this process: %s", exc)
         return self
 
     def write(self, t: float, x: Sequence[float], p_diag: Sequence[float], nis: float,
-              n_used: int) -> None:
-        """One row: time (s), state (mm, mm/s, lambda), the variances, NIS and n_used."""
+              n_used: int, track: int, track_age_s: float) -> None:
+        """One row: time (s), state (mm, mm/s, lambda), the variances, NIS, n_used, the track
+        state (a :class:`~psn_daemon.messages.TrackState` or its number) and its age (s)."""
         if self._child is not None:
             raise RuntimeError("write() with child=True: use write_rows()")
         self._w.writerow([repr(float(t)), *(repr(float(v)) for v in x),
-                          *(repr(float(v)) for v in p_diag), repr(float(nis)), int(n_used)])
+                          *(repr(float(v)) for v in p_diag), repr(float(nis)), int(n_used),
+                          int(track), repr(float(track_age_s))])
         self.rows += 1
 
     def write_rows(self, flat: Sequence[float]) -> None:
         """Many rows at once, the same text as :meth:`write` row by row: ``flat`` holds each
-        row's 13 numbers in :data:`ESTIMATE_COLUMNS` order, row after row, as Python floats
-        (``n_used`` may be an int or an integral float)."""
+        row's 15 numbers in :data:`ESTIMATE_COLUMNS` order, row after row, as Python floats
+        (``n_used`` and ``track`` may be ints or integral floats)."""
         ncol = len(ESTIMATE_COLUMNS)
         if self._child is not None:
             self._child.put(flat)
         else:
             assert self._fh is not None
-            self._fh.write(format_rows(flat, ncol))
+            self._fh.write(format_rows(flat, ncol, ESTIMATE_INT_COLUMNS))
         self.rows += len(flat) // ncol
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
