@@ -129,16 +129,23 @@ def format_status(doc: dict[str, Any]) -> str:
     parts = [f"{doc['health']:<5}", f"{doc['link']:<9}",
              f"{doc['rates']['estimates_hz']:6.0f} est/s"]
     est = doc.get("estimate")
+    c = doc["counters"]
     if est is not None:
         x = est["x"]
         nis = est["nis"]
-        parts.append(f"q1 {x[0]:+7.2f} q2 {x[2]:7.2f} mm lam {x[4]:.3f}")
-        c = doc["counters"]
+        track = est.get("track")
+        if track is not None:
+            parts.append(f"{track:<9} {est['track_age_s']:7.2f} s")
+        if track == "NO_OBJECT" or not math.isfinite(x[2]):
+            parts.append(f"{'no state':<36}")
+        else:
+            parts.append(f"q1 {x[0]:+7.2f} q2 {x[2]:7.2f} mm lam {x[4]:.3f}"
+                         + (" (last lock)" if track == "LOST" else ""))
         nis_avg = c["nis_avg"]
         parts.append(f"NIS {nis_avg:5.2f}/{c['dof_avg']:.1f}" if math.isfinite(nis_avg)
                      else f"NIS {nis:5.2f}")
-    c = doc["counters"]
-    parts.append(f"crc {c['crc_errors']} lost {c['lost_frames']} reinit {c['reinits']}")
+    parts.append(f"crc {c['crc_errors']} lost {c['lost_frames']} reinit {c['reinits']} "
+                 f"reacq {c.get('reacquisitions', 0)}")
     lp = doc["loop_us"]
     if math.isfinite(lp["p50"]):
         parts.append(f"loop {lp['p50']:.0f}/{lp['p99']:.0f} µs")

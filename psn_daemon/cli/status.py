@@ -19,7 +19,8 @@ from psn_daemon.daemon.status_server import candidate_socket_paths, query
 
 log = logging.getLogger(__name__)
 
-HELP = "print the status of a running daemon (health, counters, loop timing, last estimate)"
+HELP = ("print the status of a running daemon (health, track state, counters, loop timing, "
+        "last estimate)")
 
 _EXIT = {"OK": 0, "WARN": 1, "ERROR": 2, "STALE": 3}
 EXIT_NO_DAEMON = 4
@@ -68,7 +69,8 @@ def print_status(doc: dict[str, Any], out: TextIO) -> None:
                 "disconnects", "handshakes", "reloads", "handshake_error", "sinks"):
         if key in doc:
             out.write(f"{key:<16} {_fmt(doc[key])}\n")
-    for section in ("rates", "loop_us", "board", "board_status", "estimate", "counters", "decoder"):
+    for section in ("track", "rates", "loop_us", "board", "board_status", "estimate", "counters",
+                    "decoder"):
         val = doc.get(section)
         if val is None:
             out.write(f"{section}: none\n")
@@ -79,6 +81,6 @@ def print_status(doc: dict[str, Any], out: TextIO) -> None:
     extra = set(doc) - {"health", "reasons", "link", "port", "config", "pid", "uptime_s",
                         "rate_hz", "connects", "disconnects", "handshakes", "reloads",
                         "handshake_error", "sinks", "rates", "loop_us", "board", "board_status",
-                        "estimate", "counters", "decoder", "version"}
+                        "estimate", "counters", "decoder", "version", "track"}
     for k in sorted(extra):
         out.write(f"{k:<16} {_fmt(doc[k])}\n")

@@ -521,7 +521,21 @@ class Daemon:
                 "state": st.state.name, "rate_hz": st.rate_hz},
             "estimate": None if est is None else {
                 "seq": est.seq, "t_board_us": est.t_board_us, "x": est.x.tolist(),
-                "sigma": [math.sqrt(max(v, 0.0)) for v in est.P.diagonal().tolist()],
-                "nis": est.nis, "n_used": est.n_used, "flags": int(est.flags)},
+                "sigma": [math.sqrt(v) if v >= 0.0 else math.nan
+                          for v in est.P.diagonal().tolist()],
+                "nis": est.nis, "n_used": est.n_used, "flags": int(est.flags),
+                "track": est.track.name, "track_age_s": est.track_age_s},
+            "track": self._track_doc(),
         }
         return doc
+
+    def _track_doc(self) -> dict[str, Any]:
+        """The supervisor's state at the last estimate and its counters."""
+        p = self.pipeline
+        est = p.last_estimate
+        sup = p.estimator.sup
+        return {"state": None if est is None else est.track.name,
+                "age_s": None if est is None else est.track_age_s,
+                "acquisitions": sup.acquisitions, "reacquisitions": sup.reacquisitions,
+                "diverged": sup.diverged, "stuck_sensors": [
+                    s.name for s, stuck in zip(self.cfg.sensors, sup.stuck, strict=True) if stuck]}
