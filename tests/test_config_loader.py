@@ -79,7 +79,6 @@ BAD_VALUES = [
     ("sensors.0.name", _DEL, "sensors[0].name", "missing required key"),
     ("sensors.3.beta4", _DEL, "sensors[3].beta4", "missing required key"),
     ("filter.Q", _DEL, "filter.Q", "missing required key (or set preset: paper)"),
-    ("filter.x0", _DEL, "filter.x0", "missing required key"),
     ("filter.Q.lambda_psd", _DEL, "filter.Q.lambda_psd", "missing required key"),
     # wrong types
     ("object", None, "object", "expected a mapping, got null"),
@@ -193,6 +192,31 @@ def test_valid_config_becomes_frozen_dataclasses_in_internal_units(tmp_path: Pat
     assert np.allclose(T @ [s2.x, s2.y, 1.0], [0, 0, 1])
     ahead = [s2.x + 10 * math.cos(s2.alpha), s2.y + 10 * math.sin(s2.alpha), 1.0]
     assert np.allclose(T @ ahead, [0, 10, 1])
+
+
+def test_x0_is_optional_and_a_bare_filter_without_it_says_the_supervisor_starts_it(
+        tmp_path: Path) -> None:
+    from psn_daemon.estimation.ekf import Ekf
+    from psn_daemon.estimation.fast_ekf import FastEkf
+    from psn_daemon.estimation.supervisor import Supervisor
+
+    cfg = _load(tmp_path, _doc("filter.x0", _DEL))
+    assert cfg.filter.x0 is None and cfg.filter.p0 == (400.0, 100.0, 400.0, 100.0, 0.25)
+    assert _load(tmp_path, BASE).filter.start_state() == (0.0, 0.0, 80.0, 0.0, 1.0)
+    y = np.full(4, 100.0)
+    for cls in (Ekf, FastEkf):
+        f = cls(cfg)                                   # builds; a start is needed to step
+        with pytest.raises(ConfigError, match=r"filter\.x0: not set.*supervisor"):
+            f.step(0.0, y)
+        with pytest.raises(ConfigError, match=r"filter\.x0: not set.*supervisor"):
+            f.reset()
+        f.reset(x0=np.array([0.0, 0.0, 80.0, 0.0, 1.0]))
+        f.step(0.0, y)                                 # a given start is enough
+        assert np.isfinite(f.x).all()
+    # the supervisor needs none: it acquires from the data
+    from psn_daemon.messages import TrackState
+    sup = Supervisor(cfg, use_x0=False)
+    assert sup.step(0.0, y) == TrackState.ACQUIRING and np.isfinite(sup.published()[0]).all()
 
 
 def test_paper_preset_reproduces_the_papers_Q_and_R_at_1khz(tmp_path: Path) -> None:

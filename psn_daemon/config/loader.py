@@ -171,7 +171,7 @@ _MOVED_KEYS = {"reacquire_after": "supervisor.lost_after (the supervisor acquire
 
 def _parse_filter(node: Node, sensor_names: tuple[str, ...]) -> FilterConfig:
     n_sensors = len(sensor_names)
-    f = node.mapping(required=("rate_hz", "x0", "P0"), optional=_FILTER_KEYS)
+    f = node.mapping(required=("rate_hz", "P0"), optional=_FILTER_KEYS)
     preset = f.get("preset").as_str(choices=("default", "paper")) if "preset" in f else "default"
     rate_hz = f.get("rate_hz").as_float(lo=1.0, hi=100_000.0, unit="Hz")
     if "Q" in f:
@@ -192,7 +192,8 @@ def _parse_filter(node: Node, sensor_names: tuple[str, ...]) -> FilterConfig:
             r = (rn.as_float(lo=0.0, lo_open=True, unit="mV²"),) * n_sensors
     elif preset == "paper":
         r = (PAPER_R,) * n_sensors
-    x0 = f.get("x0").as_floats(N_STATE)
+    # x0 is optional: the supervisor acquires the object from the data (docs/config.md)
+    x0 = f.get("x0").as_floats(N_STATE) if "x0" in f else None
     p0 = f.get("P0").as_floats(N_STATE, lo=0.0, lo_open=True)
     gate = None
     if (g := f.opt("gate_mahalanobis2")) is not None:

@@ -15,6 +15,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from psn_daemon.errors import ConfigError
+
 #: Names of the state vector ``x = [q1, q1_dot, q2, q2_dot, lambda]`` (paper, eq. (3)).
 STATE_NAMES: tuple[str, ...] = ("q1", "q1_dot", "q2", "q2_dot", "lambda")
 N_STATE = 5
@@ -90,7 +92,9 @@ class FilterConfig:
     :param process_noise: the Q model.
     :param r: per-sensor measurement variance in mV², overriding each sensor's ``noise_var``;
         None means use the sensors' own values.
-    :param x0: initial state ``[q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]``.
+    :param x0: initial state ``[q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]``, optional:
+        the supervisor acquires the object from the data and tries ``x0``, where given, as one
+        more start; a filter started on its own (:meth:`start_state`) needs it.
     :param p0: initial covariance diagonal, in the squares of those units.
     :param gate_mahalanobis2: a measurement whose squared Mahalanobis distance
         ``nu_i² / S_ii`` exceeds this is gated out of the update; None disables gating.
@@ -111,7 +115,7 @@ class FilterConfig:
     rate_hz: float
     process_noise: ProcessNoise
     r: tuple[float, ...] | None
-    x0: tuple[float, float, float, float, float]
+    x0: tuple[float, float, float, float, float] | None
     p0: tuple[float, float, float, float, float]
     gate_mahalanobis2: float | None = None
     max_gap_s: float = 0.5
@@ -119,6 +123,20 @@ class FilterConfig:
     update_iterations: int = 1
     update_tol_mm: float = 1e-3
     update_iterate_above_mm: float = DEFAULT_ITERATE_ABOVE_MM
+
+    def start_state(self) -> tuple[float, float, float, float, float]:
+        """``x0`` for a filter started on its own, without the supervisor (a bare EKF's
+        reset, the paper's experiments run on the EKF alone).
+
+        :raises ConfigError: the config gives no ``filter.x0``.
+        """
+        if self.x0 is None:
+            raise ConfigError("not set, and this filter runs without the supervisor, which "
+                              "starts the filter from the data: give filter.x0 [q1 mm, q1_dot "
+                              "mm/s, q2 mm, q2_dot mm/s, lambda], or a start state to reset(), "
+                              "or run the filter through "
+                              "psn_daemon.estimation.supervisor.Supervisor", key="filter.x0")
+        return self.x0
 
 
 @dataclass(frozen=True)

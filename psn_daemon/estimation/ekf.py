@@ -169,14 +169,18 @@ class Ekf:
         self.n_steps = 0
         self.n_rejected = 0
         self.n_resets = 0
-        self.reset()
+        # Without filter.x0 the state stays NaN until reset(x0=...); stepping it is an error.
+        self.reset(x0=np.full(5, math.nan) if cfg.filter.x0 is None else None)
 
     # -- state --------------------------------------------------------------------------------
 
     def reset(self, x0: FloatArray | None = None, P0: FloatArray | None = None) -> None:
-        """Return to the configured (or given) initial state and forget the time origin."""
+        """Return to the configured (or given) initial state and forget the time origin.
+
+        :raises ConfigError: no ``x0`` given and the config has no ``filter.x0``.
+        """
         f = self.cfg.filter
-        self.x = np.array(f.x0 if x0 is None else x0, dtype=float)
+        self.x = np.array(f.start_state() if x0 is None else x0, dtype=float)
         self.P = np.diag(f.p0).astype(float) if P0 is None else np.array(P0, dtype=float)
         self.t: float | None = None
 
@@ -283,9 +287,12 @@ class Ekf:
         prediction); ``tau > max_gap_s`` re-initialises the filter instead.
 
         :raises ValueError: when ``t`` is not finite or earlier than the previous sample.
+        :raises ConfigError: the filter was never started (no ``filter.x0``, no ``reset(x0)``).
         """
         tau = _step_tau(self.t, t, self.cfg.filter.max_gap_s)
         reinit = self.t is None or tau < 0.0
+        if self.t is None and np.isnan(self.x).all():
+            self.cfg.filter.start_state()      # never started: the error says how to start it
         if tau < 0.0:
             self.reset()
             self.n_resets += 1
