@@ -120,14 +120,19 @@ class FastEkf:
         self._nu = [math.nan] * self.m
         self._nis = math.nan
         self._prior: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
-        self.reset()
+        # Without filter.x0 the state stays NaN until reset(x0=...); stepping it is an error.
+        self.reset(x0=np.full(5, math.nan) if f.x0 is None else None)
 
     # -- state ----------------------------------------------------------------------------
 
     def reset(self, x0: FloatArray | None = None, P0: FloatArray | None = None) -> None:
-        """Return to the configured (or given) initial state and forget the time origin."""
+        """Return to the configured (or given) initial state and forget the time origin.
+
+        :raises ConfigError: no ``x0`` given and the config has no ``filter.x0``.
+        """
         f = self.cfg.filter
-        self._x = tuple(float(v) for v in (f.x0 if x0 is None else np.asarray(x0, dtype=float)))
+        self._x = tuple(float(v) for v in (f.start_state() if x0 is None
+                                           else np.asarray(x0, dtype=float)))
         self._p = _pack(np.diag(f.p0) if P0 is None else P0)
         self.t: float | None = None
 
@@ -147,6 +152,8 @@ class FastEkf:
         """Predict to ``t`` (s) and update with ``y`` (mV); returns ``(tau, reinit, rejected)``."""
         tau = _step_tau(self.t, t, self._max_gap)
         reinit = self.t is None
+        if reinit and self._x[0] != self._x[0]:
+            self.cfg.filter.start_state()      # never started: the error says how to start it
         if tau < 0.0:
             self.reset()
             self.n_resets += 1
