@@ -26,7 +26,7 @@ from psn_daemon.config.rerun import RerunConfig, add_rerun_arguments, logger_cpu
 from psn_daemon.config.types import STATE_NAMES, PsnConfig
 from psn_daemon.errors import ConfigError
 from psn_daemon.estimation.ekf import GATED, OUT_OF_MODEL, USED
-from psn_daemon.messages import Estimate, EstimateFlag, Health
+from psn_daemon.messages import Estimate, EstimateFlag, Health, TrackState
 from psn_daemon.model.measurement import SensorArray, measure
 from psn_daemon.sinks import rerun_sink
 from psn_daemon.sinks.base import Sink, StepDetail
@@ -67,9 +67,12 @@ def make_run(cfg: PsnConfig, n: int, seed: int = 1):
         gated = np.zeros(arr.m, bool)
         if k == n // 3:
             gated[1] = True
+        track = (TrackState.NO_OBJECT if k < 10 else TrackState.ACQUIRING if k < 50
+                 else TrackState.TRACKING)
         est = Estimate(seq=k, t_board_us=T0_US + 1000 * k, t_host_ns=k, x=x, P=P,
                        nis=float(rng.chisquare(4)), n_used=4 - int(gated.sum()), health=Health.OK,
-                       flags=EstimateFlag.REINIT if k == 0 else EstimateFlag.NONE)
+                       flags=EstimateFlag.REINIT if k == 0 else EstimateFlag.NONE, track=track,
+                       track_age_s=1e-3 * (k if k < 10 else k - 10 if k < 50 else k - 50))
         status = np.where(gated, GATED, np.where(m.valid, USED, OUT_OF_MODEL))
         det = StepDetail(counts=(y * 40).astype(np.int64).tolist(), gain_idx=gain.tolist(),
                          signal=y.tolist(), h_pred=m.h.tolist(), innovation=(y - m.h).tolist(),
@@ -122,6 +125,9 @@ def test_file_holds_every_estimate_exactly(tmp_path: Path, cfg: PsnConfig) -> No
     assert np.isclose(nis[0, 1], 9.4877, atol=1e-3)              # chi2 95 % with 4 dof
     np.testing.assert_allclose(np.array(d[style.TRACE_P]["Scalars:scalars"])[:, 0],
                                np.trace(P, axis1=1, axis2=2))
+    np.testing.assert_array_equal(d[style.TRACK]["t"], t_ns)                  # the track state
+    np.testing.assert_array_equal(np.array(d[style.TRACK]["Scalars:scalars"])[:, 0],
+                                  [int(e.track) for e, _, _ in run])
     sig = np.array(d[style.sensor_path("s2")]["Scalars:scalars"])
     np.testing.assert_array_equal(sig[:, 0], [det.signal[1] for _, det, _ in run])
     np.testing.assert_array_equal(sig[:, 1], [det.h_pred[1] for _, det, _ in run])
@@ -247,6 +253,14 @@ def test_live_detail_is_rebuilt_from_the_wire_exactly(tmp_path: Path, cfg: PsnCo
     d = read_rrd(path)
     t_ns = np.array([e.t_board_us for e, _ in cap.rows], dtype=np.int64) * 1000
     np.testing.assert_array_equal(d[style.state_path("q1")]["t"], t_ns)
+    # The track state, from the datagrams, and its transitions in the event log.
+    tracks = [int(e.track) for e, _ in cap.rows]
+    np.testing.assert_array_equal(np.array(d[style.TRACK]["Scalars:scalars"])[:, 0], tracks)
+    assert tracks[-1] == TrackState.TRACKING
+    texts = [r[0] for r in d[style.EVENTS]["TextLog:text"]]
+    changes = [t for t in texts if t.startswith("track ")]
+    assert any(t.startswith("track ACQUIRING -> TRACKING: ") for t in changes), texts
+    assert len(changes) >= int(np.count_nonzero(np.diff(tracks)))
     sched = DetailSchedule(RerunConfig().detail_rate_hz)
     due = np.array([sched.due(e.t_board_us, int(e.flags), det.gain_idx) for e, det in cap.rows])
     assert 0.2 < due.mean() < 0.5                              # 200 Hz plus the notable steps

@@ -554,7 +554,8 @@ def _columns(ests: list[tuple[Estimate, StepDetail | None]]
         nis=np.fromiter((a.nis for a in e), dtype=float, count=n),
         n_used=np.fromiter((a.n_used for a in e), dtype=np.int64, count=n),
         health=np.fromiter((int(a.health) for a in e), dtype=np.int64, count=n),
-        flags=np.fromiter((int(a.flags) for a in e), dtype=np.int64, count=n))
+        flags=np.fromiter((int(a.flags) for a in e), dtype=np.int64, count=n),
+        track=np.fromiter((int(a.track) for a in e), dtype=np.int64, count=n))
     d = [x for _, x in ests]
     if all(x is None for x in d):         # a sink without detail
         return cols, None

@@ -28,7 +28,9 @@ class RrdWriteError(PsnError, OSError):
 
 @dataclass(frozen=True, eq=False)
 class EstimateColumns:
-    """N estimates as columns. ``t_us`` board time (µs), ``x`` (N, 5), ``P`` (N, 5, 5)."""
+    """N estimates as columns. ``t_us`` board time (µs), ``x`` (N, 5), ``P`` (N, 5, 5);
+    ``track`` (N,) the :class:`~psn_daemon.messages.TrackState` numbers (None: not known, as
+    for an offline run of the bare filter)."""
 
     t_us: IntArray
     x: FloatArray
@@ -37,6 +39,7 @@ class EstimateColumns:
     n_used: IntArray
     health: IntArray
     flags: IntArray
+    track: IntArray | None = None
 
     def __len__(self) -> int:
         return len(self.t_us)
@@ -135,7 +138,8 @@ def merge(batches: list[Batch]) -> Batch:
     est = det = None
     if with_est:
         e = [b.est for b in with_est]
-        est = EstimateColumns(**{f: np.concatenate([getattr(x, f) for x in e])
+        est = EstimateColumns(**{f: None if any(getattr(x, f) is None for x in e)
+                                 else np.concatenate([getattr(x, f) for x in e])
                                  for f in EstimateColumns.__dataclass_fields__})
         if all(b.det is not None for b in with_est):
             d = [b.det for b in with_est]
@@ -202,7 +206,8 @@ def decode_rows(m: int, detail: bool, est: bytes, truth: bytes, ev_t_us: list[in
                                P=a["P"].reshape(n, 5, 5).copy(), nis=a["nis"].copy(),
                                n_used=a["n_used"].astype(np.int64),
                                health=a["health"].astype(np.int64),
-                               flags=a["flags"].astype(np.int64))
+                               flags=a["flags"].astype(np.int64),
+                               track=a["track"].astype(np.int64))
         if detail:
             dcols = DetailColumns.from_status(*(a[f].copy() for f in _DETAIL_FIELDS),
                                               full=a["has_detail"].copy())

@@ -1,5 +1,6 @@
 """The default rerun blueprint of psn: the gripper view large on the left, events under it;
-states, sensor signals and filter health on the right. Sent from code with every recording."""
+states, sensor signals and filter health (the track state first) on the right. Sent from code
+with every recording."""
 
 from __future__ import annotations
 
@@ -65,6 +66,7 @@ def make_blueprint(sensor_names: Sequence[str], *, x_range: tuple[float, float],
                            ts("trace P", style.TRACE_P))
     sensors = rrb.Horizontal(*[ts(f"{n} (mV)", style.sensor_path(n), legend=True) for n in sensor_names])
     health = rrb.Horizontal(
+        ts("track state", style.TRACK, legend=True, axis_y=rrb.ScalarAxis(range=(-0.3, 3.3))),
         ts("NIS, χ² 95 %", style.NIS, legend=True, axis_y=rrb.ScalarAxis(range=(0.0, nis_top))),
         ts("innovation (mV)", style.INNOVATION,
            axis_y=rrb.ScalarAxis(range=(-sc.innovation_mv, sc.innovation_mv))),

@@ -62,6 +62,7 @@ TRACE_P = "/filter/trace_P"               #: trace of P (the paper's proposed he
 N_USED = "/filter/n_used"
 LOOP_US = "/health/loop_us"               #: the daemon's time per frame, max since the previous point, µs
 HEALTH = "/health/status"                 #: 0 OK, 1 WARN, 2 ERROR, 3 STALE
+TRACK = "/filter/track"                   #: the supervisor's state: 0 NO_OBJECT .. 3 LOST
 EVENTS = "/events"                        #: TextLog
 
 # -- colours --------------------------------------------------------------------------------------
@@ -74,6 +75,7 @@ LOS_RGBA = (90, 160, 255, 110)
 PALM_RGB = (150, 150, 150)
 H_PRED_RGB = (200, 200, 200)
 CHI2_RGB = (220, 60, 60)
+TRACK_RGB = (255, 255, 255)               # the track state's step series
 
 #: One colour per sensor for multi-series plots (counts, gain, innovation); up to 8, then reused.
 SENSOR_PALETTE = (

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from scipy.special import chdtri
 
 from psn_daemon.config.types import STATE_NAMES
-from psn_daemon.messages import EstimateFlag, Health
+from psn_daemon.messages import EstimateFlag, Health, TrackState
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.viz import geometry, style
 from psn_daemon.viz.batch import TRUTH_PERIOD_US, DetailColumns, EstimateColumns
@@ -39,6 +39,8 @@ IntArray = NDArray[np.int64]
 ALL_DERIVED = frozenset({"gain", "gated", "reinit", "health"})
 #: At most this many derived events per kind and batch; the rest are summarised in one line.
 MAX_EVENTS_PER_BATCH = 20
+#: The track state plot's legend: the numbers of :class:`~psn_daemon.messages.TrackState`.
+TRACK_LEGEND = "track " + " ".join(f"{int(s)} {s.name}" for s in TrackState)
 #: A 2σ ellipse whose largest semi-axis is below this is also drawn magnified, mm.
 MIN_VISIBLE_MM = 4.0
 
@@ -132,6 +134,9 @@ class RerunWriter:
                                colors=[(120, 200, 255)]), static=True)
         rec.log(style.HEALTH, rr.SeriesLines(names=["health 0 OK 1 WARN 2 ERROR 3 STALE"],
                                              interpolation_mode="StepAfter"), static=True)
+        rec.log(style.TRACK, rr.SeriesLines(names=[TRACK_LEGEND], colors=[style.TRACK_RGB],
+                                            widths=[2.0], interpolation_mode="StepAfter"),
+                static=True)
 
     # -- temporal ------------------------------------------------------------------------------
 
@@ -152,6 +157,8 @@ class RerunWriter:
         cols.scalars(style.TRACE_P, np.trace(P, axis1=1, axis2=2))
         cols.scalars(style.N_USED, est.n_used)
         cols.scalars(style.HEALTH, est.health)
+        if est.track is not None:
+            cols.scalars(style.TRACK, est.track)
         cols.send(rec, est.t_us)
         if det is not None and det.full.any():
             # The per-sensor plots at the rows with full detail (detail_rate_hz + notable steps).
