@@ -80,7 +80,8 @@ supervisor:
   track_range_mm: 130.0    # farthest q2 at which a track is taken or kept
   lost_after: 10           # samples of too few sensors (or too few in the model) that lose a track
   no_object_after_s: 0.3   # silence after which a lost track becomes "no object"
-  model_error_mm: 0.5      # sigma added to the published position: eq. (1)'s own fit error
+  model_error_mm: 0.5      # sigma added to the published position (a floor), mm
+  model_error_rel: 0.01    # relative error of eq. (1) per sensor; its position error grows with range
 
 filter:
   preset: default          # or: paper (Q = diag(1, 2, 0.1, 0.5, 0.001) per step at 1 kHz, R = I)

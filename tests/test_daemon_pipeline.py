@@ -363,12 +363,14 @@ def test_a_diverged_filter_is_lost_counted_and_reacquired() -> None:
 
     def poisoned(t, y, out):  # type: ignore[no-untyped-def]
         real(t, y, out)
-        out.P[1, 3] = math.nan
+        trk.ekf.scale_covariance((1.0, math.nan, 1.0, 1.0, 1.0))   # the filter's own P
         return out
 
     trk.ekf.step_into = poisoned  # type: ignore[method-assign]
     (e,) = p.feed(b.samples(1), 0)
-    assert e.track == TrackState.LOST and np.isnan(e.x).all()   # no finite lock to publish
+    assert e.track == TrackState.LOST
+    # the last lock is the step's own finite output, or NaN: never a state with a NaN in it
+    assert np.isfinite(e.x).all() == np.isfinite(e.P).all()
     assert p.counters.diverged == 1
     assert any(lv == "ERROR" and "diverged" in t for lv, t in sink.events)
     ests = p.feed(b.samples(200), 0)

@@ -54,9 +54,9 @@ class SupervisorConfig:
         lambda are three unknowns, which fewer sensors cannot determine.
     :param confirm: consecutive samples with enough sensors before an acquisition starts.
     :param stuck_after: identical readings in a row that mark a sensor as stuck.
-    :param common_mode: at least this many sensors crossing their threshold in one sample, from
-        below, is a step common to all channels (ambient light), taken into
-        the baselines rather than seen as an object.
+    :param common_mode: at least this many sensors stepping across their threshold in one
+        sample (and every sensor that sees anything doing so) is a step of ambient light,
+        taken into the baselines rather than seen as an object.
     :param hypotheses: grid starts run side by side while acquiring.
     :param dominance: score lead (a chi-square difference) that decides among hypotheses.
     :param speed_sigma: prior sigma of each velocity component of a grid start, mm/s (an
@@ -87,6 +87,9 @@ class SupervisorConfig:
     :param model_error_mm: sigma added to each published position component, mm: eq. (1) is a
         fit with systematic errors (the paper's Fig. 2) that averaging over frames does not
         remove, so P alone would claim more than the filter knows.
+    :param model_error_rel: relative error of each sensor's eq. (1) against its real response
+        (dimensionless); the position error it makes, the one-frame Cramér-Rao bound with
+        ``R = diag((model_error_rel h_i)^2)``, is added to the published covariance.
     :param lag_s: per axis, the published position sigma also holds the estimated speed times
         this, s: the constant-velocity model of eq. (3) lags an object that brakes or speeds
         up, and along the range the lag hides in the reflectance (q2 against lambda), where
@@ -100,7 +103,7 @@ class SupervisorConfig:
     min_used: int = 3
     confirm: int = 1
     stuck_after: int = 50
-    common_mode: int = 3
+    common_mode: int = 1
     hypotheses: int = 3
     dominance: float = 16.0
     speed_sigma: float = 300.0
@@ -120,6 +123,7 @@ class SupervisorConfig:
     no_object_after_s: float = 0.3
     baseline_tau_s: float = 1.0
     model_error_mm: float = 0.5
+    model_error_rel: float = 0.01
     lag_s: float = 0.015
     field_of_view: FieldOfView = field(default_factory=FieldOfView)
 
@@ -133,7 +137,7 @@ _KEYS: dict[str, tuple[str, str, float]] = {
     "min_used": ("min_used", "i", 1),
     "confirm": ("confirm", "i", 1),
     "stuck_after": ("stuck_after", "i", 2),
-    "common_mode": ("common_mode", "i", 2),
+    "common_mode": ("common_mode", "i", 1),
     "hypotheses": ("hypotheses", "i", 1),
     "dominance": ("dominance", "f", 0.0),
     "speed_sigma_mm_s": ("speed_sigma", "f", 0.0),
@@ -153,6 +157,7 @@ _KEYS: dict[str, tuple[str, str, float]] = {
     "no_object_after_s": ("no_object_after_s", "f", 0.0),
     "baseline_tau_s": ("baseline_tau_s", "f", 0.0),
     "model_error_mm": ("model_error_mm", "f", 0.0),
+    "model_error_rel": ("model_error_rel", "f", 0.0),
     "lag_s": ("lag_s", "f", 0.0),
 }
 

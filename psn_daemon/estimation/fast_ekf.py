@@ -59,6 +59,9 @@ from psn_daemon.estimation.iekf import MeasureFn, iterated_update
 SCALAR_MAX_M = 48
 
 _INF = math.inf
+#: row and column of each of the 15 packed upper-triangle entries of P
+_IU_I: tuple[int, ...] = tuple(int(i) for i in _IU[0])
+_IU_J: tuple[int, ...] = tuple(int(j) for j in _IU[1])
 #: The diagonal of P from its 15-entry upper triangle (row by row).
 _DIAG = itemgetter(*(int(_FULL[i, i]) for i in range(5)))
 
@@ -140,6 +143,22 @@ class FastEkf:
     def x(self) -> FloatArray:
         """State ``[q1 mm, q1_dot mm/s, q2 mm, q2_dot mm/s, lambda]`` (a new array)."""
         return np.array(self._x)
+
+    @property
+    def x_tuple(self) -> tuple[float, ...]:
+        """The state as five Python floats (no copy, no numpy)."""
+        return self._x
+
+    @property
+    def p_tuple(self) -> tuple[float, ...]:
+        """P's upper triangle, row by row, as 15 Python floats (P[0,0] at 0, P[2,2] at 9)."""
+        return self._p
+
+    def scale_covariance(self, factors: tuple[float, ...]) -> None:
+        """``P <- D P D`` with ``D = diag(factors)`` (five factors), in place: a fading memory
+        on chosen states that keeps x, the time origin and the counters."""
+        f = factors
+        self._p = tuple(v * f[i] * f[j] for v, i, j in zip(self._p, _IU_I, _IU_J, strict=True))
 
     @property
     def P(self) -> FloatArray:

@@ -51,7 +51,7 @@ from psn_daemon.estimation.acquire import GridSearch
 from psn_daemon.estimation.ekf import OUT_OF_MODEL, StepOut
 from psn_daemon.estimation.fast_ekf import FastEkf
 from psn_daemon.messages import TrackState
-from psn_daemon.model.measurement import SensorArray
+from psn_daemon.model.measurement import SensorArray, measure
 
 FloatArray = NDArray[np.float64]
 _NAN = math.nan
@@ -111,7 +111,7 @@ def _norm_ppf(p: float) -> float:
 class _Track:
     """One hypothesis: an EKF, its reusable step output and its running score."""
 
-    __slots__ = ("ekf", "nis_dof", "out", "score", "steps")
+    __slots__ = ("ekf", "model_at", "model_c", "nis_dof", "out", "score", "steps")
 
     def __init__(self, cfg: PsnConfig, x0: FloatArray, P0: FloatArray) -> None:
         self.ekf = FastEkf(cfg)
@@ -121,6 +121,9 @@ class _Track:
         self.steps = 0
         #: EWMA of NIS per degree of freedom (about the last 10 samples; 1 when consistent)
         self.nis_dof = math.nan
+        #: the model-error covariance of the position (see Supervisor._model_cov) and when
+        self.model_at = -math.inf
+        self.model_c = (0.0, 0.0, 0.0)
 
     def rebuild(self, cfg: PsnConfig) -> None:
         """A new filter from ``cfg`` continuing from this one's x, P, time and counters."""
@@ -145,8 +148,9 @@ class _Track:
         return o
 
     def position_sigma(self) -> float:
-        P = self.out.P
-        return math.sqrt(max(P[0, 0] + P[2, 2], 0.0))
+        """sqrt(P_q1 + P_q2) of the filter's own covariance, mm."""
+        p = self.ekf.p_tuple
+        return math.sqrt(max(p[0] + p[9], 0.0))
 
 
 class Supervisor:
@@ -167,9 +171,11 @@ class Supervisor:
         self.r = cfg.r_diag()
         self._sigma = [math.sqrt(v) for v in self.r.tolist()]
         self._inv_r = [1.0 / v for v in self.r.tolist()]
-        self._grid = GridSearch(SensorArray.from_config(cfg), scfg.field_of_view)
+        self._arr = SensorArray.from_config(cfg)
+        self._grid = GridSearch(self._arr, scfg.field_of_view)
         self._use_x0 = use_x0
         self._floor2 = scfg.model_error_mm * scfg.model_error_mm
+        self._lost_sig2 = scfg.lost_sigma_mm * scfg.lost_sigma_mm
         self._alpha = 2.0 / (scfg.presence_window + 1.0)
         self._thr = [scfg.presence_sigma * s for s in self._sigma]
         self._nis_ring = [0.0] * scfg.nis_window
@@ -194,6 +200,8 @@ class Supervisor:
         self.fades = 0
         #: common-mode steps taken into the baselines (see :meth:`_presence`)
         self.common_mode_steps = 0
+        #: acquisitions abandoned in a row without a lock (see :meth:`_presence`)
+        self._abandons = 0
         self._samples = 0
         #: samples since any sensor's reading last changed
         self._quiet = 0
@@ -203,6 +211,8 @@ class Supervisor:
         self._last = [_NAN] * m
         self._same = [0] * m
         self.stuck = [False] * m
+        #: sample number of each sensor's last one-sample step (see :meth:`_presence`)
+        self._onset = [-(1 << 30)] * m
         self._blind_name = ""
         self._restart_state()
 
@@ -217,7 +227,8 @@ class Supervisor:
         self._sigma = [math.sqrt(v) for v in self.r.tolist()]
         self._inv_r = [1.0 / v for v in self.r.tolist()]
         self._thr = [self.scfg.presence_sigma * s for s in self._sigma]
-        self._grid = GridSearch(SensorArray.from_config(cfg), self.scfg.field_of_view)
+        self._arr = SensorArray.from_config(cfg)
+        self._grid = GridSearch(self._arr, self.scfg.field_of_view)
         for h in self._hyps:
             h.rebuild(cfg)
 
@@ -243,21 +254,54 @@ class Supervisor:
         """The state and covariance to publish for the last sample (new arrays).
 
         ACQUIRING and TRACKING: the stepped filter's, with the model's error floor
-        (``model_error_mm``) and the lag at the estimated speed (``lag_s``) added to the
-        position variances; LOST: the last lock, as it was (NaN when the track ended in a
-        divergence); NO_OBJECT: NaN.
+        (``model_error_mm``), the error a relative model error makes there
+        (``model_error_rel``, :meth:`_model_cov`) and the lag at the estimated speed
+        (``lag_s``) added to the position covariance; LOST: the last lock, as it was (NaN
+        when the track ended in a divergence); NO_OBJECT: NaN.
         """
         tr = self.track
         if tr is not None:
-            x = tr.out.x.copy()
+            xt = tr.ekf.x_tuple
+            x = tr.out.x.copy()            # the step's own output (a fade is applied to it too)
             P = tr.out.P.copy()
             lag = self.scfg.lag_s
-            P[0, 0] += self._floor2 + (lag * x[1]) ** 2
-            P[2, 2] += self._floor2 + (lag * x[3]) ** 2
+            c = self._model_cov(tr, xt)
+            P[0, 0] += self._floor2 + (lag * xt[1]) ** 2 + c[0]
+            P[2, 2] += self._floor2 + (lag * xt[3]) ** 2 + c[2]
+            P[0, 2] += c[1]
+            P[2, 0] += c[1]
             return x, P
         if self.state == TrackState.LOST and self._lock is not None:
             return self._lock[0].copy(), self._lock[1].copy()
         return np.full(5, _NAN), np.full((5, 5), _NAN)
+
+    def _model_cov(self, tr: _Track, x: tuple[float, ...]) -> tuple[float, float, float]:
+        """``(C_q1q1, C_q1q2, C_q2q2)``, mm², that a relative error ``model_error_rel`` of each
+        sensor's eq. (1) makes in the position at the track's state: the Cramér-Rao bound of
+        one frame with ``R = diag((eps h_i)^2)`` over (q1, q2, lambda). The error is systematic
+        (the fit of Sec. 2.2 against the real response), so averaging frames does not lower it,
+        and it grows with range as the sensors' geometry loses leverage. Recomputed every
+        50 ms of board time (it follows the state slowly)."""
+        eps = self.scfg.model_error_rel
+        if eps <= 0.0:
+            return (0.0, 0.0, 0.0)
+        if self.t - tr.model_at < 0.05:
+            return tr.model_c
+        tr.model_at = self.t
+        meas = measure(np.array(x), self._arr)
+        ok = meas.valid & (meas.h > 0.0)
+        c = (self._lost_sig2, 0.0, self._lost_sig2)
+        if int(ok.sum()) >= 3:
+            H = meas.H[ok][:, (0, 2, 4)]
+            w = 1.0 / (eps * meas.h[ok]) ** 2
+            try:
+                C = np.linalg.inv(H.T @ (H * w[:, None]))
+            except np.linalg.LinAlgError:
+                C = None
+            if C is not None and np.isfinite(C).all() and C[0, 0] > 0.0 and C[1, 1] > 0.0:
+                c = (float(C[0, 0]), float(C[0, 1]), float(C[1, 1]))
+        tr.model_c = c
+        return c
 
     def time_in_state(self) -> float:
         """Seconds since the last transition (board time; NaN before the first sample)."""
@@ -290,10 +334,15 @@ class Supervisor:
         a = self._alpha
         avg, base, thr = self._avg, self.baseline, self._thr
         last, same, stuck = self._last, self._same, self.stuck
-        learn = self.state == TrackState.NO_OBJECT
+        # Baselines are learned with no object, and also while searching once two searches in
+        # a row found nothing in these signals: an offset that does not fit any object
+        # (ambient light) must not keep the searches going forever.
+        st = self.state
+        learn = st == TrackState.NO_OBJECT or (st == TrackState.ACQUIRING and self._abandons >= 2)
         n = 0
         jumped = 0
         changed = False
+        onset, k, window = self._onset, self._samples, self.scfg.presence_window + 1
         for i in range(self.m):
             v = y[i]
             if v != v:  # missing
@@ -309,24 +358,37 @@ class Supervisor:
                 stuck[i] = False
                 last[i] = v
                 changed = True
-            was = avg[i] - base[i] > thr[i]
-            avg[i] += a * (v - avg[i])
+            prev = avg[i]
+            avg[i] = prev + a * (v - prev)
             if stuck[i]:
                 continue
+            if v - prev > thr[i] and v - base[i] < 4.0 * thr[i]:
+                # a step in one sample, by no more than ambient light's residual can make
+                # (beyond that the front end overloads and flags the channel); an object's
+                # signal rises over many samples as it enters the line of sight
+                onset[i] = k
             if avg[i] - base[i] > thr[i]:
                 n += 1
-                jumped += not was and v - base[i] > thr[i]
-            elif learn:
-                base[i] += self._beta * (avg[i] - base[i])
-        if learn and n and jumped == n >= self.scfg.common_mode and self._samples > self.scfg.confirm:
-            # Every seeing sensor jumped in the same sample from below its threshold: a step
-            # common to all channels (ambient light, a supply step), not an object, which
-            # enters the lines of sight one after another over many samples.
+                # crossed just now, a few samples after such a step (the average lags it)
+                jumped += prev - base[i] <= thr[i] and k - onset[i] <= window
+        if (st == TrackState.NO_OBJECT and n and jumped == n >= self.scfg.common_mode
+                and self._samples > self.scfg.confirm):
+            # Every seeing sensor stepped up in this very sample from below its threshold: a
+            # step of ambient light (or a supply), not an object, whose signals rise over many
+            # samples as it enters the lines of sight.
             for i in range(self.m):
                 if not stuck[i] and y[i] == y[i]:
                     base[i] = avg[i] = y[i]
             self.common_mode_steps += 1
             n = 0
+        if learn and (n < self.scfg.min_sensors or self._abandons >= 2):
+            # Too few sensors for an object (one channel's ambient step, a drift), or searches
+            # that found nothing in these signals twice in a row: the baselines follow.
+            b = self._beta
+            for i in range(self.m):
+                if not stuck[i]:
+                    base[i] += b * (avg[i] - base[i])
+            n = sum(1 for i in range(self.m) if not stuck[i] and avg[i] - base[i] > thr[i])
         self._quiet = 0 if changed else self._quiet + 1
         self._samples += 1
         self.n_present = n
@@ -443,6 +505,8 @@ class Supervisor:
         self._hyps = []
         self._seen = 0
         self._best = None
+        if self._lock is None:
+            self._abandons += 1
         self._go(t, TrackState.LOST if self._lock is not None else TrackState.NO_OBJECT, reason,
                  level)
 
@@ -450,71 +514,88 @@ class Supervisor:
         sc = self.scfg
         tr = self._best
         assert tr is not None
-        o = tr.ekf.step_into(t, y, tr.out)
-        if not _finite(o):
+        ekf = tr.ekf
+        o = ekf.step_into(t, y, tr.out)
+        xt, pt = ekf.x_tuple, ekf.p_tuple
+        # x and P's diagonal: a NaN or inf anywhere in P reaches the diagonal within a step
+        if not math.isfinite(xt[0] + xt[1] + xt[2] + xt[3] + xt[4]
+                             + pt[0] + pt[5] + pt[9] + pt[12] + pt[14]):
             self.diverged += 1
             self._lose(t, "filter diverged (non-finite state)", "ERROR")
             return
+        lost = sc.lost_after
         if n < sc.min_sensors:
             self._gone += 1
-            if self._gone >= sc.lost_after:
+            if self._gone >= lost:
                 self._lose(t, f"signals at the noise floor: {n} sensors see the object")
                 return
         else:
             self._gone = 0
         if n < self.m and self._contradicted(tr):
             self._blind += 1
-            if self._blind >= sc.lost_after:
+            if self._blind >= lost:
                 self._lose(t, f"sensor {self._blind_name} sees nothing where the track should be "
                               f"(an occlusion, or the track is wrong)")
                 return
         else:
             self._blind = 0
-        if o.n_used < sc.min_used:
+        used = o.n_used
+        if used < sc.min_used:
             self._no_update += 1
-            if self._no_update >= sc.lost_after:
-                self._lose(t, f"fewer than {sc.min_used} sensors in the update for "
-                              f"{sc.lost_after} samples")
+            if self._no_update >= lost:
+                self._lose(t, f"fewer than {sc.min_used} sensors in the update for {lost} samples")
                 return
         else:
             self._no_update = 0
-        if o.n_used:
-            r = o.nis / o.n_used
+        nis = o.nis if used else 0.0
+        if used:
             e = tr.nis_dof
+            r = nis / used
             tr.nis_dof = e = r if e != e else e + 0.2 * (r - e)
             if e > sc.fade_nis_dof:
                 self._fade(tr, min(e / sc.fade_nis_dof, 4.0))
-        self.tracked += 1
-        if o.n_used and self.tracked > sc.nis_burn_in:
-            if self.nis_avg != self.nis_avg:
-                self.nis_avg, self.dof_avg = o.nis, float(o.n_used)
-            else:
-                self.nis_avg += _NIS_ALPHA * (o.nis - self.nis_avg)
-                self.dof_avg += _NIS_ALPHA * (o.n_used - self.dof_avg)
-        i = self._nis_i
-        self._nis_sum += (o.nis if o.n_used else 0.0) - self._nis_ring[i]
-        self._dof_sum += o.n_used - self._dof_ring[i]
-        self._nis_ring[i] = o.nis if o.n_used else 0.0
-        self._dof_ring[i] = o.n_used
-        self._nis_i = (i + 1) % sc.nis_window
+            self.tracked = k = self.tracked + 1
+            if k > sc.nis_burn_in:
+                a = self.nis_avg
+                if a != a:
+                    self.nis_avg, self.dof_avg = nis, float(used)
+                else:
+                    self.nis_avg = a + _NIS_ALPHA * (nis - a)
+                    self.dof_avg += _NIS_ALPHA * (used - self.dof_avg)
+        else:
+            self.tracked += 1
+        if self._window(nis, used):
+            return
+        if xt[2] > sc.track_range_mm + sc.lost_sigma_mm:
+            self._lose(t, f"out of range: q2 {xt[2]:.0f} mm beyond {sc.track_range_mm:g} mm")
+            return
+        sig2 = pt[0] + pt[9]
+        if sig2 > self._lost_sig2:
+            self._lose(t, f"position sigma {math.sqrt(sig2):.1f} mm above "
+                          f"{sc.lost_sigma_mm:g} mm")
+
+    def _window(self, nis: float, used: int) -> bool:
+        """The windowed NIS against its chi-square band; True when the track was lost.
+
+        A manoeuvre the constant-velocity model of eq. (3) lags for a moment is not a loss; a
+        window that stays beyond its band for a whole window's length is."""
+        ring, dring, i = self._nis_ring, self._dof_ring, self._nis_i
+        self._nis_sum = total = self._nis_sum + nis - ring[i]
+        self._dof_sum = dof = self._dof_sum + used - dring[i]
+        ring[i] = nis
+        dring[i] = used
+        w = len(ring)
+        self._nis_i = i + 1 if i + 1 < w else 0
         self._nis_n += 1
-        if self._nis_n >= sc.nis_window and self._nis_sum > self._nis_bound[self._dof_sum]:
-            # A manoeuvre the constant-velocity model of eq. (3) lags for a moment is not a
-            # loss; a window that stays beyond its band for a whole window's length is.
+        if self._nis_n >= w and total > self._nis_bound[dof]:
             self._nis_over += 1
-            if self._nis_over >= sc.nis_window:
-                self._lose(t, f"windowed NIS {self._nis_sum:.0f} beyond its bound "
-                              f"{self._nis_bound[self._dof_sum]:.0f} ({self._dof_sum} dof) "
-                              f"for {sc.nis_window} samples")
-                return
+            if self._nis_over >= w:
+                self._lose(self.t, f"windowed NIS {total:.0f} beyond its bound "
+                                   f"{self._nis_bound[dof]:.0f} ({dof} dof) for {w} samples")
+                return True
         else:
             self._nis_over = 0
-        if o.x[2] > sc.track_range_mm + sc.lost_sigma_mm:
-            self._lose(t, f"out of range: q2 {o.x[2]:.0f} mm beyond {sc.track_range_mm:g} mm")
-            return
-        sig = tr.position_sigma()
-        if sig > sc.lost_sigma_mm:
-            self._lose(t, f"position sigma {sig:.1f} mm above {sc.lost_sigma_mm:g} mm")
+        return False
 
     def _contradicted(self, tr: _Track) -> bool:
         """Whether a sensor that sees nothing is predicted, at the track's prior, a signal of
@@ -532,20 +613,20 @@ class Supervisor:
         """Scale the track's kinematic covariance by ``factor`` (fading memory): a manoeuvre the
         constant-velocity model of eq. (3) does not follow shows as innovations larger than S
         says; widening P lets the update follow it and keeps P honest meanwhile."""
-        P = tr.out.P.copy()
-        P[:4, :] *= math.sqrt(factor)
-        P[:, :4] *= math.sqrt(factor)
-        t = tr.ekf.t
-        tr.ekf.reset(x0=tr.out.x, P0=P)
-        tr.ekf.t = t
-        tr.out.P[:] = P
+        f = math.sqrt(factor)
+        tr.ekf.scale_covariance((f, f, f, f, 1.0))
+        P = tr.out.P
+        P[:4, :] *= f
+        P[:, :4] *= f
         self.fades += 1
 
     def _lose(self, t: float, reason: str, level: str = "WARN") -> None:
         """TRACKING to LOST, keeping the last finite lock for publication and re-acquisition."""
         tr = self._best
-        if tr is not None and _finite(tr.out):
-            self._lock = self.published()
+        if tr is not None:
+            lock = self.published()
+            if math.isfinite(float(lock[0].sum()) + float(lock[1].sum())):
+                self._lock = lock
         self._hyps = []
         self._seen = 0
         self._go(t, TrackState.LOST, reason, level)
@@ -557,6 +638,7 @@ class Supervisor:
             self.acquisitions += 1
         elif new == TrackState.TRACKING:
             self.tracked = 0
+            self._abandons = 0
             self.nis_avg = self.dof_avg = _NAN
         self.events.append(Transition(t=t, old=self.state, new=new, reason=reason, level=level))
         self.state = new
