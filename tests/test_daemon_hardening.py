@@ -6,10 +6,8 @@ simulated board is not restarted, and SIGHUP reloads the sensor model."""
 from __future__ import annotations
 
 import itertools
-import random
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -18,7 +16,7 @@ from typing import Any
 
 import pytest
 from test_daemon_fakes import ROOT
-from test_daemon_run import SCEN_DIR, make_config, scenario, wait_for
+from test_daemon_run import SCEN_DIR, daemon, make_config, scenario, wait_for
 
 from psn_daemon.cli.main import main
 from psn_daemon.client import EstimateClient, GapCounter
@@ -26,7 +24,6 @@ from psn_daemon.config import load_config
 from psn_daemon.config.stream import Destination
 from psn_daemon.daemon.health import HealthMonitor
 from psn_daemon.daemon.pipeline import PipelineCounters
-from psn_daemon.daemon.runner import Daemon
 from psn_daemon.errors import PortBusyError, PortNotSerialError
 from psn_daemon.link import open_link
 from psn_daemon.messages import EstimateFlag, Health
@@ -55,27 +52,6 @@ class Record(Sink):
 
     def saw(self, text: str) -> bool:
         return any(text in t for _, t in self.events)
-
-
-@contextmanager
-def daemon(cfg: Any, port: str, sinks: list[Sink], **kw: Any) -> Iterator[tuple[Daemon, dict[str, Any]]]:
-    d = Daemon(cfg, port, sinks=sinks, read_timeout_s=0.01, rng=random.Random(0), **kw)
-    out: dict[str, Any] = {}
-
-    def target() -> None:
-        try:
-            out["rc"] = d.run()
-        except BaseException as exc:
-            out["exc"] = exc
-
-    th = threading.Thread(target=target, daemon=True)
-    th.start()
-    try:
-        yield d, out
-    finally:
-        d.request_stop()
-        th.join(10.0)
-        assert not th.is_alive(), "daemon did not stop"
 
 
 def test_datagram_index_counts_estimates_while_board_seq_steps_over_other_frames() -> None:

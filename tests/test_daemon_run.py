@@ -98,9 +98,10 @@ def wait_for(pred: Callable[[], bool], timeout_s: float = 10.0) -> bool:
 
 
 @contextmanager
-def running(cfg: PsnConfig, port: str, **kw: Any) -> Iterator[tuple[Daemon, Tap, dict[str, Any]]]:
-    tap = Tap()
-    d = Daemon(cfg, port, sinks=[tap], read_timeout_s=0.01, rng=random.Random(0), **kw)
+def daemon(cfg: PsnConfig, port: str, sinks: list[Sink], **kw: Any
+           ) -> Iterator[tuple[Daemon, dict[str, Any]]]:
+    """A daemon running in a thread; ``out`` gets its return code or exception."""
+    d = Daemon(cfg, port, sinks=sinks, read_timeout_s=0.01, rng=random.Random(0), **kw)
     out: dict[str, Any] = {}
 
     def target() -> None:
@@ -112,11 +113,18 @@ def running(cfg: PsnConfig, port: str, **kw: Any) -> Iterator[tuple[Daemon, Tap,
     th = threading.Thread(target=target, daemon=True)
     th.start()
     try:
-        yield d, tap, out
+        yield d, out
     finally:
         d.request_stop()
         th.join(10.0)
         assert not th.is_alive(), "daemon did not stop"
+
+
+@contextmanager
+def running(cfg: PsnConfig, port: str, **kw: Any) -> Iterator[tuple[Daemon, Tap, dict[str, Any]]]:
+    tap = Tap()
+    with daemon(cfg, port, [tap], **kw) as (d, out):
+        yield d, tap, out
 
 
 def nothing_lost(d: Daemon) -> None:

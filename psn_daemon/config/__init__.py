@@ -7,8 +7,9 @@ below, so the modules that only add command-line options (:mod:`psn_daemon.confi
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from psn_daemon.lazy import lazy_exports
 
 if TYPE_CHECKING:
     from psn_daemon.config.loader import load_calibration, load_config, loads_config
@@ -49,10 +50,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    home = _HOME.get(name)
-    if home is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(home), name)
-    globals()[name] = value  # later look-ups skip this function
-    return value
+__getattr__ = lazy_exports(__name__, globals(), _HOME)
