@@ -176,6 +176,7 @@ class Supervisor:
         self._use_x0 = use_x0
         self._floor2 = scfg.model_error_mm * scfg.model_error_mm
         self._lost_sig2 = scfg.lost_sigma_mm * scfg.lost_sigma_mm
+        self._pub_add = np.zeros((5, 5))
         self._alpha = 2.0 / (scfg.presence_window + 1.0)
         self._thr = [scfg.presence_sigma * s for s in self._sigma]
         self._nis_ring = [0.0] * scfg.nis_window
@@ -262,15 +263,14 @@ class Supervisor:
         tr = self.track
         if tr is not None:
             xt = tr.ekf.x_tuple
-            x = tr.out.x.copy()            # the step's own output (a fade is applied to it too)
-            P = tr.out.P.copy()
             lag = self.scfg.lag_s
             c = self._model_cov(tr, xt)
-            P[0, 0] += self._floor2 + (lag * xt[1]) ** 2 + c[0]
-            P[2, 2] += self._floor2 + (lag * xt[3]) ** 2 + c[2]
-            P[0, 2] += c[1]
-            P[2, 0] += c[1]
-            return x, P
+            add = self._pub_add              # only (0,0), (0,2), (2,0), (2,2) are ever non-zero
+            add[0, 0] = self._floor2 + (lag * xt[1]) ** 2 + c[0]
+            add[2, 2] = self._floor2 + (lag * xt[3]) ** 2 + c[2]
+            add[0, 2] = add[2, 0] = c[1]
+            # the step's own output (a fade is applied to it too), as new arrays
+            return tr.out.x.copy(), tr.out.P + add
         if self.state == TrackState.LOST and self._lock is not None:
             return self._lock[0].copy(), self._lock[1].copy()
         return np.full(5, _NAN), np.full((5, 5), _NAN)
@@ -331,14 +331,17 @@ class Supervisor:
     def _presence(self, y: list[float]) -> int:
         """Update the averaged signals, stuck flags and (in NO_OBJECT) baselines; count the
         sensors that see something."""
+        st = self.state
+        if st == TrackState.TRACKING or st == TrackState.LOST or (
+                st == TrackState.ACQUIRING and self._abandons < 2):
+            return self._presence_only(y)
         a = self._alpha
         avg, base, thr = self._avg, self.baseline, self._thr
         last, same, stuck = self._last, self._same, self.stuck
         # Baselines are learned with no object, and also while searching once two searches in
         # a row found nothing in these signals: an offset that does not fit any object
         # (ambient light) must not keep the searches going forever.
-        st = self.state
-        learn = st == TrackState.NO_OBJECT or (st == TrackState.ACQUIRING and self._abandons >= 2)
+        learn = True
         n = 0
         jumped = 0
         changed = False
@@ -390,6 +393,36 @@ class Supervisor:
                     base[i] += b * (avg[i] - base[i])
             n = sum(1 for i in range(self.m) if not stuck[i] and avg[i] - base[i] > thr[i])
         self._quiet = 0 if changed else self._quiet + 1
+        self._samples += 1
+        self.n_present = n
+        return n
+
+    def _presence_only(self, y: list[float]) -> int:
+        """:meth:`_presence` where the baselines stay as they are (an object is, or was just,
+        tracked): averages, stuck flags and the count only."""
+        a, after = self._alpha, self.scfg.stuck_after
+        avg, base, thr = self._avg, self.baseline, self._thr
+        last, same, stuck = self._last, self._same, self.stuck
+        quiet = self._quiet
+        n = 0
+        changed = False
+        for i in range(self.m):
+            v = y[i]
+            if v != v:
+                continue
+            if v == last[i]:
+                same[i] = k = same[i] + 1
+                if k >= after and quiet < k - 1:
+                    stuck[i] = True
+            else:
+                same[i] = 0
+                stuck[i] = False
+                last[i] = v
+                changed = True
+            avg[i] += a * (v - avg[i])
+            if not stuck[i] and avg[i] - base[i] > thr[i]:
+                n += 1
+        self._quiet = 0 if changed else quiet + 1
         self._samples += 1
         self.n_present = n
         return n
