@@ -201,3 +201,21 @@ def test_covariance_covers_the_error_while_tracking_a_moving_object() -> None:
                           and abs(x[2] - X[k, 2]) <= 3.0 * np.sqrt(P[2, 2]))
     assert len(inside) > 2500
     assert np.mean(inside) >= 0.99
+
+
+def test_the_lock_of_an_object_that_vanishes_is_where_it_was() -> None:
+    """The object is whisked away in one sample: the frozen lock is its last position, not
+    where the filter went while following the vanishing signals."""
+    w = _world([(0.0, 0.0, 70.0), (2.0, 0.0, 70.0)], lam=1.0, dur=2.0)
+    t, Y, _ = _sample(w)
+    gone = t >= 1.0
+    Y[gone] = np.round(np.random.default_rng(9).normal(0.0, 1.0, Y[gone].shape) / 0.25) * 0.25
+    sup = Supervisor(CFG)
+    st, _ = _run(sup, t, Y)
+    assert st[999] == TrackState.TRACKING and (st[1000:1100] == TrackState.LOST).any()
+    k = int(np.flatnonzero(st == TrackState.LOST)[0])
+    sup2 = Supervisor(CFG)                     # the same run, stopped at the loss
+    _run(sup2, t[:k + 1], Y[:k + 1])
+    x, _ = sup2.published()
+    assert sup2.state == TrackState.LOST
+    assert abs(x[0]) < 1.0 and abs(x[2] - 70.0) < 1.0

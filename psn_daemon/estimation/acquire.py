@@ -80,7 +80,9 @@ class GridSearch:
         Minima closer than ``min_separation`` mm to a better one are skipped, so the
         hypotheses are distinct basins rather than neighbouring cells of one.
         """
-        ok = np.isfinite(y)
+        y = np.asarray(y, dtype=float)
+        # a reading beyond any ADC's range is garbage, not a signal: left out like a missing one
+        ok = np.isfinite(y) & (np.abs(y) < 1e6)
         yy = np.where(ok, y, 0.0)
         wgt = np.where(ok, 1.0 / r, 0.0)
         g = self.g

@@ -257,8 +257,9 @@ class Supervisor:
         ACQUIRING and TRACKING: the stepped filter's, with the model's error floor
         (``model_error_mm``), the error a relative model error makes there
         (``model_error_rel``, :meth:`_model_cov`) and the lag at the estimated speed
-        (``lag_s``) added to the position covariance; LOST: the last lock, as it was (NaN
-        when the track ended in a divergence); NO_OBJECT: NaN.
+        (``lag_s``) added to the position covariance; LOST: the last lock, frozen: what
+        was published at the last clean sample before the evidence of the loss began (NaN
+        when there is none finite); NO_OBJECT: NaN.
         """
         tr = self.track
         if tr is not None:
@@ -461,7 +462,7 @@ class Supervisor:
         if self._lock is not None:
             x, P = self._lock
             starts.append((x.copy(), P + np.diag([s2, v2, s2, v2, 0.01])))
-        elif self._use_x0:
+        elif self._use_x0 and self.cfg.filter.x0 is not None:
             f = self.cfg.filter
             starts.append((np.array(f.x0, dtype=float), np.diag(f.p0).astype(float)))
         self._hyps = [_Track(self.cfg, x, P) for x, P in starts]
@@ -606,6 +607,12 @@ class Supervisor:
         if sig2 > self._lost_sig2:
             self._lose(t, f"position sigma {math.sqrt(sig2):.1f} mm above "
                           f"{sc.lost_sigma_mm:g} mm")
+            return
+        if (self.tracked % lost == 0 and not (self._gone or self._blind or self._no_update
+                                               or self._nis_over)):
+            # the lock to publish if the track is lost: one from before any evidence of the loss
+            # (the filter follows vanishing signals for the samples it takes to decide)
+            self._snapshot = self.published()
 
     def _window(self, nis: float, used: int) -> bool:
         """The windowed NIS against its chi-square band; True when the track was lost.
@@ -655,11 +662,11 @@ class Supervisor:
 
     def _lose(self, t: float, reason: str, level: str = "WARN") -> None:
         """TRACKING to LOST, keeping the last finite lock for publication and re-acquisition."""
-        tr = self._best
-        if tr is not None:
+        lock = self._snapshot
+        if lock is None and self._best is not None:
             lock = self.published()
-            if math.isfinite(float(lock[0].sum()) + float(lock[1].sum())):
-                self._lock = lock
+        if lock is not None and math.isfinite(float(lock[0].sum()) + float(lock[1].sum())):
+            self._lock = lock
         self._hyps = []
         self._seen = 0
         self._go(t, TrackState.LOST, reason, level)
@@ -672,15 +679,19 @@ class Supervisor:
         elif new == TrackState.TRACKING:
             self.tracked = 0
             self._abandons = 0
+            self._snapshot = None
             self.nis_avg = self.dof_avg = _NAN
         self.events.append(Transition(t=t, old=self.state, new=new, reason=reason, level=level))
+        if new != self.state:       # a search started again goes on counting its age
+            self.t_state = t
         self.state = new
-        self.t_state = t
 
     def _restart_state(self) -> None:
         self._hyps: list[_Track] = []
         self._best: _Track | None = None
         self._lock: tuple[FloatArray, FloatArray] | None = None
+        #: the published state at the last clean tracking sample (see :meth:`_tracking`)
+        self._snapshot: tuple[FloatArray, FloatArray] | None = None
         self._seen = 0
         self._gone = 0
         self._no_update = 0
