@@ -262,3 +262,19 @@ def test_sighup_reloads_a_changed_calibration_into_the_sensor_model(tmp_path: Pa
         assert d.n_reloads == 1 and d.pipeline.cfg.sensors[1].name == "s2"
     assert "exc" not in out
     assert sum(1 for r in rec.rows if r[3] & EstimateFlag.REINIT) == 1  # the state carried over
+
+
+def test_the_demo_approach_holds_its_lock_on_the_simulated_board() -> None:
+    """The README's demo (paper Sec. 4.3, through the board's electronics): once locked, the
+    track is kept; an outer sensor at the edge of its view, where eq. (1)'s angle law fails,
+    is not taken for an occlusion (at most the first lock at the edge of the range is
+    dropped while the object approaches, and found again)."""
+    text = (SCEN_DIR / "paper_4_3_sinusoid.yaml").read_text() + "\nboard:\n  at_end: hold\n"
+    sc = loads_scenario(text, source="<4.3>", base_dir=SCEN_DIR)
+    rec = Record()
+    with SimBoard(sc, fast=True) as board, daemon(make_config(), board.port, [rec]) as (_, out):
+        assert wait_for(lambda: len(rec.rows) > 15_000, 60.0)
+    lost = [t for _, t in rec.events if "TRACKING -> LOST" in t]
+    locks = [t for _, t in rec.events if "-> TRACKING" in t]
+    assert locks and len(lost) <= 2, lost
+    assert "exc" not in out

@@ -212,6 +212,8 @@ class Supervisor:
         self._last = [_NAN] * m
         self._same = [0] * m
         self.stuck = [False] * m
+        #: sensors that have seen the object during the current track
+        self._seen_in_track = [False] * m
         #: sample number of each sensor's last one-sample step (see :meth:`_presence`)
         self._onset = [-(1 << 30)] * m
         self._blind_name = ""
@@ -404,6 +406,7 @@ class Supervisor:
         a, after = self._alpha, self.scfg.stuck_after
         avg, base, thr = self._avg, self.baseline, self._thr
         last, same, stuck = self._last, self._same, self.stuck
+        seen = self._seen_in_track
         quiet = self._quiet
         n = 0
         changed = False
@@ -423,6 +426,7 @@ class Supervisor:
             avg[i] += a * (v - avg[i])
             if not stuck[i] and avg[i] - base[i] > thr[i]:
                 n += 1
+                seen[i] = True
         self._quiet = 0 if changed else quiet + 1
         self._samples += 1
         self.n_present = n
@@ -638,16 +642,32 @@ class Supervisor:
         return False
 
     def _contradicted(self, tr: _Track) -> bool:
-        """Whether a sensor that sees nothing is predicted, at the track's prior, a signal of
-        at least twice its presence threshold: the track and that sensor disagree."""
+        """Whether a sensor that saw the object during this track, and sees nothing now, is
+        predicted a clear signal at the track's prior: at least three times its presence
+        threshold and five times what it reads. The
+        track and that sensor disagree (an occlusion); a weak prediction near the edge of the
+        range is not evidence, eq. (1) being a fit."""
         h_pred, _, _ = tr.ekf.detail_lists()
-        avg, base, thr = self._avg, self.baseline, self._thr
+        avg, base, thr, was = self._avg, self.baseline, self._thr, self._seen_in_track
         for i in range(self.m):
-            if (not self.stuck[i] and avg[i] - base[i] <= thr[i]
-                    and h_pred[i] > 2.0 * thr[i]):
+            seen = avg[i] - base[i]
+            # only a sensor that saw this object before, and sees it well inside its view:
+            # towards the edge (incidence beyond 60 deg) eq. (1)'s angle law fails (the
+            # paper's Fig. 2) and a weak reading is no evidence
+            if (was[i] and not self.stuck[i] and seen <= thr[i] and h_pred[i] > 3.0 * thr[i]
+                    and h_pred[i] > 5.0 * seen and self._central(tr, i)):
                 self._blind_name = self.cfg.sensors[i].name
                 return True
         return False
+
+    def _central(self, tr: _Track, i: int) -> bool:
+        """Whether sensor ``i``'s line of sight meets the track's cylinder at an incidence
+        below 60 deg (|u| < r sin 60 deg, eq. (2))."""
+        a = self._arr
+        x = tr.ekf.x_tuple
+        u = (-float(a.sin_a[i]) * (x[0] - float(a.sx[i]))
+             + float(a.cos_a[i]) * (x[2] - float(a.sy[i])))
+        return abs(u) < 0.866 * a.radius
 
     def _fade(self, tr: _Track, factor: float) -> None:
         """Scale the track's kinematic covariance by ``factor`` (fading memory): a manoeuvre the
@@ -677,6 +697,7 @@ class Supervisor:
         if new == TrackState.ACQUIRING:
             self.acquisitions += 1
         elif new == TrackState.TRACKING:
+            self._seen_in_track = [False] * self.m
             self.tracked = 0
             self._abandons = 0
             self._snapshot = None
