@@ -466,3 +466,17 @@ def test_the_pipeline_splits_on_delimiters_once_and_records_every_byte() -> None
     replayed = [e for w in sink.raw for e in again.feed(w, 0)]
     assert [e.seq for e in replayed] == [e.seq for e in ests] and len(ests) == 10
     assert p.decoder_stats()["oversize"] == 1
+
+
+def test_a_reload_takes_the_supervisor_thresholds_and_keeps_the_track() -> None:
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    p = Pipeline(cfg)
+    p.feed(b.info_frame() + b.samples(300), 0)
+    assert p.estimator.sup.state == TrackState.TRACKING
+    new = dataclasses.replace(cfg.sections["supervisor"], track_range_mm=100.0, lost_after=20)
+    p.set_filter_config(dataclasses.replace(cfg, sections={**cfg.sections, "supervisor": new}))
+    assert p.estimator.sup.scfg.track_range_mm == 100.0 and p.estimator.sup.scfg.lost_after == 20
+    ests = p.feed(b.samples(50), 0)
+    assert all(e.track == TrackState.TRACKING for e in ests)
+    assert not any(e.flags & EstimateFlag.REINIT for e in ests)

@@ -163,27 +163,10 @@ class Supervisor:
 
     def __init__(self, cfg: PsnConfig, scfg: SupervisorConfig | None = None, *,
                  use_x0: bool = True) -> None:
-        self.cfg = cfg
-        if scfg is None:
-            scfg = cfg.sections.get("supervisor") or SupervisorConfig()
-        self.scfg = scfg
         self.m = m = len(cfg.sensors)
-        self.r = cfg.r_diag()
-        self._sigma = [math.sqrt(v) for v in self.r.tolist()]
-        self._inv_r = [1.0 / v for v in self.r.tolist()]
-        self._arr = SensorArray.from_config(cfg)
-        self._grid = GridSearch(self._arr, scfg.field_of_view)
         self._use_x0 = use_x0
-        self._floor2 = scfg.model_error_mm * scfg.model_error_mm
-        self._lost_sig2 = scfg.lost_sigma_mm * scfg.lost_sigma_mm
         self._pub_add = np.zeros((5, 5))
-        self._alpha = 2.0 / (scfg.presence_window + 1.0)
-        self._thr = [scfg.presence_sigma * s for s in self._sigma]
-        self._nis_ring = [0.0] * scfg.nis_window
-        self._dof_ring = [0] * scfg.nis_window
-        #: chi-square bound of the windowed NIS by its degrees of freedom (all that can occur)
-        self._nis_bound = [scfg.nis_scale * chi2_upper(k, scfg.nis_p)
-                           for k in range(scfg.nis_window * m + 1)]
+        self._derive(cfg, scfg)
         self.events: list[Transition] = []
         self.state = TrackState.NO_OBJECT
         self.t_state = _NAN
@@ -221,17 +204,35 @@ class Supervisor:
 
     # -- public ---------------------------------------------------------------------------------
 
-    def reconfigure(self, cfg: PsnConfig) -> None:
-        """Take a re-read config (same sensors; new poses, calibration, noise, object or
-        tuning) without losing the state: every running filter is rebuilt from ``cfg`` and
-        continues from its own x, P and time."""
+    def _derive(self, cfg: PsnConfig, scfg: SupervisorConfig | None) -> None:
+        """Everything that follows from the config and the thresholds (``scfg`` None: the
+        config's ``supervisor:`` section, else the defaults)."""
         self.cfg = cfg
+        if scfg is None:
+            scfg = cfg.sections.get("supervisor") or SupervisorConfig()
+        self.scfg = scfg
         self.r = cfg.r_diag()
         self._sigma = [math.sqrt(v) for v in self.r.tolist()]
         self._inv_r = [1.0 / v for v in self.r.tolist()]
-        self._thr = [self.scfg.presence_sigma * s for s in self._sigma]
+        self._thr = [scfg.presence_sigma * s for s in self._sigma]
         self._arr = SensorArray.from_config(cfg)
-        self._grid = GridSearch(self._arr, self.scfg.field_of_view)
+        self._grid = GridSearch(self._arr, scfg.field_of_view)
+        self._floor2 = scfg.model_error_mm * scfg.model_error_mm
+        self._lost_sig2 = scfg.lost_sigma_mm * scfg.lost_sigma_mm
+        self._alpha = 2.0 / (scfg.presence_window + 1.0)
+        self._beta = 1.0 / max(scfg.baseline_tau_s * cfg.filter.rate_hz, 1.0)
+        #: chi-square bound of the windowed NIS by its degrees of freedom (all that can occur)
+        self._nis_bound = [scfg.nis_scale * chi2_upper(k, scfg.nis_p)
+                           for k in range(scfg.nis_window * self.m + 1)]
+
+    def reconfigure(self, cfg: PsnConfig) -> None:
+        """Take a re-read config (same sensors; new poses, calibration, noise, object, tuning
+        or ``supervisor:`` thresholds) without losing the state: every running filter is
+        rebuilt from ``cfg`` and continues from its own x, P and time."""
+        window = self.scfg.nis_window
+        self._derive(cfg, None)
+        if self.scfg.nis_window != window:
+            self._reset_nis()          # a window of another length starts empty
         for h in self._hyps:
             h.rebuild(cfg)
 
@@ -718,7 +719,6 @@ class Supervisor:
         self._no_update = 0
         self._acq_steps = 0
         self._acq_present = 0
-        self._beta = 1.0 / max(self.scfg.baseline_tau_s * self.cfg.filter.rate_hz, 1.0)
         self._reset_nis()
 
     def _reset_nis(self) -> None:
