@@ -266,8 +266,8 @@ def test_sighup_reloads_a_changed_calibration_into_the_sensor_model(tmp_path: Pa
 
 def test_the_demo_approach_holds_its_lock_on_the_simulated_board() -> None:
     """The README's demo (paper Sec. 4.3, through the board's electronics): once locked, the
-    track is kept; an outer sensor at the edge of its view, where eq. (1)'s angle law fails,
-    is not taken for an occlusion (at most the first lock at the edge of the range is
+    track is kept: an outer sensor reading little at the edge of its view, where eq. (1)'s
+    angle law fails, does not lose it (at most the first lock at the edge of the range is
     dropped while the object approaches, and found again)."""
     text = (SCEN_DIR / "paper_4_3_sinusoid.yaml").read_text() + "\nboard:\n  at_end: hold\n"
     sc = loads_scenario(text, source="<4.3>", base_dir=SCEN_DIR)

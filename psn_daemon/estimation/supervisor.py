@@ -195,11 +195,8 @@ class Supervisor:
         self._last = [_NAN] * m
         self._same = [0] * m
         self.stuck = [False] * m
-        #: sensors that have seen the object during the current track
-        self._seen_in_track = [False] * m
         #: sample number of each sensor's last one-sample step (see :meth:`_presence`)
         self._onset = [-(1 << 30)] * m
-        self._blind_name = ""
         self._restart_state()
 
     # -- public ---------------------------------------------------------------------------------
@@ -407,7 +404,6 @@ class Supervisor:
         a, after = self._alpha, self.scfg.stuck_after
         avg, base, thr = self._avg, self.baseline, self._thr
         last, same, stuck = self._last, self._same, self.stuck
-        seen = self._seen_in_track
         quiet = self._quiet
         n = 0
         changed = False
@@ -427,7 +423,6 @@ class Supervisor:
             avg[i] += a * (v - avg[i])
             if not stuck[i] and avg[i] - base[i] > thr[i]:
                 n += 1
-                seen[i] = True
         self._quiet = 0 if changed else quiet + 1
         self._samples += 1
         self.n_present = n
@@ -570,14 +565,6 @@ class Supervisor:
                 return
         else:
             self._gone = 0
-        if n < self.m and self._contradicted(tr):
-            self._blind += 1
-            if self._blind >= lost:
-                self._lose(t, f"sensor {self._blind_name} sees nothing where the track should be "
-                              f"(an occlusion, or the track is wrong)")
-                return
-        else:
-            self._blind = 0
         used = o.n_used
         if used < sc.min_used:
             self._no_update += 1
@@ -613,8 +600,7 @@ class Supervisor:
             self._lose(t, f"position sigma {math.sqrt(sig2):.1f} mm above "
                           f"{sc.lost_sigma_mm:g} mm")
             return
-        if (self.tracked % lost == 0 and not (self._gone or self._blind or self._no_update
-                                               or self._nis_over)):
+        if self.tracked % lost == 0 and not (self._gone or self._no_update or self._nis_over):
             # the lock to publish if the track is lost: one from before any evidence of the loss
             # (the filter follows vanishing signals for the samples it takes to decide)
             self._snapshot = self.published()
@@ -641,34 +627,6 @@ class Supervisor:
         else:
             self._nis_over = 0
         return False
-
-    def _contradicted(self, tr: _Track) -> bool:
-        """Whether a sensor that saw the object during this track, and sees nothing now, is
-        predicted a clear signal at the track's prior: at least three times its presence
-        threshold and five times what it reads. The
-        track and that sensor disagree (an occlusion); a weak prediction near the edge of the
-        range is not evidence, eq. (1) being a fit."""
-        h_pred, _, _ = tr.ekf.detail_lists()
-        avg, base, thr, was = self._avg, self.baseline, self._thr, self._seen_in_track
-        for i in range(self.m):
-            seen = avg[i] - base[i]
-            # only a sensor that saw this object before, and sees it well inside its view:
-            # towards the edge (incidence beyond 60 deg) eq. (1)'s angle law fails (the
-            # paper's Fig. 2) and a weak reading is no evidence
-            if (was[i] and not self.stuck[i] and seen <= thr[i] and h_pred[i] > 3.0 * thr[i]
-                    and h_pred[i] > 5.0 * seen and self._central(tr, i)):
-                self._blind_name = self.cfg.sensors[i].name
-                return True
-        return False
-
-    def _central(self, tr: _Track, i: int) -> bool:
-        """Whether sensor ``i``'s line of sight meets the track's cylinder at an incidence
-        below 60 deg (|u| < r sin 60 deg, eq. (2))."""
-        a = self._arr
-        x = tr.ekf.x_tuple
-        u = (-float(a.sin_a[i]) * (x[0] - float(a.sx[i]))
-             + float(a.cos_a[i]) * (x[2] - float(a.sy[i])))
-        return abs(u) < 0.866 * a.radius
 
     def _fade(self, tr: _Track, factor: float) -> None:
         """Scale the track's kinematic covariance by ``factor`` (fading memory): a manoeuvre the
@@ -698,7 +656,6 @@ class Supervisor:
         if new == TrackState.ACQUIRING:
             self.acquisitions += 1
         elif new == TrackState.TRACKING:
-            self._seen_in_track = [False] * self.m
             self.tracked = 0
             self._abandons = 0
             self._snapshot = None
@@ -731,7 +688,6 @@ class Supervisor:
         self._nis_over = 0
         self._gone = 0
         self._no_update = 0
-        self._blind = 0
 
 
 def _finite(o: StepOut) -> bool:
