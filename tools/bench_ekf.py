@@ -25,7 +25,7 @@ supervisor's cost is its time less the bare step's, per frame (paired); target: 
 of the bare step (median). ``--supervisor-only`` runs just that, ``--profile`` adds a cProfile
 of the supervisor's frames.
 
-    .venv/bin/python tools/bench_ekf.py [--steps 2000] [--rounds 5] [--m 4 16 64] [--markdown]
+    .venv/bin/python tools/bench_ekf.py [--steps 2000] [--rounds 5] [--m 4 16 64] [--markdown] [-q]
     .venv/bin/python tools/bench_ekf.py --soak 1000000      # P symmetric and PD after 1e6 steps
     .venv/bin/python tools/bench_ekf.py --supervisor-only [--profile]
 """
@@ -58,6 +58,7 @@ from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
 from psn_daemon.estimation.tuning import process_noise, transition
 from psn_daemon.model.layouts import fan_config, synthetic_signals
 from psn_daemon.model.measurement import SensorArray, measure
+from psn_daemon.progress import progress, set_quiet
 from psn_daemon.report_markdown import BENCHMARKS_PAGE, table, write_benchmark
 
 Stepper = Callable[[float, np.ndarray], object]
@@ -130,15 +131,18 @@ def bench(m: int, steps: int, rounds: int) -> tuple[dict[str, np.ndarray], np.nd
     steppers = _steppers(cfg, cfg_it, iters)
     times: dict[str, list[float]] = {k: [] for k in steppers}
     clock = time.perf_counter_ns
-    for r in range(rounds):
-        sl = range(r * steps, (r + 1) * steps)
-        for name, step in steppers.items():
-            acc = times[name]
-            for k in sl:
-                tk, yk = float(t[k]), y[k]
-                t0 = clock()
-                step(tk, yk)
-                acc.append(clock() - t0)
+    # one bar per m, closed before its rows are printed; updated per round, outside the timings
+    with progress(rounds, desc=f"bench_ekf m={m}", unit="round") as bar:
+        for r in range(rounds):
+            sl = range(r * steps, (r + 1) * steps)
+            for name, step in steppers.items():
+                acc = times[name]
+                for k in sl:
+                    tk, yk = float(t[k]), y[k]
+                    t0 = clock()
+                    step(tk, yk)
+                    acc.append(clock() - t0)
+            bar.update(1)
     its = np.asarray(iters[steps // 10:])
     return {k: np.asarray(v[steps // 10:]) * 1e-3 for k, v in times.items()}, its   # µs
 
@@ -154,15 +158,17 @@ def soak(n: int, m: int = 4) -> int:
     done = 0
     t_chunk, y_chunk, _ = synthetic_signals(cfg, chunk, seed=1)    # reused, shifted in time
     t0 = time.perf_counter()
-    while done < n:
-        k = min(chunk, n - done)
-        t = t_chunk + done * 1e-3
-        for i in range(k):
-            f.step_into(float(t[i]), y_chunk[i], out)
-        P = out.P
-        worst_asym = max(worst_asym, float(np.abs(P - P.T).max()))
-        min_eig = min(min_eig, float(np.linalg.eigvalsh(P).min()))
-        done += k
+    with progress(n, desc="soak", unit="step", unit_scale=True) as bar:
+        while done < n:
+            k = min(chunk, n - done)
+            t = t_chunk + done * 1e-3
+            for i in range(k):
+                f.step_into(float(t[i]), y_chunk[i], out)
+            P = out.P
+            worst_asym = max(worst_asym, float(np.abs(P - P.T).max()))
+            min_eig = min(min_eig, float(np.linalg.eigvalsh(P).min()))
+            done += k
+            bar.update(k)               # per chunk of 20 000 steps: nothing in the step loop
     dt = time.perf_counter() - t0
     ok = worst_asym == 0.0 and min_eig > 0.0 and np.isfinite(f.P).all()
     print(f"soak: {n} steps, m={m}, {dt:.1f} s ({dt / n * 1e6:.1f} µs/step); "
@@ -339,7 +345,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
                     metavar="PATH", help="also write the table into this page's bench_ekf "
                     "section (default docs/benchmarks.md)")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     a = ap.parse_args(argv)
+    set_quiet(a.quiet)
     if a.soak:
         return soak(a.soak)
     if a.supervisor_only:
