@@ -16,6 +16,9 @@ Use::
             ...
             bar.update(len(chunk))
 
+A line printed while a bar is open goes through ``bar.write(line)`` (stdout; the bar is
+cleared and redrawn around it, so neither tears the other).
+
 ``update`` costs well under a microsecond, but in a loop of a few microseconds per item call it
 once per chunk of items, not per item. While a bar is open, log records go through it (tqdm's
 ``logging_redirect_tqdm``) so they do not tear the bar.
@@ -65,6 +68,7 @@ class Progress(Protocol):
 
     def update(self, n: float = 1) -> Any: ...
     def set_postfix_str(self, s: str = "", refresh: bool = True) -> Any: ...
+    def write(self, line: str) -> Any: ...
     def close(self) -> Any: ...
     def __enter__(self) -> Progress: ...
     def __exit__(self, *exc: object) -> Any: ...
@@ -78,6 +82,10 @@ class _Silent:
 
     def set_postfix_str(self, s: str = "", refresh: bool = True) -> None:
         pass
+
+    def write(self, line: str) -> None:
+        """Print ``line`` to stdout (flushed, as a bar's line would be)."""
+        print(line, flush=True)
 
     def close(self) -> None:
         pass
@@ -107,6 +115,13 @@ class _Bar:
 
     def set_postfix_str(self, s: str = "", refresh: bool = True) -> None:
         self._bar.set_postfix_str(s, refresh=refresh)
+
+    def write(self, line: str) -> None:
+        """Print ``line`` to stdout above the bar, which is cleared first and redrawn after."""
+        from tqdm import tqdm
+
+        tqdm.write(line, file=sys.stdout)
+        sys.stdout.flush()
 
     def close(self) -> None:
         self._bar.close()

@@ -136,6 +136,22 @@ def test_track_yields_every_item_whether_drawn_or_not(monkeypatch: pytest.Monkey
     assert got == [0, 1, 2] and "2/3" in err.getvalue()
 
 
+def test_write_prints_a_line_above_the_bar_or_plainly_without_one(
+        monkeypatch: pytest.MonkeyPatch, not_quiet: object) -> None:
+    monkeypatch.setattr(sys, "stdout", out := _Tty())
+    monkeypatch.setattr(sys, "stderr", err := _Tty())
+    with progress(2, desc="work", delay_s=0.0) as bar:
+        bar.update(1)
+        drawn = len(err.getvalue())
+        bar.write("a result")
+        assert out.getvalue() == "a result\n"
+        assert len(err.getvalue()) > drawn  # the bar was cleared and redrawn around the line
+    monkeypatch.setattr(sys, "stdout", plain := io.StringIO())
+    with progress(2, desc="work", delay_s=0.0) as bar:
+        bar.write("a result")
+    assert plain.getvalue() == "a result\n"
+
+
 def _on_pty(argv: list[str], cwd: Path) -> tuple[int, str]:
     """Run ``argv`` with stdout and stderr on a pseudo-terminal 120 columns wide."""
     master, slave = pty.openpty()
@@ -201,3 +217,24 @@ def test_replay_progress_total_is_the_recorded_raw_segments(tmp_path: Path) -> N
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) * 2 // 3])
     assert raw_segment_count(mcap_log.order_files([cut])) is None
+
+
+#: bench_protocol's smallest run (under a second): two progress bars, every line through them
+BENCH_PROTOCOL = [sys.executable, str(ROOT / "tools" / "bench_protocol.py"), "--repeats", "1",
+                  "--frames", "1000", "--hostile-kib", "1"]
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_a_benchmark_tool_shows_progress_on_a_terminal_unless_quiet(tmp_path: Path,
+                                                                    quiet: bool) -> None:
+    _, text = _on_pty([*BENCH_PROTOCOL, *(["--quiet"] if quiet else [])], tmp_path)
+    assert "headroom" in text and "hostile-input worst case" in text, text
+    assert ("family/s" in text or "s/family" in text) is not quiet, text
+    assert ("figure/s" in text or "s/figure" in text) is not quiet, text
+
+
+def test_a_benchmark_tool_without_a_terminal_prints_only_its_results(tmp_path: Path) -> None:
+    r = subprocess.run(BENCH_PROTOCOL, capture_output=True, text=True, cwd=tmp_path, timeout=60,
+                       env={**os.environ, "PSN_PROGRESS_DELAY_S": "0"})
+    assert "hostile-input worst case" in r.stdout and "4-channel StreamDecoder" in r.stdout
+    assert r.stderr == "" and "\r" not in r.stdout

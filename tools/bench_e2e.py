@@ -49,6 +49,9 @@ Usage::
     tools/bench_e2e.py --config my.yaml        # another 4-sensor config (e.g. another filter)
     tools/bench_e2e.py --pool a.json b.json    # other --json runs of the same code, pooled
     tools/bench_e2e.py --duration 10 --markdown  # also write the table into docs/benchmarks.md
+
+On a terminal a progress bar counts the phase runs (rate and time left), updated between runs;
+``--quiet`` switches it off, and ``--verbose`` too (the daemon's log goes to the terminal).
 """
 
 from __future__ import annotations
@@ -77,6 +80,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from psn_daemon.progress import progress, set_quiet  # noqa: E402
 from psn_daemon.report_markdown import BENCHMARKS_PAGE  # noqa: E402
 
 log = logging.getLogger("bench_e2e")
@@ -727,22 +731,25 @@ def analyse(label: str, sensors: int, rate_hz: int, tap: Tap, out_c: Path, out_r
 def run_catchup(a: argparse.Namespace, modes: list[tuple[int, int]]) -> int:
     """``--catchup S``: the drain rate after a stall of the daemon, per mode, over the rounds."""
     ok = True
-    with tempfile.TemporaryDirectory(prefix="psn-bench-") as td:
+    with tempfile.TemporaryDirectory(prefix="psn-bench-") as td, \
+            progress(len(modes) * a.rounds, desc="bench_e2e catch-up", unit="run") as bar:
         for m, r in modes:
             rs = []
             for _ in range(a.rounds):
+                bar.set_postfix_str(f"{m}x{r}Hz")
                 res = run_once(f"{m}x{r}Hz+catchup", m, r, a.duration, Path(td), "", a.verbose,
                                a.rt, a.config.resolve() if a.config else None, None,
                                stall_s=a.catchup)
+                bar.update(1)
                 rs.append(res)
-                print("\n".join(res.lines()), flush=True)
+                bar.write("\n".join(res.lines()))
             ratios = sorted(x.catchup_hz / r for x in rs)
             med = float(np.median(ratios))
             ok = ok and med >= TARGET_CATCHUP
-            print(f"catch-up {m}x{r}Hz after {a.catchup:g} s stalls: median {med:.2f}x the "
+            bar.write(f"catch-up {m}x{r}Hz after {a.catchup:g} s stalls: median {med:.2f}x the "
                   f"board's rate over {len(rs)} rounds (min {ratios[0]:.2f}, max "
                   f"{ratios[-1]:.2f}; target >= {TARGET_CATCHUP:g}x: "
-                  f"{'ok' if med >= TARGET_CATCHUP else 'MISSED'})", flush=True)
+                  f"{'ok' if med >= TARGET_CATCHUP else 'MISSED'})")
     load = os.getloadavg()
     print(f"host: {os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     return 0 if ok else 1
@@ -793,6 +800,7 @@ def main(argv: list[str] | None = None) -> int:
                          "warm-up, the board buffering everything, and measure how fast it "
                          f"drains the backlog against the board's rate (target >= "
                          f"{TARGET_CATCHUP:g}x); with --rounds, the median over the rounds")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     ap.add_argument("-v", "--verbose", action="store_true", help="show the daemon's log")
     ap.add_argument("--_role", help=argparse.SUPPRESS)
     ap.add_argument("--_out", help=argparse.SUPPRESS)
@@ -817,6 +825,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if report.rsplit(": ", 1)[1] == "ok" else 1
     if a.control and not a.rerun:
         ap.error("--control compares with the rerun phase: add --rerun")
+    set_quiet(a.quiet or a.verbose)   # with -v the daemon's log lines would tear the bar
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING)
     set_rt(0, a.rt)  # this process: the simulated board's thread inherits it
     modes = [(4, 1000), (64, 500)] if a.all else [(64, 500)] if a.big else [(4, 1000)]
@@ -828,11 +837,13 @@ def main(argv: list[str] | None = None) -> int:
     all_rounds: list[Result] = []         # every round of every phase, for --json
     sinks_ok = True
     notes: list[str] = []                 # the comparisons, for --markdown
+    n_phases = 1 + a.rerun + a.record + bool(a.control)
+    with tempfile.TemporaryDirectory(prefix="psn-bench-") as td, \
+            progress(len(modes) * n_phases * a.rounds, desc="bench_e2e", unit="run") as bar:
 
-    def say(line: str) -> None:
-        print(line, flush=True)
-        notes.append(line.strip())
-    with tempfile.TemporaryDirectory(prefix="psn-bench-") as td:
+        def say(line: str) -> None:
+            bar.write(line)
+            notes.append(line.strip())
         tmp = Path(td)
         for m, r in modes:
             # Phases of one mode run back to back, each with a fresh board and daemon, so that
@@ -859,18 +870,20 @@ def main(argv: list[str] | None = None) -> int:
                     if label == control:
                         share = float(np.median([x.helpers_cpu for x in runs[f"{m}x{r}Hz+rerun"]]))
                         burn = (share, batch_period_s(a.rerun_yaml), a.control)
+                    bar.set_postfix_str(label)
                     res = run_once(label, m, r, a.duration, tmp, extra, a.verbose, a.rt,
                                    a.config.resolve() if a.config else None, burn)
+                    bar.update(1)     # between two runs: nothing here touches a measurement
                     if burn is not None:
                         res = dataclasses.replace(res, control_cpu=burn[0])
                     runs[label].append(res)
                     if a.rounds > 1:
                         res = dataclasses.replace(res, label=f"{label} round {k + 1}/{a.rounds}")
-                    print("\n".join(res.lines()), flush=True)
+                    bar.write("\n".join(res.lines()))
             mode_results = [median_result(rs) for rs in runs.values()]
             base = mode_results[0]
             if a.rounds > 1:
-                print(f"\nmedians over {a.rounds} rounds of {a.duration:g} s:")
+                bar.write(f"\nmedians over {a.rounds} rounds of {a.duration:g} s:")
             for other in mode_results[1:]:
                 ratio, lo, hi = loop_p99_ratio(runs[base.label], runs[other.label])
                 said = verdict(ratio, lo, hi)

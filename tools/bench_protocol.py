@@ -15,7 +15,7 @@ all zeros, no zeros, bad-CRC repeats, repeating short COBS prefixes, merged fram
 read of line noise can hold the 1 kHz loop for more than a few ms.
 
 Usage: ``.venv/bin/python tools/bench_protocol.py [--repeats 7] [--frames 20000] [--hostile-kib 256]
-[--hostile-only] [--markdown]``
+[--hostile-only] [--markdown] [-q]``
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from pathlib import Path
 from cobs import cobs
 
 from firmware_protocol import MESSAGE_CLASSES, Frame, Samples, StreamDecoder, decode_frame, encode_frame
+from psn_daemon.progress import progress, set_quiet
 from psn_daemon.report_markdown import BENCHMARKS_PAGE, table, write_benchmark
 
 RATE_HZ = 1000.0
@@ -176,7 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--hostile-kib", type=int, default=256,
                     help="KiB of each hostile input family (fed in 64 KiB reads)")
     ap.add_argument("--hostile-only", action="store_true", help="only the hostile-input table")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    set_quiet(args.quiet)
     md_rows: list[tuple[str, ...]] = []
     hostile_rows, worst_mb_s, worst_name = hostile_table(args.hostile_kib * 1024, args.repeats)
     if args.hostile_only:
@@ -185,28 +188,35 @@ def main(argv: list[str] | None = None) -> int:
     print(f"python {sys.version.split()[0]}, median of {args.repeats} runs, headroom = rate / {RATE_HZ:g} Hz")
     print(f"{'stream':<22}{'method':<30}{'frames/s':>12}{'headroom':>10}{'x floor':>9}")
     worst_4ch = float("inf")
-    for n_channels, n_frames in ((4, args.frames), (64, max(1000, args.frames // 8))):
-        data = make_stream(n_frames, n_channels)
-        faulty = make_stream(n_frames, n_channels, fault_rate=0.01, seed=2)
-        frame_len = len(data) // n_frames
-        floor = median_rate(lambda d=data: run_floor(d), n_frames, args.repeats)
-        label = f"{n_channels} ch ({frame_len} B/frame)"
-        rows: list[tuple[str, float]] = [("floor: split+cobs+crc", floor)]
-        for size in (4096, 64):
-            pieces = chunks(data, size)
-            rows.append((f"StreamDecoder, {size} B chunks",
-                         median_rate(lambda p=pieces: run_stream(p), n_frames, args.repeats)))
-        pieces = chunks(faulty, 4096)
-        rows.append(("StreamDecoder, 1 % bit flips", median_rate(
-            lambda p=pieces: run_stream(p), int(n_frames * 0.98), args.repeats)))
-        pieces = chunks(data, 4096)
-        rows.append(("decode_frame, 4096 B reads", median_rate(lambda p=pieces: run_framer(p), n_frames,
-                                                                args.repeats)))
-        for name, rate in rows:
-            print(f"{label:<22}{name:<30}{rate:>12,.0f}{rate / RATE_HZ:>9.0f}x{rate / floor:>9.2f}")
-            md_rows.append((label, name, f"{rate:,.0f}", f"{rate / RATE_HZ:.0f}x", f"{rate / floor:.2f}"))
-            if n_channels == 4 and name.startswith("StreamDecoder"):
-                worst_4ch = min(worst_4ch, rate)
+    streams = ((4, args.frames), (64, max(1000, args.frames // 8)))
+    # one bar over the figures (5 per stream), updated between the timed runs
+    with progress(5 * len(streams), desc="bench_protocol streams", unit="figure") as bar:
+        for n_channels, n_frames in streams:
+            data = make_stream(n_frames, n_channels)
+            faulty = make_stream(n_frames, n_channels, fault_rate=0.01, seed=2)
+            frame_len = len(data) // n_frames
+            floor = median_rate(lambda d=data: run_floor(d), n_frames, args.repeats)
+            bar.update(1)
+            label = f"{n_channels} ch ({frame_len} B/frame)"
+            rows: list[tuple[str, float]] = [("floor: split+cobs+crc", floor)]
+            for size in (4096, 64):
+                pieces = chunks(data, size)
+                rows.append((f"StreamDecoder, {size} B chunks",
+                             median_rate(lambda p=pieces: run_stream(p), n_frames, args.repeats)))
+                bar.update(1)
+            pieces = chunks(faulty, 4096)
+            rows.append(("StreamDecoder, 1 % bit flips", median_rate(
+                lambda p=pieces: run_stream(p), int(n_frames * 0.98), args.repeats)))
+            bar.update(1)
+            pieces = chunks(data, 4096)
+            rows.append(("decode_frame, 4096 B reads", median_rate(lambda p=pieces: run_framer(p), n_frames,
+                                                                    args.repeats)))
+            bar.update(1)
+            for name, rate in rows:
+                bar.write(f"{label:<22}{name:<30}{rate:>12,.0f}{rate / RATE_HZ:>9.0f}x{rate / floor:>9.2f}")
+                md_rows.append((label, name, f"{rate:,.0f}", f"{rate / RATE_HZ:.0f}x", f"{rate / floor:.2f}"))
+                if n_channels == 4 and name.startswith("StreamDecoder"):
+                    worst_4ch = min(worst_4ch, rate)
     verdict = "meets" if worst_4ch >= 20 * RATE_HZ else "MISSES"
     summary = (f"4-channel StreamDecoder worst case: {worst_4ch / RATE_HZ:.0f}x headroom at 1 kHz "
                f"({verdict} the 20x target)")
@@ -236,12 +246,15 @@ def hostile_table(size: int, repeats: int) -> tuple[list[tuple[str, ...]], float
     print(f"{'input':<40}{'MB/s':>10}{'min-max':>18}")
     rows: list[tuple[str, ...]] = []
     worst, worst_name = float("inf"), ""
-    for name, data in hostile_inputs(size).items():
-        med, lo, hi = median_mb_s(chunks(data, READ), repeats)
-        print(f"{name:<40}{med:>10.2f}{f'{lo:.2f}-{hi:.2f}':>18}")
-        rows.append((name, f"{med:.2f}", f"{lo:.2f}-{hi:.2f}"))
-        if med < worst:
-            worst, worst_name = med, name
+    inputs = hostile_inputs(size)
+    with progress(len(inputs), desc="bench_protocol hostile", unit="family") as bar:
+        for name, data in inputs.items():
+            med, lo, hi = median_mb_s(chunks(data, READ), repeats)
+            bar.update(1)                        # between the timed runs of two families
+            bar.write(f"{name:<40}{med:>10.2f}{f'{lo:.2f}-{hi:.2f}':>18}")
+            rows.append((name, f"{med:.2f}", f"{lo:.2f}-{hi:.2f}"))
+            if med < worst:
+                worst, worst_name = med, name
     print(hostile_verdict(worst, worst_name))
     return rows, worst, worst_name
 

@@ -24,6 +24,7 @@ Usage::
     tools/bench_rerun.py                 # 5 rounds x 4 variants x 4 s
     tools/bench_rerun.py --rounds 3 --seconds 3
     tools/bench_rerun.py --markdown      # also write the table into docs/benchmarks.md
+    tools/bench_rerun.py --quiet         # no progress bar on a terminal
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
+from psn_daemon.progress import progress, set_quiet  # noqa: E402
 from psn_daemon.report_markdown import BENCHMARKS_PAGE  # noqa: E402
 
 log = logging.getLogger("bench_rerun")
@@ -98,16 +100,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
                     metavar="PATH", help="also write the table into this page's bench_rerun "
                     "section (default docs/benchmarks.md)")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     a = ap.parse_args(argv)
+    set_quiet(a.quiet)
     logging.basicConfig(level=logging.WARNING)
     res: dict[str, list[tuple[float, float]]] = {v: [] for v in VARIANTS}
-    with tempfile.TemporaryDirectory(prefix="psn-bench-rerun-") as td:
+    # one bar over the variant runs, updated between them (never inside a timed run)
+    with tempfile.TemporaryDirectory(prefix="psn-bench-rerun-") as td, \
+            progress(a.rounds * len(VARIANTS), desc="bench_rerun", unit="run") as bar:
         for r in range(a.rounds):
             order = VARIANTS[r % len(VARIANTS):] + VARIANTS[:r % len(VARIANTS)]
             for v in order:
+                bar.set_postfix_str(v)
                 res[v].append(one(v, a.seconds, Path(td)))
-            print(f"round {r + 1}/{a.rounds}: " + ", ".join(
-                f"{v} p99 {res[v][-1][1]:.0f}" for v in VARIANTS), flush=True)
+                bar.update(1)
+            bar.write(f"round {r + 1}/{a.rounds}: " + ", ".join(
+                f"{v} p99 {res[v][-1][1]:.0f}" for v in VARIANTS))
     med = {v: (float(np.median([x[0] for x in res[v]])), float(np.median([x[1] for x in res[v]])))
            for v in VARIANTS}
     print(f"\nper-frame loop time (Pipeline.feed), µs, median over {a.rounds} rounds of "

@@ -12,7 +12,10 @@ the daemon reads:
   (arrival against the board's schedule) and lost frames.
 
 Usage: ``.venv/bin/python tools/bench_sim_board.py [--rate 1000] [--fast-s 60] [--real-s 60]
-[--markdown]``
+[--markdown] [-q]``
+
+On a terminal a progress bar counts the board time streamed so far (all runs together), with
+rate and time left.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import argparse
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import firmware_protocol as fp  # noqa: E402
+from psn_daemon.progress import progress, set_quiet  # noqa: E402
 from psn_daemon.report_markdown import BENCHMARKS_PAGE, table, write_benchmark  # noqa: E402
 from psn_daemon.sim.board import SimBoard  # noqa: E402
 from psn_daemon.sim.scenario import loads_scenario  # noqa: E402
@@ -42,7 +47,10 @@ def _scenario(duration_s: float):
     return loads_scenario(text, source="<bench>", base_dir=ROOT)
 
 
-def run_once(duration_s: float, rate_hz: int, fast: bool) -> dict[str, float]:
+def run_once(duration_s: float, rate_hz: int, fast: bool,
+             on_second: Callable[[float], object] | None = None) -> dict[str, float]:
+    """One run of ``duration_s`` of board time; ``on_second(1.0)`` after every ``rate_hz``
+    frames received (after the frames' arrival times are taken, so it delays none of them)."""
     with SimBoard(_scenario(duration_s), fast=fast) as board:
         ser = serial.Serial(board.port, timeout=0.05)
         dec = fp.StreamDecoder()
@@ -51,6 +59,7 @@ def run_once(duration_s: float, rate_hz: int, fast: bool) -> dict[str, float]:
         board_t: list[int] = []
         t0 = time.monotonic()
         done = False
+        next_second = rate_hz
         while not done:
             data = ser.read(ser.in_waiting or 1)
             now = time.monotonic()
@@ -60,6 +69,9 @@ def run_once(duration_s: float, rate_hz: int, fast: bool) -> dict[str, float]:
                     board_t.append(f.msg.t_us)
                 elif isinstance(f.msg, fp.Status) and f.msg.state == fp.BoardState.IDLE and board_t:
                     done = True
+            if on_second is not None and len(board_t) >= next_second:
+                on_second(1.0)
+                next_second += rate_hz
         wall = time.monotonic() - t0
         ser.close()
     unwrap = fp.TimestampUnwrapper()
@@ -83,15 +95,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
                     metavar="PATH", help="also write the table into this page's bench_sim_board "
                     "section (default docs/benchmarks.md)")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    set_quiet(args.quiet)
 
-    fast = [run_once(args.fast_s, args.rate, True) for _ in range(args.repeats)]
-    wall = statistics.median(r["wall_s"] for r in fast)
-    lost_fast = max(r["lost"] for r in fast)
-    print(f"fast: {args.fast_s:g} s of board time at {args.rate} Hz in {wall:.2f} s (median of "
-          f"{args.repeats}); real-time peer {args.fast_s:g} s: x{args.fast_s / wall:.1f} real time; "
-          f"lost {lost_fast}")
-    r = run_once(args.real_s, args.rate, False)
+    total_s = args.repeats * args.fast_s + args.real_s
+    with progress(total_s, desc="bench_sim_board", unit="board-s") as bar:
+        bar.set_postfix_str("fast")
+        fast = [run_once(args.fast_s, args.rate, True, bar.update) for _ in range(args.repeats)]
+        wall = statistics.median(r["wall_s"] for r in fast)
+        lost_fast = max(r["lost"] for r in fast)
+        bar.write(f"fast: {args.fast_s:g} s of board time at {args.rate} Hz in {wall:.2f} s (median "
+                  f"of {args.repeats}); real-time peer {args.fast_s:g} s: x{args.fast_s / wall:.1f} "
+                  f"real time; lost {lost_fast}")
+        bar.set_postfix_str("real time")
+        r = run_once(args.real_s, args.rate, False, bar.update)
     rows = [("fast", f"wall time for {args.fast_s:g} s of board time (median of {args.repeats})",
              f"{wall:.2f} s", f"x{args.fast_s / wall:.1f} real time; lost {lost_fast}")]
     for key in ("rate_board_hz", "rate_host_hz"):
