@@ -21,11 +21,20 @@ class LatencyRing:
         self._buf = np.zeros(size, dtype=np.int64)
         self._size = size
         self._n = 0
+        self._peak = 0
 
     def add(self, dt_ns: int) -> None:
         """Record one frame's processing time, ns."""
         self._buf[self._n % self._size] = dt_ns
         self._n += 1
+        if dt_ns > self._peak:
+            self._peak = dt_ns
+
+    def take_peak_us(self) -> float:
+        """The longest time added since the last call, µs (NaN if none was), and start anew: a
+        reader at intervals (the step detail's ``loop_us``) never misses a spike in between."""
+        p, self._peak = self._peak, 0
+        return p * 1e-3 if p else math.nan
 
     @property
     def count(self) -> int:
