@@ -33,9 +33,10 @@ import ipaddress
 import logging
 import re
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from psn_daemon.config.validate import Node
+if TYPE_CHECKING:  # the YAML loader; `psn-daemon run --help` imports this module for its options
+    from psn_daemon.config.validate import Node
 
 log = logging.getLogger(__name__)
 
