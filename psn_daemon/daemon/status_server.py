@@ -42,21 +42,22 @@ import struct
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
+from psn_daemon.daemon.socket_paths import (  # noqa: F401 - also this module's API
+    SOCKET_NAME,
+    SYSTEM_RUNTIME_DIR,
+    candidate_socket_paths,
+    default_socket_path,
+)
 from psn_daemon.errors import PsnError
 
 log = logging.getLogger(__name__)
 
 #: protocol of the status document (a key of the document itself)
 STATUS_VERSION = 1
-#: the directory of the system daemon's socket (the systemd unit's ``RuntimeDirectory=``)
-SYSTEM_RUNTIME_DIR = "/run/psn-daemon"
-#: socket file name inside a runtime directory
-SOCKET_NAME = "status.sock"
 #: longest request line, newline included, bytes
 MAX_REQUEST_BYTES = 256
 #: a client silent this long after connecting is answered with the document, s
@@ -73,35 +74,6 @@ COMMANDS = ("status",)
 
 class StatusSocketError(PsnError, OSError):
     """The status socket cannot be created at its path (the message says why and what to do)."""
-
-
-def default_socket_path(env: Mapping[str, str] | None = None) -> str:
-    """Where the daemon serves its status and ``psn-daemon status`` looks first.
-
-    ``$PSN_STATUS_SOCKET``, else ``$RUNTIME_DIRECTORY/status.sock`` (systemd's
-    ``RuntimeDirectory=``; its first entry), else ``$XDG_RUNTIME_DIR/psn-daemon.sock`` (a
-    user's private runtime directory), else ``/run/psn-daemon/status.sock``
-    (:data:`SYSTEM_RUNTIME_DIR`, the shipped unit's runtime directory).
-    """
-    env = os.environ if env is None else env
-    if p := env.get("PSN_STATUS_SOCKET"):
-        return p
-    if p := env.get("RUNTIME_DIRECTORY"):
-        return str(Path(p.split(":")[0]) / SOCKET_NAME)
-    if p := env.get("XDG_RUNTIME_DIR"):
-        return str(Path(p) / "psn-daemon.sock")
-    return str(Path(SYSTEM_RUNTIME_DIR) / SOCKET_NAME)
-
-
-def candidate_socket_paths(env: Mapping[str, str] | None = None) -> list[str]:
-    """The paths ``psn-daemon status`` tries, in order: :func:`default_socket_path`, then the
-    system daemon's socket (so a user whose session sets ``$XDG_RUNTIME_DIR`` still finds the
-    service's daemon)."""
-    out = [default_socket_path(env)]
-    system = str(Path(SYSTEM_RUNTIME_DIR) / SOCKET_NAME)
-    if system not in out:
-        out.append(system)
-    return out
 
 
 # -- creating the socket file ---------------------------------------------------------------------
