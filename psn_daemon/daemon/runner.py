@@ -144,6 +144,9 @@ class Daemon:
         self.on_status = on_status
         self.read_timeout_s = read_timeout_s
         self.pipeline = Pipeline(cfg, sinks=self.sinks)
+        for s in self.sinks:  # a sink that publishes the health reads the status in its own thread
+            if hasattr(s, "status_source"):
+                s.status_source = self.snapshot
         self.pipeline.health_check = self._health_now
         self.wait_for_port = wait_for_port
         self.stop_when = stop_when
