@@ -1,6 +1,6 @@
 """Load a simulated-world scenario (``spec: psn-scenario/1``) into a frozen :class:`Scenario`.
 
-A scenario is the truth the simulated board and the offline experiments use: the object's
+A scenario is the truth the simulated board and the offline experiments use: the object's shape,
 trajectory and reflectance against time, the true sensor response and the PSN config whose
 layout the world has. The format is documented in docs/simulated-board.md § Scenarios and the paper's
 experiments and shown by ``config/scenarios/*.yaml``. Like pyvisa-sim's device files it is
@@ -30,11 +30,21 @@ import yaml
 
 from psn_daemon.config.validate import Fields, Node, load_yaml
 from psn_daemon.errors import ConfigError
+from psn_daemon.sim.objects import (
+    OBJECT_KINDS,
+    Cylinder,
+    Edge,
+    Plane,
+    Shape,
+    SphereSpecular,
+    TwoCylinders,
+)
 from psn_daemon.sim.trajectories import (
     ConstantReflectance,
     Interp1,
     KeyframeReflectance,
     Piecewise,
+    Polar,
     Reflectance,
     SinusoidApproach,
     Stationary,
@@ -56,7 +66,7 @@ SCENARIO_SECTIONS: dict[str, str] = {
 
 DEFAULT_CONFIG = "../psn4.yaml"
 _CORE_KEYS = ("spec", "name", "description", "duration_s", "seed", "config", "trajectory",
-              "reflectance", "truth")
+              "reflectance", "truth", "object")
 
 
 @dataclass(frozen=True)
@@ -66,6 +76,8 @@ class Scenario:
     :param config_path: the PSN config whose sensor layout and betas the world uses (resolved
         against the scenario file's folder).
     :param seed: seed of the world's noise (``numpy.random.default_rng(seed)``).
+    :param object: the object's shape (:mod:`psn_daemon.sim.objects`), which the trajectory's
+        point places; None: the config's cylinder.
     :param sections: extra top-level sections parsed through :data:`SCENARIO_SECTIONS`.
     """
 
@@ -77,6 +89,7 @@ class Scenario:
     trajectory: Trajectory
     reflectance: Reflectance
     truth: TruthParams
+    object: Shape | None = None
     sections: dict[str, Any] = field(default_factory=dict, compare=False)
     source: str = "<memory>"
 
@@ -133,6 +146,7 @@ def parse_scenario(raw: Any, *, source: str, base_dir: Path) -> Scenario:
     refl = (parse_reflectance(f.get("reflectance")) if f.opt("reflectance") is not None
             else ConstantReflectance(1.0))
     truth = parse_truth(f.get("truth")) if f.opt("truth") is not None else TruthParams()
+    obj = parse_object(f.get("object")) if f.opt("object") is not None else None
     sections: dict[str, Any] = {}
     for sec, target in SCENARIO_SECTIONS.items():
         mod_name, func_name = target.split(":")
@@ -140,7 +154,7 @@ def parse_scenario(raw: Any, *, source: str, base_dir: Path) -> Scenario:
         sections[sec] = parser(f.get(sec, {}))
     return Scenario(name=name, description=description, duration_s=duration, seed=seed,
                     config_path=cfg_path, trajectory=traj, reflectance=refl, truth=truth,
-                    sections=sections, source=source)
+                    object=obj, sections=sections, source=source)
 
 
 # -- trajectory -----------------------------------------------------------------------------------
@@ -158,7 +172,7 @@ def parse_trajectory(node: Node, duration_s: float) -> Trajectory:
     kind = node.mapping(required=("kind",), optional=(
         "kind", "q1", "q2", "start", "end", "approach_s", "axis", "amplitude", "frequency_hz",
         "phase_deg", "interpolation", "waypoints")).get("kind").as_str(
-        choices=("stationary", "sinusoid", "piecewise"))
+        choices=("stationary", "sinusoid", "piecewise", "polar"))
     if kind == "stationary":
         f = node.mapping(required=("kind", "q1", "q2"))
         return Stationary(q1=_mm(f, "q1"), q2=_mm(f, "q2"))
@@ -175,6 +189,8 @@ def parse_trajectory(node: Node, duration_s: float) -> Trajectory:
         phase = f.get("phase_deg").as_float(lo=-360, hi=360, unit="degrees") if "phase_deg" in f else 0.0
         return SinusoidApproach(start=start, end=end, t_end=t_end, axis=axis,  # type: ignore[arg-type]
                                 amplitude=amp, frequency_hz=freq, phase=math.radians(phase))
+    if kind == "polar":
+        return _parse_polar(node)
     f = node.mapping(required=("kind", "waypoints"), optional=("interpolation",))
     interp = _interpolation(f)
     times: list[float] = []
@@ -186,6 +202,21 @@ def parse_trajectory(node: Node, duration_s: float) -> Trajectory:
         q1s.append(_mm(wf, "q1"))
         q2s.append(_mm(wf, "q2"))
     return Piecewise.from_waypoints(times, q1s, q2s, interp)  # type: ignore[arg-type]
+
+
+def _parse_polar(node: Node) -> Trajectory:
+    f = node.mapping(required=("kind", "waypoints"), optional=("interpolation",))
+    interp = _interpolation(f)
+    times: list[float] = []
+    dist: list[float] = []
+    bearing: list[float] = []
+    for wp in f.get("waypoints").sequence(min_len=1):
+        wf = wp.mapping(required=("t", "distance", "bearing_deg"))
+        times.append(_time(wf, times))
+        dist.append(wf.get("distance").as_float(lo=0.0, hi=1000.0, unit="mm"))
+        bearing.append(math.radians(wf.get("bearing_deg").as_float(lo=-180.0, hi=180.0,
+                                                                   unit="degrees")))
+    return Polar.from_waypoints(times, dist, bearing, interp)  # type: ignore[arg-type]
 
 
 def _mm(f: Fields, key: str) -> float:
@@ -235,6 +266,71 @@ def parse_reflectance(node: Node) -> Reflectance:
         times.append(_time(kff, times))
         vals.append(_lam(kff.get("lambda")))
     return KeyframeReflectance(Interp1(times, vals, interp))  # type: ignore[arg-type]
+
+
+# -- object shape ---------------------------------------------------------------------------------
+
+_OBJECT_KEYS: dict[str, tuple[str, ...]] = {
+    "cylinder": ("radius",),
+    "plane": (),
+    "edge": ("opening_deg", "bisector_deg", "face_length"),
+    "sphere_specular": ("radius", "lobe_deg", "diffuse_fraction"),
+    "two_cylinders": ("radius", "radii", "separation", "axis_deg"),
+}
+#: largest radius accepted, mm (a cylinder of 1 km is a plane to any gripper)
+MAX_RADIUS_MM = 1.0e6
+
+
+def _radius(node: Node) -> float:
+    return node.as_float(lo=0.0, lo_open=True, hi=MAX_RADIUS_MM, unit="mm")
+
+
+def parse_object(node: Node) -> Shape | None:
+    """The ``object:`` section: the shape the trajectory places (:mod:`psn_daemon.sim.objects`).
+    ``{kind: cylinder}`` without a radius is the config's cylinder (returns None)."""
+    all_keys = sorted({k for keys in _OBJECT_KEYS.values() for k in keys})
+    kind = node.mapping(required=("kind",), optional=("kind", *all_keys)).get("kind").as_str(
+        choices=OBJECT_KINDS)
+    f = node.mapping(required=("kind",), optional=_OBJECT_KEYS[kind])
+    if kind == "cylinder":
+        return Cylinder(_radius(f.get("radius"))) if "radius" in f else None
+    if kind == "plane":
+        return Plane()
+    if kind == "edge":
+        e = Edge()
+        return Edge(
+            opening_deg=(f.get("opening_deg").as_float(lo=1.0, hi=179.0, unit="degrees")
+                         if "opening_deg" in f else e.opening_deg),
+            bisector_deg=(f.get("bisector_deg").as_float(lo=-360.0, hi=360.0, unit="degrees")
+                          if "bisector_deg" in f else e.bisector_deg),
+            face_length=(f.get("face_length").as_float(lo=0.0, lo_open=True, hi=1000.0, unit="mm")
+                         if "face_length" in f else e.face_length))
+    if kind == "sphere_specular":
+        sp = SphereSpecular()
+        return SphereSpecular(
+            radius=_radius(f.get("radius")) if "radius" in f else sp.radius,
+            lobe_deg=(f.get("lobe_deg").as_float(lo=0.5, hi=90.0, unit="degrees")
+                      if "lobe_deg" in f else sp.lobe_deg),
+            diffuse_fraction=(f.get("diffuse_fraction").as_float(lo=0.0, hi=1.0, unit="fraction")
+                              if "diffuse_fraction" in f else sp.diffuse_fraction))
+    tc = TwoCylinders()
+    if "radius" in f and "radii" in f:
+        raise f.get("radii").error("give either radius (both cylinders) or radii, not both")
+    if "radii" in f:
+        rn = f.get("radii")
+        radii = tuple(_radius(x) for x in rn.sequence())
+        if len(radii) != 2:
+            raise rn.error(f"expected a list of 2 radii (mm), got {len(radii)}")
+    elif "radius" in f:
+        r = _radius(f.get("radius"))
+        radii = (r, r)
+    else:
+        radii = tc.radii
+    sep = (f.get("separation").as_float(lo=0.0, lo_open=True, hi=1000.0, unit="mm")
+           if "separation" in f else tc.separation)
+    axis = (f.get("axis_deg").as_float(lo=-360.0, hi=360.0, unit="degrees")
+            if "axis_deg" in f else tc.axis_deg)
+    return TwoCylinders(radii=(radii[0], radii[1]), separation=sep, axis_deg=axis)
 
 
 # -- truth model ----------------------------------------------------------------------------------

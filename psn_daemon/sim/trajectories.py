@@ -1,8 +1,9 @@
 """Object trajectories and reflectance profiles of the simulated world, as functions of time.
 
 Everything here is pure maths (no I/O) and vectorised: ``t`` is a scalar or any numpy array of
-times in s, and every output has ``t``'s shape. Positions are the cylinder centre ``(q1, q2)``
-in the gripper frame G in mm, velocities in mm/s; the reflectance gain ``lambda`` is the
+times in s, and every output has ``t``'s shape. Positions are the object's reference point
+``(q1, q2)`` (a cylinder's centre; for the other shapes see :mod:`psn_daemon.sim.objects`) in
+the gripper frame G in mm, velocities in mm/s; the reflectance gain ``lambda`` is the
 dimensionless gain of eq. (1) (1 for the white bond paper the sensors were calibrated on).
 
 Before its first and after its last defined time a trajectory or profile holds its end value
@@ -155,6 +156,30 @@ class Piecewise:
         q1, v1 = self.q1(t)
         q2, v2 = self.q2(t)
         return q1, v1, q2, v2
+
+
+@dataclass(frozen=True, eq=False)
+class Polar:
+    """A path through timed waypoints given by ``distance`` from G's origin (mm) and
+    ``bearing`` (rad from G's y-axis, the palm's normal, towards +x), interpolated in those
+    coordinates: ``q1 = rho sin(beta)``, ``q2 = rho cos(beta)``. A plate's nearest point at a
+    fixed distance with a changing bearing is a plate turning in front of the palm."""
+
+    rho: Interp1
+    bearing: Interp1
+
+    @classmethod
+    def from_waypoints(cls, times: ArrayLike, distance: ArrayLike, bearing: ArrayLike,
+                       interpolation: Interpolation = "linear") -> Polar:
+        tt = np.asarray(times, dtype=float)
+        return cls(Interp1(tt, np.asarray(distance, float), interpolation),
+                   Interp1(tt, np.asarray(bearing, float), interpolation))
+
+    def state(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        rho, rho_v = self.rho(t)
+        b, b_v = self.bearing(t)
+        sb, cb = np.sin(b), np.cos(b)
+        return rho * sb, rho_v * sb + rho * cb * b_v, rho * cb, rho_v * cb - rho * sb * b_v
 
 
 # -- reflectance profiles -----------------------------------------------------------------------

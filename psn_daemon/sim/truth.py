@@ -23,8 +23,10 @@ robust to, so the default truth (``kind: fig2``) is
   ``distance_bias``), what remains of a least-squares fit of eq. (1) in the calibrated region.
 
 ``kind: eq1`` makes the truth exactly eq. (1) (for calibration round trips). Both kinds are
-zero where the line of sight misses the cylinder (``|u| >= r``; with kind fig2 the response
-tends to zero there continuously) and at or behind contact (``d <= 0``).
+zero where the line of sight misses the object (for a cylinder ``|u| >= r``; with kind fig2 the
+response tends to zero there continuously) and at or behind contact (``d <= 0``). The object's
+shape (:mod:`psn_daemon.sim.objects`) gives ``d, theta``; a glossy shape brings its own angle
+law in place of ``cos(beta3 theta)`` (and of ``A``'s Lambertian factor; the knee stays).
 
 Noise (``noise_rms_mv``, white, Gaussian) and ADC quantisation (``adc_lsb_mv``, clipped to
 ``[0, adc_full_scale_mv]``) model the offline path; the simulated board adds its own
@@ -79,8 +81,10 @@ class TruthParams:
 
 @dataclass(frozen=True, eq=False)
 class TruthModel:
-    """The true response of m sensors with per-sensor ``beta`` (shape (m, 4)) to a cylinder of
-    ``radius`` mm. All methods broadcast; the sensor axis is the last one."""
+    """The true response of m sensors with per-sensor ``beta`` (shape (m, 4)). ``radius`` (mm) is
+    the cylinder of :meth:`response_uw` (a sensor-frame calibration object); the world's other
+    shapes (:mod:`psn_daemon.sim.objects`) come in through :meth:`response_dtheta`. All methods
+    broadcast; the sensor axis is the last one."""
 
     params: TruthParams
     beta: FloatArray
@@ -97,7 +101,6 @@ class TruthModel:
         With ``sensor`` = None, ``u, w, lam`` broadcast against the sensor axis (last axis,
         length m); with an index, every element is that one sensor (calibration sweeps).
         """
-        b = self.beta if sensor is None else self.beta[sensor]
         u = np.asarray(u, dtype=float)
         w = np.asarray(w, dtype=float)
         r = self.radius
@@ -105,22 +108,39 @@ class TruthModel:
         uc = np.where(hit, u, 0.0)
         theta = np.arcsin(uc / r)                              # eq. (2)
         d = w - np.sqrt(r * r - uc * uc)                       # eq. (2): w - r cos(theta)
-        ok = hit & (d > 0.0) & (d + b[..., 3] > 0.0)
+        return self.response_dtheta(np.where(hit, d, np.inf), theta, lam, sensor)
+
+    def response_dtheta(self, d: ArrayLike, theta: ArrayLike, lam: ArrayLike,
+                        sensor: int | None = None, angle: FloatArray | None = None) -> FloatArray:
+        """Noiseless true signal (mV) of a surface at distance ``d`` (mm, along the line of
+        sight; ``inf`` where it misses, ``<= 0`` at contact: both give 0) seen at incidence
+        ``theta`` (rad). ``angle`` (same shape) replaces eq. (1)'s ``cos(beta3 theta)`` with a
+        surface's own angle law (a glossy object); None keeps the diffuse one. Broadcasting as
+        :meth:`response_uw`."""
+        b = self.beta if sensor is None else self.beta[sensor]
+        d = np.asarray(d, dtype=float)
+        theta = np.asarray(theta, dtype=float)
+        ok = np.isfinite(d) & (d > 0.0) & (d + b[..., 3] > 0.0)
         d_safe = np.where(ok, d, 1.0)
         if self.params.kind == "eq1":
-            h = sensor_response(d_safe, theta, lam, b[..., 0], b[..., 1], b[..., 2], b[..., 3])
+            if angle is None:
+                h = sensor_response(d_safe, theta, lam, b[..., 0], b[..., 1], b[..., 2], b[..., 3])
+            else:
+                h = np.asarray(lam) * b[..., 0] * (d_safe + b[..., 3]) ** (-b[..., 1]) * angle
         else:
-            h = self._fig2(d_safe, theta, np.asarray(lam, dtype=float), b)
+            h = self._fig2(d_safe, theta, np.asarray(lam, dtype=float), b, angle)
         return np.where(ok, h, 0.0)
 
-    def _fig2(self, d: FloatArray, theta: FloatArray, lam: FloatArray, b: FloatArray) -> FloatArray:
+    def _fig2(self, d: FloatArray, theta: FloatArray, lam: FloatArray, b: FloatArray,
+              angle_law: FloatArray | None = None) -> FloatArray:
         p = self.params
         radial = lam * b[..., 0] * (d + b[..., 3]) ** (-b[..., 1])
         knee = math.radians(p.angle_knee_deg)
         width = math.radians(p.angle_knee_width_deg)
         logistic0 = 1.0 / (1.0 + math.exp(-knee / width))
         logistic = 1.0 / (1.0 + np.exp((np.abs(theta) - knee) / width))
-        lambert = np.maximum(np.cos(b[..., 2] * theta), 0.0) ** p.angle_exponent
+        lambert = (np.maximum(np.cos(b[..., 2] * theta), 0.0) ** p.angle_exponent
+                   if angle_law is None else angle_law)
         angle = lambert * logistic / logistic0
         near = -np.expm1(-(d / p.near_field_mm) ** 2)
         bias = 1.0 + p.distance_bias * np.tanh((d - p.distance_bias_ref_mm) / p.distance_bias_scale_mm)

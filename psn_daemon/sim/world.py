@@ -3,9 +3,13 @@
 ``World(scenario, cfg)`` answers, at any board time ``t`` (s):
 
 - :meth:`World.object_state`: the true object state ``(q1, q1_dot, q2, q2_dot, lambda)`` in the
-  gripper frame G (mm, mm/s, dimensionless) -- the EKF state of eq. (3);
+  gripper frame G (mm, mm/s, dimensionless) -- the EKF state of eq. (3), where ``(q1, q2)`` is
+  the object's reference point (a cylinder's centre, a plane's nearest point to G's origin, ...:
+  :mod:`psn_daemon.sim.objects`);
 - :meth:`World.response`: the true, noiseless sensor signals in mV (the truth model of
-  :mod:`psn_daemon.sim.truth`, evaluated through ^Si T_G and eq. (2));
+  :mod:`psn_daemon.sim.truth` at the distance and incidence where each line of sight meets the
+  scenario's ``object:``, ray-cast by :mod:`psn_daemon.sim.objects`; by default the config's
+  cylinder, for which this is eq. (2) through ^Si T_G);
 - :meth:`World.sample`: those signals with noise and ADC quantisation, for offline runs.
 
 The scenario's ``faults:`` that change signals (:mod:`psn_daemon.sim.faults`) act here too:
@@ -23,7 +27,7 @@ can be sampled at its own multiplexed instant:
 
 The sensor-frame helpers :meth:`World.sensor_response` and :meth:`World.sensor_sample` give
 one sensor's truth for a cylinder centre at ``(u, w)`` in that sensor's own frame, as a
-calibration sweep (paper Sec. 2.2) would measure it.
+calibration sweep (paper Sec. 2.2) would measure it (cylinder worlds only).
 """
 
 from __future__ import annotations
@@ -37,11 +41,11 @@ from numpy.typing import ArrayLike, NDArray
 from psn_daemon.config.loader import load_config
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.errors import ConfigError
-from psn_daemon.model.geometry import sensor_frame
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.sim.board_config import BoardSimConfig
 from psn_daemon.sim.electronics import ElectronicsConfig, ambient_level_mv, ambient_mv
 from psn_daemon.sim.faults import FaultsConfig, StuckFault
+from psn_daemon.sim.objects import Cylinder, Rays, Shape
 from psn_daemon.sim.scenario import Scenario, load_scenario
 from psn_daemon.sim.truth import TruthModel
 
@@ -82,7 +86,12 @@ class World:
                                   f"(sensors: {', '.join(names)})",
                                   path=scenario.source, key=f"truth.betas.{name}")
             beta[names.index(name)] = b
-        self.truth = TruthModel(scenario.truth, beta, self.cfg.object.radius)
+        #: the object's shape: the scenario's ``object:``, else the config's cylinder
+        self.shape: Shape = scenario.object or Cylinder(self.cfg.object.radius)
+        s = self.sensors
+        self.rays = Rays(s.sx, s.sy, s.cos_a, s.sin_a)
+        radius = self.shape.radius if isinstance(self.shape, Cylinder) else self.cfg.object.radius
+        self.truth = TruthModel(scenario.truth, beta, radius)
         self.faults = faults or scenario.sections.get("faults") or FaultsConfig()
         for key, ch in self.faults.channels():
             if ch >= self.m:
@@ -138,9 +147,9 @@ class World:
         """Noiseless true signals (mV) at ``t`` (s): scalar -> (m,); see the module docstring."""
         tb = self._channel_times(t)
         st = self.object_state(tb)
-        s = self.sensors
-        u, w = sensor_frame(st.q1, st.q2, s.sx, s.sy, s.cos_a, s.sin_a)  # ^Si T_G, Sec. 3
-        h = self.truth.response_uw(u, w, st.lam)
+        d, theta = self.shape.cast(st.q1, st.q2, self.rays)
+        h = self.truth.response_dtheta(d, theta, st.lam,
+                                       angle=self.shape.angle_factor(theta, self.truth.beta[:, 2]))
         for occ in self.faults.occlusions:
             ch = list(occ.channels)
             tc = tb[..., ch]
@@ -205,7 +214,13 @@ class World:
     def sensor_response(self, sensor: int | str, u: ArrayLike, w: ArrayLike,
                         lam: ArrayLike = 1.0) -> FloatArray:
         """One sensor's noiseless truth (mV) for a cylinder centre at ``(u, w)`` mm in that
-        sensor's frame (``w`` along the line of sight, ``u`` lateral); broadcasts over u, w, lam."""
+        sensor's frame (``w`` along the line of sight, ``u`` lateral); broadcasts over u, w, lam.
+
+        :raises ValueError: the world's object is not a cylinder (no sensor-frame centre).
+        """
+        if not isinstance(self.shape, Cylinder):
+            raise ValueError(f"sensor_response places a cylinder in a sensor's frame; this world's "
+                             f"object is a {self.shape.kind} (use response(t))")
         return self.truth.response_uw(u, w, lam, sensor=self.sensor_index(sensor))
 
     def sensor_sample(self, sensor: int | str, u: ArrayLike, w: ArrayLike,
