@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "replay": "psn_daemon.cli.replay",
     "status": "psn_daemon.cli.status",
     "calibrate": "psn_daemon.cli.calibrate",
+    "view": "psn_daemon.cli.view",
 }
 
 _QUIET_HELP = "no progress bars (they are drawn only when stdout and stderr are terminals)"
