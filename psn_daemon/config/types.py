@@ -9,7 +9,6 @@ Frames:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -60,11 +59,9 @@ class SensorConfig:
         ``[u, w, 1]^T = T @ [q1, q2, 1]^T``, where ``w`` is the range along the line of sight
         and ``u`` the lateral offset (90° counter-clockwise of the line of sight).
         """
-        c, s = math.cos(self.alpha), math.sin(self.alpha)
-        # Rows are the sensor axes expressed in G: u = (-sin a, cos a), w = (cos a, sin a).
-        rot = np.array([[-s, c], [c, s]])
-        t = -rot @ np.array([self.x, self.y])
-        return np.array([[rot[0, 0], rot[0, 1], t[0]], [rot[1, 0], rot[1, 1], t[1]], [0, 0, 1.0]])
+        from psn_daemon.model.geometry import sensor_transform  # model imports config
+
+        return sensor_transform(self.x, self.y, self.alpha)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,8 @@ Two implementations of one filter, chosen by the number of sensors m (:func:`mak
   * Phi of eq. (3) is block-sparse (two 2×2 constant-velocity blocks and a 1), so the
     prediction ``Phi P Phi^T + Q`` is 20 multiply-adds on the 15 unique entries of P.
   * H has non-zeros only in columns 0, 2, 4 (h depends on q1, q2, lambda, not on velocities).
+  * h and H per sensor come from :func:`psn_daemon.model.cylinder.cylinder_row`, the model's
+    scalar form (tested against the vectorised one the reference uses).
   * R is diagonal, so the batch update of eq. (5) equals m sequential scalar updates, all
     linearised at the prior ``x_{k+1|k}`` (each uses ``nu_j - H_j (x - x_prior)``, H_j at the
     prior): the posterior x and P, and the NIS (the sum of the sequential normalised
@@ -53,6 +55,7 @@ from psn_daemon.estimation.ekf import (
 )
 from psn_daemon.estimation.fast_vec import _COLS, _FULL, _FULL33, _IU, VecCore
 from psn_daemon.estimation.iekf import MeasureFn, iterated_update
+from psn_daemon.model.cylinder import cylinder_row
 
 #: Up to this many sensors the scalar path is faster than the numpy one (the crossover shows
 #: in tools/bench_ekf.py --m 32 48 64; pure Python also has the steadier p99).
@@ -350,7 +353,7 @@ class FastEkf:
         cand: list[int] = []
         # Pass 1: h and H at the prior for every sensor (eqs. (1), (2) through ^Si T_G).
         for i, (sx, sy, ca, sa, b1, b2, b3, b4, _rv) in enumerate(self._sensors):
-            row = _sensor_row(X0, X2, X4, sx, sy, ca, sa, b1, b2, b3, b4, r, rr)
+            row = cylinder_row(X0, X2, X4, sx, sy, ca, sa, b1, b2, b3, b4, r, rr)
             hrow[i] = row
             yi = y[i]
             if row is None:
@@ -488,7 +491,7 @@ class FastEkf:
             hs: list[float] = []
             rows: list[tuple[float, float, float, float, float]] = []
             for sx, sy, ca, sa, b1, b2, b3, b4, _rv in sens:
-                row = _sensor_row(X0, X2, X4, sx, sy, ca, sa, b1, b2, b3, b4, r, rr)
+                row = cylinder_row(X0, X2, X4, sx, sy, ca, sa, b1, b2, b3, b4, r, rr)
                 if row is None:
                     return None
                 hs.append(row[0])
@@ -539,42 +542,3 @@ def make_ekf(cfg: PsnConfig, fast: bool = True) -> FastEkf | Ekf:
 __all__ = ["GATED", "MISSING", "OUT_OF_MODEL", "REJECTED", "SCALAR_MAX_M", "USED", "FastEkf",
            "StepOut", "make_ekf"]
 
-
-def _sensor_row(X0: float, X2: float, X4: float, sx: float, sy: float, ca: float, sa: float,
-                b1: float, b2: float, b3: float, b4: float, r: float,
-                rr: float) -> tuple[float, float, float, float] | None:
-    """One sensor's h (mV) and its non-zero partials ``∂h/∂q1, ∂h/∂q2, ∂h/∂lambda`` at the state
-    ``(q1, q2, lambda) = (X0, X2, X4)``: eqs. (1) and (2) through ^Si T_G, in Python floats (the
-    scalar path's hot loop and the iterated update's relinearisations share it). ``rr = r²``.
-
-    :returns: None where the sensor is out of the model's domain (|u| >= r, d + beta4 <= 0) or
-        any value is not finite.
-    """
-    dx = X0 - sx
-    dy = X2 - sy
-    u = -sa * dx + ca * dy
-    w = ca * dx + sa * dy
-    if not (-r < u < r and -_INF < w < _INF):
-        return None
-    root2 = rr - u * u
-    if not root2 > 0.0:
-        return None
-    root = math.sqrt(root2)
-    base = w - root + b4
-    if not base > 0.0:
-        return None
-    try:
-        g = b1 * base ** (-b2)
-    except OverflowError:              # Python's pow raises where numpy gives inf
-        return None
-    bt = b3 * math.asin(u / r)
-    c = math.cos(bt)
-    hh = X4 * g * c
-    dh_dd = -b2 * hh / base
-    dh_du = (-X4 * g * b3 * math.sin(bt)) * (1.0 / root) + dh_dd * (u / root)
-    H0 = dh_du * -sa + dh_dd * ca
-    H2 = dh_du * ca + dh_dd * sa
-    H4 = g * c
-    if not abs(hh) + abs(H0) + abs(H2) + abs(H4) < _INF:
-        return None
-    return (hh, H0, H2, H4)

@@ -3,8 +3,9 @@
 The batch update of eq. (5) exactly as :class:`~.ekf.Ekf` computes it (Joseph form, K by a
 linear solve), but with the structure used: H has non-zeros only in columns 0, 2, 4 (q1, q2,
 lambda), so ``S = H3 P33 H3^T + R`` and ``P H^T = P[:, (0, 2, 4)] H3^T``; R is diagonal, so
-``K R K^T = (K * r) K^T``; one solve gives both K and the NIS. h and H of eqs. (1), (2) are
-evaluated in one vectorised pass with no NaN ever formed (out-of-model rows are masked first).
+``K R K^T = (K * r) K^T``; one solve gives both K and the NIS. h and H of eqs. (1), (2) come
+from :func:`psn_daemon.model.cylinder.cylinder_rows`, the reference's own vectorised form
+(out-of-model rows masked before they are evaluated, so no NaN is ever formed).
 Units: mm, s, mV, as in :mod:`psn_daemon.model`.
 """
 
@@ -18,6 +19,7 @@ from numpy.typing import NDArray
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.estimation.ekf import GATED, MISSING, OUT_OF_MODEL, REJECTED, USED, FloatArray
 from psn_daemon.estimation.iekf import MeasureFn, iterated_update, wants_iteration
+from psn_daemon.model.cylinder import cylinder_rows
 
 _COLS = np.array([0, 2, 4])
 # Map from the 5×5 matrix to the 15-tuple of its upper triangle (row by row) and back.
@@ -45,7 +47,6 @@ class VecCore:
         self.sa = np.sin([e.alpha for e in s])
         beta = np.array([e.beta for e in s], dtype=float)
         self.b1, self.b2, self.b3, self.b4 = (beta[:, k].copy() for k in range(4))
-        self.mb2 = -self.b2
         self.r = cfg.object.radius
         self.R = cfg.r_diag()
         self.gate = cfg.filter.gate_mahalanobis2
@@ -69,35 +70,14 @@ class VecCore:
         """Eqs. (1), (2) through ^Si T_G: h (mV) and H's non-zero columns at ``(q1, q2, lambda)``
         (mm, mm, –) for all sensors; sets ``valid`` (in model). Call under
         ``np.errstate(all="ignore")``, as :meth:`update` does."""
-        r = self.r
-        ca, sa = self.ca, self.sa
-        # (The caller holds np.errstate(all="ignore"): masked rows may overflow harmlessly.)
-        dx = x0 - self.sx
-        dy = x2 - self.sy
-        u = ca * dy - sa * dx
-        w = ca * dx + sa * dy
-        root2 = r * r - u * u
-        valid = (np.abs(u) < r) & (root2 > 0.0) & np.isfinite(w)
-        root = np.sqrt(np.where(valid, root2, 1.0))
-        base = w - root + self.b4
-        valid &= base > 0.0
-        base = np.where(valid, base, 1.0)
-        u = np.where(valid, u, 0.0)
-        bt = self.b3 * np.arcsin(u / r)
-        g = self.b1 * base ** self.mb2
-        c = np.cos(bt)
-        gc = g * c
-        h = x4 * gc
-        dh_dd = self.mb2 * h / base
-        dh_du = (-x4 * g * self.b3 * np.sin(bt)) * (1.0 / root) + dh_dd * (u / root)
+        c = cylinder_rows(x0, x2, x4, self.r, self.sx, self.sy, self.ca, self.sa, self.b1,
+                          self.b2, self.b3, self.b4)
         H3 = self.H3
-        H3[:, 0] = dh_du * -sa + dh_dd * ca
-        H3[:, 1] = dh_du * ca + dh_dd * sa
-        H3[:, 2] = gc
-        valid &= np.isfinite(h + H3.sum(axis=1))
-        H3[~valid] = 0.0
-        self.h = np.where(valid, h, 0.0)
-        self.valid = valid
+        H3[:, 0] = c.dq1
+        H3[:, 1] = c.dq2
+        H3[:, 2] = c.dlam
+        self.h = c.h
+        self.valid = c.valid
 
     def measure_used(self, idx: NDArray[np.intp]) -> MeasureFn:
         """``meas(x) -> (h, H)`` over the sensors ``idx`` (H as (k, 5)), None when any of them is

@@ -14,6 +14,8 @@ lengths are mm, angles rad. Eq. (2) needs ``|u| < r``; callers mask the rest.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -33,6 +35,15 @@ def sensor_frame(
     u = -np.asarray(sin_a) * dx + np.asarray(cos_a) * dy
     w = np.asarray(cos_a) * dx + np.asarray(sin_a) * dy
     return u, w
+
+
+def sensor_transform(x: float, y: float, alpha: float) -> FloatArray:
+    """The paper's ^Si T_G (Sec. 3) for a sensor face at ``(x, y)`` (mm, in G) looking along
+    ``alpha`` (rad from G's x-axis): the 3×3 homogeneous matrix with
+    ``[u, w, 1]^T = T @ [q1, q2, 1]^T``, the map :func:`sensor_frame` applies."""
+    c, s = math.cos(alpha), math.sin(alpha)
+    # Rows are the sensor axes expressed in G: u = (-sin a, cos a), w = (cos a, sin a).
+    return np.array([[-s, c, s * x - c * y], [c, s, -c * x - s * y], [0.0, 0.0, 1.0]])
 
 
 def theta_d(u: ArrayLike, w: ArrayLike, r: float) -> tuple[FloatArray, FloatArray]:

@@ -12,8 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from psn_daemon.config.types import PsnConfig
-from psn_daemon.model.geometry import sensor_frame, theta_d_partials
-from psn_daemon.model.sensor import sensor_response_partials
+from psn_daemon.model.cylinder import cylinder_rows
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -72,28 +71,12 @@ def measure(x: FloatArray, arr: SensorArray) -> Measurement:
     ever returned, whatever ``x`` is (including non-finite or astronomically large states).
     """
     q1, q2, lam = float(x[0]), float(x[2]), float(x[4])
-    r = arr.radius
     b = arr.beta
     with np.errstate(all="ignore"):
-        u, w = sensor_frame(q1, q2, arr.sx, arr.sy, arr.cos_a, arr.sin_a)
-        valid = (np.abs(u) < r) & np.isfinite(w)
-        # Evaluate only the in-domain sensors, so no NaN is ever formed.
-        uu = np.where(valid, u, 0.0)
-        ww = np.where(valid, w, r + 1.0)
-        valid &= r * r - uu * uu > 0.0
-        uu = np.where(valid, uu, 0.0)
-        theta, d, dth_du, dd_du = theta_d_partials(uu, ww, r)
-        valid &= d + b[:, 3] > 0.0
-        d_safe = np.where(valid, d, 1.0 - b[:, 3])
-        h, p = sensor_response_partials(d_safe, theta, lam, b[:, 0], b[:, 1], b[:, 2], b[:, 3])
-        dh_du = p.theta * dth_du + p.d * dd_du
-        dh_dw = p.d
-        H = np.zeros((arr.m, 5))
-        H[:, 0] = dh_du * -arr.sin_a + dh_dw * arr.cos_a
-        H[:, 2] = dh_du * arr.cos_a + dh_dw * arr.sin_a
-        H[:, 4] = p.lam
-    valid &= np.isfinite(h) & np.isfinite(H).all(axis=1)
-    h = np.where(valid, h, 0.0)
-    H[~valid] = 0.0
-    return Measurement(h=h, H=H, valid=valid, u=u, w=w,
-                       theta=np.where(valid, theta, 0.0), d=np.where(valid, d, 0.0))
+        c = cylinder_rows(q1, q2, lam, arr.radius, arr.sx, arr.sy, arr.cos_a, arr.sin_a,
+                          b[:, 0], b[:, 1], b[:, 2], b[:, 3])
+    H = np.zeros((arr.m, 5))
+    H[:, 0] = c.dq1
+    H[:, 2] = c.dq2
+    H[:, 4] = c.dlam
+    return Measurement(h=c.h, H=H, valid=c.valid, u=c.u, w=c.w, theta=c.theta, d=c.d)

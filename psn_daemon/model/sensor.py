@@ -54,18 +54,33 @@ def sensor_response_partials(
     theta = np.asarray(theta, dtype=float)
     lam = np.asarray(lam, dtype=float)
     b1, b2, b3, b4 = (np.asarray(b, dtype=float) for b in (beta1, beta2, beta3, beta4))
+    h, dh_dd, dh_dth, dh_dlam = response_state_partials(d, theta, lam, b1, b2, b3, b4)
     base = d + b4
-    g = b1 * base ** (-b2)            # distance term, mV
+    g = b1 * base ** (-b2)
     c = np.cos(b3 * theta)
     s = np.sin(b3 * theta)
-    h = lam * g * c
-    dh_dd = -b2 * h / base
     return h, Partials(
         d=dh_dd,
-        theta=-lam * g * b3 * s,
-        lam=g * c,
+        theta=dh_dth,
+        lam=dh_dlam,
         beta1=lam * base ** (-b2) * c,
         beta2=-h * np.log(base),
         beta3=-lam * g * theta * s,
         beta4=dh_dd,
     )
+
+
+def response_state_partials(
+    d: FloatArray, theta: FloatArray, lam: ArrayLike | float,
+    b1: FloatArray, b2: FloatArray, b3: FloatArray, b4: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Eq. (1) and its partials with respect to what the filter's state moves: ``h`` (mV),
+    ``∂h/∂d`` (mV/mm), ``∂h/∂theta`` (mV/rad), ``∂h/∂lambda`` (mV). Float arrays in, no
+    conversion (the measurement function's hot path); every object model's vectorised h and H
+    (:mod:`psn_daemon.model.objects`) goes through this one."""
+    base = d + b4
+    g = b1 * base ** (-b2)            # distance term, mV
+    bt = b3 * theta
+    c = np.cos(bt)
+    h = lam * g * c
+    return h, -b2 * h / base, -lam * g * b3 * np.sin(bt), g * c
