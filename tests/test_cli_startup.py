@@ -7,6 +7,7 @@ Start-up times are measured by ``tools/bench_startup.py``, not here.
 from __future__ import annotations
 
 import fcntl
+import importlib.util
 import io
 import json
 import os
@@ -27,7 +28,31 @@ from psn_daemon.cli.main import COMMANDS, build_parser, main
 from psn_daemon.progress import progress, set_quiet, track
 
 ROOT = Path(__file__).resolve().parent.parent
-HEAVY = ("numpy", "scipy", "rerun", "pyarrow", "matplotlib", "mcap", "serial")
+#: what no ``--help`` may import: the numerical, plotting and I/O stacks, the YAML loader, and
+#: the project's modules that need them or open sockets (the status server, the sinks' base)
+HEAVY = ("numpy", "scipy", "rerun", "pyarrow", "matplotlib", "mcap", "serial", "yaml", "ctypes",
+         "psn_daemon.config.validate", "psn_daemon.config.loader", "psn_daemon.daemon.status_server",
+         "psn_daemon.sinks.base")
+
+_HELP_CODE = """
+import contextlib, io, json, sys
+from psn_daemon.cli.main import main
+with contextlib.redirect_stdout(io.StringIO()) as out:
+    try:
+        main(sys.argv[1:])
+    except SystemExit as e:
+        assert e.code == 0, e.code
+print(json.dumps({"text": out.getvalue(), "modules": sorted(sys.modules)}))
+"""
+
+
+def _help(argv: list[str]) -> tuple[str, set[str]]:
+    """The help text of ``psn-daemon *argv`` and the modules it imported, in a fresh process."""
+    r = subprocess.run([sys.executable, "-c", _HELP_CODE, *argv], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    return doc["text"], set(doc["modules"])
 
 
 def test_version_prints_the_installed_version() -> None:
@@ -44,27 +69,24 @@ def test_version_needs_no_command(capsys: pytest.CaptureFixture[str]) -> None:
     assert capsys.readouterr().out.split() == ["psn-daemon", version("psn-daemon")]
 
 
-def test_help_of_every_command_imports_no_numerical_or_io_stack() -> None:
-    code = (
-        "import json, sys\n"
-        "from psn_daemon.cli.main import COMMANDS, main\n"
-        "import contextlib, io\n"
-        "for argv in [['--help']] + [[c, '--help'] for c in COMMANDS]:\n"
-        "    with contextlib.redirect_stdout(io.StringIO()) as out:\n"
-        "        try:\n"
-        "            main(argv)\n"
-        "        except SystemExit as e:\n"
-        "            assert e.code == 0, (argv, e.code)\n"
-        "    text = out.getvalue()\n"
-        "    assert 'usage: psn-daemon' in text, argv\n"
-        "    if argv == ['--help']:\n"
-        "        assert all(c in text for c in COMMANDS), text\n"
-        "    if argv == ['run', '--help']:\n"
-        "        assert '--sim SCENARIO' in text and '--rrd' in text, text\n"
-        f"print(json.dumps(sorted(m for m in {HEAVY!r} if m in sys.modules)))\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout) == []
+def test_help_imports_every_command_module_and_no_heavy_one() -> None:
+    text, mods = _help(["--help"])
+    assert "usage: psn-daemon" in text and all(c in text for c in COMMANDS), text
+    assert sorted(m for m in HEAVY if m in mods) == []
+    assert {m for m in COMMANDS.values() if importlib.util.find_spec(m)} <= mods
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_help_of_a_command_imports_its_module_alone_and_no_heavy_one(command: str) -> None:
+    if importlib.util.find_spec(COMMANDS[command]) is None:
+        pytest.skip(f"{COMMANDS[command]} is not installed")
+    text, mods = _help([command, "--help"])
+    assert f"usage: psn-daemon {command}" in text, text
+    if command == "run":
+        assert "--sim SCENARIO" in text and "--rrd" in text and "--status-socket" in text, text
+    assert sorted(m for m in HEAVY if m in mods) == []
+    others = {m for c, m in COMMANDS.items() if c != command}
+    assert sorted(others & mods) == []
 
 
 def test_every_command_is_offered_and_takes_quiet_after_it() -> None:

@@ -1,9 +1,11 @@
 """``psn-daemon`` entry point: dispatches to one module per sub-command.
 
 Each command module defines ``HELP: str``, ``add_arguments(parser)`` and ``run(args) -> int``.
-A command module imports only what its options need (no numpy, scipy or rerun) and its
-implementation inside ``run``, so ``psn-daemon --help`` and ``psn-daemon CMD --help`` start at
-once; ``tests/test_cli_startup.py`` checks that ``--help`` imports none of them.
+A command module imports only what its options need (argparse and light modules: no numpy,
+scipy, yaml or rerun) and its implementation inside ``run``. ``psn-daemon CMD ...`` imports the
+module of CMD alone (the other commands are only named), ``psn-daemon --help`` every module for
+its ``HELP``, so both start at once; ``tests/test_cli_startup.py`` checks what ``--help``
+imports.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import importlib.util
 import logging
 import sys
 from collections.abc import Collection, Sequence
@@ -59,8 +62,11 @@ class _VersionAction(argparse.Action):
 
 
 def build_parser(options_of: Collection[str] | None = None) -> argparse.ArgumentParser:
-    """The ``psn-daemon`` parser. ``options_of``: the commands whose options are added (the
-    others are listed with their help only); None: every command's."""
+    """The ``psn-daemon`` parser. ``options_of``: the commands whose options are added; None:
+    every command's. With one or more known commands there, the other commands' modules are not
+    imported (they are offered by name, without their help); with none (``()``), every module
+    is imported for its help and no command's options are added."""
+    known = [] if options_of is None else [c for c in options_of if c in COMMANDS]
     parser = argparse.ArgumentParser(prog="psn-daemon", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action=_VersionAction, help="print the version and exit")
     parser.add_argument("-v", "--verbose", action="count", default=0,
@@ -68,6 +74,11 @@ def build_parser(options_of: Collection[str] | None = None) -> argparse.Argument
     parser.add_argument("-q", "--quiet", action="store_true", default=False, help=_QUIET_HELP)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, mod_name in COMMANDS.items():
+        if known and name not in known:
+            # Named only, for the choices of an error message; what it would run is unknown.
+            if importlib.util.find_spec(mod_name) is not None:
+                sub.add_parser(name)
+            continue
         try:
             mod = importlib.import_module(mod_name)
         except ModuleNotFoundError as exc:
@@ -93,8 +104,8 @@ def _command_of(argv: Sequence[str]) -> str | None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    # Only the chosen command's options: some of them import config modules (YAML, ...), and
-    # `psn-daemon --help` should not wait for every command's.
+    # Only the chosen command's module and options: `psn-daemon CMD` waits for no other
+    # command's imports, and `psn-daemon --help` for no command's options.
     command = _command_of(argv)
     parser = build_parser(options_of=() if command is None else (command,))
     args = parser.parse_args(argv)

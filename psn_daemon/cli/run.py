@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import logging
 import math
 import os
@@ -55,10 +54,12 @@ def single_thread_blas() -> dict[str, int]:
     every call run to completion where it was made (docs/daemon.md § What happens on start-up).
 
     The environment variables (:data:`THREAD_ENV`, unless the user set them) reach libraries
-    loaded from now on and child processes; the OpenBLAS copies already loaded (the CLI imports
-    numpy while it builds its parser, before ``run`` is known to be the command) are switched
-    through their ``*_set_num_threads`` entry points, to ``OPENBLAS_NUM_THREADS``.
+    loaded from now on and child processes; OpenBLAS copies already loaded (by anything the
+    process imported before) are switched through their ``*_set_num_threads`` entry points, to
+    ``OPENBLAS_NUM_THREADS``.
     """
+    import ctypes  # here: the command-line parser imports this module for --help
+
     for var in THREAD_ENV:
         os.environ.setdefault(var, "1")
     env = os.environ["OPENBLAS_NUM_THREADS"].strip()
@@ -88,7 +89,7 @@ def single_thread_blas() -> dict[str, int]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from psn_daemon.daemon.status_server import default_socket_path
+    from psn_daemon.daemon.socket_paths import default_socket_path
     from psn_daemon.sinks.registry import add_sink_arguments
 
     p.add_argument("--config", "-c", required=True, type=Path, help="psn config YAML")
@@ -192,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
     from psn_daemon.config import load_config
     from psn_daemon.config.board import board_config
     from psn_daemon.daemon.runner import Daemon
-    from psn_daemon.daemon.status_server import default_socket_path
+    from psn_daemon.daemon.socket_paths import default_socket_path
     from psn_daemon.sinks.registry import build_sinks, close_sinks
 
     cfg = load_config(args.config)
@@ -221,8 +222,13 @@ def run(args: argparse.Namespace) -> int:
     printer = StatusPrinter(sys.stdout, tty=mode == "tty") if mode != "off" else None
     names = [n.strip() for n in args.sinks.split(",") if n.strip()] if args.sinks is not None \
         else None
+    view = None
     try:
         sinks = build_sinks(cfg, args, names)
+        # -- rerun: --rrd/--rerun-serve/--web-viewer start `psn-daemon view` as a child,
+        # subscribed to this daemon's Zenoh session before the loop starts --
+        from psn_daemon.view.child import start_for_daemon
+        view = start_for_daemon(cfg, args, args.config, sinks)
         stop_when = (_finished(sim) if sim is not None and not args.sim_keep_running
                      else None)
         daemon = Daemon(cfg, port, sinks=sinks, config_path=args.config, status_socket=sock,
@@ -233,6 +239,8 @@ def run(args: argparse.Namespace) -> int:
             sim.stop()
         if "sinks" in locals():
             close_sinks(sinks)
+        if view is not None:  # -- rerun --
+            view.stop()
         raise
     if args.duration is not None:
         daemon.on_status = _with_deadline(printer, args.duration, daemon.request_stop)
@@ -245,6 +253,8 @@ def run(args: argparse.Namespace) -> int:
             printer.close()
         if sim is not None:
             sim.stop()
+        if view is not None:  # -- rerun: after the sinks, so the view has everything --
+            view.stop()
 
 
 def _with_deadline(printer: StatusPrinter | None, duration_s: float | None,

@@ -15,7 +15,7 @@ import os
 import sys
 from typing import Any, TextIO
 
-from psn_daemon.daemon.status_server import candidate_socket_paths, query
+from psn_daemon.daemon.socket_paths import candidate_socket_paths
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from psn_daemon.daemon.status_server import query
+
     path = args.socket or _find_socket(candidate_socket_paths())
     try:
         doc = query(path)
