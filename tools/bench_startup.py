@@ -13,7 +13,14 @@ noise hits them alike; one warm-up round is not counted. Prints per command the 
 time with its 10th-90th percentile spread, and the median and spread of the per-round ratio
 command / ``python -c pass``. The signals and estimates files go to ``out/bench_startup/``.
 
-    .venv/bin/python tools/bench_startup.py [--rounds 30] [--markdown [PATH]] [--quiet]
+Every command runs as an installed copy does after its first start, with its bytecode cached:
+the cache goes to ``out/bench_startup/pycache`` (``PYTHONPYCACHEPREFIX``, filled by the warm-up
+round) whatever ``PYTHONDONTWRITEBYTECODE`` says. ``--no-bytecode-cache`` runs them in the
+environment as given instead (with ``PYTHONDONTWRITEBYTECODE`` set, every start then compiles
+the project's modules from source).
+
+    .venv/bin/python tools/bench_startup.py [--rounds 30] [--no-bytecode-cache] [--markdown [PATH]]
+                                            [--quiet]
 """
 
 from __future__ import annotations
@@ -78,25 +85,36 @@ def commands(work: Path) -> dict[str, list[str]]:
     }
 
 
-def time_once(argv: list[str]) -> float:
+def command_env(work: Path, bytecode_cache: bool) -> dict[str, str]:
+    """The commands' environment: this one, with the bytecode cached under ``work/pycache``
+    when ``bytecode_cache``."""
+    env = dict(os.environ)
+    if bytecode_cache:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env["PYTHONPYCACHEPREFIX"] = str(work / "pycache")
+    return env
+
+
+def time_once(argv: list[str], env: dict[str, str] | None = None) -> float:
     """Wall time of one run, s. A failing command stops the benchmark with its stderr."""
     t0 = time.perf_counter()
     r = subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                       stderr=subprocess.PIPE, cwd=ROOT)
+                       stderr=subprocess.PIPE, cwd=ROOT, env=env)
     dt = time.perf_counter() - t0
     if r.returncode != 0:
         raise SystemExit(f"{' '.join(argv)} failed ({r.returncode}): {r.stderr.decode()[-2000:]}")
     return dt
 
 
-def bench(cmds: dict[str, list[str]], rounds: int) -> dict[str, np.ndarray]:
+def bench(cmds: dict[str, list[str]], rounds: int, env: dict[str, str] | None = None
+          ) -> dict[str, np.ndarray]:
     """Per label, the wall times of ``rounds`` interleaved rounds (after one warm-up), s."""
     labels = list(cmds)
     times: dict[str, list[float]] = {k: [] for k in labels}
     for r in track(range(rounds + 1), desc="startup rounds", unit="round"):
         k = r % len(labels)
         for label in labels[k:] + labels[:k]:  # rotated, so no command always runs first
-            dt = time_once(cmds[label])
+            dt = time_once(cmds[label], env)
             if r > 0:
                 times[label].append(dt)
     return {k: np.array(v) for k, v in times.items()}
@@ -120,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=30, help="timed rounds (default 30)")
     ap.add_argument("--work", type=Path, default=ROOT / "out" / "bench_startup",
                     help="folder for the signals and estimates files (default out/bench_startup)")
+    ap.add_argument("--no-bytecode-cache", dest="bytecode_cache", action="store_false",
+                    help="run the commands in this environment as it is (default: with their "
+                    "bytecode cached under WORK/pycache, as an installed copy runs)")
     ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
                     metavar="PATH", help="also write the table into this page's bench_startup "
                     "section (default docs/benchmarks.md)")
@@ -129,21 +150,25 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--rounds must be at least 3 (medians and spreads need several rounds)")
     set_quiet(a.quiet)
     cmds = commands(a.work)
+    env = command_env(a.work, a.bytecode_cache)
+    cache = (f"bytecode cached in {a.work / 'pycache'}" if a.bytecode_cache else
+             "environment as given (PYTHONDONTWRITEBYTECODE="
+             f"{os.environ.get('PYTHONDONTWRITEBYTECODE', 'unset')})")
     print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; "
-          f"{a.rounds} rounds; psn-daemon is {' '.join(psn_daemon_command())}")
-    rows = summarise(bench(cmds, a.rounds))
+          f"{a.rounds} rounds; psn-daemon is {' '.join(psn_daemon_command())}; {cache}")
+    rows = summarise(bench(cmds, a.rounds, env))
     print(f"{'command':<32} {'median ms':>10} {'p10-p90 ms':>15} {'/ python -c pass':>17} "
-          f"{'p10-p90':>13} {'target':>12}")
+          f"{'p10-p90':>13} {'target':>16}")
     md_rows = []
     verdicts = []
     for label, med, p10, p90, r50, r10, r90 in rows:
         target = ""
         if label.endswith("--help"):
-            ok = med / 1e3 <= HELP_TARGET_S
-            target = f"<= {HELP_TARGET_S * 1e3:.0f} ms {'ok' if ok else 'MISSED'}"
+            ok = p90 / 1e3 <= HELP_TARGET_S   # even the slow starts: the 90th percentile
+            target = f"p90 <= {HELP_TARGET_S * 1e3:.0f} ms {'ok' if ok else 'MISSED'}"
             verdicts.append(ok)
         print(f"{label:<32} {med:>10.1f} {p10:>7.1f}-{p90:<7.1f} {r50:>16.2f}x "
-              f"{r10:>6.2f}-{r90:<5.2f}x {target:>12}")
+              f"{r10:>6.2f}-{r90:<5.2f}x {target:>16}")
         md_rows.append((f"`{label}`", f"{med:.1f}", f"{p10:.1f}-{p90:.1f}", f"{r50:.2f}x",
                         f"{r10:.2f}-{r90:.2f}x", target))
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
@@ -152,8 +177,12 @@ def main(argv: list[str] | None = None) -> int:
             f"Wall time of the whole process, ms: medians and 10th-90th percentiles over "
             f"{a.rounds} interleaved rounds (one warm-up round dropped); the ratio is the "
             f"command's time over `{PEER}`'s in the same round. Target: each `--help` <= "
-            f"{HELP_TARGET_S * 1e3:.0f} ms. `estimate` runs on a 10-row signals file of "
-            "`config/psn4.yaml`'s sensors.", "",
+            f"{HELP_TARGET_S * 1e3:.0f} ms at the 90th percentile. `estimate` runs on a 10-row "
+            "signals file of `config/psn4.yaml`'s sensors. "
+            + ("Each command runs with its bytecode cached (as an installed copy does after its "
+               "first start; the warm-up round fills the cache)." if a.bytecode_cache else
+               "The commands run in the environment as given (`PYTHONDONTWRITEBYTECODE="
+               f"{os.environ.get('PYTHONDONTWRITEBYTECODE', 'unset')}`)."), "",
             table(("command", "median ms", "p10-p90 ms", f"/ `{PEER}`", "p10-p90", "target"),
                   md_rows, align="lrrrrl")])
         print(f"wrote {write_benchmark('bench_startup', 'Command start-up', body, a.markdown)}")
