@@ -17,6 +17,14 @@ from hypothesis import strategies as st
 from psn_daemon.model.cylinder import cylinder_row, cylinder_row_r, cylinder_rows
 from psn_daemon.model.layouts import fan_config
 from psn_daemon.model.measurement import SensorArray
+from psn_daemon.model.objects import (
+    MODEL_KINDS,
+    Cylinder,
+    CylinderRadius,
+    Plane,
+    object_model,
+)
+from psn_daemon.model.plane import plane_rows
 
 ARR4 = SensorArray.from_config(fan_config(4))
 ARR8 = SensorArray.from_config(fan_config(8, width_mm=90.0, tilt_deg=40.0, seed=3))
@@ -75,3 +83,167 @@ def test_cylinder_forms_never_non_finite(q1: float, q2: float, lam: float, r: fl
     for i in range(ARR4.m):
         row = cylinder_row_r(q1, q2, lam, r, *_sensor_args(ARR4, i))
         assert row is None or all(math.isfinite(e) for e in row)
+
+
+# -- the object models: H against central differences, domain, scalar form = vector form ---
+
+def _random_array(draw: st.DrawFn, m: int = 8) -> SensorArray:
+    sx, sy, ca, sa, beta = [], [], [], [], []
+    for i in range(m):
+        alpha = math.pi / 2 + draw(st.floats(-0.7, 0.7))
+        sx.append(-45.0 + 90.0 * i / (m - 1) + draw(st.floats(-3.0, 3.0)))
+        sy.append(draw(st.floats(-5.0, 5.0)))
+        ca.append(math.cos(alpha))
+        sa.append(math.sin(alpha))
+        beta.append((draw(st.floats(1e4, 1e6)), draw(st.floats(0.5, 3.0)),
+                     draw(st.floats(0.0, 1.3)), draw(st.floats(0.5, 20.0))))
+    return SensorArray(names=tuple(f"s{i}" for i in range(m)), sx=np.array(sx),
+                       sy=np.array(sy), cos_a=np.array(ca), sin_a=np.array(sa),
+                       beta=np.array(beta), radius=32.75)
+
+
+@st.composite
+def model_points(draw: st.DrawFn) -> tuple[object, SensorArray, np.ndarray]:
+    """A model, a random 8-sensor layout across the palm and a state in front of it."""
+    kind = draw(st.sampled_from(("cylinder", "cylinder_radius", "plane")))
+    arr = _random_array(draw)
+    lam = draw(st.floats(0.05, 3.0))
+    if kind == "plane":
+        phi = math.pi / 2 + draw(st.floats(-1.0, 1.0))
+        rho = draw(st.floats(15.0, 200.0))
+        x = np.array([rho * math.cos(phi), draw(st.floats(-500, 500)), rho * math.sin(phi),
+                      draw(st.floats(-500, 500)), lam])
+        return Plane(theta_max_deg=draw(st.floats(30.0, 80.0))), arr, x
+    r = draw(st.floats(10.0, 80.0))
+    x = np.array([draw(st.floats(-60, 60)), draw(st.floats(-500, 500)),
+                  draw(st.floats(r + 15.0, r + 200.0)), draw(st.floats(-500, 500)), lam])
+    if kind == "cylinder":
+        return Cylinder(radius=r), arr, x
+    return CylinderRadius(), arr, np.append(x, r)
+
+
+CHECKED: list[int] = []
+
+
+@given(model_points())
+@settings(max_examples=300, deadline=None)
+def test_model_jacobians_match_central_differences(pt: tuple) -> None:
+    """Each model's analytic H against central differences of its own h, at every sensor in
+    its domain (and not straddling its edge); never any velocity column."""
+    model, arr, x = pt
+    meas = model.measure(x, arr)
+    assert meas.H.shape == (arr.m, model.n_state)
+    n_checked = 0
+    for j in range(model.n_state):
+        step = 1e-6 if j == 4 else 1e-4
+        xp, xm = x.copy(), x.copy()
+        xp[j] += step
+        xm[j] -= step
+        mp, mm = model.measure(xp, arr), model.measure(xm, arr)
+        ok = meas.valid & mp.valid & mm.valid
+        fd = (mp.h - mm.h) / (2 * step)
+        H = meas.H[:, j]
+        tol = 1e-5 * (np.abs(meas.h) / max(1.0, abs(x[j])) + np.abs(H)) + 1e-6 * np.abs(meas.h)
+        assert (np.abs(fd - H)[ok] <= tol[ok] + 1e-12).all(), (model, j, fd, H)
+        n_checked += int(ok.sum())
+    CHECKED.append(n_checked)
+    assert (meas.H[:, 1] == 0.0).all() and (meas.H[:, 3] == 0.0).all()
+    assert set(np.flatnonzero(np.abs(meas.H).sum(axis=0))) <= set(model.h_cols)
+
+
+def test_jacobian_checks_were_made() -> None:
+    """The points above do lie in the domains: most examples checked several sensors."""
+    CHECKED.clear()
+    test_model_jacobians_match_central_differences()
+    assert np.median(CHECKED) >= 10, CHECKED[:20]
+
+
+@given(model_points())
+@settings(max_examples=300, deadline=None)
+def test_scalar_rows_equal_vector_measure(pt: tuple) -> None:
+    """Each model's scalar form (the fast filter's) gives its vectorised h and H and domain."""
+    model, arr, x = pt
+    meas = model.measure(x, arr)
+    row = model.scalar_row
+    for i in range(arr.m):
+        if model.n_state == 6:
+            got = row(x[0], x[2], x[4], x[5], *_sensor_args(arr, i), *model.scalar_consts)
+        else:
+            got = row(x[0], x[2], x[4], *_sensor_args(arr, i), *model.scalar_consts)
+        assert (got is not None) == bool(meas.valid[i]), (model, i)
+        if got is None:
+            continue
+        want = (meas.h[i], *meas.H[i, list(model.h_cols)])
+        scale = abs(meas.h[i]) + float(np.abs(meas.H[i]).sum())
+        assert all(_close(a, w, 4 * scale) for a, w in zip(got, want, strict=True)), (got, want)
+
+
+def test_models_cover_their_states() -> None:
+    """In front of the psn4-like fan, each model sees the object with most sensors."""
+    x5 = np.array([0.0, 0.0, 80.0, 0.0, 1.0])
+    for model, x in ((Cylinder(32.75), x5), (CylinderRadius(), np.append(x5, 20.0)),
+                     (Plane(), x5)):
+        meas = model.measure(x, ARR4)
+        assert meas.valid.sum() >= 3, model
+        assert (meas.h[meas.valid] > 0).all()
+
+
+def test_plane_geometry_known_values() -> None:
+    """A surface 57 mm ahead of a sensor at G looking along +y: d = 57, theta = 0; turned by
+    30°, the line of sight meets it at 57 / cos 30° and theta = -30° (signed, alpha - phi)."""
+    s = (0.0, 0.0, 0.0, 1.0)                    # sx, sy, cos a, sin a
+    p = plane_rows(0.0, 57.0, 1.0, math.cos(math.radians(65)), *(np.array([v]) for v in s),
+                   np.array([1e5]), np.array([2.0]), np.array([1.0]), np.array([5.0]))
+    assert p.valid[0] and p.d[0] == 57.0 and p.theta[0] == 0.0
+    phi = math.radians(120.0)
+    x = 57.0 * math.cos(phi), 57.0 * math.sin(phi)
+    p = plane_rows(*x, 1.0, math.cos(math.radians(65)), *(np.array([v]) for v in s),
+                   np.array([1e5]), np.array([2.0]), np.array([1.0]), np.array([5.0]))
+    assert math.isclose(p.d[0], 57.0 / math.cos(math.radians(30)))
+    assert math.isclose(p.theta[0], math.radians(-30.0))
+
+
+def test_plane_domain_edges() -> None:
+    """Out of model beyond theta_max, through G, and where eq. (1) is undefined."""
+    one = SensorArray(names=("s",), sx=np.array([0.0]), sy=np.array([0.0]),
+                      cos_a=np.array([0.0]), sin_a=np.array([1.0]),
+                      beta=np.array([[1e5, 2.0, 1.0, 5.0]]), radius=32.75)
+    pl = Plane(theta_max_deg=60.0)
+    for deg, inside in ((59.0, True), (61.0, False), (-59.0, True), (-61.0, False)):
+        phi = math.radians(90.0 - deg)
+        x = np.array([50 * math.cos(phi), 0, 50 * math.sin(phi), 0, 1.0])
+        assert bool(pl.measure(x, one).valid[0]) is inside, deg
+    assert not pl.measure(np.array([0.0, 0, 0.5, 0, 1.0]), one).valid[0]       # rho < 1 mm
+    assert not pl.measure(np.array([0.0, 0, -20.0, 0, 1.0]), one).valid[0]     # faces away
+    assert pl.measure(np.array([0.0, 0, 1.5, 0, 1.0]), one).valid[0]           # d + b4 > 0
+
+
+def test_cylinder_radius_domain() -> None:
+    """A non-positive or non-finite radius state is out of model for every sensor."""
+    cr = CylinderRadius()
+    for r in (0.0, -5.0, math.nan, math.inf):
+        m = cr.measure(np.array([0.0, 0, 80.0, 0, 1.0, r]), ARR4)
+        assert not m.valid.any() and (m.h == 0).all() and (m.H == 0).all()
+
+
+@given(anything, anything, anything, anything,
+       st.sampled_from(("cylinder", "cylinder_radius", "plane")))
+@settings(max_examples=300, deadline=None)
+def test_models_never_non_finite(q1: float, q2: float, lam: float, r: float, kind: str) -> None:
+    model = {"cylinder": Cylinder(32.75), "cylinder_radius": CylinderRadius(),
+             "plane": Plane()}[kind]
+    x = np.array([q1, 0.0, q2, 0.0, lam, r][: model.n_state])
+    meas = model.measure(x, ARR8)
+    for a in (meas.h, meas.H, meas.theta, meas.d):
+        assert np.isfinite(a).all()
+    assert (meas.h[~meas.valid] == 0).all() and (meas.H[~meas.valid] == 0).all()
+    for i in range(ARR8.m):
+        args = (q1, q2, lam, r) if model.n_state == 6 else (q1, q2, lam)
+        got = model.scalar_row(*args, *_sensor_args(ARR8, i), *model.scalar_consts)
+        assert got is None or all(math.isfinite(e) for e in got)
+
+
+def test_object_model_from_config() -> None:
+    """The config's object section names the model; the default is the fixed cylinder."""
+    assert object_model(fan_config(4)) == Cylinder(32.75)
+    assert set(MODEL_KINDS) == {"cylinder", "cylinder_radius", "plane"}

@@ -90,17 +90,76 @@ def parse_config(raw: Any, *, source: str, text: str = "", base_dir: Path) -> Ps
                      sections=sections)
 
 
-def _parse_object(node: Node) -> CylinderConfig:
-    f = node.mapping(required=("radius",), optional=("shape", "surface"))
-    if "shape" in f:
-        f.get("shape").as_str(choices=("cylinder",))
-    r = f.get("radius")
+#: ``object.model`` values (psn_daemon.model.objects.MODEL_KINDS) and the keys each allows
+#: beyond ``model``, ``radius``, ``shape`` and ``surface``
+_OBJECT_MODELS: dict[str, tuple[str, ...]] = {
+    "cylinder": (),
+    "cylinder_radius": ("radius_range", "radius_sigma", "radius_psd"),
+    "plane": ("theta_max_deg",),
+}
+_OBJECT_KEYS = ("model", "radius", "shape", "surface", "radius_range", "radius_sigma",
+                "radius_psd", "theta_max_deg")
+
+
+def _radius_mm(r: Node, what: str = "a radius") -> float:
     radius = r.as_float(lo=0.0, lo_open=True, unit="mm")
     if radius < 1.0 or radius > 500.0:
         hint = " (it looks like metres; radii are in mm)" if radius < 1.0 else ""
-        raise r.error(f"expected a radius between 1 and 500 mm, got {radius}{hint}")
+        raise r.error(f"expected {what} between 1 and 500 mm, got {radius}{hint}")
+    return radius
+
+
+def _parse_object(node: Node) -> CylinderConfig:
+    f = node.mapping(optional=_OBJECT_KEYS)
+    model = f.get("model").as_str(choices=_OBJECT_MODELS) if "model" in f else "cylinder"
+    if "shape" in f:
+        shape = f.get("shape").as_str(choices=("cylinder",))
+        if model == "plane":
+            raise f.get("shape").error(f"shape {shape!r} contradicts model 'plane'; drop shape")
+    for k in _OBJECT_KEYS[4:]:
+        if k in f and k not in _OBJECT_MODELS[model]:
+            users = [m for m, ks in _OBJECT_MODELS.items() if k in ks]
+            raise f.get(k).error(f"only with model: {users[0]} (this object's model is "
+                                 f"{model!r})")
     surface = f.get("surface").as_str() if "surface" in f else ""
-    return CylinderConfig(radius=radius, surface=surface)
+    if model == "cylinder":
+        if "radius" not in f:
+            raise f.get("radius").error("missing required key (model: cylinder needs its "
+                                        "radius; model: cylinder_radius estimates it)")
+        return CylinderConfig(radius=_radius_mm(f.get("radius")), surface=surface)
+    if model == "plane":
+        theta_max = 65.0
+        if "theta_max_deg" in f:
+            theta_max = f.get("theta_max_deg").as_float(lo=0.0, lo_open=True, hi=85.0,
+                                                        unit="deg")
+        radius = _radius_mm(f.get("radius")) if "radius" in f else 45.0
+        return CylinderConfig(radius=radius, surface=surface, model=model,
+                              theta_max_deg=theta_max)
+    lo, hi = 10.0, 80.0
+    if "radius_range" in f:
+        rn = f.get("radius_range")
+        items = rn.sequence()
+        if len(items) != 2:
+            raise rn.error(f"expected [smallest, largest] radius in mm, got {len(items)} "
+                           "numbers")
+        lo, hi = (_radius_mm(it, "radii") for it in items)
+        if not lo < hi:
+            raise rn.error(f"expected the smallest radius first and below the largest, got "
+                           f"[{lo}, {hi}]")
+    radius = 0.5 * (lo + hi)
+    if "radius" in f:
+        radius = _radius_mm(f.get("radius"))
+        if not lo <= radius <= hi:
+            raise f.get("radius").error(f"expected the radius state's start within "
+                                        f"radius_range [{lo}, {hi}] mm, got {radius}")
+    sigma = 0.25 * (hi - lo)
+    if "radius_sigma" in f:
+        sigma = f.get("radius_sigma").as_float(lo=0.0, lo_open=True, unit="mm")
+    psd = 1.0
+    if "radius_psd" in f:
+        psd = f.get("radius_psd").as_float(lo=0.0, unit="mm²/s")
+    return CylinderConfig(radius=radius, surface=surface, model=model, radius_range=(lo, hi),
+                          radius_sigma=sigma, radius_psd=psd)
 
 
 _SENSOR_KEYS = ("name", "x", "y", "alpha_deg", "beta1", "beta2", "beta3", "beta4", "noise_var")

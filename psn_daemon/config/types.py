@@ -26,13 +26,37 @@ DEFAULT_ITERATE_ABOVE_MM = 0.5
 
 @dataclass(frozen=True)
 class CylinderConfig:
-    """The known object geometry: a cylinder seen in the plane as a circle.
+    """The ``object:`` section: the object model the filter assumes (docs/config.md).
 
-    :param radius: in mm. The paper's cylinder is 65.5 mm across, so 32.75 mm.
+    :param radius: in mm. ``cylinder``: the known radius (the paper's cylinder is 65.5 mm
+        across, so 32.75 mm). ``cylinder_radius``: the radius state's start. ``plane``: the
+        size the tools that assume a cylinder (the acquisition's grid search, the simulated
+        world's default object) use. Default for the last two: the middle of ``radius_range``.
+    :param model: ``cylinder`` (fixed radius), ``cylinder_radius`` (radius estimated as a 6th
+        state) or ``plane`` (a flat surface); see :mod:`psn_daemon.model.objects`.
+    :param radius_range: ``cylinder_radius``: the radii the model covers, mm (the filter keeps
+        its estimate in it).
+    :param radius_sigma: ``cylinder_radius``: the radius's prior σ, mm.
+    :param radius_psd: ``cylinder_radius``: the radius's random walk, mm²/s.
+    :param theta_max_deg: ``plane``: the largest incidence in the model's domain, deg.
     """
 
     radius: float
     surface: str = ""
+    model: str = "cylinder"
+    radius_range: tuple[float, float] = (10.0, 80.0)
+    radius_sigma: float = 17.5
+    radius_psd: float = 1.0
+    theta_max_deg: float = 65.0
+
+    @property
+    def n_state(self) -> int:
+        """Length of the filter's state for this model (5, or 6 with the radius)."""
+        return 6 if self.model == "cylinder_radius" else N_STATE
+
+
+#: What the ``object:`` section configures: an object model, of which a cylinder is one.
+ObjectConfig = CylinderConfig
 
 
 @dataclass(frozen=True)

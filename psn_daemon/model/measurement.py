@@ -50,11 +50,12 @@ class SensorArray:
 
 @dataclass(frozen=True, eq=False)
 class Measurement:
-    """h(x) and H at one state. Rows where ``valid`` is False are "out of model" (|u| >= r or
-    d + beta4 <= 0) and hold zeros, never NaN or inf."""
+    """h(x) and H at one state. Rows where ``valid`` is False are "out of model" (for the
+    cylinder |u| >= r or d + beta4 <= 0; each model of :mod:`psn_daemon.model.objects` states
+    its domain) and hold zeros, never NaN or inf."""
 
     h: FloatArray        # (m,) mV
-    H: FloatArray        # (m, 5)
+    H: FloatArray        # (m, n_state): 5, or 6 with the radius state
     valid: BoolArray     # (m,)
     u: FloatArray        # (m,) mm, lateral offset in each sensor frame
     w: FloatArray        # (m,) mm, range along each line of sight

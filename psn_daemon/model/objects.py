@@ -1,0 +1,273 @@
+"""Object models: what the sensors look at, each with its h(x), analytic H and domain (eq. (4)).
+
+An :class:`ObjectModel` says how a state ``x`` of eq. (3) (extended by shape states where the
+model has them) turns into each sensor's ``(d, theta)`` and, through eq. (1), into its signal.
+Three models, frozen dataclasses:
+
+========================  ========  ==========================================================
+kind                      n_state   state
+========================  ========  ==========================================================
+``cylinder``              5         ``[q1, q1_dot, q2, q2_dot, lambda]``: the centre of a
+                                    cylinder of known radius (the paper's model, eq. (2))
+``cylinder_radius``       6         the same plus ``x[5] = r`` (mm), the radius estimated
+``plane``                 5         ``(q1, q2)`` the flat surface's nearest point to G
+                                    (:mod:`psn_daemon.model.plane`)
+========================  ========  ==========================================================
+
+Why a radius *state* rather than a bank of fixed radii: a bank covering 10–80 mm at the
+±2 mm asked for needs ~18 filters, while the recognition bank must cost at most 4× one fast
+step at 4 sensors; one 6-state filter costs about 1.3 steps and converges on the radius (the
+partial ``∂h/∂r`` of eq. (2) is well conditioned wherever two sensors see the cylinder off
+its axis). Its radius is a random walk (``object.radius_psd``) kept in ``object.radius_range``
+by the filters.
+
+What every model provides (the :class:`ObjectModel` protocol), for the filters, the
+recognition bank, the simulator and the analysis tools alike:
+
+- ``kind``, ``n_state``, ``state_names`` and ``h_cols`` (the columns of H that can be non-zero:
+  h never depends on the velocities);
+- ``shape(x)``: its shape parameters at a state (``radius`` mm; ``rho`` mm and ``phi`` rad for
+  the plane) and ``outline(x)``, points of its boundary in G for drawing;
+- ``measure(x, arr)``: the vectorised h (m,), H (m, n_state), per-sensor ``valid``, ``theta``
+  and ``d`` (a :class:`~psn_daemon.model.measurement.Measurement`; rows out of model are zero,
+  never NaN or inf, whatever ``x``);
+- ``scalar_row`` and ``scalar_consts``: the per-sensor form in Python floats for the scalar
+  filter, tested against ``measure``. For a 5-state model it is called
+  ``scalar_row(q1, q2, lambda, sx, sy, cos_a, sin_a, b1, b2, b3, b4, *scalar_consts)`` and
+  returns ``(h, dh/dq1, dh/dq2, dh/dlambda)``; for the 6-state model
+  ``scalar_row(q1, q2, lambda, r, sx, sy, cos_a, sin_a, b1, b2, b3, b4)`` returning also
+  ``dh/dr``; None where the sensor is out of model.
+
+:func:`object_model` builds the model a config's ``object:`` section names. Units: mm, s, rad,
+mV throughout; frames as in :mod:`psn_daemon.config.types`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from psn_daemon.model.cylinder import cylinder_row, cylinder_row_r, cylinder_rows
+from psn_daemon.model.plane import RHO_MIN_MM, THETA_MAX_DEG, plane_row, plane_rows
+
+if TYPE_CHECKING:
+    from psn_daemon.config.types import CylinderConfig, PsnConfig
+    from psn_daemon.model.measurement import Measurement, SensorArray
+
+FloatArray = NDArray[np.float64]
+
+#: The state names of eq. (3) and the radius state.
+STATE5: tuple[str, ...] = ("q1", "q1_dot", "q2", "q2_dot", "lambda")
+STATE6: tuple[str, ...] = (*STATE5, "r")
+#: the radius range the estimated-radius model covers by default, mm
+RADIUS_RANGE_MM: tuple[float, float] = (10.0, 80.0)
+#: default random-walk spectral density of the radius state, mm²/s
+RADIUS_PSD = 1.0
+
+
+class ObjectModel(Protocol):
+    """What an object model provides (module docstring)."""
+
+    kind: ClassVar[str]
+    n_state: ClassVar[int]
+    state_names: ClassVar[tuple[str, ...]]
+    h_cols: ClassVar[tuple[int, ...]]
+
+    @property
+    def scalar_row(self) -> Callable[..., tuple[float, ...] | None]: ...
+
+    @property
+    def scalar_consts(self) -> tuple[float, ...]: ...
+
+    def shape(self, x: FloatArray) -> dict[str, float]: ...
+
+    def outline(self, x: FloatArray, n: int = 64) -> FloatArray: ...
+
+    def measure(self, x: FloatArray, arr: SensorArray) -> Measurement: ...
+
+
+def _measurement(arr: SensorArray, n_state: int, cols: dict[int, FloatArray], h: FloatArray,
+                 valid: Any, u: FloatArray, w: FloatArray, theta: FloatArray, d: FloatArray
+                 ) -> Measurement:
+    from psn_daemon.model.measurement import Measurement
+
+    H = np.zeros((arr.m, n_state))
+    for j, col in cols.items():
+        H[:, j] = col
+    return Measurement(h=h, H=H, valid=valid, u=u, w=w, theta=theta, d=d)
+
+
+def _circle(cx: float, cy: float, r: float, n: int) -> FloatArray:
+    th = np.linspace(0.0, 2.0 * math.pi, n)
+    return np.column_stack([cx + r * np.cos(th), cy + r * np.sin(th)])
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """A cylinder of known radius (mm) seen in the plane as a circle: the paper's model,
+    eqs. (1), (2) (:mod:`psn_daemon.model.cylinder`). Out of model: ``|u| >= r`` or
+    ``d + beta4 <= 0``."""
+
+    radius: float
+    kind: ClassVar[str] = "cylinder"
+    n_state: ClassVar[int] = 5
+    state_names: ClassVar[tuple[str, ...]] = STATE5
+    h_cols: ClassVar[tuple[int, ...]] = (0, 2, 4)
+
+    @property
+    def scalar_row(self) -> Callable[..., tuple[float, ...] | None]:
+        return cylinder_row
+
+    @property
+    def scalar_consts(self) -> tuple[float, ...]:
+        return (self.radius, self.radius * self.radius)
+
+    def shape(self, x: FloatArray) -> dict[str, float]:
+        return {"radius": self.radius}
+
+    def outline(self, x: FloatArray, n: int = 64) -> FloatArray:
+        """The circle, (n, 2) points in G, mm."""
+        return _circle(float(x[0]), float(x[2]), self.radius, n)
+
+    def measure(self, x: FloatArray, arr: SensorArray) -> Measurement:
+        """h (mV) and H (m, 5) at ``x`` (eqs. (1), (2) through ^Si T_G)."""
+        b = arr.beta
+        with np.errstate(all="ignore"):
+            c = cylinder_rows(float(x[0]), float(x[2]), float(x[4]), self.radius, arr.sx,
+                              arr.sy, arr.cos_a, arr.sin_a, b[:, 0], b[:, 1], b[:, 2], b[:, 3])
+        return _measurement(arr, 5, {0: c.dq1, 2: c.dq2, 4: c.dlam}, c.h, c.valid, c.u, c.w,
+                            c.theta, c.d)
+
+
+@dataclass(frozen=True)
+class CylinderRadius:
+    """A cylinder whose radius is the 6th state ``x[5] = r`` (mm), estimated.
+
+    h is eq. (2) at ``r = x[5]``; H gains ``∂h/∂r`` from ``theta = asin(u / r)``,
+    ``d = w - r cos(theta)``. Out of model: as :class:`Cylinder`, and every sensor when
+    ``r <= 0``. ``radius_range`` (mm) is where the model is meant to hold (the filters keep
+    the estimate in it), ``radius0`` the start and ``radius_sigma`` its prior σ (mm),
+    ``radius_psd`` the radius's random walk (mm²/s).
+    """
+
+    radius_range: tuple[float, float] = RADIUS_RANGE_MM
+    radius0: float = 0.5 * (RADIUS_RANGE_MM[0] + RADIUS_RANGE_MM[1])
+    radius_sigma: float = 0.25 * (RADIUS_RANGE_MM[1] - RADIUS_RANGE_MM[0])
+    radius_psd: float = RADIUS_PSD
+    kind: ClassVar[str] = "cylinder_radius"
+    n_state: ClassVar[int] = 6
+    state_names: ClassVar[tuple[str, ...]] = STATE6
+    h_cols: ClassVar[tuple[int, ...]] = (0, 2, 4, 5)
+
+    @property
+    def scalar_row(self) -> Callable[..., tuple[float, ...] | None]:
+        return cylinder_row_r
+
+    @property
+    def scalar_consts(self) -> tuple[float, ...]:
+        return ()
+
+    def clamp_radius(self, r: float) -> float:
+        """``r`` kept in ``radius_range`` (mm)."""
+        lo, hi = self.radius_range
+        return min(max(r, lo), hi)
+
+    def shape(self, x: FloatArray) -> dict[str, float]:
+        return {"radius": float(x[5])}
+
+    def outline(self, x: FloatArray, n: int = 64) -> FloatArray:
+        """The circle of the estimated radius, (n, 2) points in G, mm."""
+        return _circle(float(x[0]), float(x[2]), max(float(x[5]), 0.0), n)
+
+    def measure(self, x: FloatArray, arr: SensorArray) -> Measurement:
+        """h (mV) and H (m, 6) at ``x`` (``x[5]`` the radius, mm)."""
+        r = float(x[5])
+        b = arr.beta
+        if not 0.0 < r < math.inf:
+            m = arr.m
+            z = np.zeros(m)
+            return _measurement(arr, 6, {}, z, np.zeros(m, dtype=bool), z, z, z, z)
+        with np.errstate(all="ignore"):
+            c = cylinder_rows(float(x[0]), float(x[2]), float(x[4]), r, arr.sx, arr.sy,
+                              arr.cos_a, arr.sin_a, b[:, 0], b[:, 1], b[:, 2], b[:, 3],
+                              radius_partial=True)
+        assert c.dr is not None
+        return _measurement(arr, 6, {0: c.dq1, 2: c.dq2, 4: c.dlam, 5: c.dr}, c.h, c.valid,
+                            c.u, c.w, c.theta, c.d)
+
+
+@dataclass(frozen=True)
+class Plane:
+    """A flat surface, a line in the gripper plane (:mod:`psn_daemon.model.plane`): ``(q1,
+    q2)`` is its nearest point to G. Out of model: incidence beyond ``theta_max_deg``,
+    ``d + beta4 <= 0``, or the surface within ``RHO_MIN_MM`` of G."""
+
+    theta_max_deg: float = THETA_MAX_DEG
+    kind: ClassVar[str] = "plane"
+    n_state: ClassVar[int] = 5
+    state_names: ClassVar[tuple[str, ...]] = STATE5
+    h_cols: ClassVar[tuple[int, ...]] = (0, 2, 4)
+
+    @property
+    def cos_max(self) -> float:
+        return math.cos(math.radians(self.theta_max_deg))
+
+    @property
+    def scalar_row(self) -> Callable[..., tuple[float, ...] | None]:
+        return plane_row
+
+    @property
+    def scalar_consts(self) -> tuple[float, ...]:
+        return (self.cos_max, 0.0)
+
+    def shape(self, x: FloatArray) -> dict[str, float]:
+        """``rho``: distance from G (mm); ``phi``: direction of the normal (rad from G's x)."""
+        return {"rho": math.hypot(float(x[0]), float(x[2])),
+                "phi": math.atan2(float(x[2]), float(x[0]))}
+
+    def outline(self, x: FloatArray, n: int = 64, half_length: float = 100.0) -> FloatArray:
+        """A segment of the line, ``half_length`` (mm) either side of its nearest point,
+        (n, 2) points in G (empty when the state is within RHO_MIN_MM of G)."""
+        q1, q2 = float(x[0]), float(x[2])
+        rho = math.hypot(q1, q2)
+        if not RHO_MIN_MM < rho < math.inf:
+            return np.zeros((0, 2))
+        t = np.linspace(-half_length, half_length, n)
+        return np.column_stack([q1 - t * q2 / rho, q2 + t * q1 / rho])
+
+    def measure(self, x: FloatArray, arr: SensorArray) -> Measurement:
+        """h (mV) and H (m, 5) at ``x``; ``u, w`` of the Measurement are the nearest point in
+        each sensor's frame."""
+        b = arr.beta
+        q1, q2 = float(x[0]), float(x[2])
+        with np.errstate(all="ignore"):
+            p = plane_rows(q1, q2, float(x[4]), self.cos_max, arr.sx, arr.sy, arr.cos_a,
+                           arr.sin_a, b[:, 0], b[:, 1], b[:, 2], b[:, 3])
+            dx, dy = q1 - arr.sx, q2 - arr.sy
+            u = arr.cos_a * dy - arr.sin_a * dx
+            w = arr.cos_a * dx + arr.sin_a * dy
+        return _measurement(arr, 5, {0: p.dq1, 2: p.dq2, 4: p.dlam}, p.h, p.valid, u, w,
+                            p.theta, p.d)
+
+
+#: the model kinds a config's ``object.model`` may name
+MODEL_KINDS: tuple[str, ...] = (Cylinder.kind, CylinderRadius.kind, Plane.kind)
+
+
+def object_model(obj: CylinderConfig | PsnConfig) -> Cylinder | CylinderRadius | Plane:
+    """The model a config's ``object:`` section names (``cylinder`` when it names none)."""
+    o = getattr(obj, "object", obj)
+    kind = getattr(o, "model", Cylinder.kind)
+    if kind == Cylinder.kind:
+        return Cylinder(radius=o.radius)
+    if kind == CylinderRadius.kind:
+        return CylinderRadius(radius_range=o.radius_range, radius0=o.radius,
+                              radius_sigma=o.radius_sigma, radius_psd=o.radius_psd)
+    if kind == Plane.kind:
+        return Plane(theta_max_deg=o.theta_max_deg)
+    raise ValueError(f"unknown object model {kind!r}; expected one of {MODEL_KINDS}")
