@@ -468,3 +468,22 @@ def test_an_object_that_leaves_is_lost_then_gone_with_the_documented_cells(tmp_p
     cells = text[1 + gone[0]].split(",")
     assert cells[1:12] == ["nan"] * 11 and cells[13] == "0"
     assert text[1 + lost[0]].split(",")[1] == repr(float(data[lost[0], 1]))
+
+
+def test_published_diag_is_published_bit_for_bit_in_every_state() -> None:
+    """The offline row's numbers (Supervisor.published_diag) are published()'s x and diag(P),
+    bit for bit, through an acquisition, a track, a loss (the frozen lock) and no object."""
+    rng = np.random.default_rng(21)
+    t = np.cumsum(rng.uniform(0.0009, 0.0011, 2500))
+    x = trajectory(t)
+    x[t > 1.2, 2] = 2000.0                                 # leaves: LOST, then NO_OBJECT
+    y = signals_for(CFG, x, rng=rng)
+    y[rng.random(y.shape) < 0.05] = np.nan
+    sup = Supervisor(CFG, use_x0=False)
+    seen = set()
+    for tk, yk in zip(t.tolist(), y, strict=True):
+        seen.add(sup.step(tk, yk))
+        xp, P = sup.published()
+        row = np.array(sup.published_diag())
+        assert row.tobytes() == np.concatenate([xp, np.diag(P)]).tobytes(), (tk, sup.state)
+    assert seen == set(TrackState)

@@ -57,6 +57,8 @@ FloatArray = NDArray[np.float64]
 _NAN = math.nan
 #: EWMA weight of the running NIS average (about the last 200 samples)
 _NIS_ALPHA = 1.0 / 200.0
+_TRACKING = TrackState.TRACKING
+_ACQUIRING = TrackState.ACQUIRING
 
 
 @dataclass(frozen=True)
@@ -165,7 +167,10 @@ class Supervisor:
                  use_x0: bool = True) -> None:
         self.m = m = len(cfg.sensors)
         self._use_x0 = use_x0
+        #: what published() adds to P: only (0,0), (0,2), (2,0), (2,2) are ever non-zero; set
+        #: through the flat view (indices 0, 2, 10, 12)
         self._pub_add = np.zeros((5, 5))
+        self._pub_flat = self._pub_add.reshape(25)
         self._derive(cfg, scfg)
         self.events: list[Transition] = []
         self.state = TrackState.NO_OBJECT
@@ -215,12 +220,18 @@ class Supervisor:
         self._arr = SensorArray.from_config(cfg)
         self._grid = GridSearch(self._arr, scfg.field_of_view)
         self._floor2 = scfg.model_error_mm * scfg.model_error_mm
+        self._pub_lag = (scfg.lag_s, self._floor2)
         self._lost_sig2 = scfg.lost_sigma_mm * scfg.lost_sigma_mm
         self._alpha = 2.0 / (scfg.presence_window + 1.0)
+        self._stuck_after = scfg.stuck_after
         self._beta = 1.0 / max(scfg.baseline_tau_s * cfg.filter.rate_hz, 1.0)
         #: chi-square bound of the windowed NIS by its degrees of freedom (all that can occur)
         self._nis_bound = [scfg.nis_scale * chi2_upper(k, scfg.nis_p)
                            for k in range(scfg.nis_window * self.m + 1)]
+        # What a TRACKING frame reads, in one tuple (one lookup per frame, not one per key).
+        self._trk_k = (scfg.min_sensors, scfg.min_used, scfg.lost_after, scfg.fade_nis_dof,
+                       scfg.nis_burn_in, scfg.track_range_mm + scfg.lost_sigma_mm,
+                       self._lost_sig2)
 
     def reconfigure(self, cfg: PsnConfig) -> None:
         """Take a re-read config (same sensors; new poses, calibration, noise, object, tuning
@@ -249,7 +260,7 @@ class Supervisor:
         """The hypothesis that stepped on the last sample and is published: the best one
         while ACQUIRING, the track while TRACKING; None in NO_OBJECT and LOST."""
         st = self.state
-        return self._best if st == TrackState.TRACKING or st == TrackState.ACQUIRING else None
+        return self._best if st is _TRACKING or st is _ACQUIRING else None
 
     def published(self) -> tuple[FloatArray, FloatArray]:
         """The state and covariance to publish for the last sample (new arrays).
@@ -261,20 +272,46 @@ class Supervisor:
         was published at the last clean sample before the evidence of the loss began (NaN
         when there is none finite); NO_OBJECT: NaN.
         """
-        tr = self.track
-        if tr is not None:
+        st = self.state
+        if st is _TRACKING or st is _ACQUIRING:
+            tr = self._best
+            assert tr is not None
             xt = tr.ekf.x_tuple
-            lag = self.scfg.lag_s
-            c = self._model_cov(tr, xt)
-            add = self._pub_add              # only (0,0), (0,2), (2,0), (2,2) are ever non-zero
-            add[0, 0] = self._floor2 + (lag * xt[1]) ** 2 + c[0]
-            add[2, 2] = self._floor2 + (lag * xt[3]) ** 2 + c[2]
-            add[0, 2] = add[2, 0] = c[1]
+            # _model_cov's cache, checked here (a frame in 50 ms of board time recomputes it)
+            c = tr.model_c if self.t - tr.model_at < 0.05 else self._model_cov(tr, xt)
+            lag, floor2 = self._pub_lag
+            add = self._pub_flat
+            add[0] = floor2 + (lag * xt[1]) ** 2 + c[0]
+            add[12] = floor2 + (lag * xt[3]) ** 2 + c[2]
+            if c[1] != add[2]:
+                add[2] = add[10] = c[1]
             # the step's own output (a fade is applied to it too), as new arrays
-            return tr.out.x.copy(), tr.out.P + add
-        if self.state == TrackState.LOST and self._lock is not None:
+            out = tr.out
+            return out.x.copy(), out.P + self._pub_add
+        if st == TrackState.LOST and self._lock is not None:
             return self._lock[0].copy(), self._lock[1].copy()
         return np.full(5, _NAN), np.full((5, 5), _NAN)
+
+    def published_diag(self) -> tuple[float, ...]:
+        """:meth:`published`'s state and the diagonal of its covariance as ten Python floats
+        (``x``, then ``diag(P)``): the same numbers, bit for bit, without building the arrays
+        (an offline row needs no more)."""
+        st = self.state
+        if st is _TRACKING or st is _ACQUIRING:
+            tr = self._best
+            assert tr is not None
+            xt = tr.ekf.x_tuple
+            c = tr.model_c if self.t - tr.model_at < 0.05 else self._model_cov(tr, xt)
+            lag, floor2 = self._pub_lag
+            out = tr.out
+            p00, p11, p22, p33, p44 = out.P.diagonal().tolist()
+            # published()'s P + add, entry by entry (add is +0.0 off (0,0) and (2,2))
+            return (*out.x.tolist(), p00 + (floor2 + (lag * xt[1]) ** 2 + c[0]), p11 + 0.0,
+                    p22 + (floor2 + (lag * xt[3]) ** 2 + c[2]), p33 + 0.0, p44 + 0.0)
+        if st == TrackState.LOST and self._lock is not None:
+            x, P = self._lock
+            return (*x.tolist(), *P.diagonal().tolist())
+        return (_NAN,) * 10
 
     def _model_cov(self, tr: _Track, x: tuple[float, ...]) -> tuple[float, float, float]:
         """``(C_q1q1, C_q1q2, C_q2q2)``, mm², that a relative error ``model_error_rel`` of each
@@ -315,10 +352,17 @@ class Supervisor:
         if self.t_state != self.t_state:
             self.t_state = t
         yl = y.tolist() if isinstance(y, np.ndarray) else list(y)
-        n = self._presence(yl)
-        if any(self.stuck):
-            yl = [_NAN if s else v for v, s in zip(yl, self.stuck, strict=True)]
         st = self.state
+        if st is _TRACKING:
+            # the steady state, with nothing else to decide: presence, then the track's step
+            n = self._presence_only(yl)
+            if True in self.stuck:
+                yl = [_NAN if s else v for v, s in zip(yl, self.stuck, strict=True)]
+            self._tracking(t, yl, n)
+            return self.state
+        n = self._presence(yl)
+        if True in self.stuck:
+            yl = [_NAN if s else v for v, s in zip(yl, self.stuck, strict=True)]
         if st == TrackState.TRACKING:
             self._tracking(t, yl, n)
         elif st == TrackState.ACQUIRING:
@@ -401,27 +445,32 @@ class Supervisor:
     def _presence_only(self, y: list[float]) -> int:
         """:meth:`_presence` where the baselines stay as they are (an object is, or was just,
         tracked): averages, stuck flags and the count only."""
-        a, after = self._alpha, self.scfg.stuck_after
+        a, after = self._alpha, self._stuck_after
         avg, base, thr = self._avg, self.baseline, self._thr
         last, same, stuck = self._last, self._same, self.stuck
         quiet = self._quiet
         n = 0
         changed = False
-        for i in range(self.m):
-            v = y[i]
-            if v != v:
-                continue
-            if v == last[i]:
+        i = -1
+        for v in y:
+            i += 1
+            if v == last[i]:                  # (never for a missing one: NaN equals nothing)
                 same[i] = k = same[i] + 1
                 if k >= after and quiet < k - 1:
                     stuck[i] = True
-            else:
+                if stuck[i]:
+                    avg[i] += a * (v - avg[i])
+                    continue
+            elif v == v:
                 same[i] = 0
                 stuck[i] = False
                 last[i] = v
                 changed = True
-            avg[i] += a * (v - avg[i])
-            if not stuck[i] and avg[i] - base[i] > thr[i]:
+            else:                             # missing
+                continue
+            e = avg[i]
+            avg[i] = e = e + a * (v - e)
+            if e - base[i] > thr[i]:
                 n += 1
         self._quiet = 0 if changed else quiet + 1
         self._samples += 1
@@ -545,7 +594,7 @@ class Supervisor:
                  level)
 
     def _tracking(self, t: float, y: list[float], n: int) -> None:
-        sc = self.scfg
+        min_sensors, min_used, lost, fade_dof, burn_in, out_range, lost_sig2 = self._trk_k
         tr = self._best
         assert tr is not None
         ekf = tr.ekf
@@ -557,31 +606,30 @@ class Supervisor:
             self.diverged += 1
             self._lose(t, "filter diverged (non-finite state)", "ERROR")
             return
-        lost = sc.lost_after
-        if n < sc.min_sensors:
+        if n < min_sensors:
             self._gone += 1
             if self._gone >= lost:
                 self._lose(t, f"signals at the noise floor: {n} sensors see the object")
                 return
-        else:
+        elif self._gone:
             self._gone = 0
         used = o.n_used
-        if used < sc.min_used:
+        if used < min_used:
             self._no_update += 1
             if self._no_update >= lost:
-                self._lose(t, f"fewer than {sc.min_used} sensors in the update for {lost} samples")
+                self._lose(t, f"fewer than {min_used} sensors in the update for {lost} samples")
                 return
-        else:
+        elif self._no_update:
             self._no_update = 0
-        nis = o.nis if used else 0.0
+        self.tracked = k = self.tracked + 1
         if used:
+            nis = o.nis
             e = tr.nis_dof
             r = nis / used
             tr.nis_dof = e = r if e != e else e + 0.2 * (r - e)
-            if e > sc.fade_nis_dof:
-                self._fade(tr, min(e / sc.fade_nis_dof, 4.0))
-            self.tracked = k = self.tracked + 1
-            if k > sc.nis_burn_in:
+            if e > fade_dof:
+                self._fade(tr, min(e / fade_dof, 4.0))
+            if k > burn_in:
                 a = self.nis_avg
                 if a != a:
                     self.nis_avg, self.dof_avg = nis, float(used)
@@ -589,43 +637,48 @@ class Supervisor:
                     self.nis_avg = a + _NIS_ALPHA * (nis - a)
                     self.dof_avg += _NIS_ALPHA * (used - self.dof_avg)
         else:
-            self.tracked += 1
-        if self._window(nis, used):
-            return
-        if xt[2] > sc.track_range_mm + sc.lost_sigma_mm:
-            self._lose(t, f"out of range: q2 {xt[2]:.0f} mm beyond {sc.track_range_mm:g} mm")
-            return
-        sig2 = pt[0] + pt[9]
-        if sig2 > self._lost_sig2:
-            self._lose(t, f"position sigma {math.sqrt(sig2):.1f} mm above "
-                          f"{sc.lost_sigma_mm:g} mm")
-            return
-        if self.tracked % lost == 0 and not (self._gone or self._no_update or self._nis_over):
-            # the lock to publish if the track is lost: one from before any evidence of the loss
-            # (the filter follows vanishing signals for the samples it takes to decide)
-            self._snapshot = self.published()
-
-    def _window(self, nis: float, used: int) -> bool:
-        """The windowed NIS against its chi-square band; True when the track was lost.
-
-        A manoeuvre the constant-velocity model of eq. (3) lags for a moment is not a loss; a
-        window that stays beyond its band for a whole window's length is."""
+            nis = 0.0
+        # The windowed NIS against its chi-square band (see :meth:`_window`), inline: this
+        # runs at every sample of a track.
         ring, dring, i = self._nis_ring, self._dof_ring, self._nis_i
         self._nis_sum = total = self._nis_sum + nis - ring[i]
         self._dof_sum = dof = self._dof_sum + used - dring[i]
         ring[i] = nis
         dring[i] = used
-        w = len(ring)
-        self._nis_i = i + 1 if i + 1 < w else 0
-        self._nis_n += 1
-        if self._nis_n >= w and total > self._nis_bound[dof]:
-            self._nis_over += 1
-            if self._nis_over >= w:
-                self._lose(self.t, f"windowed NIS {total:.0f} beyond its bound "
-                                   f"{self._nis_bound[dof]:.0f} ({dof} dof) for {w} samples")
-                return True
-        else:
+        i += 1
+        self._nis_i = i if i < len(ring) else 0
+        self._nis_n = w = self._nis_n + 1
+        if w >= len(ring) and total > self._nis_bound[dof]:
+            if self._window_over(total, dof):
+                return
+        elif self._nis_over:
             self._nis_over = 0
+        if xt[2] > out_range:
+            self._lose(t, f"out of range: q2 {xt[2]:.0f} mm beyond "
+                          f"{self.scfg.track_range_mm:g} mm")
+            return
+        sig2 = pt[0] + pt[9]
+        if sig2 > lost_sig2:
+            self._lose(t, f"position sigma {math.sqrt(sig2):.1f} mm above "
+                          f"{self.scfg.lost_sigma_mm:g} mm")
+            return
+        if k % lost == 0 and not (self._gone or self._no_update or self._nis_over):
+            # the lock to publish if the track is lost: one from before any evidence of the loss
+            # (the filter follows vanishing signals for the samples it takes to decide)
+            self._snapshot = self.published()
+
+    def _window_over(self, total: float, dof: int) -> bool:
+        """The windowed NIS ``total`` (over ``dof`` degrees of freedom) is beyond its
+        chi-square band this sample; True when the track was lost.
+
+        A manoeuvre the constant-velocity model of eq. (3) lags for a moment is not a loss; a
+        window that stays beyond its band for a whole window's length is."""
+        self._nis_over += 1
+        w = len(self._nis_ring)
+        if self._nis_over >= w:
+            self._lose(self.t, f"windowed NIS {total:.0f} beyond its bound "
+                               f"{self._nis_bound[dof]:.0f} ({dof} dof) for {w} samples")
+            return True
         return False
 
     def _fade(self, tr: _Track, factor: float) -> None:

@@ -73,7 +73,9 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
     :raises OSError: when the output cannot be written.
     """
     sup = Supervisor(cfg, use_x0=cfg.filter.x0 is not None)
-    step, published, age = sup.step, sup.published, sup.time_in_state
+    # the row's numbers as Python floats (published_diag: published()'s x and diag(P) without
+    # its arrays), so a block's rows go to the writer with no numpy per row
+    step, row_of, age = sup.step, sup.published_diag, sup.time_in_state
     events = sup.events
     max_gap = cfg.filter.max_gap_s
     t_prev = _NAN
@@ -90,7 +92,6 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
         done = 0
         for block in iter_signal_blocks(input_path, cfg.sensor_names):
             flat: list[float] = []
-            add = flat.append
             extend = flat.extend
             for t, y in zip(block.t.tolist(), block.y.tolist(), strict=True):
                 if t - t_prev > max_gap:
@@ -99,26 +100,24 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
                                    f"(max_gap_s {max_gap:g})")
                 t_prev = t
                 state = step(t, y)
-                x, P = published()
-                add(t)
-                extend(x.tolist())
-                extend(P.diagonal().tolist())
                 trk = sup.track
                 if trk is None:
-                    add(_NAN)
-                    add(0)
+                    extend((t, *row_of(), _NAN, 0, state, age()))
                     no_update += 1
                 else:
                     o = trk.out
-                    add(o.nis)
-                    add(o.n_used)
-                    no_update += o.n_used == 0
-                    out_of_model += o.n_out_of_model
-                    gated += o.n_gated
-                    rejected += o.rejected
-                tracking += state is _TRACKING
-                add(state)
-                add(age())
+                    n_used = o.n_used
+                    extend((t, *row_of(), o.nis, n_used, state, age()))
+                    if not n_used:
+                        no_update += 1
+                    if o.n_out_of_model:
+                        out_of_model += o.n_out_of_model
+                    if o.n_gated:
+                        gated += o.n_gated
+                    if o.rejected:
+                        rejected += 1
+                if state is _TRACKING:
+                    tracking += 1
             if events:
                 transitions += len(events)
                 for tr in events:
