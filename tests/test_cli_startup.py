@@ -76,6 +76,15 @@ def test_help_imports_every_command_module_and_no_heavy_one() -> None:
     assert {m for m in COMMANDS.values() if importlib.util.find_spec(m)} <= mods
 
 
+def test_help_before_a_command_lists_every_command(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--help", "run"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith("usage: psn-daemon [-h]"), text
+    assert all(f"    {c} " in text for c in COMMANDS if importlib.util.find_spec(COMMANDS[c])), text
+
+
 @pytest.mark.parametrize("command", list(COMMANDS))
 def test_help_of_a_command_imports_its_module_alone_and_no_heavy_one(command: str) -> None:
     if importlib.util.find_spec(COMMANDS[command]) is None:

@@ -98,8 +98,14 @@ def build_parser(options_of: Collection[str] | None = None) -> argparse.Argument
 
 def _command_of(argv: Sequence[str]) -> str | None:
     """The command named in ``argv``: its first word that is not an option (the options before
-    the command take no value)."""
-    return next((a for a in argv if not a.startswith("-")), None)
+    the command take no value); None when there is none, or ``-h``/``--help`` comes before it
+    (the help that then prints lists every command)."""
+    for a in argv:
+        if a in ("-h", "--help"):
+            return None
+        if not a.startswith("-"):
+            return a
+    return None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
