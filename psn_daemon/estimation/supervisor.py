@@ -113,12 +113,14 @@ def _norm_ppf(p: float) -> float:
 class _Track:
     """One hypothesis: an EKF, its reusable step output and its running score."""
 
-    __slots__ = ("ekf", "model_at", "model_c", "nis_dof", "out", "score", "steps")
+    __slots__ = ("ekf", "model_at", "model_c", "nis_dof", "out", "p_views", "score", "steps")
 
     def __init__(self, cfg: PsnConfig, x0: FloatArray, P0: FloatArray) -> None:
         self.ekf = FastEkf(cfg)
         self.ekf.reset(x0=x0, P0=P0)
         self.out = StepOut(len(cfg.sensors))
+        #: views of out.P's first four rows and columns (the kinematic part a fade widens)
+        self.p_views = (self.out.P[:4, :], self.out.P[:, :4])
         self.score = 0.0
         self.steps = 0
         #: EWMA of NIS per degree of freedom (about the last 10 samples; 1 when consistent)
@@ -171,6 +173,7 @@ class Supervisor:
         #: through the flat view (indices 0, 2, 10, 12)
         self._pub_add = np.zeros((5, 5))
         self._pub_flat = self._pub_add.reshape(25)
+        self._pub_c1 = 0.0
         self._derive(cfg, scfg)
         self.events: list[Transition] = []
         self.state = TrackState.NO_OBJECT
@@ -283,8 +286,8 @@ class Supervisor:
             add = self._pub_flat
             add[0] = floor2 + (lag * xt[1]) ** 2 + c[0]
             add[12] = floor2 + (lag * xt[3]) ** 2 + c[2]
-            if c[1] != add[2]:
-                add[2] = add[10] = c[1]
+            if c[1] != self._pub_c1:
+                self._pub_c1 = add[2] = add[10] = c[1]
             # the step's own output (a fade is applied to it too), as new arrays
             out = tr.out
             return out.x.copy(), out.P + self._pub_add
@@ -601,8 +604,7 @@ class Supervisor:
         o = ekf.step_into(t, y, tr.out)
         xt, pt = ekf.x_tuple, ekf.p_tuple
         # x and P's diagonal: a NaN or inf anywhere in P reaches the diagonal within a step
-        if not math.isfinite(xt[0] + xt[1] + xt[2] + xt[3] + xt[4]
-                             + pt[0] + pt[5] + pt[9] + pt[12] + pt[14]):
+        if not math.isfinite(sum(xt) + pt[0] + pt[5] + pt[9] + pt[12] + pt[14]):
             self.diverged += 1
             self._lose(t, "filter diverged (non-finite state)", "ERROR")
             return
@@ -646,9 +648,10 @@ class Supervisor:
         ring[i] = nis
         dring[i] = used
         i += 1
-        self._nis_i = i if i < len(ring) else 0
-        self._nis_n = w = self._nis_n + 1
-        if w >= len(ring) and total > self._nis_bound[dof]:
+        w = len(ring)
+        self._nis_i = i if i < w else 0
+        self._nis_n = filled = self._nis_n + 1
+        if filled >= w and total > self._nis_bound[dof]:
             if self._window_over(total, dof):
                 return
         elif self._nis_over:
@@ -687,9 +690,10 @@ class Supervisor:
         says; widening P lets the update follow it and keeps P honest meanwhile."""
         f = math.sqrt(factor)
         tr.ekf.scale_covariance((f, f, f, f, 1.0))
-        P = tr.out.P
-        P[:4, :] *= f
-        P[:, :4] *= f
+        rows, cols = tr.p_views
+        fa = np.float64(f)                # (a numpy scalar: a Python float is converted per call)
+        np.multiply(rows, fa, out=rows)
+        np.multiply(cols, fa, out=cols)
         self.fades += 1
 
     def _lose(self, t: float, reason: str, level: str = "WARN") -> None:
