@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import itertools
+import logging
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from test_daemon_fakes import X_TRUE, FakeBoard, make_info, psn4
 
 from firmware_protocol import VERSION_RUN, Ping, StreamDecoder, encode_frame
-from firmware_protocol.messages import Samples
+from firmware_protocol.messages import Ack, BoardState, ErrorCode, Log, Nack, Samples, Status
 from psn_daemon.config.board import BoardConfig
 from psn_daemon.daemon.pipeline import Pipeline
 from psn_daemon.errors import ConfigError, HandshakeError
@@ -321,7 +324,7 @@ def test_channel_mapping_reorders_and_is_checked() -> None:
     cfg2 = dataclasses.replace(cfg, sections={**cfg.sections, "board": board})
     sink = Collect(detail=True)
     p = Pipeline(cfg2, make_info(), sinks=[sink])
-    assert p.converter is not None and p.converter.channels == (3, 2, 1, 0)
+    assert p.estimator.converter is not None and p.estimator.converter.channels == (3, 2, 1, 0)
     # Counts, gains and signals reach the sinks in sensor order; a channel absent from the
     # sweep is a zero count and a NaN signal.
     full = Samples(t_us=1000, channels=(0, 1, 2, 3), offsets_us=(0, 1, 2, 3),
@@ -480,3 +483,41 @@ def test_a_reload_takes_the_supervisor_thresholds_and_keeps_the_track() -> None:
     ests = p.feed(b.samples(50), 0)
     assert all(e.track == TrackState.TRACKING for e in ests)
     assert not any(e.flags & EstimateFlag.REINIT for e in ests)
+
+
+def test_board_replies_reach_the_handshake_log_and_events(caplog: pytest.LogCaptureFixture) -> None:
+    """ACK and NACK wait for the handshake in arrival order after the INFO; a NACK is counted
+    and a WARN event, a LOG goes to the board's logger at its level, the last STATUS is kept;
+    none of them touches the estimates."""
+    cfg = psn4()
+    b = FakeBoard(cfg)
+    sink = Collect()
+    p = Pipeline(cfg, sinks=[sink])
+    st = Status(uptime_us=5, overruns=0, dropped_tx=0, rx_errors=0, state=BoardState.STREAMING,
+                rate_hz=1000, channel_mask=0xF)
+    nack = Nack(0x81, 7, ErrorCode.BAD_ARGUMENT, 3)
+    with caplog.at_level(logging.DEBUG, logger="psn_daemon.board"):
+        ests = p.feed(b.info_frame() + b.frame(Ack(0x81, 6)) + b.samples(3) + b.frame(nack)
+                      + b.frame(Log(30, "hot")) + b.frame(Log(33, "odd")) + b.frame(st)
+                      + b.samples(2), 0)
+    assert len(ests) == 5 and p.last_status == st
+    assert [type(r) for r in p.replies] == [type(b.info), Ack, Nack] and p.replies[2] == nack
+    assert p.counters.nacks == 1 and p.counters.board_logs == 2
+    assert [t for lv, t in sink.events if lv == "WARN"] == [
+        "board refused command 0x81 (seq 7): BAD_ARGUMENT, detail 3"]
+    board = [(r.levelno, r.getMessage()) for r in caplog.records if r.name == "psn_daemon.board"]
+    assert board == [(logging.WARNING, "board: hot"), (logging.INFO, "board: odd")]
+
+
+def test_pipeline_stays_framing_board_clock_and_dispatch() -> None:
+    """pipeline.py is framing, the board clock and dispatch: at most 200 lines, no function over
+    60. Conversion, the supervisor's bookkeeping and the step detail (estimator), the board's
+    clock (board_clock), its replies (board_replies) and the counters live in their modules."""
+    import psn_daemon.daemon.pipeline as mod
+
+    src = Path(mod.__file__).read_text(encoding="utf-8")
+    assert len(src.splitlines()) <= 200
+    long = {n.name: n.end_lineno - n.lineno + 1 for n in ast.walk(ast.parse(src))
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and n.end_lineno is not None and n.end_lineno - n.lineno + 1 > 60}
+    assert not long

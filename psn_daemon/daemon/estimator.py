@@ -1,48 +1,45 @@
-"""One SAMPLES frame's calibrated signals through the supervisor into an estimate's numbers.
+"""One SAMPLES frame through conversion and the supervisor into an :class:`Estimate`.
 
-The supervisor (:mod:`psn_daemon.estimation.supervisor`) decides whether an object is there,
-starts and monitors the EKFs of eqs. (3)-(5), and says what to publish; this module turns its
-answer into the :class:`~psn_daemon.messages.Estimate` fields, the flags and the counters, and
-its transitions into events. No I/O, no maths of its own.
+The frame's counts become mV by the board's :class:`~psn_daemon.daemon.convert.Converter`. The
+supervisor (:mod:`psn_daemon.estimation.supervisor`) decides whether an object is there, starts
+and monitors the EKFs of eqs. (3)-(5), and says what to publish; acquisition, loss,
+re-acquisition, divergence and the running NIS average are its own. This module turns its
+answer into the :class:`~psn_daemon.messages.Estimate`, the flags and the counters, and each of
+its transitions into an event. The pipeline asks for a restart (the supervisor drops its tracks
+and the data acquire the object again); new filters flag the estimate ``REINIT``
+(``counters.reinits``).
+
+A step's per-sensor :class:`~psn_daemon.sinks.base.StepDetail` is built here
+(:meth:`Estimator.detail`: the frame's raw counts and gains and its calibrated signals, with the
+filter's h(x̂), innovation and status), and a new filter tuning is taken without losing the
+state (:meth:`Estimator.set_filter_config`). No I/O, no maths of its own.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
 
-import numpy as np
-from numpy.typing import NDArray
-
+from firmware_protocol.messages import Samples
 from psn_daemon.config.types import PsnConfig
+from psn_daemon.daemon.convert import Converter
 from psn_daemon.daemon.counters import PipelineCounters
 from psn_daemon.daemon.fanout import SinkFanout
+from psn_daemon.errors import ConfigError
 from psn_daemon.estimation.ekf import MISSING
 from psn_daemon.estimation.supervisor import Supervisor
-from psn_daemon.messages import EstimateFlag, TrackState
-
-FloatArray = NDArray[np.float64]
-
-
-@dataclass(frozen=True, slots=True)
-class StepNumbers:
-    """What one sample gives an estimate: state, covariance, NIS, sensors used, flags, track."""
-
-    x: FloatArray
-    P: FloatArray
-    nis: float
-    n_used: int
-    flags: EstimateFlag
-    track: TrackState
-    track_age_s: float
+from psn_daemon.messages import Estimate, EstimateFlag, Health, TrackState
+from psn_daemon.sinks.base import StepDetail
 
 
 class Estimator:
-    """The supervisor and its bookkeeping for one pipeline.
+    """The conversion, the supervisor and their bookkeeping for one pipeline.
 
     :param cfg: the config (sensors, filter, ``supervisor:`` section).
     :param counters: the pipeline's counters, bumped here per sample.
-    :param fanout: where transitions are published as events.
+    :param fanout: where transitions are published as events, and whose detail sinks and
+        schedule decide when a step's detail is built.
     """
 
     def __init__(self, cfg: PsnConfig, counters: PipelineCounters, fanout: SinkFanout) -> None:
@@ -51,6 +48,10 @@ class Estimator:
         self.fanout = fanout
         self._restart: str | None = None
         self.m = len(cfg.sensors)
+        #: counts to mV for the board's INFO (None before one: no frame can be stepped)
+        self.converter: Converter | None = None
+        #: the calibrated signals (mV, sensor order) of the last frame stepped
+        self.signal: list[float] = []
 
     @property
     def cfg(self) -> PsnConfig:
@@ -60,12 +61,46 @@ class Estimator:
         """Drop every track at the next sample (new board INFO, reboot, gap, reconnect)."""
         self._restart = reason
 
-    def reconfigure(self, cfg: PsnConfig) -> None:
-        self.sup.reconfigure(cfg)
+    def set_filter_config(self, cfg: PsnConfig) -> None:
+        """Swap the filter tuning, the supervisor's thresholds and the sensor model (SIGHUP)
+        without losing the state: ``cfg.filter``, ``cfg.object``, the ``supervisor:`` section
+        and each sensor's pose, eq. (1) calibration and noise are taken (the board section and
+        the sinks stay as they are); every running filter continues from its x, P and time.
 
-    def step(self, t_us: int, sig: FloatArray, flags: EstimateFlag) -> StepNumbers:
-        """Step the supervisor at board time ``t_us`` (µs) with signals ``sig`` (mV)."""
+        :raises ConfigError: ``cfg`` has other sensors (names or order) than the running
+            config: the channel mapping and the board's START depend on them.
+        """
+        old = self.cfg
+        if cfg.sensor_names != old.sensor_names:
+            raise ConfigError(f"the sensors changed (from {', '.join(old.sensor_names)} to "
+                              f"{', '.join(cfg.sensor_names)}); that needs a restart",
+                              key="sensors")
+        sections = dict(old.sections)
+        if "supervisor" in cfg.sections:
+            sections["supervisor"] = cfg.sections["supervisor"]
+        self.sup.reconfigure(dataclasses.replace(
+            old, filter=cfg.filter, object=cfg.object, sensors=cfg.sensors, text=cfg.text,
+            sections=sections))
+
+    def step(self, seq: int, s: Samples, t_us: int, t_host_ns: int, flags: EstimateFlag,
+             health: Health, health_check: Callable[[], Health] | None = None) -> Estimate:
+        """Convert frame ``s`` (number ``seq``, received at ``t_host_ns``) to mV and step the
+        supervisor with it at board time ``t_us`` (µs); the estimate is numbered
+        ``counters.estimates``. Needs :attr:`converter`.
+
+        :param flags: the pipeline's flags for this frame (``SEQ_GAP``); a saturated or
+            overloaded channel adds ``SATURATED`` (``counters.saturated``).
+        :param health: the health to stamp; ``health_check`` (if given) is asked instead when
+            that says STALE (samples flow again) or the estimate re-initialises, so the live
+            loop's monitor answers at once rather than at its next tick.
+        """
         sup, c = self.sup, self.counters
+        assert self.converter is not None
+        sig, saturated = self.converter.signals(s)
+        self.signal = sig
+        if saturated:
+            flags |= EstimateFlag.SATURATED
+            c.saturated += 1
         t = t_us * 1e-6
         if self._restart is not None:
             sup.restart(t, self._restart)
@@ -84,8 +119,20 @@ class Estimator:
         c.reacquisitions = sup.reacquisitions
         c.diverged = sup.diverged
         c.nis_avg, c.dof_avg = sup.nis_avg, sup.dof_avg
+        nis, n_used, flags = self._track_outcome(flags)
+        if health_check is not None and (health is Health.STALE or flags & EstimateFlag.REINIT):
+            health = health_check()
         x, P = sup.published()
-        trk = sup.track
+        est = Estimate(seq=seq, t_board_us=t_us, t_host_ns=t_host_ns, x=x, P=P, nis=nis,
+                       n_used=n_used, health=health, flags=flags, index=c.estimates,
+                       track=state, track_age_s=sup.time_in_state())
+        c.estimates += 1
+        return est
+
+    def _track_outcome(self, flags: EstimateFlag) -> tuple[float, int, EstimateFlag]:
+        """NIS, sensors used and flags of the published track's update (counted)."""
+        c = self.counters
+        trk = self.sup.track
         if trk is None:
             nis, n_used = math.nan, 0
         else:
@@ -102,17 +149,38 @@ class Estimator:
         if n_used == 0:
             flags |= EstimateFlag.NO_UPDATE
             c.no_update += 1
-        return StepNumbers(x=x, P=P, nis=nis, n_used=n_used, flags=flags, track=state,
-                           track_age_s=sup.time_in_state())
+        return nis, n_used, flags
 
-    def detail_lists(self) -> tuple[list[float], list[float], list[int]]:
-        """The stepped filter's per-sensor h, innovation and status (NaN and MISSING when no
-        filter ran at this sample)."""
+    def detail(self, s: Samples, loop_us: float = math.nan) -> StepDetail:
+        """The per-sensor detail of frame ``s``, the last one :meth:`step` took, in sensor order:
+        its raw counts and gain indices, its calibrated signals (mV), and the filter's h(x̂)
+        and innovation (mV) and status from the track that ran at it (NaN and ``MISSING`` when
+        none did).
+
+        :param loop_us: the longest loop time since the previous detail, µs (NaN: unknown).
+        """
+        assert self.converter is not None
+        counts, gains = self.converter.raw(s)
         trk = self.sup.track
         if trk is None:
-            nan = [math.nan] * self.m
-            return nan, list(nan), [MISSING] * self.m
-        return trk.ekf.detail_lists()
+            h_pred, nu, status = [math.nan] * self.m, [math.nan] * self.m, [MISSING] * self.m
+        else:
+            h_pred, nu, status = trk.ekf.detail_lists()
+        return StepDetail(counts=counts, gain_idx=gains, signal=self.signal, h_pred=h_pred,
+                          innovation=nu, status=status, loop_us=loop_us)
+
+    def detail_due(self, s: Samples, est: Estimate,
+                   loop_us: Callable[[], float]) -> Callable[[], StepDetail] | None:
+        """A builder of :meth:`detail` for frame ``s`` (just stepped, giving ``est``) when the
+        fanout's detail sinks are due one (:class:`~psn_daemon.sinks.base.DetailSchedule`: their
+        rate, a notable step, a gain switch), else None. ``loop_us`` is asked when it is built."""
+        fo = self.fanout
+        if not fo.detail_sinks:
+            return None
+        assert self.converter is not None
+        if not fo.schedule.due(est.t_board_us, int(est.flags), self.converter.raw(s)[1]):
+            return None
+        return lambda: self.detail(s, loop_us())
 
     def estimates_since_lock(self) -> int:
         """Samples since the current lock (0 unless TRACKING)."""

@@ -1,5 +1,10 @@
 """The pipeline's sinks, called safely: a sink that raises is counted and logged once per hook,
 and the others still get every estimate. No I/O of its own, no maths.
+
+Sinks receive ``on_raw`` for every delimited wire segment (good or not, and the dropped head of
+an overlong run without a delimiter, so a recording keeps everything that arrived),
+``on_estimate`` per SAMPLES frame (with a :class:`StepDetail` when one is due for the sinks that
+ask), ``on_truth`` per SIM_TRUTH and ``on_event`` for state changes.
 """
 
 from __future__ import annotations
@@ -9,6 +14,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from firmware_protocol.messages import SimTruth
 from psn_daemon.daemon.counters import PipelineCounters
 from psn_daemon.messages import Estimate
 from psn_daemon.sinks.base import DetailSchedule, Sink, StepDetail
@@ -47,7 +53,12 @@ class SinkFanout:
             except Exception as exc:
                 self.failed(s, "on_raw", exc)
 
-    def truth(self, t_us: int, x: np.ndarray) -> None:
+    def truth(self, t_us: int, msg: SimTruth) -> None:
+        """A simulated board's true state at board time ``t_us`` (unwrapped µs), as the
+        estimate's ``x`` is laid out, to the sinks that want it."""
+        if not self.truth_sinks:
+            return
+        x = np.array((msg.q1, msg.q1_dot, msg.q2, msg.q2_dot, msg.lam))
         for s in self.truth_sinks:
             try:
                 s.on_truth(t_us, x)
