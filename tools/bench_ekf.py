@@ -15,6 +15,12 @@ convergence from x0, are dropped as warm-up, as for every row): there the plain 
 below ``iterate_above_mm`` and the IEKF costs what the plain filter does. The mean number of
 linearisations per step and the share of iterated steps are printed below the table.
 
+The object-model rows (``psn_daemon.model.objects``) are the fast filter with another model
+in the same rounds: ``plane`` on signals of a plane (eq. (1) of a flat surface whose nearest
+point follows the same motion) and ``cylinder_radius`` (the radius as a 6th state, started at
+the config's radius) on the cylinder's signals; below the table their median over the fixed
+cylinder's fast step, measured in the same run.
+
 The supervisor (``psn_daemon.estimation.supervisor``) is measured beside the fast filter's own
 step, on config/psn4.yaml's 4 sensors watching the paper's Sec. 4.3 scenario (sampled offline
 by the simulated world): per frame, in one process and in alternating order, one
@@ -54,10 +60,11 @@ from filterpy.kalman import ExtendedKalmanFilter
 from psn_daemon.config.loader import load_config
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.estimation.ekf import Ekf
-from psn_daemon.estimation.fast_ekf import FastEkf, StepOut
+from psn_daemon.estimation.fast_ekf import SCALAR_MAX_M, FastEkf, StepOut
 from psn_daemon.estimation.tuning import process_noise, transition
 from psn_daemon.model.layouts import fan_config, synthetic_signals
 from psn_daemon.model.measurement import SensorArray, measure
+from psn_daemon.model.objects import CylinderRadius, Plane
 from psn_daemon.progress import progress, set_quiet
 from psn_daemon.report_markdown import BENCHMARKS_PAGE, table, write_benchmark
 
@@ -97,6 +104,11 @@ def _filterpy(cfg: PsnConfig) -> Stepper:
 IEKF_UPDATE = {"iterations": 5, "tol_mm": 1e-3, "iterate_above_mm": 0.5}
 
 
+#: the object-model rows: name -> the model (psn_daemon.model.objects), each on its own data
+def _models(cfg: PsnConfig) -> dict[str, Any]:
+    return {"plane": Plane(), "cylinder_radius": CylinderRadius(radius0=cfg.object.radius)}
+
+
 def _steppers(cfg: PsnConfig, cfg_it: PsnConfig, iters: list[int]) -> dict[str, Stepper]:
     plain = Ekf(cfg)
     fast = FastEkf(cfg)
@@ -111,7 +123,7 @@ def _steppers(cfg: PsnConfig, cfg_it: PsnConfig, iters: list[int]) -> dict[str, 
         iters.append(out_it.iterations)
         return out_it
 
-    return {
+    steppers: dict[str, Stepper] = {
         "filterpy": _filterpy(cfg),
         "plain": plain.step,
         f"fast[{fast.mode}].step_into": lambda t, y: fast.step_into(t, y, out),
@@ -119,6 +131,12 @@ def _steppers(cfg: PsnConfig, cfg_it: PsnConfig, iters: list[int]) -> dict[str, 
         "plain IEKF(5)": plain_it.step,
         f"fast[{fast.mode}] IEKF(5).step_into": fast_iterated,
     }
+    for kind, model in _models(cfg).items():
+        f = FastEkf(cfg, model=model)
+        o = StepOut(len(cfg.sensors), n_state=model.n_state)
+        steppers[f"fast[{f.mode}] {kind}.step_into"] = \
+            lambda t, y, f=f, o=o: f.step_into(t, y, o)
+    return steppers
 
 
 def bench(m: int, steps: int, rounds: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -126,7 +144,11 @@ def bench(m: int, steps: int, rounds: int) -> tuple[dict[str, np.ndarray], np.nd
     step over the same warm steps."""
     cfg = fan_config(m)
     cfg_it = fan_config(m, filter_overrides={"update": IEKF_UPDATE})
-    t, y, _ = synthetic_signals(cfg, steps * rounds, seed=m)
+    t, y, x_true = synthetic_signals(cfg, steps * rounds, seed=m)
+    # the plane's rows see a plane: the motion's (q1, q2) as its nearest point, eq. (4) + noise
+    arr = SensorArray.from_config(cfg)
+    y_plane = np.array([Plane().measure(xk, arr).h for xk in x_true])
+    y_plane += np.random.default_rng(m).standard_normal(y_plane.shape)
     iters: list[int] = []
     steppers = _steppers(cfg, cfg_it, iters)
     times: dict[str, list[float]] = {k: [] for k in steppers}
@@ -137,8 +159,9 @@ def bench(m: int, steps: int, rounds: int) -> tuple[dict[str, np.ndarray], np.nd
             sl = range(r * steps, (r + 1) * steps)
             for name, step in steppers.items():
                 acc = times[name]
+                yy = y_plane if " plane." in name else y
                 for k in sl:
-                    tk, yk = float(t[k]), y[k]
+                    tk, yk = float(t[k]), yy[k]
                     t0 = clock()
                     step(tk, yk)
                     acc.append(clock() - t0)
@@ -377,6 +400,13 @@ def main(argv: list[str] | None = None) -> int:
                 f"{np.mean(its > 1) * 100:.2f} % of the steps iterated")
         print(f"{m:>3} {iekf}")
         notes.append(f"m = {m}: {iekf}.")
+        mode = "scalar" if m <= SCALAR_MAX_M else "vector"
+        base = float(np.median(res[f"fast[{mode}].step_into"]))
+        ratios = ", ".join(f"{kind} {float(np.median(res[f'fast[{mode}] {kind}.step_into'])) / base:.2f}x"
+                           for kind in ("plane", "cylinder_radius"))
+        mline = f"object models, median step_into over the fixed cylinder's (same run): {ratios}"
+        print(f"{m:>3} {mline}")
+        notes.append(f"m = {m}: {mline}.")
     srows, snote, _ = supervisor_report(a.steps, a.rounds, a.profile)
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
     if a.markdown is not None:

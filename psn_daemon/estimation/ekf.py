@@ -38,7 +38,8 @@ from numpy.typing import NDArray
 from psn_daemon.config.types import PsnConfig
 from psn_daemon.estimation.iekf import MeasureFn, iterated_update, wants_iteration
 from psn_daemon.estimation.tuning import process_noise, transition
-from psn_daemon.model.measurement import SensorArray, measure
+from psn_daemon.model.measurement import Measurement, SensorArray, measure
+from psn_daemon.model.objects import Cylinder, CylinderRadius, ObjectModel, object_model
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -89,7 +90,8 @@ USED, MISSING, OUT_OF_MODEL, GATED, REJECTED = 0, 1, 2, 3, 4
 class StepOut:
     """Mutable per-step output reused by ``step_into`` of both EKFs (no StepResult per step).
 
-    ``x`` (5,) and ``P`` (5, 5) are filled in place; ``status`` (m,) holds a code per sensor:
+    ``x`` (n,) and ``P`` (n, n) are filled in place (``n_state``: 5, or 6 for a filter of the
+    estimated-radius model); ``status`` (m,) holds a code per sensor:
     ``USED``, ``MISSING``, ``OUT_OF_MODEL``, ``GATED`` or ``REJECTED``. Scalars as in
     :class:`~.ekf.StepResult`; the ``n_*`` are this step's counts; ``iterations`` the update's
     linearisations (as :attr:`StepResult.iterations`).
@@ -104,11 +106,11 @@ class StepOut:
                  "n_out_of_model", "n_used", "nis", "reinit", "rejected", "status", "t", "tau",
                  "x")
 
-    def __init__(self, m: int, detail: bool = False) -> None:
+    def __init__(self, m: int, detail: bool = False, n_state: int = 5) -> None:
         self.h_pred: FloatArray | None = np.full(m, math.nan) if detail else None
         self.innovation: FloatArray | None = np.full(m, math.nan) if detail else None
-        self.x = np.zeros(5)
-        self.P = np.zeros((5, 5))
+        self.x = np.zeros(n_state)
+        self.P = np.zeros((n_state, n_state))
         self.status = np.zeros(m, dtype=np.int8)
         self.t = math.nan
         self.tau = 0.0
@@ -155,9 +157,15 @@ class Ekf:
     ``tau = t - t_prev`` first, so a dropped frame is a longer prediction.
     """
 
-    def __init__(self, cfg: PsnConfig) -> None:
+    def __init__(self, cfg: PsnConfig, model: ObjectModel | None = None) -> None:
         self.cfg = cfg
+        #: the object model (default: the one the config names; the fixed cylinder unless
+        #: it names another), and the state's length (5, or 6 with the radius)
+        self.model: ObjectModel = object_model(cfg) if model is None else model
+        self.n_state = self.model.n_state
         self.sensors = SensorArray.from_config(cfg)
+        self._fixed_cyl = isinstance(self.model, Cylinder) and \
+            self.model.radius == self.sensors.radius
         self.m = self.sensors.m
         self.R_diag = cfg.r_diag()
         self.gate = cfg.filter.gate_mahalanobis2
@@ -170,7 +178,7 @@ class Ekf:
         self.n_rejected = 0
         self.n_resets = 0
         # Without filter.x0 the state stays NaN until reset(x0=...); stepping it is an error.
-        self.reset(x0=np.full(5, math.nan) if cfg.filter.x0 is None else None)
+        self.reset(x0=np.full(self.n_state, math.nan) if cfg.filter.x0 is None else None)
 
     # -- state --------------------------------------------------------------------------------
 
@@ -182,6 +190,9 @@ class Ekf:
         f = self.cfg.filter
         self.x = np.array(f.start_state() if x0 is None else x0, dtype=float)
         self.P = np.diag(f.p0).astype(float) if P0 is None else np.array(P0, dtype=float)
+        if self.n_state == 6:
+            x6, self.P = _extend(tuple(self.x.tolist()), self.P, self.model)
+            self.x = np.array(x6)
         self.t: float | None = None
 
     # -- eqs. (3) and (5) -------------------------------------------------------------------
@@ -189,8 +200,16 @@ class Ekf:
     def predict(self, tau: float) -> None:
         """Eq. (5), prediction: ``x = Phi x``, ``P = Phi P Phi^T + Q(tau)``."""
         Phi = transition(tau)
+        Q = process_noise(self.cfg.filter.process_noise, tau)
+        if self.n_state == 6:
+            # the radius: a random walk of radius_psd (mm²/s)
+            Phi = np.pad(Phi, ((0, 1), (0, 1)))
+            Phi[5, 5] = 1.0
+            Q = np.pad(Q, ((0, 1), (0, 1)))
+            assert isinstance(self.model, CylinderRadius)
+            Q[5, 5] = self.model.radius_psd * tau
         self.x = Phi @ self.x
-        P = Phi @ self.P @ Phi.T + process_noise(self.cfg.filter.process_noise, tau)
+        P = Phi @ self.P @ Phi.T + Q
         self.P = 0.5 * (P + P.T)
 
     def update(self, y: FloatArray, *, t: float = math.nan, tau: float = 0.0,
@@ -208,7 +227,7 @@ class Ekf:
             raise ValueError(f"expected {self.m} signals, got shape {y.shape}")
         x_prior = self.x.copy() if x_prior is None else x_prior
         P_prior = self.P.copy() if P_prior is None else P_prior
-        meas = measure(self.x, self.sensors)
+        meas = self._measure(self.x)
         missing = ~np.isfinite(y)      # NaN is "no sample"; ±inf is garbage, treated alike
         out_of_model = ~missing & ~meas.valid
         cand = ~missing & meas.valid
@@ -242,7 +261,7 @@ class Ekf:
                     K = np.linalg.solve(S, PHt.T).T
                     dx = K @ nu
                     x_new = self.x + dx
-                    IKH = np.eye(5) - K @ H
+                    IKH = np.eye(self.n_state) - K @ H
                     P = IKH @ self.P @ IKH.T + K @ R @ K.T
                     P = 0.5 * (P + P.T)
                     nis = float(nu @ np.linalg.solve(S, nu))
@@ -253,8 +272,13 @@ class Ekf:
                             self.x, self.P, y[idx], self.R_diag[idx], meas.h[idx], H,
                             self._measure_fn(idx), self.iterations, self.tol_mm)
                 except np.linalg.LinAlgError:
-                    x_new, P = self.x, np.full((5, 5), np.nan)
+                    x_new, P = self.x, np.full((self.n_state, self.n_state), np.nan)
             if is_sane(x_new, P) and math.isfinite(nis):
+                if self.n_state == 6:
+                    # the radius kept in the model's range (a projection after the update)
+                    x_new = x_new.copy()
+                    assert isinstance(self.model, CylinderRadius)
+                    x_new[5] = self.model.clamp_radius(float(x_new[5]))
                 self.x, self.P = x_new, P
             else:
                 rejected = True
@@ -274,11 +298,18 @@ class Ekf:
         """h (mV) and H of eq. (4) over the sensors ``idx`` at a state; None if any is out of
         model there (for the iterated update)."""
         def meas(x: FloatArray) -> tuple[FloatArray, FloatArray] | None:
-            mm = measure(x, self.sensors)
+            mm = self._measure(x)
             if not mm.valid[idx].all():
                 return None
             return mm.h[idx], mm.H[idx]
         return meas
+
+    def _measure(self, x: FloatArray) -> Measurement:
+        """h and H at ``x``: the paper's cylinder through :func:`~psn_daemon.model.measurement.measure`
+        (the config's radius), any other model through its own ``measure``."""
+        if self._fixed_cyl:
+            return measure(x, self.sensors)
+        return self.model.measure(x, self.sensors)
 
     def step(self, t: float, y: FloatArray) -> StepResult:
         """One sample: predict from the previous sample's time to ``t`` (s), then update.
@@ -329,6 +360,28 @@ class Ekf:
         if out.innovation is not None:
             out.innovation[:] = r.innovation
         return out
+
+
+def _extend(x: tuple[float, ...], P: FloatArray | tuple[float, ...], model: ObjectModel
+            ) -> tuple[tuple[float, ...], FloatArray]:
+    """A start for the estimated-radius model from a 5-state one: ``x`` gains the model's
+    start radius, ``P`` (a 5×5 matrix, or a diagonal of 5) its prior variance with no
+    correlation; 6-state starts pass through (a diagonal of 6 becomes its matrix)."""
+    assert isinstance(model, CylinderRadius)
+    Pa = np.asarray(P, dtype=float)
+    if Pa.ndim == 1:
+        Pa = np.diag(Pa)
+    if len(x) == 5:
+        x = (*x, model.radius0)
+    if Pa.shape == (5, 5):
+        P6 = np.zeros((6, 6))
+        P6[:5, :5] = Pa
+        P6[5, 5] = model.radius_sigma ** 2
+        Pa = P6
+    if len(x) != 6 or Pa.shape != (6, 6):
+        raise ValueError(f"a 6-state start needs x of 5 or 6 and P of 5x5 or 6x6, got {len(x)} "
+                         f"and {Pa.shape}")
+    return x, Pa
 
 
 def _step_tau(t_prev: float | None, t: float, max_gap_s: float) -> float:

@@ -46,7 +46,8 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
-#: ``meas(x) -> (h, H)`` over the used sensors at state ``x`` (shape (5,)): h (k,) mV, H (k, 5);
+#: ``meas(x) -> (h, H)`` over the used sensors at state ``x`` (shape (n,), n = 5, or 6 with the
+#: radius state): h (k,) mV, H (k, n);
 #: None when any of them is outside the model's domain there.
 MeasureFn = Callable[[FloatArray], "tuple[FloatArray, FloatArray] | None"]
 
@@ -72,6 +73,7 @@ def iterated_update(x_p: FloatArray, P_p: FloatArray, y: FloatArray, r: FloatArr
         plain EKF. Any of them may be non-finite (the caller's guard rejects such an update).
     :raises numpy.linalg.LinAlgError: when S or P_p is singular.
     """
+    n_x = len(x_p)
     Pinv = np.linalg.inv(P_p)
     rinv = 1.0 / r
     nu0 = y - h0
@@ -89,8 +91,8 @@ def iterated_update(x_p: FloatArray, P_p: FloatArray, y: FloatArray, r: FloatArr
         S.flat[:: S.shape[0] + 1] += r
         if n == 0:
             sol = np.linalg.solve(S, np.column_stack((PHt.T, nu0)))
-            nis = float(nu0 @ sol[:, 5])
-            K = sol[:, :5].T
+            nis = float(nu0 @ sol[:, n_x])
+            K = sol[:, :n_x].T
         else:
             K = np.linalg.solve(S, PHt.T).T
         H_lin = H
@@ -123,7 +125,7 @@ def iterated_update(x_p: FloatArray, P_p: FloatArray, y: FloatArray, r: FloatArr
         if n >= iterations:
             break
     # Joseph form of eq. (5) with the gain of the last linearisation (at H_lin).
-    IKH = np.eye(5) - K @ H_lin
+    IKH = np.eye(n_x) - K @ H_lin
     P = IKH @ P_p @ IKH.T + (K * r) @ K.T
     P = 0.5 * (P + P.T)
     return x, P, nis, n
