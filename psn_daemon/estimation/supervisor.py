@@ -397,6 +397,9 @@ class Supervisor:
         for i in range(self.m):
             v = y[i]
             if v != v:  # missing
+                # an average from before an outage (an overloaded front end) is stale: the
+                # channel starts again from its baseline, so its return is a fresh onset
+                avg[i] = base[i]
                 continue
             if v == last[i]:
                 same[i] += 1
