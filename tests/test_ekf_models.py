@@ -46,8 +46,11 @@ def _signals(model: ObjectModel, arr: SensorArray, x: np.ndarray,
     return y + rng.standard_normal(y.shape)
 
 
-def _run(model: ObjectModel, m: int, n: int, seed: int, gate: float | None):
+def _run(model: ObjectModel, m: int, n: int, seed: int, gate: float | None,
+         iterations: int = 1):
     over: dict[str, object] = {"x0": [0.0, 0.0, 80.0, 0.0, 1.0]}
+    if iterations > 1:
+        over["update"] = {"iterations": iterations, "tol_mm": 1e-3, "iterate_above_mm": 0.5}
     if gate is not None:
         over["gate_mahalanobis2"] = gate
     cfg = fan_config(m, seed=seed, filter_overrides=over)
@@ -65,19 +68,22 @@ def _run(model: ObjectModel, m: int, n: int, seed: int, gate: float | None):
 MODELS = {"plane": Plane(), "radius": CylinderRadius()}
 
 
-@pytest.mark.parametrize(("name", "m", "mode", "gate"), [
-    ("plane", 4, "scalar", None), ("plane", 5, "scalar", 9.0), ("plane", 5, "vector", 9.0),
-    ("radius", 4, "scalar", None), ("radius", 5, "scalar", 9.0), ("radius", 5, "vector", 9.0),
+@pytest.mark.parametrize(("name", "m", "mode", "gate", "iterations"), [
+    ("plane", 4, "scalar", None, 1), ("plane", 5, "scalar", 9.0, 1),
+    ("plane", 5, "vector", 9.0, 1), ("plane", 4, "scalar", None, 5),
+    ("radius", 4, "scalar", None, 1), ("radius", 5, "scalar", 9.0, 1),
+    ("radius", 5, "vector", 9.0, 1), ("radius", 4, "scalar", None, 5),
+    ("radius", 4, "vector", None, 5),
 ])
 def test_fast_matches_reference_step_by_step(name: str, m: int, mode: str,
-                                             gate: float | None) -> None:
+                                             gate: float | None, iterations: int) -> None:
     model = MODELS[name]
-    cfg, t, y, _ = _run(model, m, 600, seed=m, gate=gate)
+    cfg, t, y, _ = _run(model, m, 600, seed=m, gate=gate, iterations=iterations)
     ref = Ekf(cfg, model=model)
     fast = FastEkf(cfg, mode=mode, model=model)  # type: ignore[arg-type]
     n = model.n_state
     assert fast.mode == mode and ref.x.shape == (n,) and fast.x.shape == (n,)
-    used = gated = 0
+    used = gated = iterated = 0
     for k in range(len(t)):
         if k:
             fast.reset(x0=ref.x, P0=ref.P)
@@ -92,9 +98,12 @@ def test_fast_matches_reference_step_by_step(name: str, m: int, mode: str,
         assert (np.isnan(a.nis) and np.isnan(b.nis)) or \
             abs(b.nis - a.nis) <= TOL * (abs(a.nis) + a.n_used), k
         np.testing.assert_allclose(b.h_pred, a.h_pred, rtol=1e-12, atol=1e-12)
+        assert a.iterations == b.iterations, k
         used += a.n_used
         gated += int(a.gated.sum())
+        iterated += a.iterations > 1
     assert used > 2 * len(t) and (gate is None or gated > 0)
+    assert (iterations > 1) == (iterated > 0)
     assert fast.n_out_of_model == ref.n_out_of_model and fast.n_gated == ref.n_gated
 
 

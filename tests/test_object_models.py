@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -247,3 +248,60 @@ def test_object_model_from_config() -> None:
     """The config's object section names the model; the default is the fixed cylinder."""
     assert object_model(fan_config(4)) == Cylinder(32.75)
     assert set(MODEL_KINDS) == {"cylinder", "cylinder_radius", "plane"}
+
+
+# -- the config's object section ------------------------------------------------------------
+
+def _with_object(obj: dict) -> str:
+    import yaml
+
+    doc = yaml.safe_load(fan_config(4).text)
+    doc["object"] = obj
+    return yaml.safe_dump(doc, sort_keys=False)
+
+
+def test_config_object_models() -> None:
+    """Each model from its YAML keys, with the documented defaults; the old form unchanged."""
+    from psn_daemon.config.loader import loads_config
+
+    old = loads_config(_with_object({"radius": 32.75, "shape": "cylinder"})).object
+    assert (old.model, old.radius, old.n_state) == ("cylinder", 32.75, 5)
+    cr = loads_config(_with_object({"model": "cylinder_radius"})).object
+    assert (cr.radius_range, cr.radius, cr.radius_sigma, cr.radius_psd, cr.n_state) == \
+        ((10.0, 80.0), 45.0, 17.5, 1.0, 6)
+    m = object_model(loads_config(_with_object(
+        {"model": "cylinder_radius", "radius_range": [15, 60], "radius": 20.0,
+         "radius_sigma": 5.0, "radius_psd": 0.5})))
+    assert m == CylinderRadius(radius_range=(15.0, 60.0), radius0=20.0, radius_sigma=5.0,
+                               radius_psd=0.5)
+    pl = loads_config(_with_object({"model": "plane", "theta_max_deg": 55}))
+    assert object_model(pl) == Plane(theta_max_deg=55.0) and pl.object.n_state == 5
+
+
+@pytest.mark.parametrize(("obj", "key", "words"), [
+    ({"model": "sphere", "radius": 30}, "object.model", "expected one of cylinder"),
+    ({"model": "cylinder"}, "object.radius", "missing required key"),
+    ({"radius": 30, "radius_range": [10, 80]}, "object.radius_range",
+     "only with model: cylinder_radius"),
+    ({"model": "plane", "radius_psd": 1.0}, "object.radius_psd",
+     "only with model: cylinder_radius"),
+    ({"model": "cylinder_radius", "theta_max_deg": 60}, "object.theta_max_deg",
+     "only with model: plane"),
+    ({"model": "cylinder_radius", "radius_range": [80, 10]}, "object.radius_range",
+     "smallest radius first"),
+    ({"model": "cylinder_radius", "radius_range": [10]}, "object.radius_range",
+     "expected [smallest, largest]"),
+    ({"model": "cylinder_radius", "radius_range": [0.01, 0.08]}, "object.radius_range[0]",
+     "it looks like metres"),
+    ({"model": "cylinder_radius", "radius": 90}, "object.radius", "within radius_range"),
+    ({"model": "cylinder_radius", "radius_sigma": 0}, "object.radius_sigma", "> 0.0"),
+    ({"model": "plane", "theta_max_deg": 90}, "object.theta_max_deg", "<= 85.0"),
+    ({"model": "plane", "shape": "cylinder"}, "object.shape", "contradicts model 'plane'"),
+])
+def test_config_object_errors(obj: dict, key: str, words: str) -> None:
+    from psn_daemon.config.loader import loads_config
+    from psn_daemon.errors import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        loads_config(_with_object(obj))
+    assert key in str(e.value) and words in str(e.value), str(e.value)

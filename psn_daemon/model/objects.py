@@ -14,12 +14,13 @@ kind                      n_state   state
                                     (:mod:`psn_daemon.model.plane`)
 ========================  ========  ==========================================================
 
-Why a radius *state* rather than a bank of fixed radii: a bank covering 10–80 mm at the
-±2 mm asked for needs ~18 filters, while the recognition bank must cost at most 4× one fast
-step at 4 sensors; one 6-state filter costs about 1.3 steps and converges on the radius (the
-partial ``∂h/∂r`` of eq. (2) is well conditioned wherever two sensors see the cylinder off
-its axis). Its radius is a random walk (``object.radius_psd``) kept in ``object.radius_range``
-by the filters.
+Why a radius *state* rather than a bank of fixed radii: a bank covering 10–80 mm to ±2 mm
+needs some 18 filters, while the recognition bank must cost at most 4× one fast step at 4
+sensors; one 6-state filter costs little more than one 5-state step (``tools/bench_ekf.py``'s
+``cylinder_radius`` row beside the fixed cylinder's) and finds the radius through ``∂h/∂r`` of
+eq. (2), which sensors seeing the cylinder off their line of sight make informative. Its
+radius is a random walk (``object.radius_psd``) kept in ``object.radius_range`` by the
+filters.
 
 What every model provides (the :class:`ObjectModel` protocol), for the filters, the
 recognition bank, the simulator and the analysis tools alike:
