@@ -59,6 +59,8 @@ _NAN = math.nan
 _NIS_ALPHA = 1.0 / 200.0
 _TRACKING = TrackState.TRACKING
 _ACQUIRING = TrackState.ACQUIRING
+_LOST = TrackState.LOST
+_NO_OBJECT = TrackState.NO_OBJECT
 
 
 @dataclass(frozen=True)
@@ -227,6 +229,8 @@ class Supervisor:
         self._lost_sig2 = scfg.lost_sigma_mm * scfg.lost_sigma_mm
         self._alpha = 2.0 / (scfg.presence_window + 1.0)
         self._stuck_after = scfg.stuck_after
+        #: samples after a one-sample step within which a threshold crossing is that step's
+        self._onset_window = scfg.presence_window + 1
         self._beta = 1.0 / max(scfg.baseline_tau_s * cfg.filter.rate_hz, 1.0)
         #: chi-square bound of the windowed NIS by its degrees of freedom (all that can occur)
         self._nis_bound = [scfg.nis_scale * chi2_upper(k, scfg.nis_p)
@@ -380,32 +384,31 @@ class Supervisor:
         """Update the averaged signals, stuck flags and (in NO_OBJECT) baselines; count the
         sensors that see something."""
         st = self.state
-        if st == TrackState.TRACKING or st == TrackState.LOST or (
-                st == TrackState.ACQUIRING and self._abandons < 2):
+        if st is _TRACKING or st is _LOST or (st is _ACQUIRING and self._abandons < 2):
             return self._presence_only(y)
-        a = self._alpha
+        a, after, quiet = self._alpha, self._stuck_after, self._quiet
         avg, base, thr = self._avg, self.baseline, self._thr
         last, same, stuck = self._last, self._same, self.stuck
         # Baselines are learned with no object, and also while searching once two searches in
         # a row found nothing in these signals: an offset that does not fit any object
         # (ambient light) must not keep the searches going forever.
-        learn = True
         n = 0
         jumped = 0
         changed = False
-        onset, k, window = self._onset, self._samples, self.scfg.presence_window + 1
-        for i in range(self.m):
-            v = y[i]
+        onset, k, window = self._onset, self._samples, self._onset_window
+        i = -1
+        for v in y:
+            i += 1
             if v != v:  # missing
                 # an average from before an outage (an overloaded front end) is stale: the
                 # channel starts again from its baseline, so its return is a fresh onset
                 avg[i] = base[i]
                 continue
             if v == last[i]:
-                same[i] += 1
+                same[i] = c = same[i] + 1
                 # stuck: frozen while another sensor still changes (all frozen together is a
                 # noise-free source or a frozen board, which the link's checks handle)
-                if same[i] >= self.scfg.stuck_after and self._quiet < same[i] - 1:
+                if c >= after and quiet < c - 1:
                     stuck[i] = True
             else:
                 same[i] = 0
@@ -413,19 +416,20 @@ class Supervisor:
                 last[i] = v
                 changed = True
             prev = avg[i]
-            avg[i] = prev + a * (v - prev)
+            avg[i] = e = prev + a * (v - prev)
             if stuck[i]:
                 continue
-            if v - prev > thr[i] and v - base[i] < 4.0 * thr[i]:
+            b, h = base[i], thr[i]
+            if v - prev > h and v - b < 4.0 * h:
                 # a step in one sample, by no more than ambient light's residual can make
                 # (beyond that the front end overloads and flags the channel); an object's
                 # signal rises over many samples as it enters the line of sight
                 onset[i] = k
-            if avg[i] - base[i] > thr[i]:
+            if e - b > h:
                 n += 1
                 # crossed just now, a few samples after such a step (the average lags it)
-                jumped += prev - base[i] <= thr[i] and k - onset[i] <= window
-        if (st == TrackState.NO_OBJECT and n and jumped == n >= self.scfg.common_mode
+                jumped += prev - b <= h and k - onset[i] <= window
+        if (st is _NO_OBJECT and n and jumped == n >= self.scfg.common_mode
                 and self._samples > self.scfg.confirm):
             # Every seeing sensor stepped up in this very sample from below its threshold: a
             # step of ambient light (or a supply), not an object, whose signals rise over many
@@ -435,15 +439,18 @@ class Supervisor:
                     base[i] = avg[i] = y[i]
             self.common_mode_steps += 1
             n = 0
-        if learn and (n < self.scfg.min_sensors or self._abandons >= 2):
+        if n < self.scfg.min_sensors or self._abandons >= 2:
             # Too few sensors for an object (one channel's ambient step, a drift), or searches
             # that found nothing in these signals twice in a row: the baselines follow.
-            b = self._beta
+            beta = self._beta
+            n = 0
             for i in range(self.m):
                 if not stuck[i]:
-                    base[i] += b * (avg[i] - base[i])
-            n = sum(1 for i in range(self.m) if not stuck[i] and avg[i] - base[i] > thr[i])
-        self._quiet = 0 if changed else self._quiet + 1
+                    b = base[i]
+                    base[i] = b = b + beta * (avg[i] - b)
+                    if avg[i] - b > thr[i]:
+                        n += 1
+        self._quiet = 0 if changed else quiet + 1
         self._samples += 1
         self.n_present = n
         return n
