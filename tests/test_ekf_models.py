@@ -176,3 +176,27 @@ def test_plane_filter_finds_the_surface() -> None:
     s_rho, s_phi = math.sqrt(nrm @ P @ nrm), math.sqrt(tan @ P @ tan) / rho
     assert abs(est["rho"] - rho) < min(0.5, 3 * s_rho), (est, s_rho)
     assert abs(est["phi"] - phi) < min(math.radians(1.0), 3 * s_phi), (est, s_phi)
+
+
+@pytest.mark.parametrize("name", ["plane", "radius"])
+@pytest.mark.parametrize("mode", ["scalar", "vector"])
+def test_garbage_gaps_and_leaving_never_poison_the_state(name: str, mode: str) -> None:
+    """Garbage signals (1e300, ±inf, NaN, negative), gaps beyond max_gap_s and an object that
+    leaves the field: x and P stay finite with a positive diagonal, the counters add up."""
+    model = MODELS[name]
+    cfg, t, y, _ = _run(model, 4, 900, seed=11, gate=None)
+    rng = np.random.default_rng(11)
+    y = y.copy()
+    for v in (1e300, math.inf, -math.inf, math.nan, -50.0):
+        y[rng.random(y.shape) < 0.02] = v
+    y[300:400] = rng.standard_normal((100, 4))           # the object gone: noise only
+    t = t.copy()
+    t[500:] += 1.0                                       # a gap: re-initialise
+    f = FastEkf(cfg, mode=mode, model=model)  # type: ignore[arg-type]
+    ref = Ekf(cfg, model=model)
+    for k in range(len(t)):
+        for g in (f, ref):
+            g.step(float(t[k]), y[k])
+            assert np.isfinite(g.x).all() and np.isfinite(g.P).all()
+            assert (np.diag(g.P) > 0).all()
+    assert f.n_resets == ref.n_resets == 1 and f.n_steps == len(t)
