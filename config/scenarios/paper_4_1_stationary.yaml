@@ -3,7 +3,7 @@
 spec: psn-scenario/1
 name: paper_4_1_stationary
 description: Stationary white cylinder (paper Sec. 4.1, Fig. 4)
-config: ../psn4.yaml          # the PSN whose layout and betas the world uses
+config: ../psn4.yaml          # the PSN whose layout the world uses (its heads: truth.betas)
 duration_s: 10.0
 seed: 41
 trajectory:
@@ -17,3 +17,10 @@ truth:
   kind: fig2                  # eq. (1) with Fig. 2-like systematic errors
   noise_rms_mv: 1.0
   adc_lsb_mv: 0.25
+  # The simulated heads' own eq. (1) parameters; config/psn4.yaml holds the filter's fit of
+  # them (psn-daemon calibrate on config/scenarios/calibration_sweep.yaml, one sweep a sensor).
+  betas:
+    s1: [452000.0, 2.00, 1.00, 5.0]
+    s2: [438000.0, 1.98, 1.02, 4.6]
+    s3: [461000.0, 2.01, 0.98, 5.3]
+    s4: [445000.0, 1.99, 1.01, 4.9]
