@@ -47,11 +47,12 @@ from numpy.typing import NDArray
 
 from psn_daemon.config.supervisor import SupervisorConfig
 from psn_daemon.config.types import PsnConfig
-from psn_daemon.estimation.acquire import GridSearch
+from psn_daemon.estimation.acquire import GridSearch, Hypothesis
 from psn_daemon.estimation.ekf import OUT_OF_MODEL, StepOut
 from psn_daemon.estimation.fast_ekf import FastEkf
 from psn_daemon.messages import TrackState
 from psn_daemon.model.measurement import SensorArray, measure
+from psn_daemon.model.objects import object_model
 
 FloatArray = NDArray[np.float64]
 _NAN = math.nan
@@ -115,12 +116,16 @@ def _norm_ppf(p: float) -> float:
 class _Track:
     """One hypothesis: an EKF, its reusable step output and its running score."""
 
-    __slots__ = ("ekf", "model_at", "model_c", "nis_dof", "out", "p_views", "score", "steps")
+    __slots__ = ("ekf", "i22", "model_at", "model_c", "nis_dof", "out", "p_views", "score",
+                 "steps")
 
     def __init__(self, cfg: PsnConfig, x0: FloatArray, P0: FloatArray) -> None:
         self.ekf = FastEkf(cfg)
         self.ekf.reset(x0=x0, P0=P0)
-        self.out = StepOut(len(cfg.sensors))
+        n = self.ekf.n_state
+        self.out = StepOut(len(cfg.sensors), n_state=n)
+        #: where P[2,2] sits in the filter's packed P (9 of 15; 11 of 21 with the radius)
+        self.i22 = _i22(n)
         #: views of out.P's first four rows and columns (the kinematic part a fade widens)
         self.p_views = (self.out.P[:4, :], self.out.P[:, :4])
         self.score = 0.0
@@ -156,7 +161,7 @@ class _Track:
     def position_sigma(self) -> float:
         """sqrt(P_q1 + P_q2) of the filter's own covariance, mm."""
         p = self.ekf.p_tuple
-        return math.sqrt(max(p[0] + p[9], 0.0))
+        return math.sqrt(max(p[0] + p[self.i22], 0.0))
 
 
 class Supervisor:
@@ -171,11 +176,6 @@ class Supervisor:
                  use_x0: bool = True) -> None:
         self.m = m = len(cfg.sensors)
         self._use_x0 = use_x0
-        #: what published() adds to P: only (0,0), (0,2), (2,0), (2,2) are ever non-zero; set
-        #: through the flat view (indices 0, 2, 10, 12)
-        self._pub_add = np.zeros((5, 5))
-        self._pub_flat = self._pub_add.reshape(25)
-        self._pub_c1 = 0.0
         self._derive(cfg, scfg)
         self.events: list[Transition] = []
         self.state = TrackState.NO_OBJECT
@@ -215,6 +215,20 @@ class Supervisor:
         """Everything that follows from the config and the thresholds (``scfg`` None: the
         config's ``supervisor:`` section, else the defaults)."""
         self.cfg = cfg
+        #: the state's length (5; 6 for the estimated-radius model) and what published() adds
+        #: to P: only (0,0), (0,2), (2,0), (2,2) are ever non-zero; set through the flat view
+        #: (indices 0, 2, 2n, 2n + 2)
+        self.n_state = n = cfg.object.n_state
+        if getattr(self, "_pub_add", np.zeros(0)).shape != (n, n):
+            self._pub_add = np.zeros((n, n))
+            self._pub_flat = self._pub_add.reshape(n * n)
+            self._pub_c1 = 0.0
+            self._pub_i = (2 * n, 2 * n + 2)
+        self._i22 = _i22(n)
+        #: the model's h for _model_cov: the paper's cylinder through measure(), any other
+        #: model through its own
+        self._model_measure = measure if cfg.object.model == "cylinder" else \
+            object_model(cfg).measure
         if scfg is None:
             scfg = cfg.sections.get("supervisor") or SupervisorConfig()
         self.scfg = scfg
@@ -288,16 +302,18 @@ class Supervisor:
             c = tr.model_c if self.t - tr.model_at < 0.05 else self._model_cov(tr, xt)
             lag, floor2 = self._pub_lag
             add = self._pub_flat
+            i20, i22 = self._pub_i
             add[0] = floor2 + (lag * xt[1]) ** 2 + c[0]
-            add[12] = floor2 + (lag * xt[3]) ** 2 + c[2]
+            add[i22] = floor2 + (lag * xt[3]) ** 2 + c[2]
             if c[1] != self._pub_c1:
-                self._pub_c1 = add[2] = add[10] = c[1]
+                self._pub_c1 = add[2] = add[i20] = c[1]
             # the step's own output (a fade is applied to it too), as new arrays
             out = tr.out
             return out.x.copy(), out.P + self._pub_add
         if st == TrackState.LOST and self._lock is not None:
             return self._lock[0].copy(), self._lock[1].copy()
-        return np.full(5, _NAN), np.full((5, 5), _NAN)
+        n = self.n_state
+        return np.full(n, _NAN), np.full((n, n), _NAN)
 
     def published_diag(self) -> tuple[float, ...]:
         """:meth:`published`'s state and the diagonal of its covariance as ten Python floats
@@ -311,14 +327,14 @@ class Supervisor:
             c = tr.model_c if self.t - tr.model_at < 0.05 else self._model_cov(tr, xt)
             lag, floor2 = self._pub_lag
             out = tr.out
-            p00, p11, p22, p33, p44 = out.P.diagonal().tolist()
+            p = out.P.diagonal().tolist()
             # published()'s P + add, entry by entry (add is +0.0 off (0,0) and (2,2))
-            return (*out.x.tolist(), p00 + (floor2 + (lag * xt[1]) ** 2 + c[0]), p11 + 0.0,
-                    p22 + (floor2 + (lag * xt[3]) ** 2 + c[2]), p33 + 0.0, p44 + 0.0)
+            return (*out.x.tolist(), p[0] + (floor2 + (lag * xt[1]) ** 2 + c[0]), p[1] + 0.0,
+                    p[2] + (floor2 + (lag * xt[3]) ** 2 + c[2]), *(v + 0.0 for v in p[3:]))
         if st == TrackState.LOST and self._lock is not None:
             x, P = self._lock
             return (*x.tolist(), *P.diagonal().tolist())
-        return (_NAN,) * 10
+        return (_NAN,) * (2 * self.n_state)
 
     def _model_cov(self, tr: _Track, x: tuple[float, ...]) -> tuple[float, float, float]:
         """``(C_q1q1, C_q1q2, C_q2q2)``, mm², that a relative error ``model_error_rel`` of each
@@ -333,7 +349,7 @@ class Supervisor:
         if self.t - tr.model_at < 0.05:
             return tr.model_c
         tr.model_at = self.t
-        meas = measure(np.array(x), self._arr)
+        meas = self._model_measure(np.array(x), self._arr)
         ok = meas.valid & (meas.h > 0.0)
         c = (self._lost_sig2, 0.0, self._lost_sig2)
         if int(ok.sum()) >= 3:
@@ -516,14 +532,13 @@ class Supervisor:
         s2 = sc.start_sigma_mm * sc.start_sigma_mm
         v2 = sc.speed_sigma * sc.speed_sigma
         for h in hyps:
-            starts.append((np.array([h.q1, 0.0, h.q2, 0.0, h.lam]),
-                           np.diag([s2, v2, s2, v2, (0.5 * h.lam) ** 2 + 1e-4])))
+            starts.append(self._start(h, s2, v2))
         if self.state == TrackState.ACQUIRING and self._best is not None and _finite(self._best.out):
             # searching again: the best hypothesis so far goes on as one of the starts
             starts.append((self._best.out.x.copy(), self._best.out.P.copy()))
         if self._lock is not None:
             x, P = self._lock
-            starts.append((x.copy(), P + np.diag([s2, v2, s2, v2, 0.01])))
+            starts.append((x.copy(), P + np.diag([s2, v2, s2, v2, 0.01, 0.0][:len(x)])))
         elif self._use_x0 and self.cfg.filter.x0 is not None:
             f = self.cfg.filter
             starts.append((np.array(f.x0, dtype=float), np.diag(f.p0).astype(float)))
@@ -537,6 +552,12 @@ class Supervisor:
         self._go(t, TrackState.ACQUIRING,
                  f"{self.n_present} sensors see an object; {len(starts)} starts")
         self._acquiring(t, y, self.n_present)
+
+    def _start(self, h: Hypothesis, s2: float, v2: float) -> tuple[FloatArray, FloatArray]:
+        """A filter's start from a grid hypothesis: position variance ``s2`` (mm²), speed
+        variance ``v2`` ((mm/s)²); the filter gives a model's further states their prior."""
+        return (np.array([h.q1, 0.0, h.q2, 0.0, h.lam]),
+                np.diag([s2, v2, s2, v2, (0.5 * h.lam) ** 2 + 1e-4]))
 
     def _avg_signals(self, y: list[float]) -> list[float]:
         """Averaged signals less the baselines, for the grid (missing stays NaN)."""
@@ -614,7 +635,8 @@ class Supervisor:
         o = ekf.step_into(t, y, tr.out)
         xt, pt = ekf.x_tuple, ekf.p_tuple
         # x and P's diagonal: a NaN or inf anywhere in P reaches the diagonal within a step
-        if not math.isfinite(sum(xt) + pt[0] + pt[5] + pt[9] + pt[12] + pt[14]):
+        i22 = tr.i22
+        if not math.isfinite(sum(xt) + pt[0] + pt[5] + pt[i22] + pt[12] + pt[14]):
             self.diverged += 1
             self._lose(t, "filter diverged (non-finite state)", "ERROR")
             return
@@ -670,7 +692,7 @@ class Supervisor:
             self._lose(t, f"out of range: q2 {xt[2]:.0f} mm beyond "
                           f"{self.scfg.track_range_mm:g} mm")
             return
-        sig2 = pt[0] + pt[9]
+        sig2 = pt[0] + pt[i22]
         if sig2 > lost_sig2:
             self._lose(t, f"position sigma {math.sqrt(sig2):.1f} mm above "
                           f"{self.scfg.lost_sigma_mm:g} mm")
@@ -699,7 +721,7 @@ class Supervisor:
         constant-velocity model of eq. (3) does not follow shows as innovations larger than S
         says; widening P lets the update follow it and keeps P honest meanwhile."""
         f = math.sqrt(factor)
-        tr.ekf.scale_covariance((f, f, f, f, 1.0))
+        tr.ekf.scale_covariance((f, f, f, f, 1.0, 1.0)[:tr.ekf.n_state])
         rows, cols = tr.p_views
         fa = np.float64(f)                # (a numpy scalar: a Python float is converted per call)
         np.multiply(rows, fa, out=rows)
@@ -755,6 +777,11 @@ class Supervisor:
         self._nis_over = 0
         self._gone = 0
         self._no_update = 0
+
+
+def _i22(n_state: int) -> int:
+    """Where P[2,2] sits in an n-state filter's packed upper triangle (row by row)."""
+    return n_state + (n_state - 1)
 
 
 def _finite(o: StepOut) -> bool:
