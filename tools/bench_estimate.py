@@ -27,7 +27,15 @@ each round) after one untimed run each; the tool prints median wall times, the p
 and the median of the per-round ratios peer/psn with their range. It also checks that the two
 outputs agree once both have converged. Target: ratio >= 5.
 
-    .venv/bin/python tools/bench_estimate.py [--rows 60000] [--repeats 5] [--markdown [PATH]]
+``--breakdown`` adds where psn's time goes, in this process on the same input: start-up (the
+whole process on a 10-row file, CPU time), reading, the supervisor's steps by the state they
+start in with its filters' own steps among them, and formatting (``child=False``), each timed
+by a wrapper around the function (``time.perf_counter``; the filter timer's own cost,
+calibrated, is taken out of the supervisor's share; the other timers' cost lands in the rest:
+the rows' assembly and the loop).
+
+    .venv/bin/python tools/bench_estimate.py [--rows 60000] [--repeats 5] [--breakdown]
+                                             [--markdown [PATH]]
 """
 
 from __future__ import annotations
@@ -44,6 +52,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -197,10 +206,115 @@ def agreement(a: Path, b: Path) -> tuple[float, float]:
     return float(d.max()), float(tracking.mean())
 
 
+def _timer_cost() -> float:
+    """What a timing wrapper adds to its caller's time beyond what it reports (s per call):
+    a loop of wrapped no-ops less their reported time, median of 5 x 20 000 calls."""
+    clock = time.perf_counter
+    acc = [0.0]
+
+    def noop() -> None:
+        return None
+
+    def wrapped() -> None:
+        a = clock()
+        noop()
+        acc[0] += clock() - a
+
+    costs = []
+    for _ in range(5):
+        acc[0] = 0.0
+        a = clock()
+        for _ in range(20000):
+            wrapped()
+        # the loop's time less what the wrapper reported: its timer and its own call
+        costs.append((clock() - a - acc[0]) / 20000)
+    return statistics.median(costs)
+
+
+def breakdown(cfg: PsnConfig, inp: Path, small: Path, out: Path) -> list[tuple[str, float]]:
+    """Where ``psn-daemon estimate``'s CPU time goes on ``inp``: (part, seconds) rows, the
+    whole run last. Start-up is the whole process on ``small`` (median of 3, CPU time); the
+    rest is :func:`~psn_daemon.offline.estimate.estimate_csv` in this process with timers
+    wrapped around the reader, ``Supervisor.step`` (by the state a step starts in),
+    ``FastEkf.step_into`` (every filter the supervisor runs) and the formatting."""
+    from psn_daemon.estimation import supervisor as sup_mod
+    from psn_daemon.estimation.fast_ekf import FastEkf
+    from psn_daemon.messages import TrackState
+    from psn_daemon.offline import estimate as est_mod
+    from psn_daemon.offline import signals_csv
+
+    clock = time.perf_counter
+    cpu = sorted(timed([*psn_command(), "--quiet", "estimate", "-c", str(CONFIG), "-i",
+                        str(small), "-o", str(out)])[1] for _ in range(3))[1]
+    acc: dict[str, float] = {"read": 0.0, "filter": 0.0, "format": 0.0, "calls": 0}
+    by_state = {s: 0.0 for s in TrackState}
+    orig_step, orig_into = sup_mod.Supervisor.step, FastEkf.step_into
+    orig_read, orig_fmt = est_mod.iter_signal_blocks, signals_csv.format_rows
+
+    def step(self: Any, t: float, y: Any) -> Any:
+        s0 = self.state
+        a = clock()
+        r = orig_step(self, t, y)
+        by_state[s0] += clock() - a
+        return r
+
+    def step_into(self: Any, t: float, y: Any, o: Any) -> Any:
+        a = clock()
+        r = orig_into(self, t, y, o)
+        acc["filter"] += clock() - a
+        acc["calls"] += 1
+        return r
+
+    def read(*args: Any, **kw: Any) -> Any:
+        it = orig_read(*args, **kw)
+        while True:
+            a = clock()
+            try:
+                block = next(it)
+            except StopIteration:
+                acc["read"] += clock() - a
+                return
+            acc["read"] += clock() - a
+            yield block
+
+    def fmt(*args: Any, **kw: Any) -> str:
+        a = clock()
+        r = orig_fmt(*args, **kw)
+        acc["format"] += clock() - a
+        return r
+
+    t0 = clock()
+    est_mod.estimate_csv(cfg, inp, out, quiet=True, child=False)
+    plain = clock() - t0
+    try:
+        sup_mod.Supervisor.step, FastEkf.step_into = step, step_into    # type: ignore[method-assign]
+        est_mod.iter_signal_blocks, signals_csv.format_rows = read, fmt  # type: ignore[assignment]
+        t0 = clock()
+        est_mod.estimate_csv(cfg, inp, out, quiet=True, child=False)
+        total = clock() - t0
+    finally:
+        sup_mod.Supervisor.step, FastEkf.step_into = orig_step, orig_into  # type: ignore[method-assign]
+        est_mod.iter_signal_blocks, signals_csv.format_rows = orig_read, orig_fmt  # type: ignore[assignment]
+    steps = sum(by_state.values())
+    own = steps - acc["filter"] - acc["calls"] * _timer_cost()
+    rows = [("start-up (10-row file, whole process)", cpu), ("reading the CSV", acc["read"])]
+    rows += [(f"supervisor steps from {s.name}", v) for s, v in by_state.items()]
+    rows += [("  of which its filters' steps (step_into)", acc["filter"]),
+             ("  of which the supervisor's own work", own),
+             ("formatting the estimates (in this process)", acc["format"]),
+             ("the rest (rows' assembly, the loop, the timers)",
+              total - acc["read"] - steps - acc["format"]),
+             ("in-process run with the timers (wall)", total),
+             ("in-process run without them (wall)", plain)]
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rows", type=int, default=60000, help="rows of the signals CSV")
     ap.add_argument("--repeats", type=int, default=5, help="timed rounds (each runs both)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also: where psn's CPU time goes (in this process, timed by wrappers)")
     ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
                     metavar="PATH", help="also write the table into this page's bench_estimate "
                     "section (default docs/benchmarks.md)")
@@ -233,6 +347,11 @@ def main(argv: list[str] | None = None) -> int:
                     times[n].append(wall)
                     cpu[n].append(used)
                 bar.update(1)
+        parts: list[tuple[str, float]] = []
+        if a.breakdown:
+            small = d / "small.csv"
+            write_signals(small, 10)
+            parts = breakdown(cfg, inp, small, d / "breakdown.csv")
     psn, ref = names
     ratios = [p / s for p, s in zip(times[ref], times[psn], strict=True)]
     ratio = statistics.median(ratios)
@@ -256,6 +375,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{str(r[0]).strip('`'):<24} {r[1]:>9} {r[2]:>12} {r[3]:>11} {r[4]:>10} {r[5]:>6}")
     print(summary)
     print(agree)
+    brows = [(name, f"{v:.3f}", f"{v / a.rows * 1e6:.1f}") for name, v in parts]
+    if parts:
+        print(f"\nwhere psn's time goes ({a.rows} rows; µs per row over all rows):")
+        for r in brows:
+            print(f"  {r[0]:<46} {r[1]:>7} s {r[2]:>7}")
     print(f"load average at end {os.getloadavg()[0]:.2f}")
     if a.markdown is not None:
         body = "\n".join([
@@ -269,6 +393,14 @@ def main(argv: list[str] | None = None) -> int:
             "ratios; CPU s is user + system time, a formatting child's included (it runs "
             f"beside the filter when a second core is free). Target: >= {TARGET:g}x.", "",
             table(header, rows, align="lrrrrr"), "", f"- {summary}.", f"- {agree}."])
+        if parts:
+            body += "\n".join([
+                "", "", "Where psn's time goes (`--breakdown`): start-up is the whole process "
+                "on a 10-row file (CPU time); the rest is one run of `estimate_csv` in the "
+                "tool's process on the same input, formatting in that process, each part timed "
+                "by a wrapper (wall clock; the filter timer's own cost is taken out of the "
+                "supervisor's share, the others' lands in the rest).", "",
+                table(("part", "s", "µs per row"), brows, align="lrr")])
         path = write_benchmark("bench_estimate", "Offline estimation: psn-daemon estimate "
                                "against filterpy", body, a.markdown)
         print(f"wrote {path}")
