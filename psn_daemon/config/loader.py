@@ -6,6 +6,7 @@ The format is documented in docs/config.md and in ``config/psn4.yaml``. Every er
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 import re
@@ -98,7 +99,10 @@ _OBJECT_MODELS: dict[str, tuple[str, ...]] = {
     "plane": ("theta_max_deg",),
 }
 _OBJECT_KEYS = ("model", "radius", "shape", "surface", "radius_range", "radius_sigma",
-                "radius_psd", "theta_max_deg")
+                "radius_psd", "theta_max_deg", "candidates")
+#: the candidates of an object section that names no model, radius or shape (recognition
+#: between a cylinder of unknown radius and a flat surface; psn_daemon.estimation.bank)
+DEFAULT_CANDIDATES = ("cylinder_radius", "plane")
 
 
 def _radius_mm(r: Node, what: str = "a radius") -> float:
@@ -111,13 +115,37 @@ def _radius_mm(r: Node, what: str = "a radius") -> float:
 
 def _parse_object(node: Node) -> CylinderConfig:
     f = node.mapping(optional=_OBJECT_KEYS)
-    model = f.get("model").as_str(choices=_OBJECT_MODELS) if "model" in f else "cylinder"
+    cands: tuple[str, ...] = ()
+    if "candidates" in f:
+        if "model" in f:
+            raise f.get("model").error("model pins the object; candidates lists the models "
+                                       "to recognise it among: give one of them")
+        items = f.get("candidates").sequence(min_len=1)
+        cands = tuple(it.as_str(choices=_OBJECT_MODELS) for it in items)
+        if len(set(cands)) != len(cands):
+            raise f.get("candidates").error(f"a model is listed twice: {list(cands)}")
+    elif not any(k in f for k in ("model", "radius", "shape")):
+        cands = DEFAULT_CANDIDATES
+    if len(cands) == 1:
+        return _parse_object_model(f, cands[0], set(_OBJECT_MODELS[cands[0]]))
+    if not cands:
+        model = f.get("model").as_str(choices=_OBJECT_MODELS) if "model" in f else "cylinder"
+        return _parse_object_model(f, model, set(_OBJECT_MODELS[model]))
+    # several candidates: every candidate's keys, parsed once; the first names the model
+    allowed = {k for c in cands for k in _OBJECT_MODELS[c]}
+    obj = _parse_object_model(f, "cylinder_radius", allowed)
+    theta = _parse_object_model(f, "plane", allowed).theta_max_deg
+    return dataclasses.replace(obj, model=cands[0], theta_max_deg=theta, candidates=cands)
+
+
+def _parse_object_model(f: Fields, model: str, allowed: set[str]) -> CylinderConfig:
+    """The object section as ``model`` with the keys ``allowed`` beyond the common ones."""
     if "shape" in f:
         shape = f.get("shape").as_str(choices=("cylinder",))
         if model == "plane":
             raise f.get("shape").error(f"shape {shape!r} contradicts model 'plane'; drop shape")
-    for k in _OBJECT_KEYS[4:]:
-        if k in f and k not in _OBJECT_MODELS[model]:
+    for k in _OBJECT_KEYS[4:-1]:
+        if k in f and k not in allowed:
             users = [m for m, ks in _OBJECT_MODELS.items() if k in ks]
             raise f.get(k).error(f"only with model: {users[0]} (this object's model is "
                                  f"{model!r})")

@@ -39,6 +39,9 @@ class CylinderConfig:
     :param radius_sigma: ``cylinder_radius``: the radius's prior σ, mm.
     :param radius_psd: ``cylinder_radius``: the radius's random walk, mm²/s.
     :param theta_max_deg: ``plane``: the largest incidence in the model's domain, deg.
+    :param candidates: the models the object may be, for recognition
+        (:mod:`psn_daemon.estimation.bank`): empty when the model is pinned (``model``);
+        otherwise ``model`` is the first of them.
     """
 
     radius: float
@@ -48,6 +51,7 @@ class CylinderConfig:
     radius_sigma: float = 17.5
     radius_psd: float = 1.0
     theta_max_deg: float = 65.0
+    candidates: tuple[str, ...] = ()
 
     @property
     def n_state(self) -> int:
