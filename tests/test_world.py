@@ -129,7 +129,8 @@ def test_sensor_frame_helper_agrees_with_response() -> None:
 
 
 def test_truth_betas_override() -> None:
-    w = _world(STAT, truth="{kind: eq1, betas: {s2: [219000.0, 1.98, 1.02, 4.6]}}")
+    b1, b2, b3, b4 = CFG.sensors[1].beta          # s2 at half the config's gain
+    w = _world(STAT, truth=f"{{kind: eq1, betas: {{s2: [{b1 / 2!r}, {b2!r}, {b3!r}, {b4!r}]}}}}")
     w0 = _world(STAT, truth="{kind: eq1}")
     ratio = w.response(0.0) / w0.response(0.0)
     np.testing.assert_allclose(ratio, [1.0, 0.5, 1.0, 1.0], rtol=1e-12)
