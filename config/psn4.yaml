@@ -31,44 +31,54 @@ object:
 #  - Coverage: the tilts are small enough that all four lines of sight pass within r = 32.75 mm
 #    of the centre over the working range (|q1| <= 12 mm, q2 = 40 mm up to q2 = 150 mm), so
 #    no sensor leaves the model's domain (|u| < r) there. Measured: tools/observability.py.
-#  - Calibration: beta1..beta4 below are those of our four hand-made heads (slightly different,
-#    as the paper's were); re-fit them with `psn-daemon calibrate`.
+#  - Calibration: beta1..beta4 below are eq. (1) fitted by `psn-daemon calibrate` (default
+#    options: soft_l1, |theta| <= 65 deg, d >= 10 mm) to the sweep of
+#    config/scenarios/calibration_sweep.yaml (1 mm grid, u -45..45 mm, w 34..250 mm, 17
+#    samples a point) of every simulated head, on the offline path. The heads themselves are
+#    slightly different from each other, as the paper's were, and their true response departs
+#    from eq. (1) as the paper's Fig. 2 shows; the scenarios give their own parameters
+#    (truth.betas). A fit, not the heads' parameters, is what the filter needs: at the field's
+#    edge (q2 = 120 mm) the heads' own betas bias the estimate by about 2 mm, the fit by at
+#    most 0.9 mm. tests/test_psn4_calibration.py refits a coarser sweep and compares.
+#    noise_var stays the front end's noise (1 mV rms at the gains far signals use), not the
+#    fit's residual (~10 mV^2, systematic model error, which the supervisor's
+#    model_error_rel accounts for in the published covariance).
 sensors:
   - name: s1
     x: -30.0
     y: 0.0
     alpha_deg: 75.0
-    beta1: 452000.0        # mV * mm^beta2
-    beta2: 2.00
-    beta3: 1.00
-    beta4: 5.0             # mm
+    beta1: 521574.0        # mV * mm^beta2
+    beta2: 2.028599
+    beta3: 1.042978
+    beta4: 5.7986          # mm
     noise_var: 1.0         # mV^2
   - name: s2
     x: -10.0
     y: 0.0
     alpha_deg: 80.0
-    beta1: 438000.0
-    beta2: 1.98
-    beta3: 1.02
-    beta4: 4.6
+    beta1: 501192.0
+    beta2: 2.006935
+    beta3: 1.063169
+    beta4: 5.3629
     noise_var: 1.0
   - name: s3
     x: 10.0
     y: 0.0
     alpha_deg: 100.0
-    beta1: 461000.0
-    beta2: 2.01
-    beta3: 0.98
-    beta4: 5.3
+    beta1: 532521.0
+    beta2: 2.038705
+    beta3: 1.022797
+    beta4: 6.1082
     noise_var: 1.0
   - name: s4
     x: 30.0
     y: 0.0
     alpha_deg: 105.0
-    beta1: 445000.0
-    beta2: 1.99
-    beta3: 1.01
-    beta4: 4.9
+    beta1: 511442.0
+    beta2: 2.017788
+    beta3: 1.053107
+    beta4: 5.6842
     noise_var: 1.0
 
 # The supervisor over the filter: whether an object is there, acquisition from nothing (a grid

@@ -141,6 +141,8 @@ def test_a_short_run_of_the_supervisor_scenarios() -> None:
         assert c.value == 0.0 and c.passed
     enter = {c.scenario: c for c in rep.enter_cases}
     assert enter["supervisor_enter"].passed
+    # the field's edge (q1 = 20 mm, q2 = 120 mm): within 1 mm only with calibrated betas
+    assert enter["supervisor_edge_stop"].passed, enter["supervisor_edge_stop"]
     q1 = next(c for c in rep.checks if c.check.startswith("3 sigma: q1"))
     assert q1.passed and "TRACKING steps" in q1.scenario
     assert {name for name, *_ in rep.coverage} >= {"supervisor_leave", "supervisor_stuck"}
