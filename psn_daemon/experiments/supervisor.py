@@ -8,6 +8,13 @@ The state, the published estimate and its covariance (``Supervisor.published()``
 step and scored by the metric functions below, which take plain arrays so they can be checked
 on synthetic state sequences. Units: s, mm, mV; frame G.
 
+The world's sensors are the scenarios' simulated heads (their ``truth.betas``, eq. (1) times
+Fig. 2-like errors); the supervisor and its filters run the config's betas, which for
+``config/psn4.yaml`` are the calibration of those heads (``psn-daemon calibrate`` on the
+calibration sweep). At the field's edge the heads' own betas would bias the estimate by about
+2 mm against that truth (the angle law beyond ~60 degrees of incidence), the calibration by
+less than 1 mm.
+
 The checks and their bounds:
 
 - *leave*: time from the object's signals reaching the noise floor (every sensor's noiseless
