@@ -12,8 +12,8 @@ The world's sensors are the scenarios' simulated heads (their ``truth.betas``, e
 Fig. 2-like errors); the supervisor and its filters run the config's betas, which for
 ``config/psn4.yaml`` are the calibration of those heads (``psn-daemon calibrate`` on the
 calibration sweep). At the field's edge the heads' own betas would bias the estimate by about
-2 mm against that truth (the angle law beyond ~60 degrees of incidence), the calibration by
-less than 1 mm.
+2 mm against that truth (mostly its angle law, ``cos(theta)**1.1`` with a knee at 72 degrees,
+against eq. (1)'s ``cos(beta3 theta)``), the calibration by less than 1 mm.
 
 The checks and their bounds:
 
