@@ -20,7 +20,7 @@ from psn_daemon.estimation.ekf import Ekf, StepOut
 from psn_daemon.estimation.fast_ekf import FastEkf
 from psn_daemon.model.layouts import fan_config
 from psn_daemon.model.measurement import SensorArray
-from psn_daemon.model.objects import Cylinder, CylinderRadius, ObjectModel, Plane
+from psn_daemon.model.objects import Corner, Cylinder, CylinderRadius, ObjectModel, Plane
 
 TOL = 1e-9
 
@@ -35,8 +35,10 @@ def _truth(model: ObjectModel, n: int, rng: np.random.Generator) -> np.ndarray:
     x[:, 2] = 75.0 + 6.0 * np.sin(w * t)
     x[:, 3] = 6.0 * w * np.cos(w * t)
     x[:, 4] = 0.9
-    if model.n_state == 6:
+    if isinstance(model, CylinderRadius):
         x[:, 5] = 20.0
+    elif isinstance(model, Corner):
+        x[:, 5] = math.pi / 2 + 0.15                    # a box edge turned by 8.6°
     return x
 
 
@@ -65,7 +67,7 @@ def _run(model: ObjectModel, m: int, n: int, seed: int, gate: float | None,
     return cfg, t, y, x
 
 
-MODELS = {"plane": Plane(), "radius": CylinderRadius()}
+MODELS = {"plane": Plane(), "radius": CylinderRadius(), "corner": Corner()}
 
 
 @pytest.mark.parametrize(("name", "m", "mode", "gate", "iterations"), [
@@ -74,6 +76,8 @@ MODELS = {"plane": Plane(), "radius": CylinderRadius()}
     ("radius", 4, "scalar", None, 1), ("radius", 5, "scalar", 9.0, 1),
     ("radius", 5, "vector", 9.0, 1), ("radius", 4, "scalar", None, 5),
     ("radius", 4, "vector", None, 5),
+    ("corner", 5, "scalar", 9.0, 1), ("corner", 5, "vector", 9.0, 1),
+    ("corner", 4, "scalar", None, 5),
 ])
 def test_fast_matches_reference_step_by_step(name: str, m: int, mode: str,
                                              gate: float | None, iterations: int) -> None:
@@ -178,7 +182,7 @@ def test_plane_filter_finds_the_surface() -> None:
     assert abs(est["phi"] - phi) < min(math.radians(1.0), 3 * s_phi), (est, s_phi)
 
 
-@pytest.mark.parametrize("name", ["plane", "radius"])
+@pytest.mark.parametrize("name", ["plane", "radius", "corner"])
 @pytest.mark.parametrize("mode", ["scalar", "vector"])
 def test_garbage_gaps_and_leaving_never_poison_the_state(name: str, mode: str) -> None:
     """Garbage signals (1e300, ±inf, NaN, negative), gaps beyond max_gap_s and an object that
@@ -200,3 +204,23 @@ def test_garbage_gaps_and_leaving_never_poison_the_state(name: str, mode: str) -
             assert np.isfinite(g.x).all() and np.isfinite(g.P).all()
             assert (np.diag(g.P) > 0).all()
     assert f.n_resets == ref.n_resets == 1 and f.n_steps == len(t)
+
+
+def test_corner_filter_finds_the_edge() -> None:
+    """A still box edge 50 mm from the palm, turned by -8.6°, seen by 4 sensors: from a start
+    3 mm off, its position within 0.5 mm and its orientation within 1° (and 3 sigma) after
+    2 s. (The corner has four static unknowns, so it needs four sensors on its faces.)"""
+    model = Corner()
+    cfg = fan_config(4, seed=5, filter_overrides={"x0": [3.0, 0.0, 47.0, 0.0, 1.0]})
+    arr = SensorArray.from_config(cfg)
+    rng = np.random.default_rng(5)
+    x_true = np.array([0.0, 0.0, 50.0, 0.0, 0.9, math.pi / 2 - 0.15])
+    assert model.measure(x_true, arr).valid.all()
+    n = 2000
+    y = _signals(model, arr, np.tile(x_true, (n, 1)), rng)
+    f = FastEkf(cfg, model=model)
+    for k in range(n):
+        f.step(k * 1e-3, y[k])
+    sig = np.sqrt(np.diag(f.P))
+    for j, bound in ((0, 0.5), (2, 0.5), (5, math.radians(1.0))):
+        assert abs(f.x[j] - x_true[j]) < min(bound, 3 * sig[j]), (j, f.x, sig)

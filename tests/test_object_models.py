@@ -20,6 +20,7 @@ from psn_daemon.model.layouts import fan_config
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.model.objects import (
     MODEL_KINDS,
+    Corner,
     Cylinder,
     CylinderRadius,
     Plane,
@@ -106,7 +107,7 @@ def _random_array(draw: st.DrawFn, m: int = 8) -> SensorArray:
 @st.composite
 def model_points(draw: st.DrawFn) -> tuple[object, SensorArray, np.ndarray]:
     """A model, a random 8-sensor layout across the palm and a state in front of it."""
-    kind = draw(st.sampled_from(("cylinder", "cylinder_radius", "plane")))
+    kind = draw(st.sampled_from(("cylinder", "cylinder_radius", "plane", "corner")))
     arr = _random_array(draw)
     lam = draw(st.floats(0.05, 3.0))
     if kind == "plane":
@@ -115,6 +116,12 @@ def model_points(draw: st.DrawFn) -> tuple[object, SensorArray, np.ndarray]:
         x = np.array([rho * math.cos(phi), draw(st.floats(-500, 500)), rho * math.sin(phi),
                       draw(st.floats(-500, 500)), lam])
         return Plane(theta_max_deg=draw(st.floats(30.0, 80.0))), arr, x
+    if kind == "corner":
+        x = np.array([draw(st.floats(-40, 40)), draw(st.floats(-500, 500)),
+                      draw(st.floats(20.0, 200.0)), draw(st.floats(-500, 500)), lam,
+                      math.pi / 2 + draw(st.floats(-0.6, 0.6))])
+        return Corner(corner_angle_deg=draw(st.floats(60.0, 150.0)),
+                      theta_max_deg=draw(st.floats(40.0, 80.0))), arr, x
     r = draw(st.floats(10.0, 80.0))
     x = np.array([draw(st.floats(-60, 60)), draw(st.floats(-500, 500)),
                   draw(st.floats(r + 15.0, r + 200.0)), draw(st.floats(-500, 500)), lam])
@@ -183,7 +190,7 @@ def test_models_cover_their_states() -> None:
     """In front of the psn4-like fan, each model sees the object with most sensors."""
     x5 = np.array([0.0, 0.0, 80.0, 0.0, 1.0])
     for model, x in ((Cylinder(32.75), x5), (CylinderRadius(), np.append(x5, 20.0)),
-                     (Plane(), x5)):
+                     (Plane(), x5), (Corner(), np.append(x5, math.pi / 2))):
         meas = model.measure(x, ARR4)
         assert meas.valid.sum() >= 3, model
         assert (meas.h[meas.valid] > 0).all()
@@ -219,6 +226,25 @@ def test_plane_domain_edges() -> None:
     assert pl.measure(np.array([0.0, 0, 1.5, 0, 1.0]), one).valid[0]           # d + b4 > 0
 
 
+def test_corner_geometry_known_values() -> None:
+    """A box edge 60 mm ahead pointing at the palm: a sensor 20 mm to its right looking along
+    +y meets the right face (at 45°) 20 mm further back, at 45° incidence; one looking at the
+    edge itself is out of model (within the margin), and so is the left face from the right
+    when turned away."""
+    c = Corner()
+    one = lambda x: SensorArray(names=("s",), sx=np.array([x]), sy=np.array([0.0]),  # noqa: E731
+                                cos_a=np.array([0.0]), sin_a=np.array([1.0]),
+                                beta=np.array([[1e5, 2.0, 1.0, 5.0]]), radius=32.75)
+    x = np.array([0.0, 0, 60.0, 0, 1.0, math.pi / 2])
+    m = c.measure(x, one(20.0))
+    assert m.valid[0] and math.isclose(m.d[0], 80.0) and math.isclose(abs(m.theta[0]),
+                                                                       math.pi / 4)
+    m = c.measure(x, one(-20.0))
+    assert m.valid[0] and math.isclose(m.d[0], 80.0)
+    assert not c.measure(x, one(1.0)).valid[0]                  # 1 mm from the edge
+    assert c.measure(x, one(3.0)).valid[0]                      # beyond the 3 mm margin
+
+
 def test_cylinder_radius_domain() -> None:
     """A non-positive or non-finite radius state is out of model for every sensor."""
     cr = CylinderRadius()
@@ -228,11 +254,11 @@ def test_cylinder_radius_domain() -> None:
 
 
 @given(anything, anything, anything, anything,
-       st.sampled_from(("cylinder", "cylinder_radius", "plane")))
+       st.sampled_from(("cylinder", "cylinder_radius", "plane", "corner")))
 @settings(max_examples=300, deadline=None)
 def test_models_never_non_finite(q1: float, q2: float, lam: float, r: float, kind: str) -> None:
     model = {"cylinder": Cylinder(32.75), "cylinder_radius": CylinderRadius(),
-             "plane": Plane()}[kind]
+             "plane": Plane(), "corner": Corner()}[kind]
     x = np.array([q1, 0.0, q2, 0.0, lam, r][: model.n_state])
     meas = model.measure(x, ARR8)
     for a in (meas.h, meas.H, meas.theta, meas.d):
@@ -247,7 +273,7 @@ def test_models_never_non_finite(q1: float, q2: float, lam: float, r: float, kin
 def test_object_model_from_config() -> None:
     """The config's object section names the model; the default is the fixed cylinder."""
     assert object_model(fan_config(4)) == Cylinder(32.75)
-    assert set(MODEL_KINDS) == {"cylinder", "cylinder_radius", "plane"}
+    assert set(MODEL_KINDS) == {"cylinder", "cylinder_radius", "plane", "corner"}
 
 
 # -- the config's object section ------------------------------------------------------------
@@ -276,6 +302,8 @@ def test_config_object_models() -> None:
                                radius_psd=0.5)
     pl = loads_config(_with_object({"model": "plane", "theta_max_deg": 55}))
     assert object_model(pl) == Plane(theta_max_deg=55.0) and pl.object.n_state == 5
+    co = loads_config(_with_object({"model": "corner", "corner_angle_deg": 100}))
+    assert object_model(co) == Corner(corner_angle_deg=100.0) and co.object.n_state == 6
 
 
 @pytest.mark.parametrize(("obj", "key", "words"), [
@@ -297,6 +325,9 @@ def test_config_object_models() -> None:
     ({"model": "cylinder_radius", "radius_sigma": 0}, "object.radius_sigma", "> 0.0"),
     ({"model": "plane", "theta_max_deg": 90}, "object.theta_max_deg", "<= 85.0"),
     ({"model": "plane", "shape": "cylinder"}, "object.shape", "contradicts model 'plane'"),
+    ({"model": "plane", "corner_angle_deg": 90}, "object.corner_angle_deg",
+     "only with model: corner"),
+    ({"model": "corner", "corner_angle_deg": 180}, "object.corner_angle_deg", "<= 170.0"),
 ])
 def test_config_object_errors(obj: dict, key: str, words: str) -> None:
     from psn_daemon.config.loader import loads_config

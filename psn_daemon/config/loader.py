@@ -97,9 +97,10 @@ _OBJECT_MODELS: dict[str, tuple[str, ...]] = {
     "cylinder": (),
     "cylinder_radius": ("radius_range", "radius_sigma", "radius_psd"),
     "plane": ("theta_max_deg",),
+    "corner": ("theta_max_deg", "corner_angle_deg"),
 }
 _OBJECT_KEYS = ("model", "radius", "shape", "surface", "radius_range", "radius_sigma",
-                "radius_psd", "theta_max_deg", "candidates")
+                "radius_psd", "theta_max_deg", "corner_angle_deg", "candidates")
 #: the candidates of an object section that names no model, radius or shape (recognition
 #: between a cylinder of unknown radius and a flat surface; psn_daemon.estimation.bank)
 DEFAULT_CANDIDATES = ("cylinder_radius", "plane")
@@ -135,15 +136,18 @@ def _parse_object(node: Node) -> CylinderConfig:
     allowed = {k for c in cands for k in _OBJECT_MODELS[c]}
     obj = _parse_object_model(f, "cylinder_radius", allowed)
     theta = _parse_object_model(f, "plane", allowed).theta_max_deg
-    return dataclasses.replace(obj, model=cands[0], theta_max_deg=theta, candidates=cands)
+    corner = _parse_object_model(f, "corner", allowed).corner_angle_deg
+    return dataclasses.replace(obj, model=cands[0], theta_max_deg=theta,
+                               corner_angle_deg=corner, candidates=cands)
 
 
 def _parse_object_model(f: Fields, model: str, allowed: set[str]) -> CylinderConfig:
     """The object section as ``model`` with the keys ``allowed`` beyond the common ones."""
     if "shape" in f:
         shape = f.get("shape").as_str(choices=("cylinder",))
-        if model == "plane":
-            raise f.get("shape").error(f"shape {shape!r} contradicts model 'plane'; drop shape")
+        if model in ("plane", "corner"):
+            raise f.get("shape").error(f"shape {shape!r} contradicts model {model!r}; drop "
+                                       "shape")
     for k in _OBJECT_KEYS[4:-1]:
         if k in f and k not in allowed:
             users = [m for m, ks in _OBJECT_MODELS.items() if k in ks]
@@ -155,14 +159,17 @@ def _parse_object_model(f: Fields, model: str, allowed: set[str]) -> CylinderCon
             raise f.get("radius").error("missing required key (model: cylinder needs its "
                                         "radius; model: cylinder_radius estimates it)")
         return CylinderConfig(radius=_radius_mm(f.get("radius")), surface=surface)
-    if model == "plane":
+    if model in ("plane", "corner"):
         theta_max = 65.0
         if "theta_max_deg" in f:
             theta_max = f.get("theta_max_deg").as_float(lo=0.0, lo_open=True, hi=85.0,
                                                         unit="deg")
+        angle = 90.0
+        if "corner_angle_deg" in f:
+            angle = f.get("corner_angle_deg").as_float(lo=30.0, hi=170.0, unit="deg")
         radius = _radius_mm(f.get("radius")) if "radius" in f else 45.0
         return CylinderConfig(radius=radius, surface=surface, model=model,
-                              theta_max_deg=theta_max)
+                              theta_max_deg=theta_max, corner_angle_deg=angle)
     lo, hi = 10.0, 80.0
     if "radius_range" in f:
         rn = f.get("radius_range")

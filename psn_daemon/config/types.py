@@ -33,12 +33,15 @@ class CylinderConfig:
         size the tools that assume a cylinder (the acquisition's grid search, the simulated
         world's default object) use. Default for the last two: the middle of ``radius_range``.
     :param model: ``cylinder`` (fixed radius), ``cylinder_radius`` (radius estimated as a 6th
-        state) or ``plane`` (a flat surface); see :mod:`psn_daemon.model.objects`.
+        state), ``plane`` (a flat surface) or ``corner`` (two faces meeting at an edge, its
+        orientation a 6th state); see :mod:`psn_daemon.model.objects`.
     :param radius_range: ``cylinder_radius``: the radii the model covers, mm (the filter keeps
         its estimate in it).
     :param radius_sigma: ``cylinder_radius``: the radius's prior σ, mm.
     :param radius_psd: ``cylinder_radius``: the radius's random walk, mm²/s.
-    :param theta_max_deg: ``plane``: the largest incidence in the model's domain, deg.
+    :param theta_max_deg: ``plane``, ``corner``: the largest incidence in the model's domain,
+        deg.
+    :param corner_angle_deg: ``corner``: the angle between its two faces, deg (a box: 90).
     :param candidates: the models the object may be, for recognition
         (:mod:`psn_daemon.estimation.bank`): empty when the model is pinned (``model``);
         otherwise ``model`` is the first of them.
@@ -52,11 +55,12 @@ class CylinderConfig:
     radius_psd: float = 1.0
     theta_max_deg: float = 65.0
     candidates: tuple[str, ...] = ()
+    corner_angle_deg: float = 90.0
 
     @property
     def n_state(self) -> int:
         """Length of the filter's state for this model (5, or 6 with the radius)."""
-        return 6 if self.model == "cylinder_radius" else N_STATE
+        return 6 if self.model in ("cylinder_radius", "corner") else N_STATE
 
 
 #: What the ``object:`` section configures: an object model, of which a cylinder is one.

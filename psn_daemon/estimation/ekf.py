@@ -39,7 +39,7 @@ from psn_daemon.config.types import PsnConfig
 from psn_daemon.estimation.iekf import MeasureFn, iterated_update, wants_iteration
 from psn_daemon.estimation.tuning import process_noise, transition
 from psn_daemon.model.measurement import Measurement, SensorArray, measure
-from psn_daemon.model.objects import Cylinder, CylinderRadius, ObjectModel, object_model
+from psn_daemon.model.objects import Cylinder, ObjectModel, object_model
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -202,12 +202,11 @@ class Ekf:
         Phi = transition(tau)
         Q = process_noise(self.cfg.filter.process_noise, tau)
         if self.n_state == 6:
-            # the radius: a random walk of radius_psd (mm²/s)
+            # the sixth state (radius, orientation): a random walk of the model's x5_psd
             Phi = np.pad(Phi, ((0, 1), (0, 1)))
             Phi[5, 5] = 1.0
             Q = np.pad(Q, ((0, 1), (0, 1)))
-            assert isinstance(self.model, CylinderRadius)
-            Q[5, 5] = self.model.radius_psd * tau
+            Q[5, 5] = self.model.x5_psd * tau                     # type: ignore[attr-defined]
         self.x = Phi @ self.x
         P = Phi @ self.P @ Phi.T + Q
         self.P = 0.5 * (P + P.T)
@@ -275,10 +274,10 @@ class Ekf:
                     x_new, P = self.x, np.full((self.n_state, self.n_state), np.nan)
             if is_sane(x_new, P) and math.isfinite(nis):
                 if self.n_state == 6:
-                    # the radius kept in the model's range (a projection after the update)
+                    # the sixth state kept in the model's range (a projection after the update)
+                    lo, hi = self.model.x5_range                      # type: ignore[attr-defined]
                     x_new = x_new.copy()
-                    assert isinstance(self.model, CylinderRadius)
-                    x_new[5] = self.model.clamp_radius(float(x_new[5]))
+                    x_new[5] = min(max(float(x_new[5]), lo), hi)
                 self.x, self.P = x_new, P
             else:
                 rejected = True
@@ -364,19 +363,19 @@ class Ekf:
 
 def _extend(x: tuple[float, ...], P: FloatArray | tuple[float, ...], model: ObjectModel
             ) -> tuple[tuple[float, ...], FloatArray]:
-    """A start for the estimated-radius model from a 5-state one: ``x`` gains the model's
-    start radius, ``P`` (a 5×5 matrix, or a diagonal of 5) its prior variance with no
-    correlation; 6-state starts pass through (a diagonal of 6 becomes its matrix)."""
-    assert isinstance(model, CylinderRadius)
+    """A start for a 6-state model from a 5-state one: ``x`` gains the model's start of its
+    sixth state (``x5_start``), ``P`` (a 5×5 matrix, or a diagonal of 5) its prior variance
+    (``x5_sigma²``) with no correlation; 6-state starts pass through (a diagonal of 6 becomes
+    its matrix)."""
     Pa = np.asarray(P, dtype=float)
     if Pa.ndim == 1:
         Pa = np.diag(Pa)
     if len(x) == 5:
-        x = (*x, model.radius0)
+        x = (*x, model.x5_start)                     # type: ignore[attr-defined]
     if Pa.shape == (5, 5):
         P6 = np.zeros((6, 6))
         P6[:5, :5] = Pa
-        P6[5, 5] = model.radius_sigma ** 2
+        P6[5, 5] = model.x5_sigma ** 2               # type: ignore[attr-defined]
         Pa = P6
     if len(x) != 6 or Pa.shape != (6, 6):
         raise ValueError(f"a 6-state start needs x of 5 or 6 and P of 5x5 or 6x6, got {len(x)} "

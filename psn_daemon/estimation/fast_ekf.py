@@ -56,7 +56,7 @@ from psn_daemon.estimation.ekf import (
 )
 from psn_daemon.estimation.fast_vec import _FULL, _IU, Packing, VecCore, packing
 from psn_daemon.estimation.iekf import MeasureFn, iterated_update
-from psn_daemon.model.objects import CylinderRadius, ObjectModel, object_model
+from psn_daemon.model.objects import ObjectModel, object_model
 
 #: Up to this many sensors the scalar path is faster than the numpy one (the crossover shows
 #: in tools/bench_ekf.py --m 32 48 64; pure Python also has the steadier p99).
@@ -97,13 +97,14 @@ class FastEkf:
         self._iu_j: tuple[int, ...] = tuple(int(j) for j in pk.iu[1])
         self._diag = itemgetter(*(int(pk.full[i, i]) for i in range(n)))
         self._row = self.model.scalar_row
-        self._k0, self._k1 = (*self.model.scalar_consts, 0.0, 0.0)[:2]
-        #: the radius state's range and random walk (mm, mm²/s): the estimated-radius model
+        self._k0, self._k1, self._k2 = (*self.model.scalar_consts, 0.0, 0.0, 0.0)[:3]
+        #: the sixth state's range and random walk (the radius, mm and mm²/s; the corner's
+        #: orientation, unbounded and rad²/s)
         self._r_lo = self._r_hi = math.nan
         self._qr = 0.0
-        if isinstance(self.model, CylinderRadius):
-            self._r_lo, self._r_hi = self.model.radius_range
-            self._qr = self.model.radius_psd
+        if n == 6:
+            self._r_lo, self._r_hi = self.model.x5_range          # type: ignore[attr-defined]
+            self._qr = self.model.x5_psd                          # type: ignore[attr-defined]
             self._predict = self._predict6            # type: ignore[method-assign]
             self._update = self._update6              # type: ignore[method-assign]
         elif n != 5:
@@ -507,11 +508,11 @@ class FastEkf:
         self._n_iter = 0
         return True, n_oom, n_gated
 
-    # -- the estimated-radius model: 6 states, P as 21 floats --------------------------------
+    # -- 6-state models (the radius, the corner): P as 21 floats ------------------------------
 
     def _predict6(self, tau: float) -> None:
-        """:meth:`_predict` with the radius state ``x[5]`` (mm): Phi of eq. (3) with a 1 for it
-        (a random walk) and ``Q[5, 5] = radius_psd * tau``; 21 floats."""
+        """:meth:`_predict` with the sixth state ``x[5]``: Phi of eq. (3) with a 1 for it (a
+        random walk) and ``Q[5, 5] = x5_psd * tau``; 21 floats."""
         t = tau
         x0, x1, x2, x3, x4, x5 = self._x
         (p00, p01, p02, p03, p04, p05, p11, p12, p13, p14, p15,
@@ -550,20 +551,22 @@ class FastEkf:
                    n22, a23, n24, n25, p33, p34, p35, p44, p45, p55)
 
     def _update6(self, y: list[float]) -> tuple[bool, int, int]:
-        """:meth:`_update` with the radius state: H non-zero in columns 0, 2, 4, 5, sequential
-        scalar Joseph updates on 21 floats; the posterior radius is kept in ``radius_range``
-        (a projection onto the model's range, after the update)."""
+        """:meth:`_update` with a sixth state (the radius, the corner's orientation): H
+        non-zero in columns 0, 2, 4, 5, sequential scalar Joseph updates on 21 floats; the
+        posterior sixth state is kept in the model's ``x5_range`` (a projection after the
+        update: the radius in ``radius_range``)."""
         X0, _, X2, _, X4, X5 = xp = self._x
         pp = self._p
         self._prior = (xp, pp)
         row_fn = self._row
+        k0, k1, k2 = self._k0, self._k1, self._k2
         gate = self._gate
         status = self._status
         hrow = self._hrow
         nus = self._nu
         cand: list[int] = []
         for i, (sx, sy, ca, sa, b1, b2, b3, b4, _rv) in enumerate(self._sensors):
-            row = row_fn(X0, X2, X4, X5, sx, sy, ca, sa, b1, b2, b3, b4)
+            row = row_fn(X0, X2, X4, X5, sx, sy, ca, sa, b1, b2, b3, b4, k0, k1, k2)
             hrow[i] = row
             yi = y[i]
             if row is None:
@@ -710,7 +713,7 @@ class FastEkf:
         """``meas(x) -> (h, H)`` of eq. (4) over the sensors ``cand`` (the same arithmetic as
         pass 1 of :meth:`_update`, in Python floats), None when any is out of model at ``x``."""
         row_fn = self._row
-        consts = (self._k0, self._k1) if self.n_state == 5 else ()
+        consts = (self._k0, self._k1) if self.n_state == 5 else (self._k0, self._k1, self._k2)
         sens = [self._sensors[i][:8] for i in cand]
         k = len(cand)
         pk = self._pk
@@ -751,7 +754,7 @@ class FastEkf:
         if ok:
             xt = x.tolist()
             if pk.n == 6:
-                xt[5] = min(max(xt[5], self._r_lo), self._r_hi)
+                xt[5] = min(max(xt[5], self._r_lo), self._r_hi)     # the model's x5_range
             self._x = tuple(xt)
             self._p = tuple(P[pk.iu].tolist())
             self._nis = nis

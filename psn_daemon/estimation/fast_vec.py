@@ -88,8 +88,8 @@ class VecCore:
         beta = np.array([e.beta for e in s], dtype=float)
         self.b1, self.b2, self.b3, self.b4 = (beta[:, k].copy() for k in range(4))
         self.r = self.model.radius if isinstance(self.model, Cylinder) else cfg.object.radius
-        rr = getattr(self.model, "radius_range", None)
-        #: the radius state's range (the estimated-radius model), None for the others
+        rr = getattr(self.model, "x5_range", None)
+        #: the sixth state's range (6-state models: the radius's), None for the others
         self.radius_range: tuple[float, float] | None = rr
         self.R = cfg.r_diag()
         self.gate = cfg.filter.gate_mahalanobis2

@@ -133,11 +133,13 @@ def cylinder_row(X0: float, X2: float, X4: float, sx: float, sy: float, ca: floa
 
 
 def cylinder_row_r(X0: float, X2: float, X4: float, X5: float, sx: float, sy: float,
-                   ca: float, sa: float, b1: float, b2: float, b3: float, b4: float
+                   ca: float, sa: float, b1: float, b2: float, b3: float, b4: float,
+                   _k0: float = 0.0, _k1: float = 0.0, _k2: float = 0.0
                    ) -> tuple[float, float, float, float, float] | None:
     """:func:`cylinder_row` with the radius as a state ``r = X5`` (mm): h and ``∂h/∂q1, ∂h/∂q2,
     ∂h/∂lambda, ∂h/∂r``. Eq. (2) in r: ``∂theta/∂r = -u / (r sqrt(r² - u²))``,
-    ``∂d/∂r = -r / sqrt(r² - u²)``. None out of the domain (also ``r <= 0``)."""
+    ``∂d/∂r = -r / sqrt(r² - u²)``. None out of the domain (also ``r <= 0``). The three
+    trailing constants are unused (the 6-state signature the filters call)."""
     r = X5
     if not r > 0.0:
         return None

@@ -12,6 +12,9 @@ kind                      n_state   state
 ``cylinder_radius``       6         the same plus ``x[5] = r`` (mm), the radius estimated
 ``plane``                 5         ``(q1, q2)`` the flat surface's nearest point to G
                                     (:mod:`psn_daemon.model.plane`)
+``corner``                6         ``(q1, q2)`` the edge where two faces meet (a box seen
+                                    from above), ``x[5] = psi`` the direction into it
+                                    (:mod:`psn_daemon.model.corner`)
 ========================  ========  ==========================================================
 
 Why a radius *state* rather than a bank of fixed radii: a bank covering 10–80 mm to ±2 mm
@@ -35,9 +38,12 @@ recognition bank, the simulator and the analysis tools alike:
 - ``scalar_row`` and ``scalar_consts``: the per-sensor form in Python floats for the scalar
   filter, tested against ``measure``. For a 5-state model it is called
   ``scalar_row(q1, q2, lambda, sx, sy, cos_a, sin_a, b1, b2, b3, b4, *scalar_consts)`` and
-  returns ``(h, dh/dq1, dh/dq2, dh/dlambda)``; for the 6-state model
-  ``scalar_row(q1, q2, lambda, r, sx, sy, cos_a, sin_a, b1, b2, b3, b4)`` returning also
-  ``dh/dr``; None where the sensor is out of model.
+  returns ``(h, dh/dq1, dh/dq2, dh/dlambda)``; for a 6-state model
+  ``scalar_row(q1, q2, lambda, x5, sx, sy, cos_a, sin_a, b1, b2, b3, b4, *scalar_consts)``
+  (three constants) returning also ``dh/dx5``; None where the sensor is out of model.
+- 6-state models also name their sixth state for the filters: ``x5_start`` and ``x5_sigma``
+  (its prior), ``x5_psd`` (its random walk, unit²/s) and ``x5_range`` (where the filters keep
+  it; unbounded for the corner's orientation).
 
 :func:`object_model` builds the model a config's ``object:`` section names. Units: mm, s, rad,
 mV throughout; frames as in :mod:`psn_daemon.config.types`.
@@ -53,6 +59,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from psn_daemon.model.corner import CORNER_ANGLE_DEG, EDGE_MARGIN_MM, corner_row, corner_rows
 from psn_daemon.model.cylinder import cylinder_row, cylinder_row_r, cylinder_rows
 from psn_daemon.model.plane import RHO_MIN_MM, THETA_MAX_DEG, plane_row, plane_rows
 
@@ -171,7 +178,24 @@ class CylinderRadius:
 
     @property
     def scalar_consts(self) -> tuple[float, ...]:
-        return ()
+        return (0.0, 0.0, 0.0)
+
+    # the sixth state, as every 6-state model names it for the filters
+    @property
+    def x5_start(self) -> float:
+        return self.radius0
+
+    @property
+    def x5_sigma(self) -> float:
+        return self.radius_sigma
+
+    @property
+    def x5_psd(self) -> float:
+        return self.radius_psd
+
+    @property
+    def x5_range(self) -> tuple[float, float]:
+        return self.radius_range
 
     def clamp_radius(self, r: float) -> float:
         """``r`` kept in ``radius_range`` (mm)."""
@@ -256,11 +280,91 @@ class Plane:
                             p.theta, p.d)
 
 
+@dataclass(frozen=True)
+class Corner:
+    """Two flat faces meeting at an edge, ``corner_angle_deg`` apart (a box: 90°), seen from
+    above (:mod:`psn_daemon.model.corner`): ``(q1, q2)`` is the edge, the sixth state
+    ``x[5] = psi`` (rad) the direction from the edge into the object. Out of model: a beam
+    within ``edge_margin`` (mm) of the edge, incidence beyond ``theta_max_deg``, or
+    ``d + beta4 <= 0``. ``psi0``, ``psi_sigma`` (rad) and ``psi_psd`` (rad²/s) are the
+    orientation's start, prior σ and random walk."""
+
+    corner_angle_deg: float = CORNER_ANGLE_DEG
+    theta_max_deg: float = THETA_MAX_DEG
+    edge_margin: float = EDGE_MARGIN_MM
+    psi0: float = 0.5 * math.pi
+    psi_sigma: float = math.radians(30.0)
+    psi_psd: float = 0.01
+    kind: ClassVar[str] = "corner"
+    n_state: ClassVar[int] = 6
+    state_names: ClassVar[tuple[str, ...]] = (*STATE5, "psi")
+    h_cols: ClassVar[tuple[int, ...]] = (0, 2, 4, 5)
+
+    @property
+    def half_angle(self) -> float:
+        return 0.5 * math.radians(self.corner_angle_deg)
+
+    @property
+    def cos_max(self) -> float:
+        return math.cos(math.radians(self.theta_max_deg))
+
+    @property
+    def scalar_row(self) -> Callable[..., tuple[float, ...] | None]:
+        return corner_row
+
+    @property
+    def scalar_consts(self) -> tuple[float, ...]:
+        return (self.half_angle, self.cos_max, self.edge_margin)
+
+    @property
+    def x5_start(self) -> float:
+        return self.psi0
+
+    @property
+    def x5_sigma(self) -> float:
+        return self.psi_sigma
+
+    @property
+    def x5_psd(self) -> float:
+        return self.psi_psd
+
+    @property
+    def x5_range(self) -> tuple[float, float]:
+        return (-math.inf, math.inf)
+
+    def shape(self, x: FloatArray) -> dict[str, float]:
+        """``psi``: the direction into the object (rad from G's x-axis); ``corner_angle``
+        (rad): the angle between the faces."""
+        return {"psi": float(x[5]), "corner_angle": 2.0 * self.half_angle}
+
+    def outline(self, x: FloatArray, n: int = 64, length: float = 60.0) -> FloatArray:
+        """The two faces, ``length`` (mm) each from the edge, as one polyline of (n, 2)
+        points in G through the edge."""
+        q1, q2, psi = float(x[0]), float(x[2]), float(x[5])
+        t = np.linspace(-length, length, n)
+        ang = np.where(t < 0.0, psi - self.half_angle, psi + self.half_angle)
+        return np.column_stack([q1 + np.abs(t) * np.cos(ang), q2 + np.abs(t) * np.sin(ang)])
+
+    def measure(self, x: FloatArray, arr: SensorArray) -> Measurement:
+        """h (mV) and H (m, 6) at ``x`` (``x[5]`` the orientation, rad)."""
+        b = arr.beta
+        q1, q2 = float(x[0]), float(x[2])
+        with np.errstate(all="ignore"):
+            c = corner_rows(q1, q2, float(x[4]), float(x[5]), self.half_angle, self.cos_max,
+                            self.edge_margin, arr.sx, arr.sy, arr.cos_a, arr.sin_a, b[:, 0],
+                            b[:, 1], b[:, 2], b[:, 3])
+            dx, dy = q1 - arr.sx, q2 - arr.sy
+            u = arr.cos_a * dy - arr.sin_a * dx
+            w = arr.cos_a * dx + arr.sin_a * dy
+        return _measurement(arr, 6, {0: c.dq1, 2: c.dq2, 4: c.dlam, 5: c.dpsi}, c.h, c.valid,
+                            u, w, c.theta, c.d)
+
+
 #: the model kinds a config's ``object.model`` may name
-MODEL_KINDS: tuple[str, ...] = (Cylinder.kind, CylinderRadius.kind, Plane.kind)
+MODEL_KINDS: tuple[str, ...] = (Cylinder.kind, CylinderRadius.kind, Plane.kind, Corner.kind)
 
 
-def object_model(obj: CylinderConfig | PsnConfig) -> Cylinder | CylinderRadius | Plane:
+def object_model(obj: CylinderConfig | PsnConfig) -> Cylinder | CylinderRadius | Plane | Corner:
     """The model a config's ``object:`` section names (``cylinder`` when it names none)."""
     o = getattr(obj, "object", obj)
     kind = getattr(o, "model", Cylinder.kind)
@@ -271,4 +375,6 @@ def object_model(obj: CylinderConfig | PsnConfig) -> Cylinder | CylinderRadius |
                               radius_sigma=o.radius_sigma, radius_psd=o.radius_psd)
     if kind == Plane.kind:
         return Plane(theta_max_deg=o.theta_max_deg)
+    if kind == Corner.kind:
+        return Corner(corner_angle_deg=o.corner_angle_deg, theta_max_deg=o.theta_max_deg)
     raise ValueError(f"unknown object model {kind!r}; expected one of {MODEL_KINDS}")
