@@ -165,3 +165,25 @@ def test_the_supervisor_section_is_written_into_the_page(tmp_path: Path) -> None
             "| <= 0.05 s | pass |") in text
     assert "| enter q1=0 | never | <= 0.3 s | FAIL |" in text
     assert "| supervisor_leave | 1000 | 0.10 % | 0.30 % |" in text
+
+
+def test_a_channel_back_from_an_outage_does_not_hide_a_common_mode_step() -> None:
+    """An ambient step on every channel that ends one channel's outage (stuck at a reading,
+    then overloaded: NaN): that channel returns with the others in one sample and must not
+    count as an object that rose slowly, from an average it kept from before the outage. Seen
+    in the ten-minute no-object run, where the uniform ~10 mV offset looks like a dark object
+    at ~115 mm."""
+    from psn_daemon.config import load_config
+    from psn_daemon.estimation.supervisor import Supervisor
+
+    cfg = load_config(Path(__file__).resolve().parent.parent / "config" / "psn4.yaml")
+    rng = np.random.default_rng(5)
+    n = 3000
+    y = np.round(rng.normal(0.0, 1.0, (n, 4)) / 0.25) * 0.25
+    y[1000:1500, 0] = 75.0             # stuck at a reading (the supervisor drops it) ...
+    y[1500:2000, 0] = np.nan           # ... then overloaded
+    y[2000:] += 10.0                   # the step that ends the overload, on every channel
+    sup = Supervisor(cfg, use_x0=True)
+    states = [sup.step(k / 1000.0, y[k]) for k in range(n)]
+    assert all(s == TrackState.NO_OBJECT for s in states), sup.events
+    assert sup.common_mode_steps >= 1 and not any(sup.stuck)
