@@ -30,9 +30,10 @@ outputs agree once both have converged. Target: ratio >= 5.
 ``--breakdown`` adds where psn's time goes, in this process on the same input: start-up (the
 whole process on a 10-row file, CPU time), reading, the supervisor's steps by the state they
 start in with its filters' own steps among them, and formatting (``child=False``), each timed
-by a wrapper around the function (``time.perf_counter``; the filter timer's own cost,
-calibrated, is taken out of the supervisor's share; the other timers' cost lands in the rest:
-the rows' assembly and the loop).
+by a wrapper around the function in this thread's CPU time (``time.thread_time``, so other
+processes on a busy machine do not count; the filter timer's own cost, calibrated, is taken
+out of the supervisor's share; the other timers' cost lands in the rest: the rows' assembly
+and the loop).
 
     .venv/bin/python tools/bench_estimate.py [--rows 60000] [--repeats 5] [--breakdown]
                                              [--markdown [PATH]]
@@ -209,7 +210,7 @@ def agreement(a: Path, b: Path) -> tuple[float, float]:
 def _timer_cost() -> float:
     """What a timing wrapper adds to its caller's time beyond what it reports (s per call):
     a loop of wrapped no-ops less their reported time, median of 5 x 20 000 calls."""
-    clock = time.perf_counter
+    clock = time.thread_time
     acc = [0.0]
 
     def noop() -> None:
@@ -243,7 +244,7 @@ def breakdown(cfg: PsnConfig, inp: Path, small: Path, out: Path) -> list[tuple[s
     from psn_daemon.offline import estimate as est_mod
     from psn_daemon.offline import signals_csv
 
-    clock = time.perf_counter
+    clock = time.thread_time
     cpu = sorted(timed([*psn_command(), "--quiet", "estimate", "-c", str(CONFIG), "-i",
                         str(small), "-o", str(out)])[1] for _ in range(3))[1]
     acc: dict[str, float] = {"read": 0.0, "filter": 0.0, "format": 0.0, "calls": 0}
@@ -304,8 +305,8 @@ def breakdown(cfg: PsnConfig, inp: Path, small: Path, out: Path) -> list[tuple[s
              ("formatting the estimates (in this process)", acc["format"]),
              ("the rest (rows' assembly, the loop, the timers)",
               total - acc["read"] - steps - acc["format"]),
-             ("in-process run with the timers (wall)", total),
-             ("in-process run without them (wall)", plain)]
+             ("in-process run with the timers", total),
+             ("in-process run without them", plain)]
     return rows
 
 
@@ -398,9 +399,9 @@ def main(argv: list[str] | None = None) -> int:
                 "", "", "Where psn's time goes (`--breakdown`): start-up is the whole process "
                 "on a 10-row file (CPU time); the rest is one run of `estimate_csv` in the "
                 "tool's process on the same input, formatting in that process, each part timed "
-                "by a wrapper (wall clock; the filter timer's own cost is taken out of the "
-                "supervisor's share, the others' lands in the rest).", "",
-                table(("part", "s", "µs per row"), brows, align="lrr")])
+                "by a wrapper, all in CPU time (the filter timer's own cost is taken out of "
+                "the supervisor's share, the others' lands in the rest).", "",
+                table(("part", "CPU s", "µs per row"), brows, align="lrr")])
         path = write_benchmark("bench_estimate", "Offline estimation: psn-daemon estimate "
                                "against filterpy", body, a.markdown)
         print(f"wrote {path}")
