@@ -14,8 +14,8 @@ Usage::
 
 A datagram with a wrong magic, an unknown version or a wrong length raises
 :class:`StreamFormatError` (both from :meth:`EstimateClient.recv` and from
-:meth:`EstimateClient.iter`), so that a controller never acts on a misread state. Versions 1, 2
-and 3 are read; the daemon sends version 3.
+:meth:`EstimateClient.iter`), so that a controller never acts on a misread state. Versions 1 to
+4 are read; the daemon sends version 4.
 
 Track state (version 3): ``track`` is the supervisor's
 :class:`~psn_daemon.messages.TrackState` and ``track_age_s`` the board time spent in it. Act on
@@ -24,6 +24,12 @@ LOST the last lock, frozen (NaN when the track ended in a divergence), while ACQ
 hypothesis so far, not to be trusted. Versions 1 and 2 come from a daemon without a supervisor,
 whose filter publishes whether or not an object is there: their ``track`` is None and
 ``track_age_s`` NaN, so a controller that gates on TRACKING does not act on them.
+
+Recognition (version 4): ``object_class`` is what the object was recognised as
+(:class:`~psn_daemon.messages.ObjectClass`: UNKNOWN unless ``track`` is TRACKING),
+``object_p`` the most probable model's probability, ``size`` and ``size_sigma`` a cylinder's
+radius (mm) or a flat surface's orientation (rad). Versions 1 to 3 read as UNKNOWN with NaN
+probability and size.
 
 Lost datagrams: ``index`` (version 2 on) counts the daemon's estimates, one per datagram, so a
 datagram was lost exactly when ``index`` differs from the previous one + 1 (:class:`GapCounter`
@@ -50,25 +56,26 @@ import numpy as np
 
 from psn_daemon.config.stream import DEFAULT_STREAM_HOST, DEFAULT_STREAM_PORT
 from psn_daemon.errors import PsnError
-from psn_daemon.messages import Estimate, EstimateFlag, Health, TrackState
+from psn_daemon.messages import Estimate, EstimateFlag, Health, ObjectClass, TrackState
 
 log = logging.getLogger(__name__)
 
 #: First four bytes of every datagram.
 MAGIC = b"PSNE"
 #: Format version the daemon sends; bumped on any change of the layout.
-VERSION = 3
-#: Versions :func:`decode` reads (1: without ``index``, 288 bytes; 2: without the track, 296).
-READ_VERSIONS = (1, 2, 3)
+VERSION = 4
+#: Versions :func:`decode` reads (1: without ``index``, 288 bytes; 2: without the track, 296;
+#: 3: without the recognition, 312).
+READ_VERSIONS = (1, 2, 3, 4)
 
-#: The whole datagram, little-endian, 312 bytes, every field at a multiple of its size:
+#: The whole datagram, little-endian, 336 bytes, every field at a multiple of its size:
 #:
 #: ====== ==== ======== ========================================================
 #: offset size type     field
 #: ====== ==== ======== ========================================================
 #: 0      4    char[4]  magic ``b"PSNE"``
-#: 4      2    u16      version (3)
-#: 6      2    u16      total length in bytes (312)
+#: 4      2    u16      version (4)
+#: 6      2    u16      total length in bytes (336)
 #: 8      4    u32      seq: the frame's board sequence number
 #: 12     2    u16      flags: :class:`~psn_daemon.messages.EstimateFlag` bits
 #: 14     1    u8       health: :class:`~psn_daemon.messages.Health` (0 OK .. 3 STALE)
@@ -84,12 +91,19 @@ READ_VERSIONS = (1, 2, 3)
 #:                      with the daemon)
 #: 296    1    u8       track: :class:`~psn_daemon.messages.TrackState` (0 NO_OBJECT,
 #:                      1 ACQUIRING, 2 TRACKING, 3 LOST)
-#: 297    7    u8[7]    reserved, zero
+#: 297    1    u8       object_class: :class:`~psn_daemon.messages.ObjectClass` (0 UNKNOWN,
+#:                      1 CYLINDER, 2 PLANE, 3 CORNER)
+#: 298    6    u8[6]    reserved, zero
 #: 304    8    f64      track_age_s: board time spent in that state, s
+#: 312    8    f64      object_p: probability of the most probable object model (NaN: none)
+#: 320    8    f64      size: radius, mm (CYLINDER) or orientation, rad (PLANE); NaN if UNKNOWN
+#: 328    8    f64      size_sigma: its sigma, same unit
 #: ====== ==== ======== ========================================================
 #:
-#: Version 2 is the same up to ``index`` (296 bytes), version 1 up to ``nis`` (288 bytes).
-DATAGRAM = struct.Struct("<4sHHIHBBQQQ5d25ddQB7xd")
+#: Version 3 is the same up to ``track_age_s`` (312 bytes, byte 297 reserved), version 2 up to
+#: ``index`` (296 bytes), version 1 up to ``nis`` (288 bytes).
+DATAGRAM = struct.Struct("<4sHHIHBBQQQ5d25ddQBB6xdddd")
+DATAGRAM_V3 = struct.Struct("<4sHHIHBBQQQ5d25ddQB7xd")
 DATAGRAM_V2 = struct.Struct("<4sHHIHBBQQQ5d25ddQ")
 DATAGRAM_V1 = struct.Struct("<4sHHIHBBQQQ5d25dd")
 HEADER = struct.Struct("<4sHHIHBBQQQ")
@@ -98,24 +112,31 @@ FLOATS_OFFSET = HEADER.size
 N_FLOATS = 31
 #: Byte offset of ``index`` (u64), right after the floats.
 INDEX_OFFSET = FLOATS_OFFSET + 8 * N_FLOATS
-#: ``index``, ``track`` (and the reserved bytes) and ``track_age_s``, from :data:`INDEX_OFFSET`.
-TAIL = struct.Struct("<QB7xd")
-#: Byte offsets of ``track`` (u8) and ``track_age_s`` (f64).
+#: ``index``, ``track``, ``object_class`` (and the reserved bytes), ``track_age_s``,
+#: ``object_p``, ``size`` and ``size_sigma``, from :data:`INDEX_OFFSET`.
+TAIL = struct.Struct("<QBB6xdddd")
+#: ``index``, ``track`` (and the reserved bytes) and ``track_age_s`` of version 3.
+TAIL_V3 = struct.Struct("<QB7xd")
+#: Byte offsets of ``track`` (u8), ``object_class`` (u8) and ``track_age_s`` (f64).
 TRACK_OFFSET = INDEX_OFFSET + 8
+CLASS_OFFSET = TRACK_OFFSET + 1
 TRACK_AGE_OFFSET = TRACK_OFFSET + 8
 #: The same layout as a numpy record, for reading many datagrams at once (``np.frombuffer``).
 DATAGRAM_DTYPE = np.dtype([("magic", "S4"), ("version", "<u2"), ("size", "<u2"), ("seq", "<u4"),
                            ("flags", "<u2"), ("health", "u1"), ("n_used", "u1"),
                            ("t_board_us", "<u8"), ("t_host_ns", "<u8"), ("t_send_ns", "<u8"),
                            ("x", "<f8", (5,)), ("P", "<f8", (25,)), ("nis", "<f8"),
-                           ("index", "<u8"), ("track", "u1"), ("reserved", "V7"),
-                           ("track_age_s", "<f8")])
-assert DATAGRAM.size == 312 == DATAGRAM_DTYPE.itemsize and FLOATS_OFFSET == 40
+                           ("index", "<u8"), ("track", "u1"), ("object_class", "u1"),
+                           ("reserved", "V6"), ("track_age_s", "<f8"), ("object_p", "<f8"),
+                           ("object_size", "<f8"), ("object_size_sigma", "<f8")])
+assert DATAGRAM.size == 336 == DATAGRAM_DTYPE.itemsize and FLOATS_OFFSET == 40
 assert INDEX_OFFSET == 288 == DATAGRAM_V1.size and DATAGRAM_V2.size == 296 == TRACK_OFFSET
 assert TRACK_AGE_OFFSET == 304 and INDEX_OFFSET + TAIL.size == DATAGRAM.size
-_SIZES = {1: DATAGRAM_V1.size, 2: DATAGRAM_V2.size, 3: DATAGRAM.size}
+assert DATAGRAM_V3.size == 312 == INDEX_OFFSET + TAIL_V3.size
+_SIZES = {1: DATAGRAM_V1.size, 2: DATAGRAM_V2.size, 3: DATAGRAM_V3.size, 4: DATAGRAM.size}
 _INDEX = struct.Struct("<Q")
 _TRACKS = {int(s): s for s in TrackState}
+_CLASSES = {int(c): c for c in ObjectClass}
 
 
 class StreamFormatError(PsnError, ValueError):
@@ -138,7 +159,8 @@ class StreamEstimate(Estimate):
     :param version: format version of the datagram.
 
     ``index`` is -1 for a version 1 datagram (which has no counter); ``track`` is None and
-    ``track_age_s`` NaN for versions 1 and 2 (a daemon without a supervisor: not a lock).
+    ``track_age_s`` NaN for versions 1 and 2 (a daemon without a supervisor: not a lock);
+    ``object_class`` UNKNOWN and ``object_p``, ``size``, ``size_sigma`` NaN before version 4.
     """
 
     t_send_ns: int
@@ -149,7 +171,7 @@ class StreamEstimate(Estimate):
 
 
 def decode(data: bytes | bytearray | memoryview, t_recv_ns: int = 0) -> StreamEstimate:
-    """Decode one datagram (version 1, 2 or 3); raises :class:`StreamFormatError` if it is not
+    """Decode one datagram (version 1 to 4); raises :class:`StreamFormatError` if it is not
     one (an unknown health or track value included)."""
     if len(data) < 8:
         raise StreamFormatError(f"datagram of {len(data)} bytes is too short for a psn header")
@@ -172,9 +194,17 @@ def decode(data: bytes | bytearray | memoryview, t_recv_ns: int = 0) -> StreamEs
     except ValueError:
         raise StreamFormatError(f"unknown health value {health}") from None
     track: TrackState | None = None
-    age = math.nan
+    age = p = size = size_sigma = math.nan
+    cls = ObjectClass.UNKNOWN
     if version >= 3:
-        index, code, age = TAIL.unpack_from(data, INDEX_OFFSET)
+        if version >= 4:
+            index, code, ccode, age, p, size, size_sigma = TAIL.unpack_from(data, INDEX_OFFSET)
+            c = _CLASSES.get(ccode)
+            if c is None:
+                raise StreamFormatError(f"unknown object class value {ccode}")
+            cls = c
+        else:
+            index, code, age = TAIL_V3.unpack_from(data, INDEX_OFFSET)
         track = _TRACKS.get(code)
         if track is None:
             raise StreamFormatError(f"unknown track state value {code}")
@@ -184,7 +214,8 @@ def decode(data: bytes | bytearray | memoryview, t_recv_ns: int = 0) -> StreamEs
                           t_recv_ns=t_recv_ns, x=floats[0:5], P=floats[5:30].reshape(5, 5),
                           nis=float(floats[30]), n_used=n_used, health=h,
                           flags=EstimateFlag(flags), version=version, index=index, track=track,
-                          track_age_s=age)
+                          track_age_s=age, object_class=cls, object_p=p, size=size,
+                          size_sigma=size_sigma)
 
 
 class GapCounter:

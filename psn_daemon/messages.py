@@ -8,6 +8,7 @@ latency measurements and the raw log, never used by the filter.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,6 +39,21 @@ class TrackState(enum.IntEnum):
     LOST = 3
 
 
+class ObjectClass(enum.IntEnum):
+    """What the object in front of the sensors was recognised as
+    (:mod:`psn_daemon.estimation.bank`).
+
+    UNKNOWN: no candidate model fits the signals, or none is yet recognised (the track state is
+    then never TRACKING). CYLINDER: a cylinder (the estimate's size is its radius, mm). PLANE: a
+    flat surface (the size is its orientation, rad). CORNER: two faces meeting, as on a box.
+    """
+
+    UNKNOWN = 0
+    CYLINDER = 1
+    PLANE = 2
+    CORNER = 3
+
+
 class EstimateFlag(enum.IntFlag):
     """Per-estimate flags carried to the controller."""
 
@@ -65,6 +81,14 @@ class Estimate:
     :param flags: :class:`EstimateFlag` bits.
     :param track: the supervisor's :class:`TrackState` at this estimate.
     :param track_age_s: board time spent in that state, s.
+    :param object_class: what the object was recognised as (:class:`ObjectClass`; UNKNOWN
+        unless ``track`` is TRACKING).
+    :param object_p: the posterior probability of the most probable object model, 0..1 (NaN
+        with no object; 1 for a pinned model while tracking).
+    :param size: the recognised object's size: a cylinder's radius (mm) or a flat surface's
+        orientation (rad, the bearing of its nearest point from the palm's normal towards +q1);
+        NaN when UNKNOWN.
+    :param size_sigma: its sigma, same unit (0 for a radius the config fixes).
     :param index: the estimate's number in the daemon's output (0, 1, 2, ...; consecutive across
         reconnects and re-initialisations), the counter by which a controller sees a lost
         datagram (``seq`` counts every frame type of the board).
@@ -82,6 +106,10 @@ class Estimate:
     index: int = field(default=0, kw_only=True)
     track: TrackState = field(default=TrackState.TRACKING, kw_only=True)
     track_age_s: float = field(default=0.0, kw_only=True)
+    object_class: ObjectClass = field(default=ObjectClass.UNKNOWN, kw_only=True)
+    object_p: float = field(default=math.nan, kw_only=True)
+    size: float = field(default=math.nan, kw_only=True)
+    size_sigma: float = field(default=math.nan, kw_only=True)
 
     @property
     def t_board_s(self) -> float:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from hypothesis import strategies as st
 from psn_daemon.cli.main import main
 from psn_daemon.config import STATE_NAMES, load_config, loads_config
 from psn_daemon.errors import InputError
+from psn_daemon.estimation.bank import make_supervisor, recognise
 from psn_daemon.estimation.ekf import Ekf
 from psn_daemon.estimation.supervisor import Supervisor
 from psn_daemon.messages import TrackState
@@ -69,9 +71,9 @@ def test_estimate_cli_writes_the_documented_columns_and_tracks_the_object(tmp_pa
     assert "300 estimates written" in capsys.readouterr().err
     header, data = _read(out)
     assert header == ["t", *STATE_NAMES, *(f"var_{n}" for n in STATE_NAMES), "nis", "n_used",
-                      "track", "track_age_s"]
+                      "track", "track_age_s", "object_class", "object_p", "size", "size_sigma"]
     assert tuple(header) == ESTIMATE_COLUMNS
-    assert data.shape == (300, 15)
+    assert data.shape == (300, 19)
     assert np.array_equal(data[:, 0], t)                 # exact round trip of the times
     track, age = data[:, 13], data[:, 14]
     assert set(track.tolist()) <= {int(s) for s in TrackState}
@@ -89,6 +91,11 @@ def test_estimate_cli_writes_the_documented_columns_and_tracks_the_object(tmp_pa
     grows = np.abs(age[same] - age[same - 1] - (t[same] - t[same - 1])) < 1e-12
     assert (grows | (age[same] == 0.0)).all() and grows.mean() > 0.95
     assert (age[np.flatnonzero(track[1:] != track[:-1]) + 1] == 0.0).all()
+    # the pinned cylinder of the config: CYLINDER of its radius while TRACKING, else UNKNOWN
+    on = track == TrackState.TRACKING
+    assert (data[on, 15] == 1).all() and (data[~on, 15] == 0).all()
+    assert (data[on, 16] == 1.0).all() and (data[on, 17] == 32.75).all()
+    assert (data[on, 18] == 0.0).all() and np.isnan(data[~on, 17]).all()
 
 
 def _write_messy(path: Path, n: int = 3000) -> None:
@@ -198,7 +205,7 @@ def _estimates_of_the_step_path(cfg, inp: Path, out: Path) -> None:
     """The estimates CSV as the daemon's step path gives it, row by row: Supervisor.step on the
     row reader's rows (restarted at a gap beyond max_gap_s, as the daemon is), each written by
     EstimateWriter.write."""
-    sup = Supervisor(cfg)
+    sup = make_supervisor(cfg)
     t_prev = None
     with EstimateWriter(out) as w:
         for _line, t, y in iter_signals(inp, cfg.sensor_names):
@@ -206,20 +213,26 @@ def _estimates_of_the_step_path(cfg, inp: Path, out: Path) -> None:
                 sup.restart(t, "gap")
             t_prev = t
             state = sup.step(t, y)
-            x, P = sup.published()
+            x, P, rec = recognise(sup)
             trk = sup.track
             nis, n_used = (math.nan, 0) if trk is None else (trk.out.nis, trk.out.n_used)
-            w.write(t, x, np.diag(P), nis, n_used, state, sup.time_in_state())
+            w.write(t, x, np.diag(P), nis, n_used, state, sup.time_in_state(),
+                    (int(rec.cls), rec.probability, rec.size, rec.size_sigma))
 
 
 @pytest.mark.parametrize("child", [False, True])
-@pytest.mark.parametrize("variant", ["psn4", "plain", "gate"])
+@pytest.mark.parametrize("variant", ["psn4", "plain", "gate", "bank"])
 def test_estimate_writes_the_step_paths_estimates_byte_for_byte(tmp_path: Path, child: bool,
                                                                  variant: str) -> None:
     text = CONFIG.read_text()
     text = {"psn4": text, "plain": text.replace("iterations: 5", "iterations: 1"),
-            "gate": text.replace("gate_mahalanobis2: null", "gate_mahalanobis2: 16.0")}[variant]
+            "gate": text.replace("gate_mahalanobis2: null", "gate_mahalanobis2: 16.0"),
+            "bank": text}[variant]
     cfg = loads_config(text, source=variant, base_dir=CONFIG.parent)
+    if variant == "bank":       # recognition: a cylinder of unknown radius or a flat surface
+        cfg = dataclasses.replace(cfg, object=dataclasses.replace(
+            cfg.object, model="cylinder_radius", radius=45.0,
+            candidates=("cylinder_radius", "plane")))
     inp = tmp_path / "messy.csv"
     _write_messy(inp)
     estimate_csv(cfg, inp, tmp_path / "bulk.csv", child=child)

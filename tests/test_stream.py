@@ -18,7 +18,7 @@ from psn_daemon.client import DATAGRAM, EstimateClient, decode
 from psn_daemon.config.stream import DEFAULT_STREAM_PORT, Destination, StreamConfig, parse_stream
 from psn_daemon.config.validate import Node
 from psn_daemon.errors import ConfigError
-from psn_daemon.messages import Estimate, EstimateFlag, Health, TrackState
+from psn_daemon.messages import Estimate, EstimateFlag, Health, ObjectClass, TrackState
 from psn_daemon.sinks.udp_stream import UdpStreamSink, encode
 
 
@@ -29,7 +29,9 @@ def make_est(seq: int, *, nis: float = 2.5, track: TrackState = TrackState.TRACK
     return Estimate(seq=seq, t_board_us=1_000_000 + 1000 * seq, t_host_ns=time.monotonic_ns(),
                     x=rng.normal(size=5) * 100, P=a @ a.T, nis=nis, n_used=4,
                     health=Health.WARN, flags=EstimateFlag.GATED | EstimateFlag.SEQ_GAP,
-                    index=1000 + seq, track=track, track_age_s=track_age_s)
+                    index=1000 + seq, track=track, track_age_s=track_age_s,
+                    object_class=ObjectClass.CYLINDER, object_p=0.96875, size=20.0 + seq,
+                    size_sigma=0.25)
 
 
 # -- config --------------------------------------------------------------------------------------
@@ -79,17 +81,19 @@ def test_stream_section_loads_through_the_config_loader() -> None:
 def test_datagram_layout_is_the_documented_little_endian_struct() -> None:
     est = make_est(7, track=TrackState.LOST, track_age_s=0.125)
     data = encode(est, t_send_ns=123456789)
-    assert len(data) == DATAGRAM.size == 312
+    assert len(data) == DATAGRAM.size == 336
     assert data[0:4] == b"PSNE"
-    assert struct.unpack_from("<HHI", data, 4) == (3, 312, 7)
+    assert struct.unpack_from("<HHI", data, 4) == (4, 336, 7)
     assert struct.unpack_from("<HBB", data, 12) == (int(est.flags), int(Health.WARN), 4)
     assert struct.unpack_from("<QQQ", data, 16) == (est.t_board_us, est.t_host_ns, 123456789)
     assert struct.unpack_from("<5d", data, 40) == tuple(est.x)
     assert struct.unpack_from("<25d", data, 80) == tuple(est.P.ravel())
     assert struct.unpack_from("<d", data, 280) == (est.nis,)
     assert struct.unpack_from("<Q", data, 288) == (est.index,)
-    assert data[296] == 3 and data[297:304] == bytes(7)        # LOST, reserved bytes zero
+    assert data[296] == 3 and data[297] == int(est.object_class)   # LOST, its class
+    assert data[298:304] == bytes(6)                                  # reserved bytes zero
     assert struct.unpack_from("<d", data, 304) == (0.125,)
+    assert struct.unpack_from("<3d", data, 312) == (est.object_p, est.size, est.size_sigma)
 
 
 @pytest.mark.parametrize("track", list(TrackState))
@@ -116,8 +120,10 @@ def test_decode_roundtrips_every_field_bit_for_bit() -> None:
     assert np.array_equal(got.x, est.x) and np.array_equal(got.P, est.P)
     assert got.P.shape == (5, 5) and math.isnan(got.nis)
     assert got.health is Health.WARN and got.flags == est.flags and got.n_used == 4
-    assert got.index == est.index and got.version == 3
+    assert got.index == est.index and got.version == 4
     assert got.track is TrackState.TRACKING and got.track_age_s == 0.75
+    assert got.object_class is ObjectClass.CYLINDER and got.object_p == 0.96875
+    assert got.size == 23.0 and got.size_sigma == 0.25
     with pytest.raises(ValueError):
         got.x[0] = 1.0  # read-only: a controller cannot corrupt a shared estimate
 

@@ -36,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(seq, board time, x, P, NIS, flags, bit for bit); exit 1 on a mismatch")
     p.add_argument("--stream", action="store_true",
                    help="also send the estimates to the config's stream destinations")
-    # -- rerun (psn_daemon.sinks.rerun_sink): --rrd PATH writes the replay's rerun view --
+    # -- rerun (psn_daemon.view.offline): --rrd PATH writes the replay's rerun view --
     from psn_daemon.config.rerun import add_rrd_argument
     add_rrd_argument(p)
 
@@ -54,8 +54,8 @@ def run(args: argparse.Namespace) -> int:
         if s is not None:
             sinks.append(s)
     if getattr(args, "rrd", None):  # -- rerun: the same view as live, written as it replays --
-        from psn_daemon.sinks.rerun_sink import RerunSink
-        sinks.append(RerunSink.offline(args.rrd, cfg, derive=frozenset({"gain", "gated", "health"})))
+        from psn_daemon.view.offline import OfflineView
+        sinks.append(OfflineView(args.rrd, cfg))
     try:
         with contextlib.ExitStack() as stack:
             on_est: Callable[[Estimate], None] | None = None
@@ -66,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
                 def on_est(e: Estimate) -> None:
                     P = e.P
                     w.write(e.t_board_us * 1e-6, e.x, (P[0, 0], P[1, 1], P[2, 2], P[3, 3], P[4, 4]),
-                            e.nis, e.n_used, e.track, e.track_age_s)
+                            e.nis, e.n_used, e.track, e.track_age_s,
+                            (int(e.object_class), e.object_p, e.size, e.size_sigma))
 
             summary = replay(list(args.logs), cfg, verify=args.verify, sinks=sinks,
                              on_estimate=on_est, follow_reloads=args.config is None,

@@ -1,9 +1,10 @@
 """One SAMPLES frame through conversion and the supervisor into an :class:`Estimate`.
 
 The frame's counts become mV by the board's :class:`~psn_daemon.daemon.convert.Converter`. The
-supervisor (:mod:`psn_daemon.estimation.supervisor`) decides whether an object is there, starts
-and monitors the EKFs of eqs. (3)-(5), and says what to publish; acquisition, loss,
-re-acquisition, divergence and the running NIS average are its own. This module turns its
+supervisor (:mod:`psn_daemon.estimation.supervisor`; with ``object.candidates``, the bank of
+:mod:`psn_daemon.estimation.bank`, one supervisor per candidate model) decides whether an
+object is there, starts and monitors the EKFs of eqs. (3)-(5), and says what to publish;
+acquisition, loss, re-acquisition, divergence and the running NIS average are its own. This module turns its
 answer into the :class:`~psn_daemon.messages.Estimate`, the flags and the counters, and each of
 its transitions into an event. The pipeline asks for a restart (the supervisor drops its tracks
 and the data acquire the object again); new filters flag the estimate ``REINIT``
@@ -27,8 +28,8 @@ from psn_daemon.daemon.convert import Converter
 from psn_daemon.daemon.counters import PipelineCounters
 from psn_daemon.daemon.fanout import SinkFanout
 from psn_daemon.errors import ConfigError
+from psn_daemon.estimation.bank import make_supervisor, recognise
 from psn_daemon.estimation.ekf import MISSING
-from psn_daemon.estimation.supervisor import Supervisor
 from psn_daemon.messages import Estimate, EstimateFlag, Health, TrackState
 from psn_daemon.sinks.base import StepDetail
 
@@ -43,7 +44,9 @@ class Estimator:
     """
 
     def __init__(self, cfg: PsnConfig, counters: PipelineCounters, fanout: SinkFanout) -> None:
-        self.sup = Supervisor(cfg)
+        #: the supervisor of the pinned model, or the recognition bank over the config's
+        #: object.candidates (psn_daemon.estimation.bank)
+        self.sup = make_supervisor(cfg)
         self.counters = counters
         self.fanout = fanout
         self._restart: str | None = None
@@ -122,10 +125,11 @@ class Estimator:
         nis, n_used, flags = self._track_outcome(flags)
         if health_check is not None and (health is Health.STALE or flags & EstimateFlag.REINIT):
             health = health_check()
-        x, P = sup.published()
+        x, P, rec = recognise(sup)
         est = Estimate(seq=seq, t_board_us=t_us, t_host_ns=t_host_ns, x=x, P=P, nis=nis,
                        n_used=n_used, health=health, flags=flags, index=c.estimates,
-                       track=state, track_age_s=sup.time_in_state())
+                       track=state, track_age_s=sup.time_in_state(), object_class=rec.cls,
+                       object_p=rec.probability, size=rec.size, size_sigma=rec.size_sigma)
         c.estimates += 1
         return est
 

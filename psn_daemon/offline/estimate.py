@@ -2,12 +2,14 @@
 estimates CSV.
 
 Wiring only: reading and writing live in :mod:`psn_daemon.offline.signals_csv`, the supervisor
-in :mod:`psn_daemon.estimation.supervisor`. The time column is the only clock (tau between
+in :mod:`psn_daemon.estimation.supervisor` (with ``object.candidates``, the recognition bank of
+:mod:`psn_daemon.estimation.bank`). The time column is the only clock (tau between
 rows); a step longer than ``filter.max_gap_s`` restarts the supervisor, as a gap in board time
 does in the daemon, and the data acquire the object again. Each row gets what the daemon's
 estimate carries: :meth:`Supervisor.published
 <psn_daemon.estimation.supervisor.Supervisor.published>` (NaN while NO_OBJECT, the last lock
-while LOST), the stepped filter's NIS and sensors used, the track state and the time in it.
+while LOST), the stepped filter's NIS and sensors used, the track state and the time in it,
+and the recognition (object class, probability, size and its sigma).
 The input is read and the output written a block of rows at a time; in between, each row goes
 through :meth:`Supervisor.step <psn_daemon.estimation.supervisor.Supervisor.step>`, so the
 numbers are those of a row-by-row run.
@@ -22,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from psn_daemon.config.types import PsnConfig
-from psn_daemon.estimation.supervisor import Supervisor
+from psn_daemon.estimation.bank import make_supervisor, row_functions
 from psn_daemon.messages import TrackState
 from psn_daemon.offline.signals_csv import (
     BLOCK_BYTES,
@@ -72,10 +74,12 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
     :raises InputError: for a malformed input (nothing is written to ``output_path`` then).
     :raises OSError: when the output cannot be written.
     """
-    sup = Supervisor(cfg, use_x0=cfg.filter.x0 is not None)
+    sup = make_supervisor(cfg, use_x0=cfg.filter.x0 is not None)
     # the row's numbers as Python floats (published_diag: published()'s x and diag(P) without
-    # its arrays), so a block's rows go to the writer with no numpy per row
-    step, row_of, age = sup.step, sup.published_diag, sup.time_in_state
+    # its arrays; the recognition's four), so a block's rows go to the writer with no numpy
+    # per row for the paper's cylinder
+    row_of, rec_of = row_functions(sup)
+    step, age = sup.step, sup.time_in_state
     events = sup.events
     max_gap = cfg.filter.max_gap_s
     t_prev = _NAN
@@ -102,12 +106,12 @@ def estimate_csv(cfg: PsnConfig, input_path: str | Path, output_path: str | Path
                 state = step(t, y)
                 trk = sup.track
                 if trk is None:
-                    extend((t, *row_of(), _NAN, 0, state, age()))
+                    extend((t, *row_of(), _NAN, 0, state, age(), *rec_of()))
                     no_update += 1
                 else:
                     o = trk.out
                     n_used = o.n_used
-                    extend((t, *row_of(), o.nis, n_used, state, age()))
+                    extend((t, *row_of(), o.nis, n_used, state, age(), *rec_of()))
                     if not n_used:
                         no_update += 1
                     if o.n_out_of_model:

@@ -79,7 +79,7 @@ def _reloaded(data: bytes, h: mcap_log.LogHeader) -> PsnConfig:
 
 def same_estimate(live: StreamEstimate, rep: Estimate) -> str:
     """"" when ``rep`` equals ``live`` bit for bit (health excepted; the track state and its
-    age where the recording carries them), else what differs."""
+    age, and the recognition, where the recording carries them), else what differs."""
     diffs = []
     if live.seq != (rep.seq & 0xFFFFFFFF):
         diffs.append(f"seq {live.seq} vs {rep.seq}")
@@ -100,6 +100,12 @@ def same_estimate(live: StreamEstimate, rep: Estimate) -> str:
         a, b = live.track_age_s, rep.track_age_s
         if live.track != rep.track or not (a == b or (math.isnan(a) and math.isnan(b))):
             diffs.append(f"track {live.track!r} {a!r} s vs {rep.track!r} {b!r} s")
+    if live.version >= 4:         # stream format 4 on: the recognition, bit for bit too
+        la = (live.object_p, live.size, live.size_sigma)
+        ra = (rep.object_p, rep.size, rep.size_sigma)
+        if live.object_class != rep.object_class or not all(
+                u == v or (math.isnan(u) and math.isnan(v)) for u, v in zip(la, ra, strict=True)):
+            diffs.append(f"object {live.object_class!r} {la!r} vs {rep.object_class!r} {ra!r}")
     return "; ".join(diffs)
 
 

@@ -19,10 +19,14 @@ alone decides what is accepted and words every error. Both parse numbers with CP
 
 Estimates (written by ``psn-daemon estimate``, and by ``replay --output``)::
 
-    t,q1,q1_dot,q2,q2_dot,lambda,var_q1,...,var_lambda,nis,n_used,track,track_age_s
+    t,q1,q1_dot,q2,q2_dot,lambda,var_q1,...,var_lambda,nis,n_used,track,track_age_s,
+    object_class,object_p,size,size_sigma
 
 ``track`` is the supervisor's :class:`~psn_daemon.messages.TrackState` as its number (0
-NO_OBJECT, 1 ACQUIRING, 2 TRACKING, 3 LOST) and ``track_age_s`` the time in it (s). Floats are
+NO_OBJECT, 1 ACQUIRING, 2 TRACKING, 3 LOST) and ``track_age_s`` the time in it (s).
+``object_class`` is the recognised :class:`~psn_daemon.messages.ObjectClass` as its number (0
+UNKNOWN, 1 CYLINDER, 2 PLANE, 3 CORNER), ``object_p`` the most probable model's probability,
+``size`` and ``size_sigma`` a cylinder's radius (mm) or a surface's orientation (rad). Floats are
 written with ``repr`` (the shortest text that reads back to the same float; ``nan`` where the
 state has none, as while NO_OBJECT).
 :class:`EstimateWriter` writes to a temporary file next to the target and renames it over the
@@ -58,13 +62,17 @@ log = logging.getLogger(__name__)
 TIME_COLUMN = "t"
 
 #: Header of the estimates CSV: board time (s), the state, the diagonal of P, NIS, n_used, the
-#: track state's number and the time in it (s).
+#: track state's number and the time in it (s), the object class's number, its probability,
+#: the size and its sigma (mm or rad).
 ESTIMATE_COLUMNS: tuple[str, ...] = (TIME_COLUMN, *STATE_NAMES,
                                      *(f"var_{n}" for n in STATE_NAMES), "nis", "n_used",
-                                     "track", "track_age_s")
-#: The integer columns of :data:`ESTIMATE_COLUMNS` (0-based): ``n_used`` and ``track``.
+                                     "track", "track_age_s", "object_class", "object_p", "size",
+                                     "size_sigma")
+#: The integer columns of :data:`ESTIMATE_COLUMNS` (0-based): ``n_used``, ``track`` and
+#: ``object_class``.
 ESTIMATE_INT_COLUMNS: tuple[int, ...] = (ESTIMATE_COLUMNS.index("n_used"),
-                                         ESTIMATE_COLUMNS.index("track"))
+                                         ESTIMATE_COLUMNS.index("track"),
+                                         ESTIMATE_COLUMNS.index("object_class"))
 
 #: Bytes of input per block of :func:`iter_signal_blocks` (about 7 500 rows of 4 sensors):
 #: large enough that numpy's per-call cost vanishes, small enough to bound memory for any file
@@ -373,20 +381,23 @@ class EstimateWriter:
         return self
 
     def write(self, t: float, x: Sequence[float], p_diag: Sequence[float], nis: float,
-              n_used: int, track: int, track_age_s: float) -> None:
+              n_used: int, track: int, track_age_s: float,
+              recognition: Sequence[float] = (0, math.nan, math.nan, math.nan)) -> None:
         """One row: time (s), state (mm, mm/s, lambda), the variances, NIS, n_used, the track
-        state (a :class:`~psn_daemon.messages.TrackState` or its number) and its age (s)."""
+        state (a :class:`~psn_daemon.messages.TrackState` or its number), its age (s) and
+        ``(object_class, object_p, size, size_sigma)`` (default: UNKNOWN, NaN)."""
         if self._child is not None:
             raise RuntimeError("write() with child=True: use write_rows()")
         self._w.writerow([repr(float(t)), *(repr(float(v)) for v in x),
                           *(repr(float(v)) for v in p_diag), repr(float(nis)), int(n_used),
-                          int(track), repr(float(track_age_s))])
+                          int(track), repr(float(track_age_s)), int(recognition[0]),
+                          *(repr(float(v)) for v in recognition[1:])])
         self.rows += 1
 
     def write_rows(self, flat: Sequence[float]) -> None:
         """Many rows at once, the same text as :meth:`write` row by row: ``flat`` holds each
-        row's 15 numbers in :data:`ESTIMATE_COLUMNS` order, row after row, as Python floats
-        (``n_used`` and ``track`` may be ints or integral floats)."""
+        row's 19 numbers in :data:`ESTIMATE_COLUMNS` order, row after row, as Python floats
+        (``n_used``, ``track`` and ``object_class`` may be ints or integral floats)."""
         ncol = len(ESTIMATE_COLUMNS)
         if self._child is not None:
             self._child.put(flat)

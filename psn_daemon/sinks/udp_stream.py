@@ -1,6 +1,6 @@
 """Controller stream: every estimate goes out as one UDP datagram to each destination.
 
-The datagram layout (312 bytes, little-endian, versioned) is defined once in
+The datagram layout (336 bytes, little-endian, versioned) is defined once in
 :mod:`psn_daemon.client` and documented in docs/controller-stream.md.
 
 The send happens inline in the real-time loop, because handing the estimate to a thread would
@@ -49,8 +49,9 @@ class DatagramPacker:
     """Packs estimates into one reusable datagram buffer (not thread-safe; one per sender).
 
     The header is one ``struct.pack_into``; x, P and nis are three copies into a float64 view of
-    the buffer (cheaper than passing 31 floats through ``struct``); ``index``, ``track`` and
-    ``track_age_s`` one more ``pack_into`` (which writes the reserved bytes as zeros).
+    the buffer (cheaper than passing 31 floats through ``struct``); ``index``, ``track``, the
+    recognition and ``track_age_s`` one more ``pack_into`` (which writes the reserved bytes as
+    zeros).
     ``flags`` and ``health`` go through ``int()`` before masking: ``&`` on an ``IntFlag``
     builds a new flag member, ten times the cost of the int operation.
     """
@@ -72,7 +73,8 @@ class DatagramPacker:
         self._x[:] = est.x
         self._p[:] = est.P
         self._floats[30] = est.nis
-        self._tail(est.index & _U64, est.track, est.track_age_s)
+        self._tail(est.index & _U64, est.track, est.object_class, est.track_age_s, est.object_p,
+                   est.size, est.size_sigma)
         return self.buf
 
 
