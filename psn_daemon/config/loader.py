@@ -43,6 +43,7 @@ SECTION_PARSERS: dict[str, str] = {
     "record": "psn_daemon.config.record:parse_record",
     "rerun": "psn_daemon.config.rerun:parse_rerun",
     "supervisor": "psn_daemon.config.supervisor:parse_supervisor",
+    "zenoh": "psn_daemon.config.zenoh:parse_zenoh",
 }
 
 _CORE_KEYS = ("spec", "object", "sensors", "filter", "calibration")

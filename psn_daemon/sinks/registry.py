@@ -32,7 +32,7 @@ SinkFactory = Callable[[Any, Any], "Sink | None"]
 SINKS: dict[str, str] = {
     "udp_stream": "psn_daemon.sinks.udp_stream:create",
     "recorder": "psn_daemon.sinks.recorder:create",
-    "rerun": "psn_daemon.sinks.rerun_sink:create",
+    "zenoh": "psn_daemon.sinks.zenoh_sink:create",
 }
 
 #: name -> "module:function" adding a sink's own options to ``psn-daemon run``'s parser
@@ -41,6 +41,7 @@ SINK_ARGUMENTS: dict[str, str] = {
     "udp_stream": "psn_daemon.config.stream:add_run_arguments",
     "recorder": "psn_daemon.config.record:add_run_arguments",
     "rerun": "psn_daemon.config.rerun:add_rerun_arguments",
+    "zenoh": "psn_daemon.config.zenoh:add_run_arguments",
 }
 
 ENTRY_POINT_GROUP = "psn.sinks"
