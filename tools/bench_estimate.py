@@ -32,8 +32,8 @@ whole process on a 10-row file, CPU time), reading, the supervisor's steps by th
 start in with its filters' own steps among them, and formatting (``child=False``), each timed
 by a wrapper around the function in this thread's CPU time (``time.thread_time``, so other
 processes on a busy machine do not count; the filter timer's own cost, calibrated, is taken
-out of the supervisor's share; the other timers' cost lands in the rest: the rows' assembly
-and the loop).
+out of the supervisor's share and the steps' timers' out of the rest: the rows' assembly and
+the loop).
 
     .venv/bin/python tools/bench_estimate.py [--rows 60000] [--repeats 5] [--breakdown]
                                              [--markdown [PATH]]
@@ -247,7 +247,8 @@ def breakdown(cfg: PsnConfig, inp: Path, small: Path, out: Path) -> list[tuple[s
     clock = time.thread_time
     cpu = sorted(timed([*psn_command(), "--quiet", "estimate", "-c", str(CONFIG), "-i",
                         str(small), "-o", str(out)])[1] for _ in range(3))[1]
-    acc: dict[str, float] = {"read": 0.0, "filter": 0.0, "format": 0.0, "calls": 0}
+    acc: dict[str, float] = {"read": 0.0, "filter": 0.0, "format": 0.0, "calls": 0,
+                             "steps": 0}
     by_state = {s: 0.0 for s in TrackState}
     orig_step, orig_into = sup_mod.Supervisor.step, FastEkf.step_into
     orig_read, orig_fmt = est_mod.iter_signal_blocks, signals_csv.format_rows
@@ -257,6 +258,7 @@ def breakdown(cfg: PsnConfig, inp: Path, small: Path, out: Path) -> list[tuple[s
         a = clock()
         r = orig_step(self, t, y)
         by_state[s0] += clock() - a
+        acc["steps"] += 1
         return r
 
     def step_into(self: Any, t: float, y: Any, o: Any) -> Any:
@@ -297,14 +299,16 @@ def breakdown(cfg: PsnConfig, inp: Path, small: Path, out: Path) -> list[tuple[s
         sup_mod.Supervisor.step, FastEkf.step_into = orig_step, orig_into  # type: ignore[method-assign]
         est_mod.iter_signal_blocks, signals_csv.format_rows = orig_read, orig_fmt  # type: ignore[assignment]
     steps = sum(by_state.values())
-    own = steps - acc["filter"] - acc["calls"] * _timer_cost()
+    cost = _timer_cost()
+    own = steps - acc["filter"] - acc["calls"] * cost
     rows = [("start-up (10-row file, whole process)", cpu), ("reading the CSV", acc["read"])]
     rows += [(f"supervisor steps from {s.name}", v) for s, v in by_state.items()]
     rows += [("  of which its filters' steps (step_into)", acc["filter"]),
              ("  of which the supervisor's own work", own),
              ("formatting the estimates (in this process)", acc["format"]),
-             ("the rest (rows' assembly, the loop, the timers)",
-              total - acc["read"] - steps - acc["format"]),
+             ("the timers' own cost (calibrated)", (acc["calls"] + acc["steps"]) * cost),
+             ("the rest (rows' assembly, the loop)",
+              total - acc["read"] - steps - acc["format"] - acc["steps"] * cost),
              ("in-process run with the timers", total),
              ("in-process run without them", plain)]
     return rows
@@ -399,8 +403,8 @@ def main(argv: list[str] | None = None) -> int:
                 "", "", "Where psn's time goes (`--breakdown`): start-up is the whole process "
                 "on a 10-row file (CPU time); the rest is one run of `estimate_csv` in the "
                 "tool's process on the same input, formatting in that process, each part timed "
-                "by a wrapper, all in CPU time (the filter timer's own cost is taken out of "
-                "the supervisor's share, the others' lands in the rest).", "",
+                "by a wrapper, all in CPU time (the timers' own cost, calibrated on a wrapped "
+                "no-op, is taken out of the supervisor's share and of the rest).", "",
                 table(("part", "CPU s", "µs per row"), brows, align="lrr")])
         path = write_benchmark("bench_estimate", "Offline estimation: psn-daemon estimate "
                                "against filterpy", body, a.markdown)
