@@ -7,7 +7,8 @@ the figures include start-up, reading, the filter and writing. They do not do th
 * ``psn-daemon estimate --config config/psn4.yaml`` (the shipped config) runs the supervisor
   over every row: per-sensor presence, the acquisition (a grid search and a few EKFs side by
   side until one dominates), then one EKF while TRACKING with its consistency checks; it writes
-  the state, P's diagonal, NIS, n_used, the track state and its age (15 columns);
+  every column of docs/filter.md § Offline estimation (the state, P's diagonal, NIS, n_used,
+  the track state and its age among them);
 * ``peer``: a plain script a user would write, with the :mod:`csv` module in and out and
   filterpy's ``ExtendedKalmanFilter`` with the same model, eqs. (1)-(5): h and H of eqs. (1),
   (2) through ^Si T_G in numpy, Phi of eq. (3) and the config's Q (``cwna``) for each row's tau,
