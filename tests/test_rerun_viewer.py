@@ -14,11 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
-from test_rerun_sink import CONFIG, feed, make_run
+from test_rerun_offline import CONFIG, feed, make_run
 
 from psn_daemon.config.loader import load_config
-from psn_daemon.config.rerun import RerunConfig
-from psn_daemon.sinks.rerun_sink import RerunSink
+from psn_daemon.view.offline import OfflineView
 from psn_daemon.viz import style
 
 W, H = 1600, 900
@@ -49,7 +48,7 @@ def test_native_viewer_shows_the_estimate(tmp_path: Path) -> None:
     rr.set_strict_mode(True)
     cfg = load_config(CONFIG)
     path = tmp_path / "short.rrd"
-    sink = RerunSink(RerunConfig(rrd=str(path)), cfg, threaded=False, announce=lambda s: None)
+    sink = OfflineView(path, cfg)
     feed(sink, make_run(cfg, 1500))
     sink.close()
     shot = tmp_path / "shot.png"

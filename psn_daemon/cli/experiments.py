@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--markdown", type=Path, nargs="?", const=Path("docs/experiments.md"), default=None,
                    metavar="PATH", help="also write the table into this markdown page's experiments "
                    "section, keeping its other sections (default docs/experiments.md)")
-    # -- rerun (psn_daemon.viz.offline): --rrd PATH, one .rrd per run (PATH itself if one) --
+    # -- rerun (psn_daemon.view.offline): --rrd PATH, one .rrd per run (PATH itself if one) --
     from psn_daemon.config.rerun import add_rrd_argument
     add_rrd_argument(p)
 
@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         if report is not None:
             print(f"wrote {_write_supervisor_markdown(args.markdown, report, args.config)}")
     if rerun_runs:  # -- rerun: the same logging code as the live view --
-        from psn_daemon.viz.offline import write_experiments_rrd
+        from psn_daemon.view.offline import write_experiments_rrd
         plots += write_experiments_rrd(args.rrd, rerun_runs, cfg)
     for p in plots:
         print(f"wrote {p}")

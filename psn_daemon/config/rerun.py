@@ -1,4 +1,5 @@
-"""The ``rerun:`` config section: live inspection of the daemon in the rerun viewer.
+"""The ``rerun:`` config section: the rerun view of the daemon (``psn-daemon view``, which
+``psn-daemon run`` starts as its child when an output is asked for; docs/live-view.md).
 
 YAML (every key optional; an absent section leaves rerun off unless the command line asks)::
 
@@ -10,20 +11,17 @@ YAML (every key optional; an absent section leaves rerun off unless the command 
       server_memory_limit: 64MB     # history buffered for late viewers ("64MB", "1GiB", "10%")
       spawn_viewer: false           # start a native viewer attached to the server (needs a display)
       web_viewer_port: null         # also serve the web viewer over HTTP on this port
-      batch_period_ms: 50           # the logger process batches every this many ms (20-50 is sane)
+      batch_period_ms: 50           # the view writes what arrived every this many ms (20-50 is sane)
       geometry_rate_hz: 30          # how often the gripper view is redrawn (board time)
       trail_s: 1.5                  # length of the fading trail of past estimates, s
       plot_window_s: 10             # time window the plots show, s before the time cursor
       los_length: 160               # drawn length of each line of sight, mm
-      detail: true                  # per-sensor plots (counts, gain, signal vs h(x), innovation)
-      detail_rate_hz: 200           # their rate (board time), plus every notable step (re-init,
-                                    # out of model, gated, saturated, no update, gain switch)
-      logger_cpus: auto             # CPUs the rerun logger process may use: auto (the last CPU
-                                    # this process may use, when it may use two or more), all
-                                    # (no pinning), or a list such as [3]
 
-The command line (``psn-daemon run --rrd/--rerun-serve/--rerun-bind/--spawn-viewer/--web-viewer``)
-overrides these; see :func:`psn_daemon.sinks.rerun_sink.add_rerun_arguments`.
+The per-sensor plots (counts, gain, signal vs h(x̂), innovation) show the detail the daemon
+publishes, at ``zenoh.detail_rate_hz`` (:mod:`psn_daemon.config.zenoh`); offline (replay) the
+same rate applies. The command line (``psn-daemon run`` or ``psn-daemon view`` with
+``--rrd/--rerun-serve/--rerun-bind/--spawn-viewer/--web-viewer``) overrides these; see
+:func:`add_rerun_arguments`.
 """
 
 from __future__ import annotations
@@ -48,8 +46,7 @@ DEFAULT_MEMORY_LIMIT = "64MB"
 _MEMORY_RE = re.compile(r"^\s*(\d+(\.\d+)?)\s*(B|kB|KB|KiB|MB|MiB|GB|GiB|TB|TiB|%)\s*$")
 
 _KEYS = ("rrd", "serve", "port", "bind", "server_memory_limit", "spawn_viewer", "web_viewer_port",
-         "batch_period_ms", "geometry_rate_hz", "trail_s", "plot_window_s", "los_length", "detail",
-         "detail_rate_hz", "logger_cpus")
+         "batch_period_ms", "geometry_rate_hz", "trail_s", "plot_window_s", "los_length")
 
 
 @dataclass(frozen=True)
@@ -63,21 +60,11 @@ class RerunConfig:
     :param server_memory_limit: size of the server's history buffer (oldest data dropped first).
     :param spawn_viewer: start a native viewer process attached to the server.
     :param web_viewer_port: serve the web viewer on this HTTP port (None: don't).
-    :param batch_period_ms: the logger process's batching period, ms.
+    :param batch_period_ms: the view's batching period, ms.
     :param geometry_rate_hz: redraw rate of the gripper view, Hz of board time.
     :param trail_s: length of the trail of past estimates in the gripper view, s.
     :param plot_window_s: visible window of the time-series plots, s.
     :param los_length: drawn length of each sensor's line of sight, mm.
-    :param detail: the per-sensor plots (counts, gains, signals, h(x), innovations); live, the
-        logger process rebuilds them from the raw frames (:mod:`psn_daemon.viz.wire_replay`), so
-        they cost the loop nothing; offline the replay's loop hands them over (StepDetail).
-        Without it the sensor plots stay empty (docs/live-view.md).
-    :param detail_rate_hz: the rate of the per-sensor detail, Hz of board time (every notable
-        step also has it; every estimate is logged at full rate regardless).
-    :param logger_cpus: CPUs the logger process is pinned to: ``"auto"`` (the last CPU the
-        daemon may use, if it may use two or more; else not pinned), ``"all"`` (not pinned) or
-        a tuple of CPU numbers. Pinned, rerun's threads stay off the other cores, where the loop
-        runs (the loop's p99 moves by 40 % unpinned on 2 cores, by < 10 % pinned).
     """
 
     rrd: str | None = None
@@ -92,9 +79,6 @@ class RerunConfig:
     trail_s: float = 1.5
     plot_window_s: float = 10.0
     los_length: float = 160.0
-    detail: bool = True
-    detail_rate_hz: float = 200.0
-    logger_cpus: str | tuple[int, ...] = "auto"
 
     @property
     def active(self) -> bool:
@@ -142,7 +126,7 @@ def parse_rerun(node: Node) -> RerunConfig:
     kw: dict[str, object] = {}
     if (n := f.opt("rrd")) is not None:
         kw["rrd"] = n.as_str()
-    for key in ("serve", "spawn_viewer", "detail"):
+    for key in ("serve", "spawn_viewer"):
         if key in f:
             kw[key] = f.get(key).as_bool()
     for key in ("port", "web_viewer_port"):
@@ -166,42 +150,16 @@ def parse_rerun(node: Node) -> RerunConfig:
         kw["trail_s"] = n.as_float(lo=0.0, hi=60.0, unit="s")
     if (n := f.opt("plot_window_s")) is not None:
         kw["plot_window_s"] = n.as_float(lo=0.1, lo_open=False, hi=3600.0, unit="s")
-    if (n := f.opt("detail_rate_hz")) is not None:
-        kw["detail_rate_hz"] = n.as_float(lo=1.0, hi=100_000.0, unit="Hz")
     if (n := f.opt("los_length")) is not None:
         kw["los_length"] = n.as_float(lo=1.0, hi=2000.0, unit="mm")
-    if (n := f.opt("logger_cpus")) is not None:
-        if isinstance(n.value, int) and not isinstance(n.value, bool):
-            kw["logger_cpus"] = (n.as_int(lo=0, hi=4095),)
-        elif isinstance(n.value, list):
-            cpus = tuple(c.as_int(lo=0, hi=4095) for c in n.sequence(min_len=1))
-            if len(set(cpus)) != len(cpus):
-                raise n.error(f"expected distinct CPU numbers, got {list(cpus)}")
-            kw["logger_cpus"] = cpus
-        else:
-            kw["logger_cpus"] = n.as_str(choices=("auto", "all"))
     cfg = RerunConfig(**{**d.__dict__, **kw})  # type: ignore[arg-type]
     if cfg.web_viewer_port is not None and cfg.web_viewer_port == cfg.port:
         raise f.get("web_viewer_port").error(f"the web viewer and the gRPC server both use port {cfg.port}")
     return cfg
 
 
-def logger_cpu_set(setting: str | tuple[int, ...], allowed: set[int]) -> set[int] | None:
-    """The CPUs to pin the logger process to (None: leave it unpinned), from the setting and
-    the CPUs this process may use. Raises ValueError for CPUs outside ``allowed``."""
-    if setting == "all":
-        return None
-    if setting == "auto":
-        return {max(allowed)} if len(allowed) >= 2 else None
-    bad = sorted(set(setting) - allowed)
-    if bad:
-        raise ValueError(f"logger_cpus {list(setting)}: CPU {', '.join(map(str, bad))} is not "
-                         f"available to this process (it may use {sorted(allowed)})")
-    return set(setting)
-
-
 def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the rerun overrides to a sub-command's parser (``psn-daemon run``)."""
+    """Add the rerun overrides to a sub-command's parser (``psn-daemon run``, ``view``)."""
     g = parser.add_argument_group("rerun viewer (overrides the config's rerun: section)")
     g.add_argument("--rrd", metavar="PATH", help="record the rerun view to this .rrd file")
     g.add_argument("--rerun-serve", metavar="PORT", nargs="?", type=int, const=-1, default=None,

@@ -1,11 +1,13 @@
 """The default rerun blueprint of psn: the gripper view large on the left, events under it;
 states, sensor signals and filter health (the track state first) on the right. Sent from code
-with every recording."""
+with every recording; with several devices in one recording, one tab per device, each showing
+its own entity subtree (``/<device>/...``)."""
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import rerun as rr
 import rerun.blueprint as rrb
@@ -31,30 +33,65 @@ def _window(seconds: float) -> rr.VisibleTimeRange:
         end=rr.TimeRangeBoundary.cursor_relative())
 
 
-def make_blueprint(sensor_names: Sequence[str], *, x_range: tuple[float, float],
-                   y_range: tuple[float, float], plot_window_s: float = 10.0,
-                   scales: ViewScales | None = None) -> rrb.Blueprint:
-    """The default layout. ``x_range``/``y_range`` are the gripper view's bounds in G (mm).
+@dataclass(frozen=True)
+class DeviceView:
+    """What one device's part of the layout needs.
+
+    :param prefix: the device's entity subtree (``/<device>``; "" for none).
+    :param sensor_names: the sensors, in the config's order.
+    :param x_range: the gripper view's x bounds in G, mm.
+    :param y_range: its y bounds in G, mm.
+    :param scales: fixed plot ranges (None: the defaults).
+    :param title: the tab's title when several devices share the viewer.
+    """
+
+    prefix: str
+    sensor_names: tuple[str, ...]
+    x_range: tuple[float, float]
+    y_range: tuple[float, float]
+    scales: ViewScales | None = None
+    title: str = ""
+
+
+def make_blueprint(devices: Sequence[DeviceView], *, plot_window_s: float = 10.0) -> rrb.Blueprint:
+    """The default layout: one device's views, or a tab per device."""
+    parts = [device_container(d, plot_window_s=plot_window_s) for d in devices]
+    top = parts[0] if len(parts) == 1 else rrb.Tabs(*parts)
+    return rrb.Blueprint(
+        top,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        # No play_state: the viewer follows a live stream and plays a file from its start
+        # ("following" for a file makes `rerun --screenshot-to` shoot before the data loads).
+        rrb.TimePanel(state="collapsed", timeline=style.TIMELINE),
+        collapse_panels=False,
+    )
+
+
+def device_container(dev: DeviceView, *, plot_window_s: float = 10.0) -> rrb.Horizontal:
+    """One device's views. ``dev.x_range``/``dev.y_range`` are the gripper view's bounds in G (mm).
 
     NIS, innovation and loop-time plots get fixed ranges (``scales``; NIS up to 3× its χ² 95 %
     bound for all sensors), so the filter's start-up transient doesn't flatten them."""
+    sensor_names, x_range, y_range, scales = dev.sensor_names, dev.x_range, dev.y_range, dev.scales
+    pre = dev.prefix.rstrip("/")
     win = [_window(plot_window_s)]
     sc = scales or ViewScales()
     nis_top = 3.0 * float(chdtri(max(1, len(sensor_names)), 0.05))
 
     def ts(name: str, origin: str, legend: bool = False, **kw: object) -> rrb.TimeSeriesView:
         return rrb.TimeSeriesView(
-            name=name, origin=origin, time_ranges=win,
+            name=name, origin=pre + origin, time_ranges=win,
             plot_legend=rrb.PlotLegend(corner="LeftTop", visible=legend), **kw)  # type: ignore[arg-type]
 
     # The view's space is G with y negated (see style.FRAME_G), so its bounds are too.
     gripper = rrb.Spatial2DView(
-        name="Gripper frame G (mm)", origin=style.GRIPPER,
+        name="Gripper frame G (mm)", origin=pre + style.GRIPPER,
         visual_bounds=rrb.VisualBounds2D(x_range=x_range, y_range=(-y_range[1], -y_range[0])),
         background=(20, 20, 24))
-    # The entity path is always /events: show only time, level and text.
+    # The entity path is always <device>/events: show only time, level and text.
     events = rrb.TextLogView(
-        name="Events", origin=style.EVENTS,
+        name="Events", origin=pre + style.EVENTS,
         columns=rrb.archetypes.TextLogColumns(text_log_columns=[
             rrbe.TextLogColumn("EntityPath", visible=False), rrbe.TextLogColumn("LogLevel"),
             rrbe.TextLogColumn("Body")]))
@@ -76,12 +113,4 @@ def make_blueprint(sensor_names: Sequence[str], *, x_range: tuple[float, float],
                  ts("health", style.HEALTH), name="health"))
     right = rrb.Vertical(positions, rates, sensors, health)
     left = rrb.Vertical(gripper, events, row_shares=[4, 1])
-    return rrb.Blueprint(
-        rrb.Horizontal(left, right, column_shares=[2, 3]),
-        rrb.BlueprintPanel(state="collapsed"),
-        rrb.SelectionPanel(state="collapsed"),
-        # No play_state: the viewer follows a live stream and plays a file from its start
-        # ("following" for a file makes `rerun --screenshot-to` shoot before the data loads).
-        rrb.TimePanel(state="collapsed", timeline=style.TIMELINE),
-        collapse_panels=False,
-    )
+    return rrb.Horizontal(left, right, column_shares=[2, 3], name=dev.title or None)

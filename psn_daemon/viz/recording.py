@@ -1,10 +1,10 @@
 """A rerun recording with psn's outputs attached: the .rrd file and/or the gRPC server (in one
 ``set_sinks`` call: each sink call in rerun replaces the previous ones), the default blueprint,
-the static styles, and the viewers. Batches of columns go in through :meth:`Recording.write`.
+the static styles, and the viewers. Each device gets its own entity subtree and writer
+(:meth:`Recording.add_device`); batches of columns go in through :meth:`Recording.write`.
 
-This is where rerun runs: in the daemon it lives in a child process
-(:mod:`psn_daemon.viz.logger_proc`) so its Python-side work never holds the daemon's GIL;
-offline (replay, experiments) it runs in the caller's thread.
+This is where rerun runs: in ``psn-daemon view`` (:mod:`psn_daemon.view`), its own process, fed
+from Zenoh; offline (replay, experiments) in the caller's thread.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import time
 import uuid
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,7 @@ from psn_daemon.config.rerun import RerunConfig
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.viz import geometry, style, viewer
 from psn_daemon.viz.batch import Batch, OpenInfo, ViewScales
-from psn_daemon.viz.blueprint import make_blueprint
+from psn_daemon.viz.blueprint import DeviceView, make_blueprint
 from psn_daemon.viz.writer import RerunWriter
 
 log = logging.getLogger(__name__)
@@ -33,14 +34,22 @@ class Recording:
 
     Never raises for a bad setting: each one becomes a line in ``info.problems`` (and an ERROR
     log line) and the others carry on.
+
+    :param settings: outputs and drawing settings.
+    :param recording_id: rerun recording id (default: a new random one).
+    :param devices: devices known at the start, as ``(name, arr, scales)``; their layout is in
+        the blueprint the sinks get. More can be added later (:meth:`add_device`).
+    :param derive: events derived from the data (:data:`psn_daemon.viz.writer.ALL_DERIVED`).
     """
 
-    def __init__(self, settings: RerunConfig, arr: SensorArray, *, recording_id: str | None = None,
-                 derive: frozenset[str] = frozenset({"gain", "gated"}),
-                 scales: ViewScales | None = None) -> None:
+    def __init__(self, settings: RerunConfig, *, recording_id: str | None = None,
+                 devices: Sequence[tuple[str, SensorArray, ViewScales | None]] = (),
+                 derive: frozenset[str] = frozenset({"gain", "gated"})) -> None:
         self.settings = settings
-        self.arr = arr
+        self.derive = derive
         self.info = OpenInfo()
+        self.writers: dict[str, RerunWriter] = {}
+        self._views: list[DeviceView] = []
         self._viewer_proc: Any = None
         self._web_proc: Any = None
         self._procs_checked = False
@@ -51,17 +60,39 @@ class Recording:
             return
         self.rec = rr.RecordingStream(style.APPLICATION_ID,
                                       recording_id=recording_id or str(uuid.uuid4()))
-        xr, yr = geometry.view_bounds(arr, settings.los_length)
-        self.blueprint = make_blueprint(arr.names, x_range=xr, y_range=yr,
-                                        plot_window_s=settings.plot_window_s, scales=scales)
-        self.rec.set_sinks(*sinks, default_blueprint=self.blueprint)
-        self.writer = RerunWriter(self.rec, arr, geometry_rate_hz=settings.geometry_rate_hz,
-                                  trail_s=settings.trail_s, los_length=settings.los_length,
-                                  derive=derive)
-        self.writer.log_static()
+        for name, arr, scales in devices:
+            self._views.append(self._device_view(name, arr, scales))
+        bp = make_blueprint(self._views, plot_window_s=settings.plot_window_s) if self._views else None
+        self.rec.set_sinks(*sinks, default_blueprint=bp)
+        for name, arr, _ in devices:
+            self._writer(name, arr)
         # The first TimeColumn/Scalars in a process cost milliseconds: pay that now.
         rr.TimeColumn(style.TIMELINE, duration=np.zeros(1, dtype="timedelta64[us]"))
         self._start_viewers()
+
+    def _device_view(self, name: str, arr: SensorArray, scales: ViewScales | None) -> DeviceView:
+        xr, yr = geometry.view_bounds(arr, self.settings.los_length)
+        return DeviceView(prefix=style.device_prefix(name), sensor_names=tuple(arr.names),
+                          x_range=xr, y_range=yr, scales=scales, title=name)
+
+    def _writer(self, name: str, arr: SensorArray) -> RerunWriter:
+        s = self.settings
+        w = RerunWriter(self.rec, arr, prefix=style.device_prefix(name),
+                        geometry_rate_hz=s.geometry_rate_hz, trail_s=s.trail_s,
+                        los_length=s.los_length, derive=self.derive)
+        w.log_static()
+        self.writers[name] = w
+        return w
+
+    def add_device(self, name: str, arr: SensorArray, scales: ViewScales | None = None) -> RerunWriter:
+        """A device's writer (made, with its statics, the first time) under ``/<name>``; a new
+        device also gets its tab in the blueprint, sent again (a viewer switches to it)."""
+        if name in self.writers:
+            return self.writers[name]
+        self._views.append(self._device_view(name, arr, scales))
+        self.rec.send_blueprint(make_blueprint(self._views, plot_window_s=self.settings.plot_window_s),
+                                make_active=True, make_default=True)
+        return self._writer(name, arr)
 
     # -- set-up --------------------------------------------------------------------------------
 
@@ -126,11 +157,10 @@ class Recording:
 
     # -- data ----------------------------------------------------------------------------------
 
-    def write(self, b: Batch) -> None:
-        """Log one batch (estimates, details, truth, events)."""
-        w = self.writer
-        if b.est is not None and len(b.est):
-            w.write(b.est, b.det)
+    def write(self, b: Batch, device: str) -> None:
+        """Log one batch (estimates, details, truth, events) of a device already added."""
+        w = self.writers[device]
+        w.write(b.est, b.det)
         if b.truth_t_us is not None and b.truth_x is not None and len(b.truth_t_us):
             w.write_truth(b.truth_t_us, b.truth_x)
         w.write_events(b.ev_t_us, b.ev_level, b.ev_text)
@@ -158,4 +188,4 @@ class Recording:
         self.rec.disconnect()
         viewer.stop_process(self._web_proc)
         self.info.active = False
-        return self.writer.rows_written
+        return sum(w.rows_written for w in self.writers.values())

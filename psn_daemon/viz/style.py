@@ -15,6 +15,13 @@ log = logging.getLogger(__name__)
 TIMELINE = "board_time"
 APPLICATION_ID = "psn"
 
+def device_prefix(device: str) -> str:
+    """The entity subtree of one device's data, ``/<device>``: every path below is under it,
+    so several devices share one recording (device names are Zenoh key chunks, also valid
+    entity path parts: letters, digits, ``-``, ``_``)."""
+    return "/" + device if device else ""
+
+
 # -- entity paths ---------------------------------------------------------------------------------
 GRIPPER = "/gripper"                      #: origin of the 2-D view
 FRAME_G = "/gripper/G"                    #: the gripper frame G (a y-flip so that +y points up)
