@@ -27,13 +27,15 @@ converged ``S = H P H^T + R`` is ``R`` to within a few per cent, the same for ev
 the same sensors, so they cancel in the ratio. A model with no running filter (its supervisor
 in NO_OBJECT or LOST while another tracks) predicts no signal at all. The log-likelihoods
 ``L_k <- a L_k - s_k / 2`` (``a = exp(-dt / forget_s)``) give ``p_k = exp(L_k) / sum exp(L)``,
-each kept above ``p_floor``.
+each kept above ``p_floor``. The recognised class changes to another model only once that
+model's probability passes ``P_SWITCH`` (hysteresis: two models that fit about as well, a
+large cylinder and a plate, would otherwise swap the class from sample to sample).
 
 The paper's trace-of-P criterion. A model is a candidate for the reported class only while its
-supervisor is TRACKING: its position sigma ``sqrt(P_q1 + P_q2)``, from the trace of P, is below
-``track_sigma_mm`` when it locks, and a model that does not fit has innovations larger than S
-says, so the supervisor's fading memory widens its P until the trace passes ``lost_sigma_mm``
-and the lock is dropped.
+supervisor is TRACKING (and, for a new recognition, has been for one NIS window): its position
+sigma ``sqrt(P_q1 + P_q2)``, from the trace of P, is below ``track_sigma_mm`` when it locks,
+and a model that does not fit has innovations larger than S says, so the supervisor's fading
+memory widens its P until the trace passes ``lost_sigma_mm`` and the lock is dropped.
 
 UNKNOWN. Each model's score is also summed over a window of ``nis_window`` samples and compared
 with the chi-square bound the supervisor uses (``nis_scale * chi2(nis_p, dof)``, dof the
@@ -84,6 +86,8 @@ MODEL_CLASS: dict[str, ObjectClass] = {"cylinder": ObjectClass.CYLINDER,
 #: forgetting time of the log-likelihoods, s, and the probability floor
 FORGET_S = 0.1
 P_FLOOR = 1e-3
+#: the probability another model needs to take over a recognised class
+P_SWITCH = 0.99
 #: radii of the acquisition grid of the estimated-radius model, mm
 GRID_RADII_MM: tuple[float, ...] = (15.0, 25.0, 40.0, 60.0)
 #: the surface orientations (bearing of the nearest point from the palm's normal) searched,
@@ -303,6 +307,8 @@ class RecognitionBank:
         self._wi = 0
         self._wn = 0
         sc = sup0.scfg
+        #: samples a model's lock must have lasted before it is recognised
+        self._confirm = w
         self._bound = [sc.nis_scale * chi2_upper(k, sc.nis_p) for k in range(w * self.m + 1)]
         #: one sample's score at the chi-square bound, by its degrees of freedom
         self._edge = [chi2_upper(k, sc.nis_p) if k else 0.0 for k in range(self.m + 1)]
@@ -502,7 +508,14 @@ class RecognitionBank:
         order = sorted(range(len(sups)), key=lambda k: -prob[k])
         top = order[0]
         running = [k for k in order if sups[k].track is not None]
-        rec = top if (sups[top].state is _TRACKING and not self.unknown) else -1
+        cur = self.recognised
+        if (cur >= 0 and cur != top and sups[cur].state is _TRACKING
+                and prob[top] < P_SWITCH):
+            top = cur             # hysteresis: a recognised class changes on a clear lead only
+        st = sups[top]
+        # a new recognition waits until the model's lock has filled one NIS window
+        rec = top if (st.state is _TRACKING and not self.unknown
+                      and (top == cur or st.tracked >= self._confirm)) else -1
         if rec >= 0:
             best, new = rec, _TRACKING
         elif running:
@@ -554,10 +567,13 @@ def pinned_recognition(state: TrackState, kind: str, x: FloatArray, P: FloatArra
 def make_supervisor(cfg: PsnConfig, scfg: SupervisorConfig | None = None, *,
                     use_x0: bool = True) -> Supervisor | RecognitionBank:
     """A :class:`RecognitionBank` when the config lists candidates (``object.candidates``),
-    else the pinned model's :class:`Supervisor`."""
+    else the pinned model's supervisor (:class:`ModelSupervisor`, with the model's own
+    acquisition grid; the paper's cylinder's is the plain :class:`Supervisor`)."""
     if getattr(cfg.object, "candidates", ()):
         return RecognitionBank(cfg, scfg, use_x0=use_x0)
-    return Supervisor(cfg, scfg, use_x0=use_x0)
+    if cfg.object.model == "cylinder":
+        return Supervisor(cfg, scfg, use_x0=use_x0)
+    return ModelSupervisor(cfg, scfg, use_x0=use_x0)
 
 
 def recognise(sup: Supervisor | RecognitionBank) -> tuple[FloatArray, FloatArray, Recognition]:
