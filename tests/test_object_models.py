@@ -4,6 +4,7 @@
   forms (numpy) at the same inputs, value by value, in and out of the domain.
 - Each model's analytic H matches central differences of its h over its domain (hypothesis).
 - Nothing non-finite ever comes out, whatever the state; out-of-model rows are zero.
+- The config's ``object:`` section builds each model, and its errors name the key.
 """
 
 from __future__ import annotations

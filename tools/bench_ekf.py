@@ -18,9 +18,10 @@ linearisations per step and the share of iterated steps are printed below the ta
 The object-model rows (``psn_daemon.model.objects``) are the fast filter with another model
 in the same rounds: ``plane`` on signals of a plane (eq. (1) of a flat surface whose nearest
 point follows the same motion) and ``cylinder_radius`` (the radius as a 6th state, started at
-the config's radius) on the cylinder's signals, ``corner`` (a box edge pointing at the palm
-where the motion puts it; its orientation a 6th state) on a corner's; below the table their
-median over the fixed cylinder's fast step, measured in the same run.
+the config's radius) on the cylinder's signals; below the table their median over the fixed
+cylinder's fast step, measured in the same run. (The corner has no row: on this moving
+target with 1 mV noise its filter loses the object, which would time a lost filter; its
+6-state step is the radius model's code.)
 
 The supervisor (``psn_daemon.estimation.supervisor``) is measured beside the fast filter's own
 step, on config/psn4.yaml's 4 sensors watching the paper's Sec. 4.3 scenario (sampled offline
@@ -65,7 +66,7 @@ from psn_daemon.estimation.fast_ekf import SCALAR_MAX_M, FastEkf, StepOut
 from psn_daemon.estimation.tuning import process_noise, transition
 from psn_daemon.model.layouts import fan_config, synthetic_signals
 from psn_daemon.model.measurement import SensorArray, measure
-from psn_daemon.model.objects import Corner, CylinderRadius, Plane
+from psn_daemon.model.objects import CylinderRadius, Plane
 from psn_daemon.progress import progress, set_quiet
 from psn_daemon.report_markdown import BENCHMARKS_PAGE, table, write_benchmark
 
@@ -107,8 +108,7 @@ IEKF_UPDATE = {"iterations": 5, "tol_mm": 1e-3, "iterate_above_mm": 0.5}
 
 #: the object-model rows: name -> the model (psn_daemon.model.objects), each on its own data
 def _models(cfg: PsnConfig) -> dict[str, Any]:
-    return {"plane": Plane(), "cylinder_radius": CylinderRadius(radius0=cfg.object.radius),
-            "corner": Corner()}
+    return {"plane": Plane(), "cylinder_radius": CylinderRadius(radius0=cfg.object.radius)}
 
 
 def _steppers(cfg: PsnConfig, cfg_it: PsnConfig, iters: list[int]) -> dict[str, Stepper]:
@@ -147,15 +147,10 @@ def bench(m: int, steps: int, rounds: int) -> tuple[dict[str, np.ndarray], np.nd
     cfg = fan_config(m)
     cfg_it = fan_config(m, filter_overrides={"update": IEKF_UPDATE})
     t, y, x_true = synthetic_signals(cfg, steps * rounds, seed=m)
-    # the plane's rows see a plane (the motion's (q1, q2) as its nearest point), the corner's
-    # a box edge pointing at the palm there: eq. (4) + noise
+    # the plane's rows see a plane: the motion's (q1, q2) as its nearest point, eq. (4) + noise
     arr = SensorArray.from_config(cfg)
-    rng = np.random.default_rng(m)
     y_plane = np.array([Plane().measure(xk, arr).h for xk in x_true])
-    y_plane += rng.standard_normal(y_plane.shape)
-    x6 = np.column_stack([x_true, np.full(len(x_true), 0.5 * math.pi)])
-    y_corner = np.array([Corner().measure(xk, arr).h for xk in x6])
-    y_corner += rng.standard_normal(y_corner.shape)
+    y_plane += np.random.default_rng(m).standard_normal(y_plane.shape)
     iters: list[int] = []
     steppers = _steppers(cfg, cfg_it, iters)
     times: dict[str, list[float]] = {k: [] for k in steppers}
@@ -166,7 +161,7 @@ def bench(m: int, steps: int, rounds: int) -> tuple[dict[str, np.ndarray], np.nd
             sl = range(r * steps, (r + 1) * steps)
             for name, step in steppers.items():
                 acc = times[name]
-                yy = y_plane if " plane." in name else y_corner if " corner." in name else y
+                yy = y_plane if " plane." in name else y
                 for k in sl:
                     tk, yk = float(t[k]), yy[k]
                     t0 = clock()
@@ -410,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
         mode = "scalar" if m <= SCALAR_MAX_M else "vector"
         base = float(np.median(res[f"fast[{mode}].step_into"]))
         ratios = ", ".join(f"{kind} {float(np.median(res[f'fast[{mode}] {kind}.step_into'])) / base:.2f}x"
-                           for kind in ("plane", "cylinder_radius", "corner"))
+                           for kind in ("plane", "cylinder_radius"))
         mline = f"object models, median step_into over the fixed cylinder's (same run): {ratios}"
         print(f"{m:>3} {mline}")
         notes.append(f"m = {m}: {mline}.")

@@ -1,13 +1,15 @@
 """The paper's extended Kalman filter, eqs. (3) to (5), with a Joseph-form covariance update.
 
-State ``x = [q1, q1_dot, q2, q2_dot, lambda]`` in the gripper frame (mm, mm/s, dimensionless).
+State ``x = [q1, q1_dot, q2, q2_dot, lambda]`` in the gripper frame (mm, mm/s, dimensionless),
+with a sixth entry for the object models that have one (the radius, mm; the corner's
+orientation, rad: :mod:`psn_daemon.model.objects`, chosen by ``object.model`` or ``model=``).
 Measurements ``y`` are the calibrated sensor signals in mV, one per sensor, NaN where a sensor
 has no sample this step. Names follow filterpy: ``x, P, Q, R, H, K, S``.
 
 Per step, a sensor can be left out of the update for three reasons, each counted:
 - *missing*: no sample (NaN);
-- *out of model*: the predicted geometry is outside eq. (1)/(2)'s domain (|u| >= r or
-  d + beta4 <= 0), so h and H are undefined there;
+- *out of model*: the predicted geometry is outside the model's domain (for the cylinder,
+  eq. (1)/(2)'s: |u| >= r or d + beta4 <= 0), so h and H are undefined there;
 - *gated*: its squared Mahalanobis distance ``nu_i² / S_ii`` exceeds the configured gate.
 
 With ``filter.update.iterations > 1`` the update is the iterated EKF of Bell & Cathey (1993)

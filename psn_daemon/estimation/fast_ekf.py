@@ -8,8 +8,12 @@ Two implementations of one filter, chosen by the number of sensors m (:func:`mak
   * Phi of eq. (3) is block-sparse (two 2×2 constant-velocity blocks and a 1), so the
     prediction ``Phi P Phi^T + Q`` is 20 multiply-adds on the 15 unique entries of P.
   * H has non-zeros only in columns 0, 2, 4 (h depends on q1, q2, lambda, not on velocities).
-  * h and H per sensor come from :func:`psn_daemon.model.cylinder.cylinder_row`, the model's
-    scalar form (tested against the vectorised one the reference uses).
+  * h and H per sensor come from the object model's scalar form (``model.scalar_row``:
+    :func:`psn_daemon.model.cylinder.cylinder_row` for the paper's cylinder), tested against
+    the vectorised form the reference uses.
+  * A 6-state model (the cylinder of estimated radius, the corner: :mod:`psn_daemon.model.objects`)
+    runs the same prediction and sequential Joseph update written out for 21 unique entries of
+    P and a fourth non-zero column of H (:meth:`FastEkf._predict6`, :meth:`FastEkf._update6`).
   * R is diagonal, so the batch update of eq. (5) equals m sequential scalar updates, all
     linearised at the prior ``x_{k+1|k}`` (each uses ``nu_j - H_j (x - x_prior)``, H_j at the
     prior): the posterior x and P, and the NIS (the sum of the sequential normalised
