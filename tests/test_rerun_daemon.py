@@ -1,6 +1,7 @@
-"""The rerun sink in the real daemon on the simulated board: every estimate of the controller
-stream is in the .rrd with the same values and board time, truth too; SIGTERM and SIGKILL still
-leave a readable file; replay and experiments write the same view offline."""
+"""``psn-daemon run --rrd`` on the simulated board (the daemon publishes on Zenoh, its child
+``psn-daemon view`` writes the .rrd): every estimate of the controller stream is in the .rrd
+with the same values and board time, truth too; SIGTERM and SIGKILL still leave a readable
+file; replay and experiments write the same view offline."""
 
 from __future__ import annotations
 
@@ -18,7 +19,9 @@ import pytest
 from rerun.chunk import RrdReader
 
 from psn_daemon.client import EstimateClient
+from psn_daemon.config.loader import load_config
 from psn_daemon.config.types import STATE_NAMES
+from psn_daemon.view.offline import device_name
 from psn_daemon.viz import style
 from psn_daemon.viz.rrd_read import n_blueprints, read_rrd
 
@@ -26,6 +29,21 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "psn4.yaml"
 SCENARIO = ROOT / "config" / "scenarios" / "paper_4_3_sinusoid.yaml"
 EXE = str(Path(sys.executable).parent / "psn-daemon")
+DEVICE = "rerun-test"
+#: the entity subtree of DEVICE
+PRE = style.device_prefix(DEVICE)
+#: the offline commands' subtree (the config's device: this host's name)
+OFF = style.device_prefix(device_name(load_config(CONFIG)))
+
+
+def _zenoh() -> list[str]:
+    """A Zenoh endpoint of its own for each daemon (tests run in parallel)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    return ["--zenoh-listen", f"tcp/127.0.0.1:{port}", "--zenoh-device", DEVICE]
 
 
 def _config(tmp: Path, port: int) -> Path:
@@ -35,7 +53,8 @@ def _config(tmp: Path, port: int) -> Path:
 
 
 def _daemon(args: list[str], **kw) -> subprocess.Popen[str]:
-    return subprocess.Popen([EXE, "run", "--status-socket", "none", "--status-line", "off", *args],
+    return subprocess.Popen([EXE, "run", "--status-socket", "none", "--status-line", "off", *_zenoh(),
+                             *args],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, **kw)
 
@@ -75,10 +94,10 @@ def test_stream_estimates_are_all_in_the_rrd_and_replay_writes_the_same(tmp_path
     assert f"rerun: recording to {rrd}" in err                   # announced at start-up
     assert len(got) > 1000
     data = read_rrd(rrd)
-    q = data[style.state_path("q1")]
+    q = data[PRE + style.state_path("q1")]
     t_rrd = q["t"]
     by_t = {int(t): i for i, t in enumerate(t_rrd)}
-    X = {n: np.array(data[style.state_path(n)]["Scalars:scalars"])[:, 0] for n in STATE_NAMES}
+    X = {n: np.array(data[PRE + style.state_path(n)]["Scalars:scalars"])[:, 0] for n in STATE_NAMES}
     missing = [e.seq for e in got if e.t_board_us * 1000 not in by_t]
     assert not missing, f"{len(missing)} streamed estimates are not in the .rrd (first {missing[:5]})"
     for e in got:
@@ -87,9 +106,9 @@ def test_stream_estimates_are_all_in_the_rrd_and_replay_writes_the_same(tmp_path
             # the same float64, bit for bit (NaN where no object is tracked)
             assert X[n][i].tobytes() == e.x[j].tobytes(), (n, e.seq)
     assert len(t_rrd) == len(got)                                  # and nothing else
-    assert len(data[style.truth_path("q2")]["t"]) > 400           # SIM_TRUTH made it too (200 Hz)
-    assert len(data[style.TRUTH]["t"]) > 30
-    texts = [r[0] for r in data[style.EVENTS]["TextLog:text"]]
+    assert len(data[PRE + style.truth_path("q2")]["t"]) > 400           # SIM_TRUTH made it too (200 Hz)
+    assert len(data[PRE + style.TRUTH]["t"]) > 30
+    texts = [r[0] for r in data[PRE + style.EVENTS]["TextLog:text"]]
     assert any(t.startswith("connected") for t in texts), texts[:5]
     assert n_blueprints(rrd) == 1
 
@@ -103,13 +122,13 @@ def test_stream_estimates_are_all_in_the_rrd_and_replay_writes_the_same(tmp_path
     assert r.returncode == 0, r.stderr[-3000:]
     rows = np.loadtxt(csv_path, delimiter=",", skiprows=1, ndmin=2)
     rd = read_rrd(rep)
-    t_rep = rd[style.state_path("q1")]["t"]
+    t_rep = rd[OFF + style.state_path("q1")]["t"]
     np.testing.assert_array_equal(t_rep, np.round(rows[:, 0] * 1e6).astype(np.int64) * 1000)
     for j, n in enumerate(STATE_NAMES):
-        np.testing.assert_array_equal(np.array(rd[style.state_path(n)]["Scalars:scalars"])[:, 0],
+        np.testing.assert_array_equal(np.array(rd[OFF + style.state_path(n)]["Scalars:scalars"])[:, 0],
                                       rows[:, 1 + j])
     assert abs(len(t_rep) - len(t_rrd)) <= 5                     # the live run, give or take the cut
-    assert n_blueprints(rep) == 1 and style.sensor_path("s3") in rd
+    assert n_blueprints(rep) == 1 and OFF + style.sensor_path("s3") in rd
 
 
 @pytest.mark.slow
@@ -119,13 +138,13 @@ def test_a_run_cut_off_leaves_a_readable_file(tmp_path: Path, sig: signal.Signal
     d = _daemon(["--config", str(CONFIG), "--sim", str(SCENARIO), "--sim-keep-running", "--no-stream",
                  "--rrd", str(rrd)])
     try:
-        _wait_rows(rrd, style.state_path("q1"), 500, 40)
+        _wait_rows(rrd, PRE + style.state_path("q1"), 500, 40)
         d.send_signal(sig)
         d.wait(timeout=30)
     finally:
         if d.poll() is None:
             d.kill()
-    # The logger process finishes the file when its input ends, even when the daemon is killed.
+    # The view finishes the file when its input ends, even when the daemon is killed.
     end = time.monotonic() + 20
     while time.monotonic() < end:
         with warnings.catch_warnings():
@@ -137,10 +156,10 @@ def test_a_run_cut_off_leaves_a_readable_file(tmp_path: Path, sig: signal.Signal
                 time.sleep(0.3)
     else:
         pytest.fail("the .rrd never got its footer")
-    assert style.state_path("q1") in store.schema().entity_paths()
+    assert PRE + style.state_path("q1") in store.schema().entity_paths()
     if sig == signal.SIGTERM:
         assert d.returncode == 0
-    assert len(read_rrd(rrd)[style.state_path("q1")]["t"]) >= 500
+    assert len(read_rrd(rrd)[PRE + style.state_path("q1")]["t"]) >= 500
 
 
 def test_experiments_write_an_rrd_per_run(tmp_path: Path) -> None:
@@ -151,10 +170,10 @@ def test_experiments_write_an_rrd_per_run(tmp_path: Path) -> None:
     files = sorted(tmp_path.glob("exp-*.rrd"))
     assert [f.name for f in files] == ["exp-4.1-default.rrd", "exp-4.1-paper.rrd"]
     d = read_rrd(files[0])
-    n = len(d[style.state_path("q1")]["t"])
-    assert n > 1000 and len(d[style.truth_path("q1")]["t"]) >= n // 5
-    assert len(d[style.sensor_path("s1")]["t"]) == n and n_blueprints(files[0]) == 1
-    assert any("offline run" in t[0] for t in d[style.EVENTS]["TextLog:text"])
+    n = len(d[OFF + style.state_path("q1")]["t"])
+    assert n > 1000 and len(d[OFF + style.truth_path("q1")]["t"]) >= n // 5
+    assert len(d[OFF + style.sensor_path("s1")]["t"]) == n and n_blueprints(files[0]) == 1
+    assert any("offline run" in t[0] for t in d[OFF + style.EVENTS]["TextLog:text"])
 
 
 def test_bad_rerun_settings_never_stop_the_estimator(tmp_path: Path) -> None:
@@ -176,4 +195,4 @@ def test_bad_rerun_settings_never_stop_the_estimator(tmp_path: Path) -> None:
     assert d.returncode == 0, err[-3000:]
     assert len(got) > 500                                          # the estimates flowed
     assert "cannot record to" in err and f"cannot listen on 127.0.0.1:{port}" in err
-    assert "runs without rerun" in err
+    assert "the daemon runs without it" in err

@@ -82,6 +82,7 @@ class _Device:
     truth: list[enc.Truth] = field(default_factory=list)
     ev: list[enc.Event] = field(default_factory=list)
     health: enc.HealthReport | None = None
+    last_t: int | None = None                   # the last estimate's board time, µs
 
     def waiting(self) -> int:
         return len(self.est) + len(self.det) + len(self.truth) + len(self.ev)
@@ -299,15 +300,21 @@ class LiveView:
         from psn_daemon.view.offline import level_name
         from psn_daemon.viz.batch import Batch, DetailColumns, EstimateColumns
 
-        last_t = d.est[-1].t_board_us if d.est else None
+        first_t = d.est[0].t_board_us if d.est else d.last_t
+        # An event without a board time (connect, handshake) takes the last one known, or
+        # waits for the first estimate.
+        ev = [e for e in d.ev if e.t_board_us is not None or first_t is not None]
+        d.ev = [e for e in d.ev if e.t_board_us is None and first_t is None]
+        ev_t = [e.t_board_us if e.t_board_us is not None else (d.last_t or first_t) for e in ev]
         b = Batch(
             est=EstimateColumns.from_estimates(d.est) if d.est else None,
             det=DetailColumns.from_details([x.t_board_us for x in d.det], d.det) if d.det else None,
             truth_t_us=np.array([t.t_board_us for t in d.truth], dtype=np.int64) if d.truth else None,
             truth_x=np.array([t.x for t in d.truth]) if d.truth else None,
-            ev_t_us=[e.t_board_us if e.t_board_us is not None else (last_t or 0) for e in d.ev],
-            ev_level=[level_name(e.level) for e in d.ev], ev_text=[e.text for e in d.ev])
-        d.est, d.det, d.truth, d.ev = [], [], [], []
+            ev_t_us=ev_t, ev_level=[level_name(e.level) for e in ev], ev_text=[e.text for e in ev])
+        if d.est:
+            d.last_t = d.est[-1].t_board_us
+        d.est, d.det, d.truth = [], [], []
         return b
 
     # -- shutdown ------------------------------------------------------------------------------
