@@ -116,3 +116,20 @@ def test_zenoh_itself_checks_the_passed_through_sections() -> None:
         zenoh_config(ZenohConfig(tls={"bogus": 1}))
     with pytest.raises(ConfigError, match=r"zenoh\.access_control"):
         zenoh_config(ZenohConfig(access_control={"enabled": "maybe"}))
+
+
+def test_the_documented_examples_are_accepted_by_zenoh() -> None:
+    """Every ``zenoh:`` YAML block of docs/observers.md parses and Zenoh takes its sections."""
+    pytest.importorskip("zenoh")
+    import re
+
+    from psn_daemon.publish.session import zenoh_config
+
+    text = (PSN4.parents[1] / "docs" / "observers.md").read_text()
+    blocks = [b for b in re.findall(r"```yaml\n(.*?)```", text, re.S) if b.startswith("zenoh:")]
+    assert len(blocks) >= 3
+    for b in blocks:
+        section = yaml.safe_load(b)["zenoh"]
+        zc = with_section(section)
+        assert zc.tls == section.get("tls") and zc.access_control == section.get("access_control")
+        zenoh_config(zc)
