@@ -30,9 +30,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--connect", action="append", metavar="ENDPOINT", default=None,
                    help=f"a daemon's Zenoh endpoint, tcp/HOST:PORT (repeatable; default "
-                        f"{DEFAULT_LISTEN[0]}, the daemon's default on this machine)")
+                        f"{DEFAULT_LISTEN[0]}, the daemon's default on this machine, unless "
+                        f"--listen is given)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT", default=None,
-                   help="also accept daemons' Zenoh sessions on ENDPOINT (repeatable)")
+                   help="accept daemons' Zenoh sessions on ENDPOINT (repeatable; the daemons "
+                        "connect with --zenoh-connect)")
     p.add_argument("--device", action="append", metavar="NAME", default=None,
                    help="show only this device (repeatable; default: every device)")
     p.add_argument("--config", "-c", type=Path, default=None,
@@ -63,7 +65,10 @@ def run(args: argparse.Namespace) -> int:
         zc = cfg.sections.get("zenoh") or zc
     try:
         settings = settings_from(base, args)
-        connect = tuple(check_endpoint(e) for e in (args.connect or DEFAULT_LISTEN))
+        # By default the daemon's default endpoint on this machine; a view that listens waits
+        # for daemons to connect to it and connects only where told.
+        connect = tuple(check_endpoint(e) for e in
+                        (args.connect or (() if args.listen else DEFAULT_LISTEN)))
         listen = tuple(check_endpoint(e) for e in (args.listen or ()))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
