@@ -20,7 +20,9 @@ def _doc(d: Daemon) -> dict:
 def test_status_shows_the_track_state_its_age_and_the_supervisor_counters() -> None:
     cfg = psn4()
     d = Daemon(cfg, "loop://")
-    assert _doc(d)["track"] == {"state": None, "age_s": None, "acquisitions": 0,
+    assert _doc(d)["track"] == {"state": None, "age_s": None, "object_class": None,
+                                "object_p": None, "size": None, "size_sigma": None,
+                                "candidates": ["cylinder"], "acquisitions": 0,
                                 "reacquisitions": 0, "diverged": 0, "stuck_sensors": []}
     b = FakeBoard(cfg)
     d.pipeline.feed(b.info_frame() + b.samples(1500), 0)
@@ -29,6 +31,9 @@ def test_status_shows_the_track_state_its_age_and_the_supervisor_counters() -> N
     assert tr["state"] == "TRACKING" and doc["estimate"]["track"] == "TRACKING"
     assert 0.5 < tr["age_s"] == doc["estimate"]["track_age_s"] < 1.5
     assert tr["acquisitions"] == 1 and tr["reacquisitions"] == 0
+    # the config's cylinder, pinned: recognised as itself while TRACKING
+    assert (tr["object_class"], tr["object_p"], tr["size"], tr["size_sigma"]) == \
+        ("CYLINDER", 1.0, 32.75, 0.0)
     line = format_status(doc)
     assert "TRACKING" in line and "q2   70.0" in line and "reacq 0" in line
     out = io.StringIO()
@@ -36,6 +41,7 @@ def test_status_shows_the_track_state_its_age_and_the_supervisor_counters() -> N
     text = out.getvalue()
     assert "track:\n  state                  TRACKING\n" in text
     assert "  reacquisitions         0\n" in text
+    assert "  object_class           CYLINDER\n" in text
 
     # The object leaves (the sensors see nothing): LOST with the last lock, then NO_OBJECT.
     b.x_true[2] = 5000.0

@@ -533,12 +533,18 @@ class Daemon:
         return doc
 
     def _track_doc(self) -> dict[str, Any]:
-        """The supervisor's state at the last estimate and its counters."""
+        """The supervisor's state at the last estimate, its recognition (class, probability,
+        size and sigma; the candidate models) and its counters."""
         p = self.pipeline
         est = p.last_estimate
         sup = p.estimator.sup
         return {"state": None if est is None else est.track.name,
                 "age_s": None if est is None else est.track_age_s,
+                "object_class": None if est is None else est.object_class.name,
+                "object_p": None if est is None else est.object_p,
+                "size": None if est is None else est.size,
+                "size_sigma": None if est is None else est.size_sigma,
+                "candidates": list(self.cfg.object.candidates) or [self.cfg.object.model],
                 "acquisitions": sup.acquisitions, "reacquisitions": sup.reacquisitions,
                 "diverged": sup.diverged, "stuck_sensors": [
                     s.name for s, stuck in zip(self.cfg.sensors, sup.stuck, strict=True) if stuck]}
