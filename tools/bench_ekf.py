@@ -324,6 +324,93 @@ def bench_supervisor(steps: int, rounds: int, profile: bool = False) -> dict[str
     return {k: np.asarray(v, dtype=float) * 1e-3 for k, v in us.items()}
 
 
+#: the recognition bank's budget over the fast filter's own step (ratio of the medians)
+BANK_BOUND = 4.0
+
+
+def bench_bank(steps: int, rounds: int) -> dict[str, np.ndarray]:
+    """Per-frame times (µs) of the recognition bank (psn_daemon.estimation.bank, the default
+    candidates: cylinder of unknown radius and flat surface) over the frames it spent
+    TRACKING a recognised cylinder (the paper's Sec. 4.3 world at psn4, after 500 such
+    frames), paired in alternating order with a bare fast step (the paper's cylinder) on the
+    same frame: ``bank`` (step + recognise) and ``bare``."""
+    import dataclasses
+
+    from psn_daemon.estimation.bank import RecognitionBank, recognise
+    from psn_daemon.messages import TrackState
+    from psn_daemon.sim.scenario import load_scenario
+    from psn_daemon.sim.world import World
+
+    TRK = TrackState.TRACKING
+    cfg = load_config(ROOT / "config" / "psn4.yaml")
+    world = World(load_scenario(ROOT / "config" / "scenarios" / "paper_4_3_sinusoid.yaml"), cfg)
+    rate = cfg.filter.rate_hz
+    t = np.arange(round(world.duration_s * rate)) / rate
+    y = world.sample(t[:, None], world.rng())
+    bcfg = dataclasses.replace(cfg, object=dataclasses.replace(
+        cfg.object, model="cylinder_radius", radius=45.0, candidates=("cylinder_radius", "plane")))
+    bank = RecognitionBank(bcfg)
+    warm = tracked = 0
+    while warm < len(t) // 2 and tracked < 500:
+        bank.step(float(t[warm]), y[warm])
+        warm += 1
+        tracked = tracked + 1 if bank.state == TRK else 0
+    n = min(len(t), warm + steps * rounds)
+    if bank.state != TRK or n - warm < 1000:
+        raise RuntimeError(f"the bank is {bank.state.name} after {warm} frames")
+    x0, P0 = bank.published()
+    bare = FastEkf(cfg)
+    bare.reset(x0=x0, P0=P0)
+    bare.t = float(t[warm - 1])
+    out = StepOut(bare.m)
+    clock = time.perf_counter_ns
+    tl = t.tolist()
+    frame, bare_t = [], []
+    for k in range(warm, n):
+        tk, yk = tl[k], y[k]
+        was = bank.state == TRK
+        if k & 1:
+            a = clock()
+            bare.step_into(tk, yk, out)
+            b = clock()
+            bank.step(tk, yk)
+            recognise(bank)
+            c = clock()
+            fk, sk = b - a, c - b
+        else:
+            a = clock()
+            bank.step(tk, yk)
+            recognise(bank)
+            b = clock()
+            bare.step_into(tk, yk, out)
+            c = clock()
+            sk, fk = b - a, c - b
+        if was and bank.state == TRK:
+            frame.append(sk)
+            bare_t.append(fk)
+    return {"bank": np.array(frame) / 1e3, "bare": np.array(bare_t) / 1e3}
+
+
+def bank_report(steps: int, rounds: int) -> tuple[list[tuple[object, ...]], str, bool]:
+    """Print the bank's cost beside the bare fast step; rows and a note for markdown."""
+    r = bench_bank(steps, rounds)
+    b, f = r["bank"], r["bare"]
+    ratio = float(np.median(b)) / float(np.median(f))
+    ok = ratio <= BANK_BOUND
+    print(f"\nrecognition bank at m=4 (psn4.yaml, paper_4_3 world, cylinder_radius + plane), "
+          f"{b.size} frames TRACKING")
+    rows: list[tuple[object, ...]] = []
+    for name, v in (("bare fast step (paper's cylinder)", f),
+                    ("bank frame (step + recognise)", b)):
+        med, p99 = float(np.median(v)), float(np.percentile(v, 99))
+        print(f"    {name:<40} median {med:7.1f} µs   p99 {p99:7.1f} µs")
+        rows.append((name, f"{med:.1f}", f"{p99:.1f}"))
+    note = (f"bank / bare step = {ratio:.2f}x (ratio of the medians, same run; bound "
+            f"{BANK_BOUND:g}x): {'OK' if ok else 'over'}")
+    print(f"    {note}")
+    return rows, note, ok
+
+
 def supervisor_report(steps: int, rounds: int, profile: bool) -> tuple[list[tuple[object, ...]], str, bool]:
     """Print the supervisor's cost beside the bare fast step; rows and a note for markdown."""
     r = bench_supervisor(steps, rounds, profile)
@@ -365,6 +452,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--soak", type=int, default=0, help="instead: run N steps and check P")
     ap.add_argument("--supervisor-only", action="store_true",
                     help="only the supervisor's cost beside the fast step")
+    ap.add_argument("--bank-only", action="store_true",
+                    help="only the recognition bank's cost beside the fast step")
     ap.add_argument("--profile", action="store_true",
                     help="with the supervisor's row: a cProfile of its frames")
     ap.add_argument("--markdown", type=Path, nargs="?", const=BENCHMARKS_PAGE, default=None,
@@ -375,6 +464,12 @@ def main(argv: list[str] | None = None) -> int:
     set_quiet(a.quiet)
     if a.soak:
         return soak(a.soak)
+    if a.bank_only:
+        print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+        brows, bnote, ok = bank_report(a.steps, a.rounds)
+        if a.markdown is not None:
+            print(f"wrote {_write_bank(brows, bnote, a)}")
+        return 0 if ok else 1
     if a.supervisor_only:
         print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
         srows, snote, ok = supervisor_report(a.steps, a.rounds, a.profile)
@@ -410,9 +505,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{m:>3} {mline}")
         notes.append(f"m = {m}: {mline}.")
     srows, snote, _ = supervisor_report(a.steps, a.rounds, a.profile)
+    brows, bnote, _ = bank_report(a.steps, a.rounds)
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
     if a.markdown is not None:
         print(f"wrote {_write_supervisor(srows, snote, a)}")
+        print(f"wrote {_write_bank(brows, bnote, a)}")
         body = "\n".join([
             f"One predict+update per step, µs; medians and p99 over {a.rounds} rounds of "
             f"{a.steps} steps (the first 10 % dropped as warm-up); ratios are filterpy's time "
@@ -422,6 +519,20 @@ def main(argv: list[str] | None = None) -> int:
                    "(p99)"), rows, align="lrrrrr"), "", *(f"- {n}" for n in notes)])
         print(f"wrote {write_benchmark('bench_ekf', 'EKF step: psn against filterpy', body, a.markdown)}")
     return 0
+
+
+def _write_bank(rows: list[tuple[object, ...]], note: str, a: argparse.Namespace) -> Path:
+    body = "\n".join([
+        "The recognition bank's frame beside the fast filter's own step, µs, at m = 4 "
+        "(config/psn4.yaml with object.candidates [cylinder_radius, plane], the paper's "
+        "Sec. 4.3 scenario sampled offline): per frame, in one process and in alternating "
+        "order, one `RecognitionBank.step` with `recognise()` and one `FastEkf.step_into` of a "
+        "bare filter of the paper's cylinder on the same frame; only frames the bank spent "
+        f"TRACKING a recognised cylinder, up to {a.rounds} x {a.steps} frames after it had for "
+        "500.", "", table(("frame", "median µs", "p99 µs"), rows, align="lrr"), "",
+        f"- {note}."])
+    return write_benchmark("bench_ekf_bank", "Recognition bank: its cost beside the fast step",
+                           body, a.markdown)
 
 
 def _write_supervisor(rows: list[tuple[object, ...]], note: str, a: argparse.Namespace) -> Path:
