@@ -1,12 +1,13 @@
-"""``psn-daemon experiments``: the paper's Sec. 4.1-4.3 reproduced in simulation, and the
-supervisor's checks.
+"""``psn-daemon experiments``: the paper's Sec. 4.1-4.3 reproduced in simulation, the
+supervisor's checks, and recognition among object models.
 
 Each experiment samples a scenario's world at the filter rate (offline, no board), runs the
 EKF over it (and the supervisor over it, as a third row set) and scores the result against the
 paper's figures; the supervisor's scenarios are scored against its own bounds
-(:mod:`psn_daemon.experiments.supervisor`). Tables go to stdout (and, with ``--markdown``, into
-sections of ``docs/experiments.md``) and Fig. 4-6-style plots to ``--out``. The logic lives in
-:mod:`psn_daemon.experiments`.
+(:mod:`psn_daemon.experiments.supervisor`), and the object scenarios through the recognition
+bank against the object models' bounds (:mod:`psn_daemon.experiments.recognition`). Tables go
+to stdout (and, with ``--markdown``, into sections of ``docs/experiments.md``) and Fig.
+4-6-style plots to ``--out``. The logic lives in :mod:`psn_daemon.experiments`.
 """
 
 from __future__ import annotations
@@ -20,10 +21,11 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from psn_daemon.config.types import PsnConfig
+    from psn_daemon.experiments.recognition import RecognitionReport
     from psn_daemon.experiments.supervisor import Check, SupervisorReport
 
 HELP = ("reproduce the paper's experiments (Sec. 4.1-4.3) in simulation, and score the "
-        "supervisor: tables and plots")
+        "supervisor and recognition: tables and plots")
 
 log = logging.getLogger(__name__)
 
@@ -38,8 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="filter tuning: the config's (default), the paper's Q and R (paper), or both")
     p.add_argument("--config", type=Path, default=None,
                    help="PSN config (default: each scenario's, config/psn4.yaml)")
-    p.add_argument("--only", choices=("4.1", "4.2", "4.3", "supervisor"), action="append",
-                   help="run only this experiment, or only the supervisor's checks (repeatable)")
+    p.add_argument("--only", choices=("4.1", "4.2", "4.3", "supervisor", "recognition"),
+                   action="append", help="run only this experiment, or only the supervisor's "
+                   "checks, or only recognition's (repeatable)")
     p.add_argument("--no-plots", action="store_true", help="print the table only")
     p.add_argument("--markdown", type=Path, nargs="?", const=Path("docs/experiments.md"), default=None,
                    metavar="PATH", help="also write the table into this markdown page's experiments "
@@ -85,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     from psn_daemon.progress import track
 
     tunings = ("default", "paper") if args.tuning == "both" else (args.tuning,)
-    only = args.only or [*EXPERIMENTS, "supervisor"]
+    only = args.only or [*EXPERIMENTS, "supervisor", "recognition"]
     keys = [k for k in only if k in EXPERIMENTS]
     cfg = load_config(args.config) if args.config is not None else None
     rows: list[tuple[str, ...]] = []
@@ -121,18 +124,25 @@ def run(args: argparse.Namespace) -> int:
     if "supervisor" in only:
         report = _supervisor(cfg)
         ok_default &= report.passed
+    rec = None
+    if "recognition" in only:
+        rec = _recognition(cfg)
+        ok_default &= rec.paper_passed
     if args.markdown is not None:
         if rows:
             print(f"wrote {_write_markdown(args.markdown, head, rows, titles, args.config)}")
         if report is not None:
             print(f"wrote {_write_supervisor_markdown(args.markdown, report, args.config)}")
+        if rec is not None:
+            print(f"wrote {_write_recognition_markdown(args.markdown, rec, args.config)}")
     if rerun_runs:  # -- rerun: the same logging code as the live view --
         from psn_daemon.view.offline import write_experiments_rrd
         plots += write_experiments_rrd(args.rrd, rerun_runs, cfg)
     for p in plots:
         print(f"wrote {p}")
-    # The exit status reports our default tuning (bare and supervised) and the supervisor's
-    # checks; the paper preset is shown for comparison.
+    # The exit status reports our default tuning (bare, supervised and through the recognition
+    # bank) and the supervisor's checks; the paper preset and recognition's own figures (which
+    # four sensors cannot all reach) are shown for comparison.
     return 0 if ok_default else 1
 
 
@@ -208,4 +218,100 @@ def _write_supervisor_markdown(path: Path, report: SupervisorReport, config: Pat
         table(("run", "TRACKING steps", "q1 outside 3 sigma", "q2 outside 3 sigma"), cov,
               align="lrrr")])
     return write_section(path, "supervisor", "The supervisor's checks", body,
+                         page_title="The paper's experiments in simulation", intro=MARKDOWN_INTRO)
+
+
+REC_HEAD = ("check", "layout: scenario", "ours", "bound", "result")
+
+
+def _recognition_rows(rep: RecognitionReport) -> tuple[Rows, Rows, Rows, Rows]:
+    """Recognition's checks, the confusion table, the per-run figures beside the CRLB, and
+    the paper's experiments through the bank, as rows."""
+    from psn_daemon.experiments.recognition import (
+        confusion,
+        position_rmse,
+        size_error,
+        unknown_latency,
+    )
+    from psn_daemon.messages import ObjectClass
+
+    checks = [_check_row(c) for c in rep.checks]
+    conf = []
+    for (lay, true), counts in confusion(rep.runs).items():
+        tot = sum(counts)
+        conf.append((lay, true, *(f"{100 * c / tot:.1f} %" if tot else "-" for c in counts)))
+    per = []
+    for r in rep.runs:
+        unk = r.true_class is ObjectClass.UNKNOWN
+        size_unit = "mm" if r.true_class is ObjectClass.CYLINDER else "deg"
+        per.append((r.layout, r.name, r.true_class.name,
+                    "-" if unk else _fmt(position_rmse(r), "mm").strip(),
+                    "-" if unk else _fmt(r.crb[0], "mm").strip(),
+                    "-" if unk else _fmt(size_error(r), size_unit).strip(),
+                    "-" if unk else _fmt(r.crb[1], size_unit).strip(),
+                    _fmt(unknown_latency(r), "s").strip() if unk else "-"))
+    paper = [(k, m, p, _fmt(v, u).strip(), f"<= {_fmt(b, u).strip()}", "pass" if ok else "FAIL")
+             for k, m, p, v, b, u, ok in rep.paper]
+    return checks, conf, per, paper
+
+
+def _recognition(cfg: PsnConfig | None) -> RecognitionReport:
+    from psn_daemon.experiments.recognition import run_checks
+
+    t0 = time.perf_counter()
+    log.info("recognition checks: running")
+    rep = run_checks(cfg)
+    checks, conf, per, paper = _recognition_rows(rep)
+    print()
+    _print_table(("layout", "true class", "UNKNOWN", "CYLINDER", "PLANE", "CORNER"), conf)
+    print()
+    _print_table(("layout", "scenario", "class", "position RMSE", "CRLB", "size error",
+                  "CRLB", "UNKNOWN after"), per)
+    print()
+    _print_table(REC_HEAD, checks)
+    print()
+    _print_table(("sec", "metric", "paper", "ours", "bound", "result"), paper)
+    n_fail = sum(1 for c in rep.checks if not c.passed)
+    print(f"\nrecognition: {len(rep.runs)} runs, {len(checks)} checks ({n_fail} not reached), "
+          f"paper's 4.1-4.3 through the bank {'pass' if rep.paper_passed else 'FAIL'}, in "
+          f"{time.perf_counter() - t0:.1f} s")
+    return rep
+
+
+RECOGNITION_TEXT = (
+    "Each object scenario (`config/scenarios/object_*.yaml`: cylinders of r = 15, 25, 32.75, "
+    "50 and 70 mm, a plate facing the palm and a turning one, and a box edge, a specular "
+    "sphere and two cylinders side by side, which no model describes) is sampled offline at "
+    "1 kHz (the mismatched truth) and stepped through the recognition bank over the default "
+    "candidates (a cylinder of unknown radius and a flat surface), with no `filter.x0`, on two "
+    "layouts: `psn4` (the scenarios' config, four sensors) and `fan8` (eight sensors over "
+    "80 mm, tilted inwards by up to 20 deg). *class*: from 0.5 s after the first TRACKING "
+    "(for the unknown objects: after they are first seen), the share of steps whose class is "
+    "not the true one. *position*: RMSE of the published position (a cylinder's centre, a "
+    "surface's nearest point) over the steps recognised correctly with the object's surface "
+    "within 100 mm. *size*: the largest radius (mm) or orientation (deg) error over the last "
+    "0.5 s, against 2 mm / 2 deg or 2 sigma of the CRLB where that is wider. *UNKNOWN after*: "
+    "from an unknown object's first being seen to the last step it is given a class. CRLB: "
+    "one frame's Cramer-Rao sigma (noise only) at the final true state. Definitions: "
+    "`psn_daemon/experiments/recognition.py`. The exit status does not include these figures; "
+    "it does include the paper's 4.1-4.3 through the bank.")
+
+
+def _write_recognition_markdown(path: Path, rep: RecognitionReport, config: Path | None) -> Path:
+    from psn_daemon.report_markdown import table, write_section
+
+    checks, conf, per, paper = _recognition_rows(rep)
+    used = "each scenario's (config/psn4.yaml)" if config is None else f"`{config}`"
+    body = "\n".join([
+        f"Config: {used}.", "", RECOGNITION_TEXT, "",
+        "### Confusion (share of steps by reported class)", "",
+        table(("layout", "true class", "UNKNOWN", "CYLINDER", "PLANE", "CORNER"), conf,
+              align="llrrrr"), "",
+        "### Per run, beside the CRLB", "",
+        table(("layout", "scenario", "class", "position RMSE", "CRLB", "size error", "CRLB",
+               "UNKNOWN after"), per, align="lllrrrrr"), "",
+        "### Checks", "", table(REC_HEAD, checks), "",
+        "### The paper's experiments through the bank", "",
+        table(("sec", "metric", "paper", "ours", "bound", "result"), paper)])
+    return write_section(path, "recognition", "Recognition among object models", body,
                          page_title="The paper's experiments in simulation", intro=MARKDOWN_INTRO)
