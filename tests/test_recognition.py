@@ -1,0 +1,88 @@
+"""psn_daemon.experiments.recognition: the figures on synthetic runs, one short real run."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from psn_daemon.experiments.recognition import (
+    SCENARIO_DIR,
+    RecognitionRun,
+    bank_config,
+    checks_of,
+    class_share,
+    confusion,
+    crb_sigmas,
+    position_rmse,
+    recognised_run,
+    size_error,
+    unknown_latency,
+)
+from psn_daemon.messages import ObjectClass, TrackState
+from psn_daemon.model.layouts import fan_config
+from psn_daemon.sim.scenario import load_scenario
+from psn_daemon.sim.world import World
+
+N = 2001
+T = np.arange(N) / 1000.0
+
+
+def _run(true_class: ObjectClass, cls: np.ndarray, state: np.ndarray, *, err: float = 0.0,
+         size: float = 25.0, true_size: float = 25.0) -> RecognitionRun:
+    truth = np.zeros((N, 5))
+    truth[:, 2] = 60.0
+    x = truth.copy()
+    x[:, 0] += err
+    return RecognitionRun(name="synthetic", layout="psn4", kind="cylinder",
+                          true_class=true_class, true_size=true_size, t=T, truth=truth,
+                          state=state.astype(np.int8), cls=cls.astype(np.int8),
+                          prob=np.ones(N), size=np.full(N, size), size_sigma=np.zeros(N), x=x,
+                          crb=(0.1, 0.5))
+
+
+def test_class_share_counts_from_half_a_second_after_the_first_lock() -> None:
+    state = np.where(T >= 0.2, int(TrackState.TRACKING), int(TrackState.ACQUIRING))
+    cls = np.where(T >= 0.6, 1, 0)             # recognised 0.4 s after the lock
+    r = _run(ObjectClass.CYLINDER, cls, state)
+    after = T >= 0.7
+    assert class_share(r) == pytest.approx(np.mean(cls[after] == 1))
+    assert class_share(r) == 1.0
+    cls2 = np.where(T >= 0.8, 1, 0)           # 0.1 s late: 100 of 1301 steps wrong
+    assert class_share(_run(ObjectClass.CYLINDER, cls2, state)) == pytest.approx(1201 / 1301)
+    assert confusion([_run(ObjectClass.CYLINDER, cls2, state)])[("psn4", "CYLINDER")][:2] == \
+        [100, 1201]
+
+
+def test_position_size_and_unknown_figures() -> None:
+    state = np.full(N, int(TrackState.TRACKING))
+    r = _run(ObjectClass.CYLINDER, np.ones(N), state, err=0.5, size=26.5)
+    assert position_rmse(r) == pytest.approx(0.5) and size_error(r) == pytest.approx(1.5)
+    c = {ch.check.split(",")[0]: ch for ch in checks_of(r)}
+    assert c["position RMSE once recognised"].passed and c["radius error"].passed
+    bad = _run(ObjectClass.CYLINDER, np.ones(N), state, size=28.5)
+    assert not next(ch for ch in checks_of(bad) if ch.check.startswith("radius")).passed
+    # an object outside every model: classed until 0.25 s after it is first seen
+    seen = np.where(T >= 0.1, int(TrackState.ACQUIRING), int(TrackState.NO_OBJECT))
+    cls = np.where((T >= 0.1) & (T < 0.35), 1, 0)
+    u = _run(ObjectClass.UNKNOWN, cls, seen)
+    assert unknown_latency(u) == pytest.approx(0.25)
+    assert math.isnan(position_rmse(u))
+    never = _run(ObjectClass.UNKNOWN, np.zeros(N), seen)
+    assert unknown_latency(never) == 0.0 and class_share(never) == 1.0
+
+
+def test_crlb_shrinks_with_more_sensors_and_is_nan_outside_every_model() -> None:
+    truth = np.array([0.0, 0.0, 70.0, 0.0, 0.8])
+    c4 = crb_sigmas(fan_config(4), "cylinder", truth, 25.0)
+    c8 = crb_sigmas(fan_config(8), "cylinder", truth, 25.0)
+    assert 0.0 < c8[0] < c4[0] and 0.0 < c8[1] < c4[1]
+    assert all(math.isnan(v) for v in crb_sigmas(fan_config(4), "edge", truth, math.nan))
+
+
+def test_a_short_real_run_recognises_the_cylinder() -> None:
+    world = World(load_scenario(SCENARIO_DIR / "object_cylinder_r32_75.yaml"))
+    r = recognised_run(world, bank_config(world.cfg), "psn4", duration_s=1.5)
+    assert r.true_class is ObjectClass.CYLINDER and r.true_size == 32.75
+    assert class_share(r) > 0.95 and position_rmse(r) < 1.0 and size_error(r) < 2.0
