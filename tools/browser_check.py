@@ -81,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="psn-web-"))
     cmd = [str(Path(sys.executable).parent / "psn-daemon"), "run", "--config", str(a.config),
            "--sim", str(a.scenario), "--sim-keep-running", "--rerun-serve", str(grpc_port),
-           "--web-viewer", str(web_port), "--no-stream", "--status-socket", "none",
+           "--web-viewer", str(web_port), "--no-stream",
+           "--zenoh-listen", f"tcp/127.0.0.1:{_free_port()}", "--status-socket", "none",
            "--status-line", "off"]
     log.info("daemon: %s", " ".join(cmd))
     env = {**os.environ, "TMPDIR": str(tmp)}

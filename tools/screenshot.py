@@ -2,7 +2,8 @@
 """Screenshot of the live rerun view: what a user sees while the daemon runs.
 
 Runs ``psn-daemon run --sim SCENARIO --rerun-serve PORT`` (the simulated board, so the true
-cylinder is drawn too), starts a headless native viewer (``rerun.experimental.ViewerClient``,
+cylinder is drawn too; the daemon's child ``psn-daemon view`` serves the view), starts a
+headless native viewer (``rerun.experimental.ViewerClient``,
 rendered on the CPU through Mesa's lavapipe Vulkan driver), points it at the daemon's gRPC server
 like any late viewer, pauses it at a fixed board time and saves the PNG once the plots have
 stopped moving (two identical frames in a row).
@@ -88,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     grpc_port, viewer_port = _free_port(), _free_port()
     url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
     cmd = [str(exe), "run", "--config", str(a.config), "--sim", str(a.scenario),
-           "--rerun-serve", str(grpc_port), "--no-stream", "--status-socket", "none",
+           "--rerun-serve", str(grpc_port), "--no-stream",
+           "--zenoh-listen", f"tcp/127.0.0.1:{_free_port()}", "--status-socket", "none",
            "--status-line", "off", "--sim-keep-running"]
     log.info("daemon: %s", " ".join(cmd))
     tmp = Path(tempfile.mkdtemp(prefix="psn-shot-"))
@@ -106,8 +108,17 @@ def main(argv: list[str] | None = None) -> int:
         viewer = ViewerClient.spawn(headless=True, port=viewer_port, hide_welcome_screen=True,
                                     executable_path=str(Path(sys.executable).parent / "rerun"))
         viewer.open(url)
-        time.sleep(2.0)
-        viewer.set_time("board_time", duration=a.at, play_state="paused")
+        # The history streams in first (longer on a loaded CPU): until its timeline has
+        # arrived the viewer refuses the time.
+        end = time.monotonic() + 60.0
+        while True:
+            time.sleep(2.0)
+            try:
+                viewer.set_time("board_time", duration=a.at, play_state="paused")
+                break
+            except ConnectionError as exc:
+                if "no timelines" not in str(exc) or time.monotonic() > end:
+                    raise
         n = _stable_screenshot(viewer, a.out, a.settle)
         log.info("wrote %s (%d shots until stable; paused at board time %.2f s)", a.out, n, a.at)
     finally:
