@@ -1,27 +1,26 @@
 #!/usr/bin/env python3
-"""The rerun sink's cost to the 1 kHz loop, measured in one process, rounds interleaved.
+"""What the rerun view costs the 1 kHz loop, measured in one process, rounds interleaved.
 
 The daemon's own :class:`~psn_daemon.daemon.pipeline.Pipeline` is fed one SAMPLES frame per
 millisecond (paced with the wall clock, as the board would), and each ``feed`` is timed: decode,
-EKF, sink hooks. Variants, in rotating order within every round so that machine noise hits all
-of them alike:
+EKF, sink hooks. The rerun view is its own process (``psn-daemon view``) subscribed to the
+daemon's Zenoh session, so what it costs the loop is the publishing (in the loop) and the
+CPU its process takes on the same cores. Variants, in rotating order within every round so that
+machine noise hits all of them alike:
 
 - ``off``: no sink;
-- ``rerun``: the rerun sink (.rrd file and gRPC server, its logger process), ``detail: false``;
-- ``detail-only``: a null sink that asks for StepDetail (the loop builds it at the sink's rate
-  and on notable steps; no rerun at all: what asking for detail costs the loop by itself, as
-  calibration capture does);
-- ``rerun+detail``: the rerun sink with its per-sensor detail (the default view), which its
-  logger process rebuilds from the wire: the loop builds no StepDetail for it.
+- ``zenoh``: the Zenoh sink publishing every estimate and the per-sensor detail, no subscriber
+  (its own cost to the loop: ``tools/bench_zenoh.py``);
+- ``zenoh+view``: the same with ``psn-daemon view --rrd --rerun-serve`` subscribed over TCP,
+  writing the .rrd and serving gRPC as it does for ``psn-daemon run --rrd --rerun-serve``.
 
 Prints per variant the median over rounds of the per-frame median and p99 (µs), and the ratios
-against ``off`` (and ``rerun+detail`` against ``detail-only``). The target: the rerun sink
-moves the loop's p99 by at most 10 %, with and without the per-sensor detail (the default view
-has it).
+against ``off`` and ``zenoh+view`` against ``zenoh``. The target: the view moves the loop's p99
+by at most 10 % against publishing alone.
 
 Usage::
 
-    tools/bench_rerun.py                 # 5 rounds x 4 variants x 4 s
+    tools/bench_rerun.py                 # 5 rounds x 3 variants x 4 s
     tools/bench_rerun.py --rounds 3 --seconds 3
     tools/bench_rerun.py --markdown      # also write the table into docs/benchmarks.md
     tools/bench_rerun.py --quiet         # no progress bar on a terminal
@@ -47,30 +46,43 @@ from psn_daemon.progress import progress, set_quiet  # noqa: E402
 from psn_daemon.report_markdown import BENCHMARKS_PAGE  # noqa: E402
 
 log = logging.getLogger("bench_rerun")
-VARIANTS = ("off", "rerun", "detail-only", "rerun+detail")
+VARIANTS = ("off", "zenoh", "zenoh+view")
 
 
 def one(variant: str, seconds: float, tmp: Path) -> tuple[float, float]:
     """(median, p99) of the per-frame feed time in µs for one variant."""
+    import argparse
+    import socket
+    import subprocess
+
     from test_daemon_fakes import FakeBoard, psn4
 
-    from psn_daemon.config.rerun import RerunConfig
     from psn_daemon.daemon.pipeline import Pipeline
     from psn_daemon.sinks.base import Sink
-    from psn_daemon.sinks.rerun_sink import RerunSink
+    from psn_daemon.sinks.zenoh_sink import create
 
     cfg = psn4()
     board = FakeBoard(cfg)
     sinks: list[Sink] = []
-    if variant.startswith("rerun"):
-        s = RerunSink(RerunConfig(rrd=str(tmp / f"{variant}.rrd"), serve=True, port=0,
-                                  detail=variant == "rerun+detail"), cfg, announce=lambda line: None)
-        s.wait_ready()
-        sinks.append(s)
-    elif variant == "detail-only":
-        null = Sink()
-        null.wants_detail = True
-        sinks.append(null)
+    view = None
+    if variant.startswith("zenoh"):
+        with socket.socket() as so:
+            so.bind(("127.0.0.1", 0))
+            ep = f"tcp/127.0.0.1:{so.getsockname()[1]}"
+        z = create(cfg, argparse.Namespace(zenoh_listen=[ep], zenoh_device="bench"))
+        if z is None:
+            raise RuntimeError(f"the Zenoh session cannot open on {ep}")
+        sinks.append(z)
+        if variant == "zenoh+view":
+            r, w = os.pipe()
+            view = subprocess.Popen(
+                [sys.executable, "-m", "psn_daemon.cli.main", "view", "--connect", ep, "--device",
+                 "bench", "--rrd", str(tmp / f"{variant}.rrd"), "--rerun-serve", "0",
+                 "--ready-fd", str(w)], pass_fds=(w,), stdin=subprocess.PIPE,
+                stderr=subprocess.DEVNULL)
+            os.close(w)
+            os.read(r, 16)                      # subscribed and has the layout
+            os.close(r)
     p = Pipeline(cfg, sinks=tuple(sinks))
     p.feed(board.info_frame(), 0)
     n = int(seconds * 1000)
@@ -89,6 +101,10 @@ def one(variant: str, seconds: float, tmp: Path) -> tuple[float, float]:
         ts[k] = time.perf_counter_ns() - a
     for s in sinks:
         s.close()
+    if view is not None:
+        assert view.stdin is not None
+        view.stdin.close()                      # the view finishes its file and exits
+        view.wait(timeout=60)
     t = ts[500:] / 1e3          # the first 0.5 s: caches, the filter's convergence
     return float(np.median(t)), float(np.percentile(t, 99))
 
@@ -122,13 +138,13 @@ def main(argv: list[str] | None = None) -> int:
           f"{a.seconds:g} s at 1 kHz; load average {os.getloadavg()[0]:.2f}")
     for v in VARIANTS:
         print(f"  {v:<13} median {med[v][0]:7.1f}   p99 {med[v][1]:7.1f}")
-    off, rr_, det, full = (med[v][1] for v in VARIANTS)
-    ratios = (f"p99 ratios: rerun/off {rr_ / off:.3f}; detail-only/off {det / off:.3f}; "
-              f"rerun+detail/off {full / off:.3f}; rerun+detail/detail-only {full / det:.3f}")
+    off, pub, full = (med[v][1] for v in VARIANTS)
+    ratios = (f"p99 ratios: zenoh/off {pub / off:.3f}; zenoh+view/off {full / off:.3f}; "
+              f"zenoh+view/zenoh {full / pub:.3f}")
     print(ratios)
-    ok_plain, ok_full = rr_ / off <= 1.10, full / off <= 1.10
-    target = (f"target: the rerun sink within 10 % of off at p99: without detail "
-              f"{'ok' if ok_plain else 'MISSED'}, with detail {'ok' if ok_full else 'MISSED'}")
+    ok = full / pub <= 1.10
+    target = (f"target: the view within 10 % of publishing alone at p99: "
+              f"{'ok' if ok else 'MISSED'}")
     print(target)
     if a.markdown is not None:
         from psn_daemon.report_markdown import table, write_benchmark
@@ -138,9 +154,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"{a.seconds:g} s at 1 kHz, variants in rotating order within each round.\n\n"
                 + table(("variant", "median µs", "p99 µs", "p99 / off"), rows, "lrrr")
                 + f"\n\n{ratios}.\n\n{target[0].upper()}{target[1:]}.")
-        page = write_benchmark("bench_rerun", "Cost of the rerun sink to the loop", body, a.markdown)
+        page = write_benchmark("bench_rerun", "Cost of the rerun view to the loop", body, a.markdown)
         print(f"wrote {page}")
-    return 0 if ok_plain and ok_full else 1
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
