@@ -166,21 +166,25 @@ def cost_round(seconds: float, r: int) -> dict[str, Any]:
         n = int(seconds * 1000) + WARMUP
         frames = [f + b"\x00" for f in board.samples(n).split(b"\x00") if f]
         ts = {v: np.empty(len(frames)) for v in VARIANTS}
+        with_detail = np.zeros(len(frames), dtype=bool)   # the zenoh sink put a detail
         order = VARIANTS[r % 4:] + VARIANTS[:r % 4]
         t0 = time.perf_counter()
         for k, f in enumerate(frames):
             _paced(k, t0)
+            n_detail = zs.sent["detail"]
             for v in order:
                 a = time.perf_counter_ns()
                 pipes[v].feed(f, a)
                 ts[v][k] = time.perf_counter_ns() - a
+            with_detail[k] = zs.sent["detail"] != n_detail
             order = order[1:] + order[:1]
         sent = zs.sent["estimate"] + zs2.sent["estimate"]
     finally:
         for s in (zs, zs2, udp, udp2):
             s.close()
         received = obs.close()
-    out = {v: t[WARMUP:] / 1e3 for v, t in ts.items()}
+    out: dict[str, Any] = {v: t[WARMUP:] / 1e3 for v, t in ts.items()}
+    out["_detail"] = with_detail[WARMUP:]
     out["_sent"], out["_received"] = sent, received
     return out
 
@@ -288,16 +292,20 @@ def completeness(run_s: float, tmp: Path) -> dict[str, Any]:
     published = int(m.group(1))
     idx = np.empty(len(col.got), dtype=np.int64)
     lat = np.empty(len(col.got))
+    inside = np.empty(len(col.got))     # t_host_ns to the sink's packing (t_send_ns)
     for i, (b, t) in enumerate(col.got):
         e = enc.decode_estimate(b)
         idx[i] = e.index
         lat[i] = (t - e.t_host_ns) / 1e3
+        inside[i] = (e.t_send_ns - e.t_host_ns) / 1e3
     unique = np.unique(idx)
     return {"published": published, "received": len(idx), "unique": len(unique),
             "lost": published - len(unique), "in_order": bool(np.all(np.diff(idx) > 0)),
             "p50": float(np.median(lat)) if len(lat) else float("nan"),
             "p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
-            "max": float(lat.max()) if len(lat) else float("nan")}
+            "max": float(lat.max()) if len(lat) else float("nan"),
+            "inside_p50": float(np.median(inside)) if len(lat) else float("nan"),
+            "transit_p50": float(np.median(lat - inside)) if len(lat) else float("nan")}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -335,6 +343,10 @@ def main(argv: list[str] | None = None) -> int:
                  over_rounds(lambda x, p=p: np.mean(x[p[0]] - x[p[1]])),
                  over_rounds(lambda x, p=p: np.percentile(x[p[0]] - x[p[1]], 25)),
                  over_rounds(lambda x, p=p: np.percentile(x[p[0]] - x[p[1]], 75))) for p in pairs}
+    # the frames with a detail (200 Hz and notable steps) against those without
+    det = {w: over_rounds(lambda x, w=w: np.median((x["zenoh"] - x["off"])[x["_detail"] == w]))
+           for w in (True, False)}
+    det_share = over_rounds(lambda x: np.mean(x["_detail"]))
     send_med = {s: float(np.median([np.median(x[s]) for x in sends])) for s in SENDS}
     send_p99 = {s: float(np.median([np.percentile(x[s], 99) for x in sends])) for s in SENDS}
     n_sent = sum(x["_sent"] for x in rounds)
@@ -349,6 +361,8 @@ def main(argv: list[str] | None = None) -> int:
     for p in pairs:
         print(f"  {p[0]} - {p[1]}: median {diffs[p][0]:.1f} µs (IQR {diffs[p][2]:.1f} to "
               f"{diffs[p][3]:.1f}), mean {diffs[p][1]:.1f}")
+    print(f"  zenoh - off on the {100 * det_share:.0f} % of frames with a detail: median "
+          f"{det[True]:.1f} µs; without: {det[False]:.1f} µs")
     print(f"  the observer received {n_recv} of {n_sent} estimates published in these rounds")
     print("sends alone, µs: " + ", ".join(f"{s} median {send_med[s]:.1f} (p99 {send_p99[s]:.1f})"
                                           for s in SENDS))
@@ -362,7 +376,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\ncompleteness: {a.run_s:g} s at 1 kHz on the simulated board: received "
           f"{c['unique']} of {c['published']} estimates ({c['lost']} lost, "
           f"{c['received'] - c['unique']} duplicates, in order: {c['in_order']}); latency from "
-          f"t_host_ns p50 {c['p50']:.0f} µs, p99 {c['p99']:.0f} µs, max {c['max']:.0f} µs")
+          f"t_host_ns p50 {c['p50']:.0f} µs, p99 {c['p99']:.0f} µs, max {c['max']:.0f} µs; "
+          f"p50 {c['inside_p50']:.0f} µs of it in the daemon (to the sink's packing), "
+          f"{c['transit_p50']:.0f} µs from there to the subscriber's callback")
     verdict = (f"targets: publishing adds at most {COST_TARGET_US:g} µs median per estimate: "
                f"{'met' if ok_cost else 'MISSED'} ({cost:.1f} µs); every estimate received: "
                f"{'met' if ok_all else 'MISSED'}; latency p50 at most {LATENCY_TARGET_US:g} µs: "
@@ -385,6 +401,9 @@ def main(argv: list[str] | None = None) -> int:
             + table(("variant", "median µs", "mean µs", "p99 µs"), rows, "lrrr")
             + "\n\nPaired per-frame differences, µs (medians over the rounds):\n\n"
             + table(("difference", "median", "IQR", "mean"), drows, "lrrr")
+            + f"\n\n`zenoh` − `off` on the {100 * det_share:.0f} % of frames where the sink "
+            f"also published a detail (the loop built the StepDetail, the sink packed and put "
+            f"it): median {det[True]:.1f} µs; on the others: {det[False]:.1f} µs."
             + "\n\nThe sends alone (312 bytes, alternating every millisecond), µs:\n\n"
             + table(("call", "median", "p99"), srows, "lrr")
             + f"\n\nCompleteness: `psn-daemon run --sim` of the stationary scenario, "
@@ -392,7 +411,10 @@ def main(argv: list[str] | None = None) -> int:
             f"TCP: {c['unique']} of {c['published']} estimates received by `index` "
             f"({c['lost']} lost, {c['received'] - c['unique']} duplicates); latency from "
             f"`t_host_ns` (the frame's host receive time) to the subscriber's callback: p50 "
-            f"{c['p50']:.0f} µs, p99 {c['p99']:.0f} µs, max {c['max']:.0f} µs.\n\n"
+            f"{c['p50']:.0f} µs, p99 {c['p99']:.0f} µs, max {c['max']:.0f} µs; of the p50, "
+            f"{c['inside_p50']:.0f} µs in the daemon (from `t_host_ns` to the sink's packing, "
+            f"`t_send_ns`) and {c['transit_p50']:.0f} µs from there to the callback "
+            f"(medians).\n\n"
             f"{verdict[0].upper()}{verdict[1:]}.")
         page = write_benchmark("bench_zenoh", "Publishing on Zenoh: loop cost and completeness",
                                body, a.markdown)
