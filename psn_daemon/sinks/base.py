@@ -23,8 +23,8 @@ NOTABLE = int(EstimateFlag.REINIT | EstimateFlag.OUT_OF_MODEL | EstimateFlag.GAT
 
 @dataclass(frozen=True, eq=False, slots=True)
 class StepDetail:
-    """Per-sensor detail of one step, for sinks that ask (calibration capture, the rerun sink
-    offline; the live rerun sink rebuilds it in its logger process). Each field is a sequence of
+    """Per-sensor detail of one step, for sinks that ask (calibration capture, the Zenoh sink that
+    publishes it for observers, the offline rerun view of a replay). Each field is a sequence of
     m plain Python numbers in the config's sensor order, built fresh for this step (a sink may
     keep it): the loop builds it without numpy because it runs at 1 kHz (numpy's per-call
     overhead dominates arrays of m numbers).
@@ -42,9 +42,7 @@ class StepDetail:
         ``GATED``, ``REJECTED`` of :mod:`psn_daemon.estimation.ekf`);
     :param loop_us: the longest loop time (decode through every sink's hook) of the steps since
         the previous detail, µs; NaN on the first. A step's own time is only known after its
-        hooks, and the maximum over the gap means a spike is never skipped. (The live rerun
-        view shows each estimate's receive-to-datagram latency there instead, from the
-        datagram's own times: :mod:`psn_daemon.viz.wire_replay`.)
+        hooks, and the maximum over the gap means a spike is never skipped.
     """
 
     counts: Sequence[int]
@@ -75,8 +73,8 @@ class DetailSchedule:
     """Which steps get a full per-sensor detail: one per period of board time at ``rate_hz``
     (None: every step), every notable step (a flag of :data:`NOTABLE`, or a gain index that
     changed) and the step after a notable one, so that its end shows too (edges in events).
-    Used by the loop for :class:`StepDetail` and by the rerun logger for the detail it rebuilds
-    from the wire (:mod:`psn_daemon.viz.wire_replay`), so both thin the same way.
+    Used by the loop for :class:`StepDetail` and by the Zenoh sink for the detail it publishes,
+    so both thin the same way.
 
     :param rate_hz: detail rate, Hz of board time; None or 0: every step.
     """
