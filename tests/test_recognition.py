@@ -86,3 +86,41 @@ def test_a_short_real_run_recognises_the_cylinder() -> None:
     r = recognised_run(world, bank_config(world.cfg), "psn4", duration_s=1.5)
     assert r.true_class is ObjectClass.CYLINDER and r.true_size == 32.75
     assert class_share(r) > 0.95 and position_rmse(r) < 1.0 and size_error(r) < 2.0
+
+
+def test_the_gripper_view_draws_the_recognised_shape(tmp_path) -> None:
+    import rerun as rr
+
+    from psn_daemon.messages import Estimate, EstimateFlag, Health
+    from psn_daemon.model.measurement import SensorArray
+    from psn_daemon.viz import geometry
+    from psn_daemon.viz.batch import EstimateColumns
+    from psn_daemon.viz.writer import RerunWriter
+
+    x = np.array([3.0, 0.0, 60.0, 0.0, 0.8])
+    circle = geometry.recognised_outline(int(ObjectClass.CYLINDER), x, 20.0)
+    assert np.allclose(np.hypot(circle[:, 0] - 3.0, circle[:, 1] - 60.0), 20.0)
+    line = geometry.recognised_outline(int(ObjectClass.PLANE), x, 0.05)
+    n = np.array([3.0, 60.0]) / math.hypot(3.0, 60.0)
+    assert np.allclose(line @ n, math.hypot(3.0, 60.0))          # every point on the surface
+    assert geometry.recognised_outline(int(ObjectClass.UNKNOWN), x, math.nan).shape == (0, 2)
+    cfg = fan_config(4)
+    rec = rr.RecordingStream("psn-test")
+    rec.save(str(tmp_path / "v.rrd"))
+    w = RerunWriter(rec, SensorArray.from_config(cfg))
+    ests = [Estimate(seq=i, t_board_us=40_000 * i, t_host_ns=0, x=x, P=np.eye(5), nis=1.0,
+                     n_used=4, health=Health.OK, flags=EstimateFlag.NONE,
+                     track=TrackState.TRACKING, object_class=c, size=s)
+            for i, (c, s) in enumerate([(ObjectClass.CYLINDER, 20.0), (ObjectClass.PLANE, 0.05),
+                                        (ObjectClass.UNKNOWN, math.nan)])]
+    cols = EstimateColumns.from_estimates(ests)
+    assert cols.object_class is not None and cols.object_class.tolist() == [1, 2, 0]
+    w.write(cols)
+    rec.flush()
+    del rec
+    from psn_daemon.viz import style
+    from psn_daemon.viz.rrd_read import read_rrd
+
+    got = read_rrd(tmp_path / "v.rrd")[style.EST_SHAPE]
+    strips = next(v for k, v in got.items() if k.endswith("strips"))
+    assert [len(s or []) for s in strips] == [1, 1, 0]     # circle, line, nothing when UNKNOWN

@@ -44,6 +44,10 @@ class EstimateColumns:
     health: IntArray
     flags: IntArray
     track: IntArray | None = None
+    #: the recognised :class:`~psn_daemon.messages.ObjectClass` numbers and sizes (radius mm,
+    #: orientation rad) (None: not known, as for estimates before stream format 4)
+    object_class: IntArray | None = None
+    size: FloatArray | None = None
 
     def __len__(self) -> int:
         return len(self.t_us)
@@ -63,7 +67,11 @@ class EstimateColumns:
             health=np.fromiter((int(a.health) for a in e), dtype=np.int64, count=n),
             flags=np.fromiter((int(a.flags) for a in e), dtype=np.int64, count=n),
             track=None if any(t is None for t in tracks)
-            else np.fromiter((int(t) for t in tracks), dtype=np.int64, count=n))
+            else np.fromiter((int(t) for t in tracks), dtype=np.int64, count=n),
+            object_class=np.fromiter((int(getattr(a, "object_class", 0)) for a in e),
+                                     dtype=np.int64, count=n),
+            size=np.fromiter((float(getattr(a, "size", math.nan)) for a in e), dtype=float,
+                             count=n))
 
 
 @dataclass(frozen=True, eq=False)

@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from psn_daemon.model.measurement import SensorArray
+from psn_daemon.model.objects import Plane
 
 log = logging.getLogger(__name__)
 
@@ -133,3 +134,17 @@ def magnification_of_matrix(L: FloatArray, min_size: float) -> int:
     = the largest singular value of L)."""
     size = float(np.linalg.norm(L, 2)) if np.all(np.isfinite(L)) else 0.0
     return magnification(np.array([[size, 0.0]]), min_size)
+
+
+def recognised_outline(object_class: int, x: FloatArray, size: float) -> FloatArray:
+    """The recognised object's outline in G, mm, from an estimate's class and size
+    (:class:`~psn_daemon.messages.ObjectClass`): a CYLINDER's circle of radius ``size`` about
+    ``(x[0], x[2])``, a PLANE's segment through its nearest point ``(x[0], x[2])``
+    (:meth:`~psn_daemon.model.objects.Plane.outline`); empty (0, 2) otherwise."""
+    if not np.isfinite(size) or not np.isfinite(x[[0, 2]]).all():
+        return np.zeros((0, 2))
+    if object_class == 1:
+        return circle_strip(np.array([x[0], x[2]]), size)
+    if object_class == 2:
+        return Plane().outline(np.asarray(x, dtype=float))
+    return np.zeros((0, 2))

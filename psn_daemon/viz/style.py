@@ -38,6 +38,7 @@ EST_CENTRE = f"{EST}/centre"
 EST_COV = f"{EST}/cov_2sigma"             #: 2σ ellipse: unit circle under mat3x3 L, L Lᵀ = 4 P₂
 EST_COV_MAG = f"{EST}/cov_2sigma_magnified"  #: the same × k (label "2σ ×k") while it is tiny
 EST_TRAIL = f"{FRAME_G}/trail"            #: past estimated centres, fading
+EST_SHAPE = f"{FRAME_G}/recognised"       #: the recognised object's outline in G (circle, line)
 TRUTH = f"{FRAME_G}/truth"                #: true cylinder (simulated board only): Transform3D
 TRUTH_OUTLINE = f"{TRUTH}/outline"
 TRUTH_CENTRE = f"{TRUTH}/centre"

@@ -336,6 +336,15 @@ class RerunWriter:
         if mag_rows:
             self._send(style.EST_COV_MAG, _tc(t[mag_rows]),
                        rr.Transform3D.columns(mat3x3=np.stack(mag_mats)))
+        if est.object_class is not None and est.size is not None:
+            shapes = [geometry.recognised_outline(int(est.object_class[i]), est.x[i],
+                                                  float(est.size[i])) for i in idx]
+            self._send(style.EST_SHAPE, tc, rr.LineStrips2D.columns(
+                strips=[s for s in shapes if len(s)],
+                colors=np.tile(np.array(style.EST_RGB, dtype=np.uint8),
+                               (sum(1 for s in shapes if len(s)), 1)),
+                radii=np.full(sum(1 for s in shapes if len(s)), 0.8)).partition(
+                    np.array([1 if len(s) else 0 for s in shapes], dtype=np.int64)))
 
     def _add_events(self, kind: str, rows: list[tuple[int, str, str]]) -> None:
         """Log derived events: at most :data:`MAX_EVENTS_PER_BATCH` of a kind, the rest in one
