@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from psn_daemon.client import StreamFormatError
 from psn_daemon.config.rerun import RerunConfig
 from psn_daemon.config.zenoh import ZenohConfig
 from psn_daemon.publish import encoding as enc
@@ -82,7 +83,8 @@ class _Device:
     truth: list[enc.Truth] = field(default_factory=list)
     ev: list[enc.Event] = field(default_factory=list)
     health: enc.HealthReport | None = None
-    last_t: int | None = None                   # the last estimate's board time, µs
+    last_t: int | None = None                   # the last estimate's board time written, µs
+    last_seen_t: int | None = None              # ... and received
 
     def waiting(self) -> int:
         return len(self.est) + len(self.det) + len(self.truth) + len(self.ev)
@@ -248,6 +250,7 @@ class LiveView:
                     s.last_index = e.index
                     s.estimates += 1
                     d.est.append(e)
+                    d.last_seen_t = e.t_board_us
                 elif topic == "detail":
                     d.det.append(enc.decode_detail(payload))
                     d.stats.details += 1
@@ -255,13 +258,17 @@ class LiveView:
                     d.truth.append(enc.decode_truth(payload))
                     d.stats.truth += 1
                 elif topic == "event":
-                    d.ev.append(enc.decode_event(payload))
+                    ev = enc.decode_event(payload)
+                    if ev.t_board_us is None and d.last_seen_t is not None:
+                        # no board time of its own: the last estimate's before it
+                        ev = dataclasses.replace(ev, t_board_us=d.last_seen_t)
+                    d.ev.append(ev)
                     d.stats.events += 1
                 elif topic == "health":
                     d.health = enc.decode_health(payload)
                 elif topic == "info":
                     d.info = enc.decode_info(payload)
-            except enc.PublishFormatError as exc:   # StreamFormatError included
+            except StreamFormatError as exc:   # every topic's decoding error (PublishFormatError)
                 self.bad += 1
                 if self.bad in (1, 10, 100) or self.bad % 1000 == 0:
                     log.warning("view: %d samples not understood (last: %s: %s)", self.bad, key, exc)
@@ -300,12 +307,12 @@ class LiveView:
         from psn_daemon.view.offline import level_name
         from psn_daemon.viz.batch import Batch, DetailColumns, EstimateColumns
 
+        # An event without a board time before any estimate (connect, handshake) takes the
+        # first estimate's, so it waits for one.
         first_t = d.est[0].t_board_us if d.est else d.last_t
-        # An event without a board time (connect, handshake) takes the last one known, or
-        # waits for the first estimate.
         ev = [e for e in d.ev if e.t_board_us is not None or first_t is not None]
         d.ev = [e for e in d.ev if e.t_board_us is None and first_t is None]
-        ev_t = [e.t_board_us if e.t_board_us is not None else (d.last_t or first_t) for e in ev]
+        ev_t = [e.t_board_us if e.t_board_us is not None else first_t for e in ev]
         b = Batch(
             est=EstimateColumns.from_estimates(d.est) if d.est else None,
             det=DetailColumns.from_details([x.t_board_us for x in d.det], d.det) if d.det else None,
