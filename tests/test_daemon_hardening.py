@@ -240,8 +240,9 @@ def test_sighup_reloads_a_changed_calibration_into_the_sensor_model(tmp_path: Pa
     with SimBoard(scenario(), fast=True) as board, \
             daemon(make_config(), board.port, [rec], config_path=path) as (d, out):
         assert wait_for(lambda: len(rec.rows) > 500)
-        assert d.pipeline.cfg.sensors[1].beta[0] == 438000.0
-        path.write_text(src.replace("beta1: 438000.0", "beta1: 433000.0")
+        b1 = load_config(PSN4).sensors[1].beta[0]         # s2's gain as psn4 gives it
+        assert d.pipeline.cfg.sensors[1].beta[0] == b1 and f"beta1: {b1}" in src
+        path.write_text(src.replace(f"beta1: {b1}", "beta1: 433000.0")
                         + "\nstream:\n  destinations: [127.0.0.1:6001]\n")
         d.request_reload()
         assert wait_for(lambda: d.n_reloads == 1, 3.0)
