@@ -222,12 +222,13 @@ def run(args: argparse.Namespace) -> int:
     printer = StatusPrinter(sys.stdout, tty=mode == "tty") if mode != "off" else None
     names = [n.strip() for n in args.sinks.split(",") if n.strip()] if args.sinks is not None \
         else None
+    # -- rerun: --rrd/--rerun-serve/--web-viewer start `psn-daemon view` as a child, subscribed
+    # to this daemon's Zenoh session (on for it) before the loop starts --
+    from psn_daemon.view.child import start_for_daemon, with_zenoh_for_view
+    cfg = with_zenoh_for_view(cfg, args)
     view = None
     try:
         sinks = build_sinks(cfg, args, names)
-        # -- rerun: --rrd/--rerun-serve/--web-viewer start `psn-daemon view` as a child,
-        # subscribed to this daemon's Zenoh session before the loop starts --
-        from psn_daemon.view.child import start_for_daemon
         view = start_for_daemon(cfg, args, args.config, sinks)
         stop_when = (_finished(sim) if sim is not None and not args.sim_keep_running
                      else None)

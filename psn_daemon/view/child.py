@@ -118,6 +118,28 @@ class ViewProcess:
             return p.wait()
 
 
+def with_zenoh_for_view(cfg: Any, args: Any) -> Any:
+    """``cfg`` with the Zenoh session on when a rerun output is asked for (the view subscribes
+    to it), whatever ``zenoh.enabled`` or ``--no-zenoh`` say (logged); else ``cfg`` itself."""
+    import dataclasses
+
+    from psn_daemon.config.zenoh import ZenohConfig
+
+    try:
+        active = settings_from(cfg.sections.get("rerun"), args).active
+    except ValueError:
+        return cfg                              # start_for_daemon says what is wrong
+    zc = cfg.sections.get("zenoh") or ZenohConfig()
+    if not active or (zc.enabled and not getattr(args, "no_zenoh", False)):
+        return cfg
+    log.info("rerun: the view subscribes to the daemon on Zenoh, so its session is on "
+             "(zenoh.enabled / --no-zenoh are overridden by the rerun outputs)")
+    if args is not None and getattr(args, "no_zenoh", False):
+        args.no_zenoh = False
+    return dataclasses.replace(cfg, sections={**cfg.sections,
+                                              "zenoh": dataclasses.replace(zc, enabled=True)})
+
+
 def start_for_daemon(cfg: Any, args: Any, config_path: Path | None,
                      sinks: Sequence[Any]) -> ViewProcess | None:
     """The daemon's view child for its rerun settings (config ``rerun:`` section and
