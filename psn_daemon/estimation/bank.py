@@ -38,11 +38,14 @@ and a model that does not fit has innovations larger than S says, so the supervi
 memory widens its P until the trace passes ``lost_sigma_mm`` and the lock is dropped.
 
 UNKNOWN. Each model's score is also summed over a window of ``nis_window`` samples and compared
-with the chi-square bound the supervisor uses (``nis_scale * chi2(nis_p, dof)``, dof the
-sensors counted). When the window is beyond its bound for every model, no model fits: the class
-is UNKNOWN. The reported class is UNKNOWN too whenever the most probable model is not TRACKING;
-with UNKNOWN the bank's track state is never TRACKING (an unrecognised object is not a
-confident estimate), but ACQUIRING (something is seen), LOST or NO_OBJECT.
+with a chi-square bound (``unknown_scale * chi2(nis_p, dof)``, dof the sensors counted; the
+supervisor's ``nis_p``, and a scale below the supervisor's ``nis_scale``: a model that fits has a
+windowed NIS of about one per degree of freedom even against the mismatched truth, and the
+supervisor's looser band only decides when to drop a lock). When every model either has its
+window beyond its bound or runs no filter, no model fits: the class is UNKNOWN. The reported
+class is UNKNOWN too whenever the most probable model is not TRACKING; with UNKNOWN the bank's
+track state is never TRACKING (an unrecognised object is not a confident estimate), but
+ACQUIRING (something is seen), LOST or NO_OBJECT.
 
 What is published comes from the reported model (or, while nothing is recognised, from the
 most probable model with a filter running): the first five states ``[q1, q1_dot, q2, q2_dot,
@@ -86,6 +89,8 @@ MODEL_CLASS: dict[str, ObjectClass] = {"cylinder": ObjectClass.CYLINDER,
 #: forgetting time of the log-likelihoods, s, and the probability floor
 FORGET_S = 0.1
 P_FLOOR = 1e-3
+#: the windowed NIS bound of UNKNOWN, in chi-square quantiles (the supervisor's nis_p)
+UNKNOWN_SCALE = 2.0
 #: the probability another model needs to take over a recognised class
 P_SWITCH = 0.99
 #: radii of the acquisition grid of the estimated-radius model, mm
@@ -262,7 +267,8 @@ class RecognitionBank:
 
     def __init__(self, cfg: PsnConfig, scfg: SupervisorConfig | None = None, *,
                  use_x0: bool = True, candidates: tuple[str, ...] | None = None,
-                 forget_s: float = FORGET_S, p_floor: float = P_FLOOR) -> None:
+                 forget_s: float = FORGET_S, p_floor: float = P_FLOOR,
+                 unknown_scale: float = UNKNOWN_SCALE) -> None:
         self.kinds = kinds = candidates or candidate_kinds(cfg)
         if not 0.0 < p_floor < 1.0 / len(kinds):
             raise ValueError(f"p_floor must be in (0, 1/{len(kinds)}), got {p_floor}")
@@ -270,6 +276,7 @@ class RecognitionBank:
             raise ValueError(f"forget_s must be > 0 s, got {forget_s}")
         self.cfg = cfg
         self.m = len(cfg.sensors)
+        self._unknown_scale = unknown_scale
         self.sups = [ModelSupervisor(self._model_cfg(cfg, k), scfg, use_x0=use_x0)
                      for k in kinds]
         self.classes = tuple(MODEL_CLASS.get(k, ObjectClass.UNKNOWN) for k in kinds)
@@ -309,7 +316,8 @@ class RecognitionBank:
         sc = sup0.scfg
         #: samples a model's lock must have lasted before it is recognised
         self._confirm = w
-        self._bound = [sc.nis_scale * chi2_upper(k, sc.nis_p) for k in range(w * self.m + 1)]
+        self._bound = [self._unknown_scale * chi2_upper(k, sc.nis_p)
+                       for k in range(w * self.m + 1)]
         #: one sample's score at the chi-square bound, by its degrees of freedom
         self._edge = [chi2_upper(k, sc.nis_p) if k else 0.0 for k in range(self.m + 1)]
 
@@ -493,9 +501,11 @@ class RecognitionBank:
         self._wi = i + 1 if i + 1 < w else 0
         self._wn += 1
         if self._wn >= w:
+            sups = self.sups
             for k in range(len(scores)):
                 d = min(self._wdof[k], len(bound) - 1)
-                if d > 0 and self._wsum[k] > bound[d]:
+                # a model with no running filter does not fit either
+                if sups[k].track is None or (d > 0 and self._wsum[k] > bound[d]):
                     over += 1
         self.unknown = over == len(scores)
         if self.unknown:
