@@ -51,7 +51,7 @@ _KEYS = ("rrd", "serve", "port", "bind", "server_memory_limit", "spawn_viewer", 
 
 @dataclass(frozen=True)
 class RerunConfig:
-    """Settings of the rerun sink. Times in s unless the name says otherwise, lengths in mm.
+    """Settings of the rerun view. Times in s unless the name says otherwise, lengths in mm.
 
     :param rrd: path of the .rrd file to record to, or None.
     :param serve: host a gRPC server (``rerun+http://bind:port/proxy``) for viewers.

@@ -97,13 +97,6 @@ def has_display(env: dict[str, str] | None = None) -> bool:
     return any(e.get(k) for k in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
 
 
-def _normal_priority(cmd: list[str]) -> list[str]:
-    """The logger process runs SCHED_IDLE (background work); a viewer someone looks at should
-    not inherit that: start it through util-linux's ``chrt --other 0`` where available."""
-    chrt = shutil.which("chrt")
-    return [chrt, "--other", "0", *cmd] if chrt else cmd
-
-
 def spawn_native_viewer(url: str) -> subprocess.Popen[bytes]:
     """Start a native viewer attached to the server at ``url``; returns at once.
 
@@ -113,7 +106,7 @@ def spawn_native_viewer(url: str) -> subprocess.Popen[bytes]:
     if not has_display():
         raise ViewerUnavailableError("no display (neither DISPLAY nor WAYLAND_DISPLAY is set)")
     exe = rerun_binary()
-    return subprocess.Popen(_normal_priority([exe, "--connect", url]), stdin=subprocess.DEVNULL,
+    return subprocess.Popen([exe, "--connect", url], stdin=subprocess.DEVNULL,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
 
@@ -127,8 +120,7 @@ def serve_web_viewer(bind: str, web_port: int, url: str) -> subprocess.Popen[byt
     check_port_free(bind, web_port)
     exe = rerun_binary()
     env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")}
-    return subprocess.Popen(_normal_priority([exe, "--serve-web", "--bind", bind, "--web-viewer-port",
-                                              str(web_port), url]),
+    return subprocess.Popen([exe, "--serve-web", "--bind", bind, "--web-viewer-port", str(web_port), url],
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, env=env, start_new_session=True)
 
