@@ -126,8 +126,10 @@ class _Track:
         self.out = StepOut(len(cfg.sensors), n_state=n)
         #: where P[2,2] sits in the filter's packed P (9 of 15; 11 of 21 with the radius)
         self.i22 = _i22(n)
-        #: views of out.P's first four rows and columns (the kinematic part a fade widens)
-        self.p_views = (self.out.P[:4, :], self.out.P[:, :4])
+        #: what a fade scales out.P by: its first four rows (a contiguous view), then every
+        #: row by the factors (f, f, f, f, 1, ...), which scale the first four columns (a
+        #: strided view of them costs numpy more)
+        self.p_views = (self.out.P[:4], np.ones(n))
         self.score = 0.0
         self.steps = 0
         #: EWMA of NIS per degree of freedom (about the last 10 samples; 1 when consistent)
@@ -722,10 +724,11 @@ class Supervisor:
         says; widening P lets the update follow it and keeps P honest meanwhile."""
         f = math.sqrt(factor)
         tr.ekf.scale_covariance((f, f, f, f, 1.0, 1.0)[:tr.ekf.n_state])
-        rows, cols = tr.p_views
-        fa = np.float64(f)                # (a numpy scalar: a Python float is converted per call)
-        np.multiply(rows, fa, out=rows)
-        np.multiply(cols, fa, out=cols)
+        rows, d = tr.p_views
+        d[:4] = f
+        # P[:4, :] *= f, then P[:, :4] *= f (x * 1.0 is x: the other columns keep their bits)
+        np.multiply(rows, np.float64(f), out=rows)  # (a Python float is converted per call)
+        np.multiply(tr.out.P, d, out=tr.out.P)
         self.fades += 1
 
     def _lose(self, t: float, reason: str, level: str = "WARN") -> None:
