@@ -111,11 +111,14 @@ class ViewProcess:
             if p.stdin is not None:
                 p.stdin.close()
         try:
-            return p.wait(timeout=timeout_s)
+            code = p.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             log.error("rerun: the view did not finish within %g s; killed", timeout_s)
             p.kill()
             return p.wait()
+        if code != 0 and self.ready:
+            log.error("rerun: the view exited with code %d (its output above says why)", code)
+        return code
 
 
 def with_zenoh_for_view(cfg: Any, args: Any) -> Any:

@@ -43,6 +43,9 @@ CHANNEL_CAPACITY = 100_000
 MAX_WAITING = 20_000
 #: how long a query for a device's info waits for replies, s
 INFO_TIMEOUT_S = 2.0
+#: ... and when the writer thread asks for a device whose data came first, s (a reply over a
+#: network takes milliseconds)
+DRAIN_QUERY_TIMEOUT_S = 0.25
 #: at close: the view waits until nothing arrived for this long (data still in flight), s
 QUIET_S = 0.3
 
@@ -280,8 +283,9 @@ class LiveView:
             if not d.waiting():
                 continue
             if d.info is None and now >= d.next_query:
-                d.next_query = now + 1.0        # at most one query a second per device
-                self.query_info(d.name)
+                # At most one short query every 2 s per device (this thread also writes).
+                d.next_query = now + 2.0
+                self.query_info(d.name, timeout_s=DRAIN_QUERY_TIMEOUT_S)
             if d.info is None:
                 self._bound(d)
                 continue
