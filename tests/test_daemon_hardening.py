@@ -241,16 +241,17 @@ def test_sighup_reloads_a_changed_calibration_into_the_sensor_model(tmp_path: Pa
             daemon(make_config(), board.port, [rec], config_path=path) as (d, out):
         assert wait_for(lambda: len(rec.rows) > 500)
         b1 = load_config(PSN4).sensors[1].beta[0]         # s2's gain as psn4 gives it
+        b1_new = float(round(0.99 * b1))                 # a re-calibration 1 % off it
         assert d.pipeline.cfg.sensors[1].beta[0] == b1 and f"beta1: {b1}" in src
-        path.write_text(src.replace(f"beta1: {b1}", "beta1: 433000.0")
+        path.write_text(src.replace(f"beta1: {b1}", f"beta1: {b1_new}")
                         + "\nstream:\n  destinations: [127.0.0.1:6001]\n")
         d.request_reload()
         assert wait_for(lambda: d.n_reloads == 1, 3.0)
         # The running filter uses the new eq. (1) gain of s2; the other sensors are unchanged.
-        assert d.pipeline.cfg.sensors[1].beta[0] == 433000.0
+        assert d.pipeline.cfg.sensors[1].beta[0] == b1_new
         assert d.pipeline.cfg.sensors[0] == load_config(PSN4).sensors[0]
         trk = d.pipeline.estimator.sup.track       # the running filter itself
-        assert trk is not None and trk.ekf.cfg.sensors[1].beta[0] == 433000.0
+        assert trk is not None and trk.ekf.cfg.sensors[1].beta[0] == b1_new
         assert rec.saw("filter tuning and the sensor model of s2 reloaded")
         # (board: too, since make_config() tuned the running one)
         assert rec.saw("stream changed in") and rec.saw("not applied until the daemon restarts")
