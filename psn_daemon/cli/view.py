@@ -17,6 +17,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -93,12 +94,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"psn-daemon view: {exc}", file=sys.stderr)
         return 2
     try:
-        want = len(connect) if args.ready_fd is not None else 1
+        want = len(connect)                     # peers to wait for (none when only listening)
+        end = time.monotonic() + args.wait     # both waits together
         if not view.wait_connected(want, timeout_s=args.wait):
             log.warning("view: connected to %d of %d endpoints so far (%s); waiting for the rest "
                         "in the background", view.peers(), want, ", ".join(connect))
-        known = view.wait_devices(args.device or want, timeout_s=args.wait) if not stop.is_set() \
-            else []
+        known = view.wait_devices(args.device or max(want, 1),
+                                  timeout_s=max(0.1, end - time.monotonic())) \
+            if not stop.is_set() else []
         print(f"view: showing {', '.join(sorted(known)) or 'no device yet'}", file=sys.stderr,
               flush=True)
         if args.ready_fd is not None:
