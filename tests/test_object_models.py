@@ -144,7 +144,9 @@ def test_model_jacobians_match_central_differences(pt: tuple) -> None:
     assert meas.H.shape == (arr.m, model.n_state)
     n_checked = 0
     for j in range(model.n_state):
-        step = 1e-6 if j == 4 else 1e-4
+        # lambda and the corner's orientation (rad: 1e-6 moves a face by 0.1 µm at 100 mm) take
+        # smaller steps than the lengths (mm), so that truncation stays below the tolerance
+        step = 1e-6 if model.state_names[j] in ("lambda", "psi") else 1e-4
         xp, xm = x.copy(), x.copy()
         xp[j] += step
         xm[j] -= step
