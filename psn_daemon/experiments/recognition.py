@@ -6,8 +6,9 @@ outside every model: a box edge, a specular sphere and two cylinders side by sid
 filter rate (:meth:`~psn_daemon.sim.world.World.sample`, the mismatched truth) and steps a
 :class:`~psn_daemon.estimation.bank.RecognitionBank` over the default candidates (a cylinder of
 unknown radius and a flat surface) through it, frame by frame, with no ``filter.x0``. It runs
-on two layouts: the scenarios' own (psn4, four sensors) and :data:`FAN8` (eight sensors over
-80 mm, tilted inwards by up to 20°), where four sensors cannot tell the objects apart.
+on the scenarios' own layout (psn4, four sensors), on :data:`FAN8` (eight sensors over 80 mm
+of the palm, tilted inwards by up to 20°) and on ``config/psn8.yaml`` (psn4's palm row and two
+sensors on each finger) where it is shipped: four sensors cannot tell the objects apart.
 
 The figures and their bounds (per run; units mm, deg, s):
 
@@ -64,6 +65,8 @@ SCENARIOS: tuple[str, ...] = (
     "object_edge", "object_unknown_sphere", "object_unknown_two_cylinders")
 #: the eight-sensor layout: (m, width mm, tilt deg) of :func:`~psn_daemon.model.layouts.fan_config`
 FAN8 = (8, 80.0, 20.0)
+#: the shipped eight-sensor layout (psn4's palm row and two sensors on each finger)
+PSN8 = SCENARIO_DIR.parent / "psn8.yaml"
 #: the range within which the position is scored, mm
 RANGE_MM = 100.0
 CLASS_MIN = 0.95
@@ -86,9 +89,13 @@ def bank_config(cfg: PsnConfig, candidates: tuple[str, ...] = DEFAULT_CANDIDATES
 
 
 def layouts(scenario_cfg: PsnConfig) -> dict[str, PsnConfig]:
-    """The layouts the experiment runs on: the scenarios' own and :data:`FAN8`."""
+    """The layouts the experiment runs on: the scenarios' own, :data:`FAN8`, and the shipped
+    eight-sensor layout ``config/psn8.yaml`` where it exists."""
     m, width, tilt = FAN8
-    return {"psn4": scenario_cfg, "fan8": fan_config(m, width_mm=width, tilt_deg=tilt)}
+    out = {"psn4": scenario_cfg, "fan8": fan_config(m, width_mm=width, tilt_deg=tilt)}
+    if PSN8.is_file():
+        out["psn8"] = load_config(PSN8)
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -353,7 +360,7 @@ def _supervised_like(world: World, cfg: PsnConfig) -> SupervisedRun:
 
 
 def run_checks(cfg: PsnConfig | None = None, *, scenarios: tuple[str, ...] = SCENARIOS,
-               layout_names: tuple[str, ...] = ("psn4", "fan8"), paper: bool = True,
+               layout_names: tuple[str, ...] = ("psn4", "fan8", "psn8"), paper: bool = True,
                scenario_dir: Path = SCENARIO_DIR,
                progress: Callable[[str], None] | None = None) -> RecognitionReport:
     """Every object scenario on every layout through the bank, scored (module docstring);
