@@ -233,6 +233,8 @@ def test_estimates_are_also_recorded_as_json_that_generic_mcap_readers_decode(
         e = ests[i]
         assert doc["index"] == i and doc["seq"] == e.seq and doc["t_board_us"] == e.t_board_us
         assert doc["track"] == e.track.name and doc["track_age_s"] == e.track_age_s
+        assert doc["object_class"] == e.object_class.name
+        assert doc["size"] == (e.size if e.size == e.size else None)
         if i == 8:                # NO_OBJECT: no state, as null (JSON has no NaN)
             assert set(doc["x"].values()) == {None} and set(doc["P"]) == {None}
             continue

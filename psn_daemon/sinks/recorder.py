@@ -54,7 +54,7 @@ from psn_daemon import __version__ as psn_version
 from psn_daemon.client import DATAGRAM, VERSION, decode
 from psn_daemon.config.record import RecordConfig, check_template
 from psn_daemon.errors import ConfigError
-from psn_daemon.messages import Estimate, EstimateFlag, TrackState
+from psn_daemon.messages import Estimate, EstimateFlag, ObjectClass, TrackState
 from psn_daemon.sinks.base import Sink
 from psn_daemon.sinks.udp_stream import DatagramPacker
 
@@ -109,6 +109,13 @@ ESTIMATE_SCHEMA: dict[str, Any] = {
                                  "frozen, while LOST); null for a datagram of stream format 1 "
                                  "or 2, which has none"},
         "track_age_s": {**_NUM, "description": "board time spent in that state, s"},
+        "object_class": {"type": "string", "enum": [c.name for c in ObjectClass],
+                         "description": "what the object was recognised as (UNKNOWN unless "
+                                        "TRACKING; UNKNOWN before stream format 4)"},
+        "object_p": {**_NUM, "description": "probability of the most probable object model"},
+        "size": {**_NUM, "description": "a cylinder's radius, mm, or a surface's orientation, "
+                                        "rad (null when UNKNOWN)"},
+        "size_sigma": {**_NUM, "description": "its sigma, same unit"},
     },
     "required": ["index", "seq", "t_board_us", "x", "P", "health", "flags", "track"],
 }
@@ -132,6 +139,8 @@ def estimate_json(datagram: bytes) -> bytes:
         "health": e.health.name, "flags": int(e.flags),
         "flag_names": [f.name for f in _FLAGS if int(e.flags) & f.value],
         "track": None if e.track is None else e.track.name, "track_age_s": _finite(e.track_age_s),
+        "object_class": e.object_class.name, "object_p": _finite(e.object_p),
+        "size": _finite(e.size), "size_sigma": _finite(e.size_sigma),
     }
     return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode()
 
