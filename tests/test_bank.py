@@ -173,3 +173,16 @@ def test_config_candidates() -> None:
         doc["object"] = bad
         with pytest.raises(ConfigError, match=needle):
             loads_config(yaml.safe_dump(doc), base_dir=ROOT / "config")
+
+
+def test_reconfigure_takes_a_new_tuning_and_refuses_new_candidates() -> None:
+    from psn_daemon.errors import ConfigError
+
+    cfg = _bank_cfg(fan_config(4))
+    bank = RecognitionBank(cfg)
+    f2 = dataclasses.replace(cfg.filter, gate_mahalanobis2=25.0)
+    bank.reconfigure(dataclasses.replace(cfg, filter=f2))
+    assert all(s.cfg.filter.gate_mahalanobis2 == 25.0 for s in bank.sups)
+    assert [s.cfg.object.model for s in bank.sups] == ["cylinder_radius", "plane"]
+    with pytest.raises(ConfigError, match="candidates changed"):
+        bank.reconfigure(_bank_cfg(fan_config(4), ("plane", "cylinder_radius")))

@@ -67,6 +67,7 @@ from numpy.typing import NDArray
 
 from psn_daemon.config.supervisor import FieldOfView, SupervisorConfig
 from psn_daemon.config.types import PsnConfig
+from psn_daemon.errors import ConfigError
 from psn_daemon.estimation.acquire import GridSearch, Hypothesis
 from psn_daemon.estimation.ekf import OUT_OF_MODEL
 from psn_daemon.estimation.supervisor import Supervisor, Transition, _Track, chi2_upper
@@ -324,9 +325,15 @@ class RecognitionBank:
     # -- public ---------------------------------------------------------------------------------
 
     def reconfigure(self, cfg: PsnConfig) -> None:
-        """A re-read config (same sensors and candidates): each supervisor takes it."""
+        """A re-read config (same sensors and candidates): each supervisor takes it.
+
+        :raises ConfigError: ``cfg`` lists other candidates (the bank's supervisors are built
+            from them).
+        """
         if candidate_kinds(cfg) != self.kinds:
-            raise ValueError("object.candidates cannot change while running; restart the daemon")
+            raise ConfigError(f"the candidates changed (from {', '.join(self.kinds)} to "
+                              f"{', '.join(candidate_kinds(cfg))}); that needs a restart",
+                              key="object.candidates")
         self.cfg = cfg
         self._inv_r = [1.0 / v for v in cfg.r_diag().tolist()]
         for k, s in zip(self.kinds, self.sups, strict=True):
