@@ -161,8 +161,11 @@ class VecCore:
 
     def _update(self, x: tuple[float, ...], p: tuple[float, ...], y: FloatArray
                 ) -> tuple[tuple[float, ...], tuple[float, ...], bool, float, int, int]:
-        self.measure(*self._args(x))
         pk = self.pk
+        if pk.n == 5:
+            self.measure(x[0], x[2], x[4])
+        else:
+            self.measure(x[0], x[2], x[4], x[5])
         valid = self.valid
         missing = ~np.isfinite(y)
         status = self.status

@@ -67,12 +67,17 @@ def cylinder_rows(q1: float, q2: float, lam: float, r: float, sx: FloatArray, sy
     """
     u, w = sensor_frame(q1, q2, sx, sy, ca, sa)
     valid = (np.abs(u) < r) & (r * r - u * u > 0.0) & np.isfinite(w)
-    # Evaluate only the in-domain sensors, so no NaN is ever formed.
-    uu = np.where(valid, u, 0.0)
-    theta, d, dth_du, dd_du = theta_d_partials(uu, np.where(valid, w, r + 1.0), r)
+    # Evaluate only the in-domain sensors, so no NaN is ever formed (the masks are skipped
+    # where every sensor is in: the common case, and the numpy path's hot loop).
+    if valid.all():
+        uu = u
+        theta, d, dth_du, dd_du = theta_d_partials(u, w, r)
+    else:
+        uu = np.where(valid, u, 0.0)
+        theta, d, dth_du, dd_du = theta_d_partials(uu, np.where(valid, w, r + 1.0), r)
     valid &= d + b4 > 0.0
-    h, p_d, p_th, p_lam = response_state_partials(np.where(valid, d, 1.0 - b4), theta, lam,
-                                                  b1, b2, b3, b4)
+    h, p_d, p_th, p_lam = response_state_partials(
+        d if valid.all() else np.where(valid, d, 1.0 - b4), theta, lam, b1, b2, b3, b4)
     dh_du = p_th * dth_du + p_d * dd_du
     dq1 = dh_du * -sa + p_d * ca
     dq2 = dh_du * ca + p_d * sa
