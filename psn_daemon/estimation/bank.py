@@ -32,10 +32,11 @@ model's probability passes ``P_SWITCH`` (hysteresis: two models that fit about a
 large cylinder and a plate, would otherwise swap the class from sample to sample).
 
 The paper's trace-of-P criterion. A model is a candidate for the reported class only while its
-supervisor is TRACKING (and, for a new recognition, has been for one NIS window): its position
-sigma ``sqrt(P_q1 + P_q2)``, from the trace of P, is below ``track_sigma_mm`` when it locks,
-and a model that does not fit has innovations larger than S says, so the supervisor's fading
-memory widens its P until the trace passes ``lost_sigma_mm`` and the lock is dropped.
+supervisor is TRACKING (and, for a new recognition, has been for one NIS window, with a
+probability of at least ``P_RECOGNISE``): its position sigma ``sqrt(P_q1 + P_q2)``, from the
+trace of P, is below ``track_sigma_mm`` when it locks, and a model that does not fit has
+innovations larger than S says, so the supervisor's fading memory widens its P until the
+trace passes ``lost_sigma_mm`` and the lock is dropped.
 
 UNKNOWN. Each model's score is also summed over a window of ``nis_window`` samples and compared
 with a chi-square bound (``unknown_scale * chi2(nis_p, dof)``, dof the sensors counted; the
@@ -92,6 +93,8 @@ FORGET_S = 0.1
 P_FLOOR = 1e-3
 #: the windowed NIS bound of UNKNOWN, in chi-square quantiles (the supervisor's nis_p)
 UNKNOWN_SCALE = 2.0
+#: the probability a model needs to be recognised
+P_RECOGNISE = 0.95
 #: the probability another model needs to take over a recognised class
 P_SWITCH = 0.99
 #: radii of the acquisition grid of the estimated-radius model, mm
@@ -531,8 +534,8 @@ class RecognitionBank:
             top = cur             # hysteresis: a recognised class changes on a clear lead only
         st = sups[top]
         # a new recognition waits until the model's lock has filled one NIS window
-        rec = top if (st.state is _TRACKING and not self.unknown
-                      and (top == cur or st.tracked >= self._confirm)) else -1
+        rec = top if (st.state is _TRACKING and not self.unknown and (
+            top == cur or (st.tracked >= self._confirm and prob[top] >= P_RECOGNISE))) else -1
         if rec >= 0:
             best, new = rec, _TRACKING
         elif running:
