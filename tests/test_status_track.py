@@ -36,6 +36,7 @@ def test_status_shows_the_track_state_its_age_and_the_supervisor_counters() -> N
         ("CYLINDER", 1.0, 32.75, 0.0)
     line = format_status(doc)
     assert "TRACKING" in line and "q2   70.0" in line and "reacq 0" in line
+    assert "CYLINDER r 32.8 mm" in line
     out = io.StringIO()
     print_status(doc, out)
     text = out.getvalue()

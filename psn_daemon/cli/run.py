@@ -142,6 +142,12 @@ def format_status(doc: dict[str, Any]) -> str:
         else:
             parts.append(f"q1 {x[0]:+7.2f} q2 {x[2]:7.2f} mm lam {x[4]:.3f}"
                          + (" (last lock)" if track == "LOST" else ""))
+        tr = doc.get("track") or {}
+        cls, size = tr.get("object_class"), tr.get("size")
+        if cls not in (None, "UNKNOWN") and size is not None and math.isfinite(size):
+            # the recognised object: a cylinder's radius, a surface's orientation
+            parts.append(f"{cls} r {size:.1f} mm" if cls == "CYLINDER"
+                         else f"{cls} {math.degrees(size):+.1f} deg")
         nis_avg = c["nis_avg"]
         parts.append(f"NIS {nis_avg:5.2f}/{c['dof_avg']:.1f}" if math.isfinite(nis_avg)
                      else f"NIS {nis:5.2f}")
