@@ -20,16 +20,17 @@ nearest surface from the palm, object centred in front of it):
   and a window of N frames at the board's rate (``--window-s``, 0.5 s) with a relative model
   error ``e`` (``--model-error-rel``, 1 %, the supervisor's) that averaging cannot remove.
   The prior is the config's P0 for position and reflectance and the radius state's prior
-  (sd 17.5 mm over the model's 10..80 mm). Where a line of sight meets the surface beyond 65 deg
-  or closer than 10 mm (where Fig. 2 shows eq. (1) failing) the relative model error rises
-  smoothly to 100 %, so grazing views carry no information. Reported: sd of the radius
-  (cylinder), of the plane's orientation ``phi = atan2(q1, q2)`` and of its distance;
+  (its ``radius_sigma`` over the model's 10..80 mm). Only sensors that meet the surface within
+  65 deg and beyond 10 mm count (where the paper's Fig. 2 shows eq. (1) holding). Reported:
+  sd of the radius (cylinder), of the plane's orientation ``phi = atan2(q1, q2)`` and of its
+  distance;
 - the distinguishability of classes: for a truth of one class (or an object outside every
   model, cast by the simulated world's own geometry with eq. (1)'s law), the minimum over the
   other models' parameters of the Mahalanobis distance between predicted signal vectors,
   ``Delta^2 = min sum_i (h_B,i(p) - y_i)^2 / (R_i / N + ((e_A,i y_i)^2 + (e_B,i h_B,i)^2) / 2)``
   (``e_A``, ``e_B``: the model errors of the truth's and of the hypothesis's view of each
-  sensor; a sensor that misses the object reads 0, which is evidence too). Two Gaussian
+  sensor, rising smoothly from ``e`` to 100 % beyond 65 deg and below 10 mm, so that grazing
+  views carry no evidence; a sensor that misses the object reads 0, which is evidence too). Two Gaussian
   hypotheses ``Delta`` apart are told apart with error ``Phi(-Delta / 2)``: ``Delta >= 3.29``
   is at least 95 % correct.
 
@@ -38,7 +39,7 @@ tables into ``docs/observability.md`` (its date, machine and command line, like 
 benchmarks).
 
 Usage: ``tools/observability.py [--config config/psn4.yaml] [--objects] [--layouts A.yaml B.yaml]
-[--plot docs/images] [--markdown]``
+[--plot docs/images] [--markdown]`` (layouts default to config/psn4.yaml and config/psn8.yaml).
 """
 
 from __future__ import annotations
