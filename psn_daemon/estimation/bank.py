@@ -21,11 +21,14 @@ probability floor (``p_floor``).
 The class probability. For model ``k`` with prediction error score ``s_k`` at a sample (its
 filter's NIS over the sensors it used, plus ``y^2 / r`` of every sensor whose line of sight
 misses its object: a sensor that sees something the model says it cannot see is evidence
-against it, as in the supervisor's acquisition), the Gaussian innovation likelihood of eq. (5)
-is ``exp(-s_k / 2) / sqrt(det 2 pi S_k)``. The determinants are left out: once a filter has
-converged ``S = H P H^T + R`` is ``R`` to within a few per cent, the same for every model over
-the same sensors, so they cancel in the ratio. A model with no running filter (its supervisor
-in NO_OBJECT or LOST while another tracks) predicts no signal at all. The log-likelihoods
+against it, as in the supervisor's acquisition; a surface that faces a sensor beyond the angle
+law's range is out of the plane's model but not missed, and is left out), the Gaussian
+innovation likelihood of eq. (5) is ``exp(-s_k / 2) / sqrt(det 2 pi S_k)``. The determinants
+are left out: once a filter has converged ``S = H P H^T + R`` is ``R`` to within a few per
+cent, the same for every model over the same sensors, so they cancel in the ratio. A model
+with no running filter (its supervisor in NO_OBJECT or LOST while another tracks) is scored
+at the chi-square edge of the sample's degrees of freedom (``chi2(nis_p, dof)``): no better
+than a model that barely fits, and not crushed by a sample it sat out. The log-likelihoods
 ``L_k <- a L_k - s_k / 2`` (``a = exp(-dt / forget_s)``) give ``p_k = exp(L_k) / sum exp(L)``,
 each kept above ``p_floor``. The recognised class changes to another model only once that
 model's probability passes ``P_SWITCH`` (hysteresis: two models that fit about as well, a
@@ -287,6 +290,11 @@ class RecognitionBank:
         self._decay = math.exp(-1.0 / (cfg.filter.rate_hz * forget_s))
         self._log_floor = math.log(p_floor)
         self._inv_r = [1.0 / v for v in cfg.r_diag().tolist()]
+        #: the lines of sight (for the plane's misses) and the plane's supervisor, if any
+        self._ca = [math.cos(v.alpha) for v in cfg.sensors]
+        self._sa = [math.sin(v.alpha) for v in cfg.sensors]
+        self._plane = next((s for k, s in zip(kinds, self.sups, strict=True) if k == "plane"),
+                           None)
         self._reset_window()
         self.events: list[Transition] = []
         self.state = TrackState.NO_OBJECT
@@ -472,8 +480,15 @@ class RecognitionBank:
                     y2r = [0.0 if v != v else v * v * w for v, w in zip(yl, self._inv_r,
                                                                         strict=True)]
                 st = o.status.tolist()
-                sc += sum(v for v, c in zip(y2r, st, strict=True) if c == OUT_OF_MODEL)
-                dof += o.n_out_of_model
+                miss = [c == OUT_OF_MODEL for c in st]
+                if s is self._plane:
+                    # a surface facing the sensor beyond the angle law's range is out of model
+                    # but not a miss: the model does not say it sees nothing
+                    xt = tr.ekf.x_tuple
+                    miss = [f and xt[0] * ca + xt[2] * sa <= 0.0
+                            for f, ca, sa in zip(miss, self._ca, self._sa, strict=True)]
+                sc += sum(v for v, f in zip(y2r, miss, strict=True) if f)
+                dof += sum(miss)
             scores.append(sc)
             dofs.append(dof)
         self._likelihood(scores)
