@@ -62,6 +62,8 @@ _TRACKING = TrackState.TRACKING
 _ACQUIRING = TrackState.ACQUIRING
 _LOST = TrackState.LOST
 _NO_OBJECT = TrackState.NO_OBJECT
+#: ``v -> 0.0 + v`` (``v + 0.0``: IEEE addition commutes, signed zeros included) in C
+_PLUS_ZERO = (0.0).__add__
 
 
 @dataclass(frozen=True)
@@ -332,7 +334,7 @@ class Supervisor:
             p = out.P.diagonal().tolist()
             # published()'s P + add, entry by entry (add is +0.0 off (0,0) and (2,2))
             return (*out.x.tolist(), p[0] + (floor2 + (lag * xt[1]) ** 2 + c[0]), p[1] + 0.0,
-                    p[2] + (floor2 + (lag * xt[3]) ** 2 + c[2]), *(v + 0.0 for v in p[3:]))
+                    p[2] + (floor2 + (lag * xt[3]) ** 2 + c[2]), *map(_PLUS_ZERO, p[3:]))
         if st == TrackState.LOST and self._lock is not None:
             x, P = self._lock
             return (*x.tolist(), *P.diagonal().tolist())
