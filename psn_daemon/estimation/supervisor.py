@@ -227,7 +227,6 @@ class Supervisor:
             self._pub_add = np.zeros((n, n))
             self._pub_flat = self._pub_add.reshape(n * n)
             self._pub_c1 = 0.0
-            self._pub_i = (2 * n, 2 * n + 2)
         self._i22 = _i22(n)
         #: the model's h for _model_cov: the paper's cylinder through measure(), any other
         #: model through its own
@@ -243,7 +242,9 @@ class Supervisor:
         self._arr = SensorArray.from_config(cfg)
         self._grid = GridSearch(self._arr, scfg.field_of_view)
         self._floor2 = scfg.model_error_mm * scfg.model_error_mm
-        self._pub_lag = (scfg.lag_s, self._floor2)
+        #: what published() reads each sample: lag_s, the floor's variance and the flat index
+        #: of P[2,2] (that of P[2,0] is 2 less)
+        self._pub_k = (scfg.lag_s, self._floor2, 2 * n + 2)
         self._lost_sig2 = scfg.lost_sigma_mm * scfg.lost_sigma_mm
         self._alpha = 2.0 / (scfg.presence_window + 1.0)
         self._stuck_after = scfg.stuck_after
@@ -304,13 +305,12 @@ class Supervisor:
             xt = tr.ekf.x_tuple
             # _model_cov's cache, checked here (a frame in 50 ms of board time recomputes it)
             c = tr.model_c if self.t - tr.model_at < 0.05 else self._model_cov(tr, xt)
-            lag, floor2 = self._pub_lag
+            lag, floor2, i22 = self._pub_k
             add = self._pub_flat
-            i20, i22 = self._pub_i
             add[0] = floor2 + (lag * xt[1]) ** 2 + c[0]
             add[i22] = floor2 + (lag * xt[3]) ** 2 + c[2]
             if c[1] != self._pub_c1:
-                self._pub_c1 = add[2] = add[i20] = c[1]
+                self._pub_c1 = add[2] = add[i22 - 2] = c[1]
             # the step's own output (a fade is applied to it too), as new arrays
             out = tr.out
             return out.x.copy(), out.P + self._pub_add
@@ -329,7 +329,7 @@ class Supervisor:
             assert tr is not None
             xt = tr.ekf.x_tuple
             c = tr.model_c if self.t - tr.model_at < 0.05 else self._model_cov(tr, xt)
-            lag, floor2 = self._pub_lag
+            lag, floor2, _ = self._pub_k
             out = tr.out
             p = out.P.diagonal().tolist()
             # published()'s P + add, entry by entry (add is +0.0 off (0,0) and (2,2))
