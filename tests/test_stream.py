@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import socket
@@ -233,7 +234,85 @@ def _with_seq(seq: int) -> Estimate:
 
 def test_socket_is_non_blocking() -> None:
     sink = UdpStreamSink((Destination("127.0.0.1", 9),))
-    socks = list(sink._socks.values())
+    socks = list(sink._socks)
     assert socks and all(s.gettimeout() == 0.0 and s.getsockname()[1] != 0 for s in socks)
     assert all(s.type == socket.SOCK_DGRAM for s in socks)
     sink.close()
+    assert all(s.fileno() == -1 for s in socks)   # closed
+
+
+def test_each_destination_has_its_own_connected_socket() -> None:
+    with EstimateClient(port=0) as a, EstimateClient(port=0) as b:
+        sink = UdpStreamSink((Destination("127.0.0.1", a.port), Destination("127.0.0.1", b.port)))
+        assert all(st.connected for st in sink.stats)
+        peers = sorted(s.getpeername() for s in sink._socks)
+        assert peers == sorted([("127.0.0.1", a.port), ("127.0.0.1", b.port)])
+        sink.on_estimate(make_est(1))
+        assert [e.seq for e in a.iter(timeout_s=0.3)] == [1] == [e.seq for e in b.iter(timeout_s=0.3)]
+        sink.close()
+
+
+def test_a_broadcast_destination_falls_back_to_sendto() -> None:
+    # connect() to the limited broadcast address needs SO_BROADCAST, as sendto does: the
+    # destination keeps an unconnected socket, and its sends fail (counted) as they did
+    sink = UdpStreamSink((Destination("255.255.255.255", 9), Destination("127.0.0.1", 9)))
+    bad, ok = sink.stats
+    assert not bad.connected and ok.connected
+    sink.on_estimate(make_est(1))
+    assert bad.errors_by_errno == {errno.EACCES: 1} and ok.errors == 0
+    sink.close()
+
+
+def _closed_port() -> int:
+    """A UDP port on 127.0.0.1 nothing listens on (just released)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_refused_sends_are_counted_and_a_late_controller_gets_every_estimate(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """Nothing listens: the ICMP port-unreachable of one datagram comes back as ECONNREFUSED on
+    the connected socket's next send; it is counted and logged once, never raised, and the
+    datagram is sent again, so once a controller listens it receives every estimate."""
+    port = _closed_port()
+    with EstimateClient(port=0) as good:
+        sink = UdpStreamSink((Destination("127.0.0.1", port), Destination("127.0.0.1", good.port)))
+        refused, ok = sink.stats
+        assert refused.connected
+        with caplog.at_level(logging.WARNING, logger="psn_daemon.sinks.udp_stream"):
+            for seq in range(20):
+                sink.on_estimate(make_est(seq))
+                time.sleep(0.002)   # the ICMP report arrives between sends on loopback
+        assert refused.errors > 0 and refused.errors_by_errno == {errno.ECONNREFUSED: refused.errors}
+        assert refused.sent == 20 and ok.sent == 20 and ok.errors == 0
+        assert len([r for r in caplog.records if "ECONNREFUSED" in r.message]) == 1
+        assert [e.seq for e in good.iter(timeout_s=0.3)] == list(range(20))
+        with EstimateClient(port=port) as late:
+            for seq in range(20, 30):
+                sink.on_estimate(make_est(seq))
+                time.sleep(0.002)
+            assert [e.seq for e in late.iter(timeout_s=0.3)] == list(range(20, 30))
+        sink.close()
+
+
+def _ipv6_loopback() -> bool:
+    try:
+        with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
+            s.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _ipv6_loopback(), reason="no IPv6 loopback on this host")
+def test_ipv6_and_ipv4_destinations_are_connected_side_by_side() -> None:
+    with EstimateClient(port=0, host="::1") as v6, EstimateClient(port=0) as v4:
+        sink = UdpStreamSink((Destination("::1", v6.port), Destination("127.0.0.1", v4.port)))
+        assert all(st.connected for st in sink.stats)
+        assert {s.family for s in sink._socks} == {socket.AF_INET6, socket.AF_INET}
+        for seq in range(3):
+            sink.on_estimate(make_est(seq))
+        for c in (v6, v4):
+            assert [e.seq for e in c.iter(timeout_s=0.3)] == [0, 1, 2]
+        sink.close()

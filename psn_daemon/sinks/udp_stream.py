@@ -5,11 +5,20 @@ The datagram layout (336 bytes, little-endian, versioned) is defined once in
 
 The send happens inline in the real-time loop, because handing the estimate to a thread would
 cost more latency than the send itself: the datagram is packed into a preallocated buffer
-(a struct header plus one numpy copy of x, P and nis) and sent with one non-blocking
-``sendto`` per destination on a socket bound once at start-up (the end-to-end latency is in
-docs/benchmarks.md). A failed send (ECONNREFUSED, ENOBUFS, EAGAIN when the socket buffer is
-full, a network down...) is counted per destination and logged once per destination and errno;
-it never raises into the loop.
+(a struct header plus one numpy copy of x, P and nis) and sent with one non-blocking ``send``
+per destination, each on its own socket connected once at start-up: a connected socket keeps
+its route, so a ``send`` skips the address parsing and route lookup that make ``sendto`` several
+times dearer (tools/bench_zenoh.py measures both; the end-to-end latency is in
+docs/benchmarks.md). A destination the kernel will not connect to (a broadcast address, which
+needs SO_BROADCAST; no route yet) is sent to with ``sendto`` on an unconnected socket instead,
+where each send fails or succeeds as it would have.
+
+A failed send (ENOBUFS, EAGAIN when the socket buffer is full, EACCES, a network down...) is
+counted per destination and logged once per destination and errno; it never raises into the
+loop. A connected socket also reports an ICMP "port unreachable" of an earlier datagram (nothing
+listens at the destination) as ECONNREFUSED on a later send, which then sends nothing: that is
+counted the same way, and the datagram is sent again at once (the report is consumed), so a
+controller that starts listening gets every estimate from then on.
 """
 
 from __future__ import annotations
@@ -18,6 +27,7 @@ import errno
 import logging
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
@@ -92,6 +102,8 @@ class DestinationStats:
     sent: int = 0
     errors: int = 0
     errors_by_errno: dict[int, int] = field(default_factory=dict)
+    #: sent through a connected socket (False: ``sendto``, the kernel would not connect)
+    connected: bool = False
 
 
 class UdpStreamSink(Sink):
@@ -108,29 +120,55 @@ class UdpStreamSink(Sink):
                  sndbuf_bytes: int = 1024 * 1024) -> None:
         self._packer = DatagramPacker()
         self._last: Estimate | None = None      # the estimate the packer's buffer holds
-        self._socks: dict[int, socket.socket] = {}
+        self._sndbuf = sndbuf_bytes
+        #: every socket this sink opened: one connected per destination, plus one unconnected
+        #: per address family for the destinations that could not be connected
+        self._socks: list[socket.socket] = []
+        self._unconnected: dict[int, socket.socket] = {}
         self.stats: list[DestinationStats] = []
         self._logged: set[tuple[int, int]] = set()
-        self._targets: list[tuple[socket.socket, tuple[Any, ...], DestinationStats]] = []
+        self._targets: list[tuple[Callable[[bytearray], int], DestinationStats]] = []
         self._closed = False
         try:
             for d in destinations:
                 family, addr = _resolve(d)
-                sock = self._socks.get(family)
-                if sock is None:
-                    sock = socket.socket(family, socket.SOCK_DGRAM)
-                    self._socks[family] = sock
-                    if sndbuf_bytes:
-                        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, sndbuf_bytes)
-                    sock.bind(("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0))
-                    sock.setblocking(False)
                 st = DestinationStats(d, addr)
                 self.stats.append(st)
-                self._targets.append((sock, addr, st))
+                self._targets.append((self._sender(family, addr, st), st))
         except BaseException:
             self.close()
             raise
         log.info("controller stream to %s", ", ".join(str(d) for d in destinations))
+
+    def _socket(self, family: int) -> socket.socket:
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        self._socks.append(sock)
+        if self._sndbuf:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self._sndbuf)
+        sock.setblocking(False)
+        return sock
+
+    def _sender(self, family: int, addr: tuple[Any, ...],
+                st: DestinationStats) -> Callable[[bytearray], int]:
+        """The call that sends one datagram to ``addr``: a connected socket's ``send``, or an
+        unconnected socket's ``sendto`` where the kernel refuses to connect."""
+        sock = self._socket(family)
+        try:
+            sock.connect(addr)
+            st.connected = True
+            return sock.send
+        except OSError as exc:
+            self._socks.remove(sock)
+            sock.close()
+            code = exc.errno if exc.errno is not None else -1
+            log.info("stream to %s: cannot connect a socket (%s: %s); sending with sendto",
+                     st.dest, errno.errorcode.get(code, str(code)), exc.strerror or exc)
+        plain = self._unconnected.get(family)
+        if plain is None:
+            plain = self._socket(family)
+            plain.bind(("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0))
+            self._unconnected[family] = plain
+        return partial(_sendto, plain.sendto, addr)
 
     def wire_of(self, est: Estimate) -> bytearray | None:
         """This estimate's datagram if it is the one just sent (the buffer is reused by the
@@ -153,12 +191,20 @@ class UdpStreamSink(Sink):
             return
         buf = self._packer.pack(est, time.monotonic_ns())
         self._last = est
-        for i, (sock, addr, st) in enumerate(self._targets):
+        for i, (send, st) in enumerate(self._targets):
             try:
-                sock.sendto(buf, addr)
+                send(buf)
                 st.sent += 1
             except OSError as exc:
                 self._count_error(i, st, exc)
+                if exc.errno == errno.ECONNREFUSED:
+                    # an earlier datagram's ICMP report, consumed by this failed send: this
+                    # datagram was not sent, and sending it again finds the socket clear
+                    try:
+                        send(buf)
+                        st.sent += 1
+                    except OSError as again:
+                        self._count_error(i, st, again)
 
     def _count_error(self, i: int, st: DestinationStats, exc: OSError) -> None:
         code = exc.errno if exc.errno is not None else -1
@@ -174,11 +220,16 @@ class UdpStreamSink(Sink):
         if self._closed:
             return
         self._closed = True
-        for sock in self._socks.values():
+        for sock in self._socks:
             sock.close()
         if self.stats:
             log.info("controller stream closed: %s", "; ".join(
                 f"{s.dest}: {s.sent} sent, {s.errors} failed" for s in self.stats))
+
+
+def _sendto(sendto: Callable[[bytearray, tuple[Any, ...]], int], addr: tuple[Any, ...],
+            buf: bytearray) -> int:
+    return sendto(buf, addr)
 
 
 def _resolve(d: Destination) -> tuple[int, tuple[Any, ...]]:
