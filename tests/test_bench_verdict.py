@@ -1,6 +1,7 @@
 """The end-to-end benchmark's verdict on a sink's cost (``tools/bench_e2e.py``): a ratio of
 the loop p99 with its bootstrap interval, and ok / MISSED / undecided from it. A user reads
-this line to decide whether the rerun sink may stay on next to the controller."""
+this line to decide whether an observer (the rerun view, the recorder) may stay on next to the
+controller."""
 
 from __future__ import annotations
 
@@ -94,7 +95,7 @@ def test_pool_reads_earlier_json_results_and_refuses_other_files(tmp_path: Path)
                     "proc_med_us": 70.0, "inproc_med_us": 140.0, "inproc_p99_us": 400.0,
                     "cpu": 0.16, "loop_p50_us": 100.0, "loop_p99_us": p99}
         rounds = [r for b, o in zip(base, other, strict=True)
-                  for r in (res("4x1000Hz", b), res("4x1000Hz+rerun", o))]
+                  for r in (res("4x1000Hz", b), res("4x1000Hz+view", o))]
         path = tmp_path / name
         path.write_text(__import__("json").dumps({"medians": [], "rounds": rounds}))
         return path
@@ -110,3 +111,13 @@ def test_pool_reads_earlier_json_results_and_refuses_other_files(tmp_path: Path)
     bad.write_text("{not json")
     with pytest.raises(ValueError, match=r"not a tools/bench_e2e\.py --json result"):
         bench.pool_files([bad])
+
+
+def test_rounds_rotate_the_phases_with_or_without_a_view_phase() -> None:
+    plain = [("4x1000Hz", ""), ("4x1000Hz+record", "record: ...")]
+    assert [bench.round_order(plain, k)[0][0] for k in range(3)] == \
+        ["4x1000Hz", "4x1000Hz+record", "4x1000Hz"]
+    three = [("a", ""), ("b", ""), ("c", "")]
+    assert bench.round_order(three, 2) == [("c", ""), ("a", ""), ("b", "")]
+    # the control waits for the view's CPU share: the given order until one was measured
+    assert bench.round_order(three, 2, hold=True) == three

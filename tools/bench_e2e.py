@@ -17,9 +17,11 @@ Measured over the window (after a warm-up): frames the board wrote vs estimates 
 difference of the medians (the daemon's added latency: decode, EKF, UDP), and the daemon's CPU
 share (``utime + stime`` from ``/proc/<pid>/stat`` over the window / wall time).
 Targets: zero drops, median added latency ≤ 150 µs, CPU ≤ 20 % of a core at 1 kHz with
-4 sensors. ``--rerun`` (``--record``) adds a run with the rerun sink (the MCAP
-recorder) on, back to back with the plain one, and reports the daemon's loop p50/p99 (from
-its status socket), the e2e latency and the CPU of both.
+4 sensors. ``--rerun`` adds a run with the rerun view on (the config's ``rerun:`` section: the
+daemon starts ``psn-daemon view`` as its child process, which subscribes to the daemon's Zenoh
+publications and records an ``.rrd``), ``--record`` one with the MCAP recorder on, each back to
+back with the plain one, and reports the daemon's loop p50/p99 (from its status socket), the
+e2e latency and the CPU of both (the view process's CPU apart).
 
 ``--rounds N`` repeats the phases in rotating order and compares the medians over the rounds.
 The verdict on a sink's loop p99 ratio comes with its 90 % bootstrap interval over the paired
@@ -29,18 +31,19 @@ target. On a shared host one round's p99 moves with the host's load, so a few ro
 decide; more rounds narrow the interval (docs/benchmarks.md shows the interval of a run with
 its round count).
 
-``--control`` (with ``--rerun``) adds a third phase, the control: rerun off, and a process that
-does nothing but burn the CPU share the rerun logger process used (measured in the rerun
-phase), with the logger's duty cycle (its batch period), scheduling (SCHED_IDLE) and CPU. On a
-machine whose cores slow each other down (a shared 2-vCPU VM) this shows how much of rerun's
-effect on the loop any work on the other CPU has, whatever the work.
+``--control`` (with ``--rerun``) adds a third phase, the control: the view off, and a process
+that does nothing but burn the CPU share the view process used (measured in the view phase),
+with the view's duty cycle (its batch period) and its scheduling (a plain process, as the
+daemon starts the view). On a machine whose cores slow each other down (a shared 2-vCPU VM)
+this shows how much of the view's effect on the loop any work beside the loop has, whatever
+the work.
 
 Usage::
 
     tools/bench_e2e.py                         # 1 kHz, 4 sensors, 60 s
     tools/bench_e2e.py --duration 10 --big     # 500 Hz, 64 sensors
     tools/bench_e2e.py --duration 20 --all     # both modes
-    tools/bench_e2e.py --duration 20 --rerun   # rerun sink off, then on
+    tools/bench_e2e.py --duration 20 --rerun   # the rerun view off, then on
     tools/bench_e2e.py --duration 4 --rounds 30 --rerun  # off/on alternated, medians compared
     tools/bench_e2e.py --duration 4 --rounds 8 --rerun --rt 50   # the same at SCHED_FIFO, as
                                                # config/psn-daemon.service runs the daemon
@@ -88,7 +91,7 @@ log = logging.getLogger("bench_e2e")
 #: targets at 1 kHz with 4 sensors: the daemon's added median latency, µs, and its CPU share
 TARGET_ADDED_US = 150.0
 TARGET_CPU = 0.20
-#: a sink (rerun) moves the loop's p99 by at most 10 %
+#: an observer (the rerun view, the recorder) moves the loop's p99 by at most 10 %
 TARGET_SINK_P99 = 1.10
 #: the loop drains a backlog at least this many times the board's rate
 TARGET_CATCHUP = 3.0
@@ -149,17 +152,11 @@ def _role_reader(path: str, out: str) -> None:
 
 def _role_burner(share: float, period_s: float, kind: str = "python") -> None:
     """The control's load: ``share`` of one CPU, burnt in one burst per ``period_s`` (as the
-    rerun logger process batches), SCHED_IDLE on the CPU the logger would be pinned to.
+    view process writes a batch), scheduled as the view is (a plain process on any CPU).
     ``kind``: ``python`` (interpreter arithmetic: CPU only) or ``memory`` (a numpy multiply
     over 16 MiB, far beyond the L2 cache: CPU and memory traffic)."""
-    from psn_daemon.config.rerun import logger_cpu_set
-
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    cpus = logger_cpu_set("auto", os.sched_getaffinity(0))
-    if cpus:
-        os.sched_setaffinity(0, cpus)
-    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     big = np.ones(2 << 20) if kind == "memory" else None
     print("ready", flush=True)
     k = 0
@@ -301,7 +298,7 @@ def proc_cpu_s(pid: int) -> float:
 
 
 def children_cpu_s(pid: int) -> float:
-    """utime + stime of the processes whose parent is ``pid`` (the daemon's rerun logger), s."""
+    """utime + stime of the processes whose parent is ``pid`` (the daemon's view process), s."""
     total = 0.0
     for d in os.listdir("/proc"):
         if not d.isdigit():
@@ -352,7 +349,7 @@ class Result:
     cpu: float
     loop_p50_us: float | None
     loop_p99_us: float | None
-    #: CPU of the daemon's child processes (the rerun logger), fraction of one core
+    #: CPU of the daemon's child processes (the view), fraction of one core
     helpers_cpu: float = 0.0
     #: the control's load process: the CPU share it was told to burn (0: no control load)
     control_cpu: float = 0.0
@@ -384,7 +381,7 @@ class Result:
             f" p99 {self.inproc_p99_us:.1f} µs",
             f"   daemon CPU: {100 * self.cpu:.1f} % of one core (target <= "
             f"{100 * TARGET_CPU:g} %: {mark[2]})"
-            + (f"; its rerun logger process {100 * self.helpers_cpu:.1f} %" if self.helpers_cpu
+            + (f"; its view process {100 * self.helpers_cpu:.1f} %" if self.helpers_cpu
                else "")
             + (f"; control load burning {100 * self.control_cpu:.1f} %" if self.control_cpu
                else ""),
@@ -477,7 +474,7 @@ def pooled_interval(runs: list[tuple[list[float], list[float]]], seed: int = 0
     return point, float(np.percentile(ratios, tail)), float(np.percentile(ratios, 100 - tail))
 
 
-def pool_files(paths: list[Path], other_suffix: str = "+rerun") -> str:
+def pool_files(paths: list[Path], other_suffix: str = "+view") -> str:
     """The report of ``--pool``: each ``--json`` file's loop p99 ratio (the phase labelled
     ``<mode><other_suffix>`` against ``<mode>``) and the pooled one, with verdicts.
 
@@ -558,13 +555,23 @@ def round_spread(base: list[Result], other: list[Result], names: tuple[str, str]
 
 
 def batch_period_s(rerun_yaml: str) -> float:
-    """The rerun logger's batch period in the bench's rerun section (its default otherwise)."""
+    """The view's batch period in the bench's rerun section (its default otherwise)."""
     import yaml
 
     from psn_daemon.config.rerun import RerunConfig
 
     sec = (yaml.safe_load(rerun_yaml.replace("{tmp}", "/tmp")) or {}).get("rerun") or {}
     return float(sec.get("batch_period_ms", RerunConfig.batch_period_ms)) * 1e-3
+
+
+def round_order(phases: list[tuple[str, str]], k: int, *, hold: bool = False
+                ) -> list[tuple[str, str]]:
+    """The phases of round ``k`` (from 0) in rotating order (A B, B A, ...), so that a drift in
+    the machine's load hits all alike; the first round, and every round while ``hold`` (the
+    control still waits for a view phase's CPU share), in the given order."""
+    if k == 0 or hold:
+        return list(phases)
+    return phases[k % len(phases):] + phases[:k % len(phases)]
 
 
 def set_rt(pid: int, prio: int) -> None:
@@ -765,17 +772,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=int, default=None, help="override the sample rate, Hz")
     ap.add_argument("--sensors", type=int, default=None, help="override the sensor count")
     ap.add_argument("--rerun", action="store_true",
-                    help="add a run with the rerun sink on (records an .rrd), and compare")
+                    help="add a run with the rerun view on (the daemon's child process "
+                         "subscribing on Zenoh, recording an .rrd), and compare")
     ap.add_argument("--rerun-yaml", default="rerun:\n  rrd: {tmp}/bench.rrd\n",
-                    help="config section that turns the rerun sink on ({tmp}: the work dir)")
+                    help="config section that turns the view on ({tmp}: the work dir)")
     ap.add_argument("--rounds", type=int, default=1,
                     help="repeat the phases this often in rotating order and compare medians, "
                          "with a 90 %% bootstrap interval (the loop's p99 comes from the status "
                          "socket's last 4096 frames, so use --duration 4 with --rounds)")
     ap.add_argument("--control", nargs="?", const="python", choices=("python", "memory"),
                     default=None,
-                    help="with --rerun: add the control phase (rerun off, a process burning the "
-                         "CPU share the rerun logger used, on its CPU): in pure Python (default) "
+                    help="with --rerun: add the control phase (the view off, a process burning "
+                         "the CPU share the view used): in pure Python (default) "
                          "or in a memory-bound numpy loop; see the module docstring")
     ap.add_argument("--record", action="store_true",
                     help="add a run with the MCAP recorder on, and compare")
@@ -824,7 +832,7 @@ def main(argv: list[str] | None = None) -> int:
         print(report)
         return 0 if report.rsplit(": ", 1)[1] == "ok" else 1
     if a.control and not a.rerun:
-        ap.error("--control compares with the rerun phase: add --rerun")
+        ap.error("--control compares with the view phase: add --rerun")
     set_quiet(a.quiet or a.verbose)   # with -v the daemon's log lines would tear the bar
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING)
     set_rt(0, a.rt)  # this process: the simulated board's thread inherits it
@@ -849,8 +857,9 @@ def main(argv: list[str] | None = None) -> int:
             # Phases of one mode run back to back, each with a fresh board and daemon, so that
             # a sink's cost is the difference between two runs under the same conditions.
             phases = [(f"{m}x{r}Hz", "")]
+            view = f"{m}x{r}Hz+view"
             if a.rerun:
-                phases.append((f"{m}x{r}Hz+rerun", a.rerun_yaml.format(tmp=tmp)))
+                phases.append((view, a.rerun_yaml.format(tmp=tmp)))
             if a.record:
                 phases.append((f"{m}x{r}Hz+record",
                                f"record:\n  enabled: true\n  path: {tmp}/{m}x{r}-{{index}}.mcap\n"))
@@ -860,15 +869,13 @@ def main(argv: list[str] | None = None) -> int:
             runs: dict[str, list[Result]] = {label: [] for label, _ in phases}
             for k in range(a.rounds):
                 # Rotating order (A B, B A, ...): a drift in the machine's load hits all alike.
-                # The control runs after a rerun phase in the first round, and burns the median
-                # of the logger's CPU shares measured so far.
-                order = phases[k % len(phases):] + phases[:k % len(phases)]
-                if k == 0 or not runs[f"{m}x{r}Hz+rerun"]:
-                    order = phases
+                # The control runs after a view phase in the first round, and burns the median
+                # of the view's CPU shares measured so far.
+                order = round_order(phases, k, hold=bool(a.control) and not runs[view])
                 for label, extra in order:
                     burn = None
                     if label == control:
-                        share = float(np.median([x.helpers_cpu for x in runs[f"{m}x{r}Hz+rerun"]]))
+                        share = float(np.median([x.helpers_cpu for x in runs[view]]))
                         burn = (share, batch_period_s(a.rerun_yaml), a.control)
                     bar.set_postfix_str(label)
                     res = run_once(label, m, r, a.duration, tmp, extra, a.verbose, a.rt,
@@ -889,8 +896,7 @@ def main(argv: list[str] | None = None) -> int:
                 said = verdict(ratio, lo, hi)
                 if other.label == control:
                     say(f"control: a process that only burns {100 * other.control_cpu:.1f} % of "
-                        f"a CPU ({a.control}; the rerun logger's share, SCHED_IDLE, on the "
-                        "logger's CPU) with rerun off:")
+                        f"a CPU ({a.control}; the view process's share) with the view off:")
                 else:
                     sinks_ok = sinks_ok and said == "ok"
                 interval = f", {100 * INTERVAL:.0f} % interval {lo:.3f}-{hi:.3f}" if lo < hi else ""
@@ -905,15 +911,15 @@ def main(argv: list[str] | None = None) -> int:
                     names = ("off", "control" if other.label == control else "on")
                     say("   " + round_spread(runs[base.label], runs[other.label], names))
             if a.control:
-                rr_ = next(x for x in mode_results if x.label == f"{m}x{r}Hz+rerun")
+                rr_ = next(x for x in mode_results if x.label == view)
                 cc = next(x for x in mode_results if x.label == control)
                 ratio, lo, hi = loop_p99_ratio(runs[control], runs[rr_.label])
                 interval = f" ({100 * INTERVAL:.0f} % interval {lo:.3f}-{hi:.3f})" if lo < hi else ""
-                say(f"rerun vs control: loop p99 ratio {ratio:.3f}{interval}, p50 "
+                say(f"view vs control: loop p99 ratio {ratio:.3f}{interval}, p50 "
                     f"ratio {(rr_.loop_p50_us or math.nan) / (cc.loop_p50_us or math.nan):.3f} "
-                    "(what rerun adds beyond its CPU share on the other CPU)")
+                    "(what the view adds beyond its CPU share)")
                 if a.rounds > 1:
-                    say("   " + round_spread(runs[control], runs[rr_.label], ("control", "rerun")))
+                    say("   " + round_spread(runs[control], runs[rr_.label], ("control", "view")))
             results += mode_results
             all_rounds += [x for rs in runs.values() for x in rs]
         load = os.getloadavg()
