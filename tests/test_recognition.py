@@ -124,3 +124,11 @@ def test_the_gripper_view_draws_the_recognised_shape(tmp_path) -> None:
     got = read_rrd(tmp_path / "v.rrd")[style.EST_SHAPE]
     strips = next(v for k, v in got.items() if k.endswith("strips"))
     assert [len(s or []) for s in strips] == [1, 1, 0]     # circle, line, nothing when UNKNOWN
+
+
+def test_the_papers_4_1_and_4_3_hold_with_recognition_on() -> None:
+    from psn_daemon.experiments.recognition import paper_rows
+
+    rows = paper_rows(keys=("4.1", "4.3"))
+    assert {r[0] for r in rows} == {"4.1", "4.3"} and len(rows) == 7
+    assert all(r[6] for r in rows), [r for r in rows if not r[6]]

@@ -310,17 +310,20 @@ class RecognitionReport:
         return all(p[6] for p in self.paper)
 
 
-def paper_rows(cfg: PsnConfig | None = None
+def paper_rows(cfg: PsnConfig | None = None, keys: tuple[str, ...] | None = None
                ) -> list[tuple[str, str, str, float, float, str, bool]]:
     """The paper's experiments 4.1-4.3 through the bank (default candidates; the
     experiment's initial state as ``filter.x0``, a prior the acquisition tries), scored by
-    their own metrics: ``(key, metric, paper, value, bound, unit, passed)``."""
+    their own metrics: ``(key, metric, paper, value, bound, unit, passed)``; ``keys`` picks
+    the experiments (default: all)."""
     from psn_daemon.experiments.paper import EXPERIMENTS
     from psn_daemon.experiments.paper import SCENARIO_DIR as PAPER_DIR
     from psn_daemon.experiments.supervisor import as_run_result
 
     rows = []
     for key, ex in EXPERIMENTS.items():
+        if keys is not None and key not in keys:
+            continue
         sc = load_scenario(PAPER_DIR / ex.scenario)
         base = load_config(sc.config_path) if cfg is None else cfg
         world = World(sc, base)
