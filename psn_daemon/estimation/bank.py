@@ -437,6 +437,16 @@ class RecognitionBank:
 
     def recognition(self) -> Recognition:
         """The class, its probability and the size at the last sample."""
+        if self.best < 0:
+            return NO_RECOGNITION
+        if self.recognised < 0:
+            return Recognition(ObjectClass.UNKNOWN, self.prob[self.best], _NAN, _NAN,
+                               self.kinds[self.best])
+        return self.recognition_at(*self.sups[self.best].published())
+
+    def recognition_at(self, x: FloatArray, P: FloatArray) -> Recognition:
+        """:meth:`recognition` with the published model's full state ``x`` and covariance
+        ``P`` (its own length) given, as :func:`recognise` has them."""
         b = self.best
         if b < 0:
             return NO_RECOGNITION
@@ -444,7 +454,6 @@ class RecognitionBank:
         p = self.prob[b]
         if self.recognised < 0:
             return Recognition(ObjectClass.UNKNOWN, p, _NAN, _NAN, kind)
-        x, P = self.sups[b].published()
         size, sig = size_of(kind, x, P, self.cfg.object.radius)
         return Recognition(self.classes[b], p, size, sig, kind)
 
@@ -616,8 +625,11 @@ def recognise(sup: Supervisor | RecognitionBank) -> tuple[FloatArray, FloatArray
     first five entries ``[q1, q1_dot, q2, q2_dot, lambda]``, their covariance (new arrays) and
     the recognition."""
     if isinstance(sup, RecognitionBank):
-        x, P = sup.published()
-        return x, P, sup.recognition()
+        s = sup.sup
+        if s is None:
+            return np.full(5, _NAN), np.full((5, 5), _NAN), NO_RECOGNITION
+        x, P = s.published()
+        return x[:5].copy(), P[:5, :5].copy(), sup.recognition_at(x, P)
     x, P = sup.published()
     obj = sup.cfg.object
     rec = pinned_recognition(sup.state, obj.model, x, P, obj.radius)
