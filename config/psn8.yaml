@@ -25,12 +25,12 @@ object:
 #  - The gripper's fingers stand at x = -80 and +80 mm (a 160 mm opening: the largest cylinder
 #    of the radius model, 70 mm, fits between them with room to spare). Each carries two
 #    sensors on its inner face, so the layout stays mirror-symmetric about G's y-axis.
-#  - s5, s6 at y = 30 mm, looking 40 deg forward of straight across (alpha 40 and 140 deg):
-#    they meet an object's flank near the palm, where its width (its radius) shows, and a
-#    plate facing the palm at a moderate angle.
-#  - s7, s8 at y = 90 mm, looking straight across (alpha 0 and 180 deg): a cylinder in front of
-#    the fingertips crosses their lines, a plate facing the palm does not, which is what tells
-#    them apart at range. They face each other; the board drives one emitter at a time
+#  - s5, s6 at y = 50 mm, looking 40 deg forward of straight across (alpha 40 and 140 deg):
+#    they meet an object's flank, where its width (its radius) shows, and a plate facing the
+#    palm at a moderate angle.
+#  - s7, s8 at the fingertips, y = 100 mm, looking straight across (alpha 0 and 180 deg): a
+#    cylinder between the fingers crosses their lines, a plate facing the palm does not, which
+#    is what tells them apart at range. They face each other; the board drives one emitter at a time
 #    (multiplexed), so one does not blind the other.
 #  - Two finger sensors (one per finger) were not enough in the same analysis: some objects at
 #    some ranges stayed within reach of a model; the second pair closes most of those gaps.
@@ -75,7 +75,7 @@ sensors:
     noise_var: 1.0
   - name: s5
     x: -80.0
-    y: 30.0
+    y: 50.0
     alpha_deg: 40.0
     beta1: 521574.0        # as s1
     beta2: 2.028599
@@ -84,7 +84,7 @@ sensors:
     noise_var: 1.0
   - name: s6
     x: 80.0
-    y: 30.0
+    y: 50.0
     alpha_deg: 140.0
     beta1: 511442.0        # as s4
     beta2: 2.017788
@@ -93,7 +93,7 @@ sensors:
     noise_var: 1.0
   - name: s7
     x: -80.0
-    y: 90.0
+    y: 100.0
     alpha_deg: 0.0
     beta1: 501192.0        # as s2
     beta2: 2.006935
@@ -102,7 +102,7 @@ sensors:
     noise_var: 1.0
   - name: s8
     x: 80.0
-    y: 90.0
+    y: 100.0
     alpha_deg: 180.0
     beta1: 532521.0        # as s3
     beta2: 2.038705
