@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -205,39 +207,61 @@ def _two_hosts() -> Iterator[tuple[str, str, str, str]]:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
+def _short_scenario(tmp: Path, duration_s: float) -> Path:
+    """The sinusoid scenario, ``duration_s`` long, its config by absolute path."""
+    text = SCENARIO.read_text()
+    text = re.sub(r"duration_s: [0-9.]+", f"duration_s: {duration_s:g}", text, count=1)
+    text = text.replace("config: ../psn4.yaml", f"config: {CONFIG}")
+    p = tmp / "short.yaml"
+    p.write_text(text)
+    return p
+
+
 @pytest.mark.slow
 def test_a_view_on_a_second_host_over_tcp(tmp_path: Path) -> None:
     """The daemon in one namespace (its own child view writes local.rrd); a view in the other
     connects over the veth pair: remote.rrd holds the same estimates as the local view, bit for
-    bit, with none lost."""
+    bit, with none lost. The board (simulated in this process, on a pty the daemon waits for)
+    starts only once the remote view is connected and has the device's layout, as the daemon
+    waits for its own view child: both views have every estimate from the first, however
+    late the connection comes on a loaded machine."""
     why = _netns_ok()
     if why is not None:
         pytest.skip(why)
+    from psn_daemon.sim.board import SimBoard
+
+    board = SimBoard(_short_scenario(tmp_path, 3.0), link=tmp_path / "board")
     with _two_hosts() as (ns_a, ip_a, ns_b, _):
         port = 17000 + os.getpid() % 20000      # a namespace of its own: no one else listens
         ep = f"tcp/{ip_a}:{port}"
         local, remote = tmp_path / "local.rrd", tmp_path / "remote.rrd"
-        v = _view(["--connect", ep, "--device", "far", "--rrd", str(remote), "--wait", "60"], ns=ns_b)
-        d = None
+        cmd = ["ip", "netns", "exec", ns_a, EXE, "run", "--status-socket", "none",
+               "--status-line", "off", "--config", str(CONFIG), "--port", str(board.port),
+               "--no-stream", "--zenoh-device", "far", "--zenoh-listen", ep, "--rrd", str(local)]
+        d = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True, env=ENV)
+        v = None
         try:
-            time.sleep(1.0)                     # the remote view up first, retrying the connect
-            d = _daemon(["--config", str(CONFIG), "--no-stream", "--zenoh-device", "far",
-                         "--zenoh-listen", ep, "--rrd", str(local)], ns=ns_a)
+            # the view retries its connect until the daemon listens, then asks for the layout
+            v = _view(["--connect", ep, "--device", "far", "--rrd", str(remote), "--wait", "60"],
+                      ns=ns_b)
             _wait_line(v, "view: showing far", 60)
+            board.start()
+            assert board.wait_finished(60)
+            time.sleep(0.5)                     # the last frames through the daemon
+            d.send_signal(signal.SIGTERM)
             _, err_d = d.communicate(timeout=90)
             assert d.returncode == 0, err_d[-3000:]
             err = _stop_view(v)
         finally:
+            board.stop()
             for p in (v, d):
                 if p is not None and p.poll() is None:
                     p.kill()
-    assert "(0 lost)" in err, err[-2000:]
+    assert "view: far:" in err and "(0 lost)" in err, err[-2000:]
     t_l, X_l = _q(local, "far")
     t_r, X_r = _q(remote, "far")
-    assert len(t_l) > 1000 and len(t_r) > 0.8 * len(t_l), (len(t_l), len(t_r))
-    # The remote view may attach a little later: from its first estimate on, the same rows.
-    i0 = int(np.searchsorted(t_l, t_r[0]))
-    np.testing.assert_array_equal(t_r, t_l[i0:i0 + len(t_r)])
-    assert i0 + len(t_r) == len(t_l)
+    assert len(t_l) > 2500, len(t_l)            # 3 s at 1 kHz
+    np.testing.assert_array_equal(t_r, t_l)     # the same rows, from the first estimate on
     for n in STATE_NAMES:
-        assert X_r[n].tobytes() == X_l[n][i0:].tobytes(), n
+        assert X_r[n].tobytes() == X_l[n].tobytes(), n
