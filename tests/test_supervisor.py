@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +12,7 @@ from scipy import stats
 
 from psn_daemon.config.loader import load_config
 from psn_daemon.estimation.acquire import GridSearch
+from psn_daemon.estimation.ekf import StepOut
 from psn_daemon.estimation.supervisor import Supervisor, TrackState, chi2_upper
 from psn_daemon.model.measurement import SensorArray
 from psn_daemon.sim.scenario import loads_scenario
@@ -219,3 +222,90 @@ def test_the_lock_of_an_object_that_vanishes_is_where_it_was() -> None:
     x, _ = sup2.published()
     assert sup2.state == TrackState.LOST
     assert abs(x[0]) < 1.0 and abs(x[2] - 70.0) < 1.0
+
+
+def _tracking_supervisor(n_state: int) -> tuple[Supervisor, np.ndarray, np.ndarray]:
+    """A supervisor of an ``n_state`` model (5: the paper's cylinder; 6: the cylinder with its
+    radius estimated, x[5]) tracking a still object, and the frames that follow."""
+    cfg = CFG if n_state == 5 else dataclasses.replace(
+        CFG, object=dataclasses.replace(CFG.object, model="cylinder_radius"))
+    w = _world([(0.0, 0.0, 70.0), (1.0, 0.0, 70.0)], lam=1.0, dur=1.0)
+    t, Y, _ = _sample(w)
+    sup = Supervisor(cfg)
+    _run(sup, t[:400], Y[:400])
+    assert sup.state == TrackState.TRACKING and sup.n_state == n_state, sup.events
+    assert sup.track is not None and len(sup.track.ekf.p_tuple) == n_state * (n_state + 1) // 2
+    return sup, t[400:], Y[400:]
+
+
+def _after_step(sup: Supervisor, edit: Callable[[np.ndarray], None]) -> None:
+    """Make the tracked filter's next step end with its P edited in place by ``edit``: what
+    the supervisor's checks read after that step."""
+    tr = sup.track
+    assert tr is not None
+    ekf, real = tr.ekf, tr.ekf.step_into
+
+    def step_into(t: float, y: np.ndarray, out: StepOut) -> StepOut:
+        real(t, y, out)
+        P = ekf.P
+        edit(P)
+        t_filter = ekf.t
+        ekf.reset(x0=ekf.x, P0=P)         # (reset forgets the time origin: restored)
+        ekf.t = t_filter
+        out.P[:] = P
+        return out
+
+    ekf.step_into = step_into  # type: ignore[method-assign]
+
+
+@pytest.mark.parametrize("n_state", [5, 6])
+def test_the_divergence_check_reads_the_diagonal_of_the_models_packed_p(n_state: int) -> None:
+    sup, _, _ = _tracking_supervisor(n_state)
+    tr = sup.track
+    assert tr is not None
+    P = np.diag(np.arange(1.0, n_state + 1.0))
+    P[0, 1:] = P[1:, 0] = 0.01                 # distinct off-diagonal entries
+    tr.ekf.reset(x0=tr.ekf.x, P0=P)
+    assert tr.p_diag(tr.ekf.p_tuple) == tuple(np.diag(P).tolist())
+    assert tr.ekf.p_tuple[tr.i22] == P[2, 2]
+
+
+@pytest.mark.parametrize(("n_state", "k"), [(5, 3), (5, 4), (6, 3), (6, 4), (6, 5)])
+def test_a_non_finite_variance_is_a_divergence_for_every_state(n_state: int, k: int) -> None:
+    """A NaN or inf on P's diagonal, including a 6-state model's lambda and radius variances
+    (packed 18 and 20 of 21), loses the track as diverged at the sample it appears."""
+    sup, t, Y = _tracking_supervisor(n_state)
+
+    def edit(P: np.ndarray) -> None:
+        P[k, k] = np.inf if k % 2 else np.nan
+
+    _after_step(sup, edit)
+    assert sup.step(float(t[0]), Y[0]) == TrackState.LOST
+    assert sup.diverged == 1
+    assert sup.events[-1].level == "ERROR" and "non-finite" in sup.events[-1].reason
+
+
+def test_a_six_state_track_with_a_huge_range_variance_is_lost() -> None:
+    sup, t, Y = _tracking_supervisor(6)
+
+    def edit(P: np.ndarray) -> None:
+        P[2, 2] = 1.0e4                        # q2 sigma 100 mm
+
+    _after_step(sup, edit)
+    assert sup.step(float(t[0]), Y[0]) == TrackState.LOST
+    assert sup.diverged == 0 and "position sigma" in sup.events[-1].reason
+
+
+def test_large_off_diagonal_entries_of_a_six_state_p_are_not_a_divergence() -> None:
+    """Off-diagonal entries as large as a float holds, where a 5-state P has its (1,1), (3,3)
+    and (4,4) variances (packed 5, 12, 14: a 6-state P's (0,5), (2,3) and (2,5)), with a fine
+    diagonal: neither diverged nor lost (the position sigma reads P[0,0] and P[2,2])."""
+    sup, t, Y = _tracking_supervisor(6)
+
+    def edit(P: np.ndarray) -> None:
+        for i, j in ((0, 5), (2, 3), (2, 5)):
+            P[i, j] = P[j, i] = 8.0e307
+
+    _after_step(sup, edit)
+    assert sup.step(float(t[0]), Y[0]) == TrackState.TRACKING, sup.events[-1]
+    assert sup.diverged == 0

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from operator import itemgetter
 
 import numpy as np
 from numpy.typing import NDArray
@@ -118,16 +119,15 @@ def _norm_ppf(p: float) -> float:
 class _Track:
     """One hypothesis: an EKF, its reusable step output and its running score."""
 
-    __slots__ = ("ekf", "i22", "model_at", "model_c", "nis_dof", "out", "p_views", "score",
-                 "steps")
+    __slots__ = ("ekf", "i22", "model_at", "model_c", "nis_dof", "out", "p_diag", "p_views",
+                 "score", "steps")
 
     def __init__(self, cfg: PsnConfig, x0: FloatArray, P0: FloatArray) -> None:
         self.ekf = FastEkf(cfg)
         self.ekf.reset(x0=x0, P0=P0)
         n = self.ekf.n_state
         self.out = StepOut(len(cfg.sensors), n_state=n)
-        #: where P[2,2] sits in the filter's packed P (9 of 15; 11 of 21 with the radius)
-        self.i22 = _i22(n)
+        self._index(n)
         #: what a fade scales out.P by: its first four rows (a contiguous view), then every
         #: row by the factors (f, f, f, f, 1, ...), which scale the first four columns (a
         #: strided view of them costs numpy more)
@@ -140,11 +140,22 @@ class _Track:
         self.model_at = -math.inf
         self.model_c = (0.0, 0.0, 0.0)
 
+    def _index(self, n: int) -> None:
+        """Where the filter's packed P (upper triangle row by row, :attr:`FastEkf.p_tuple`)
+        holds what the checks read, for an ``n``-state model."""
+        d = _packed_diag(n)
+        #: P[2,2] (9 of 15; 11 of 21 for a 6-state model)
+        self.i22 = d[2]
+        #: P's diagonal, as a tuple from the packed P (0, 5, 9, 12, 14 of 15; 0, 6, 11, 15,
+        #: 18, 20 of 21)
+        self.p_diag = itemgetter(*d)
+
     def rebuild(self, cfg: PsnConfig) -> None:
         """A new filter from ``cfg`` continuing from this one's x, P, time and counters."""
         old = self.ekf
         self.ekf = FastEkf(cfg)
         self.ekf.reset(x0=old.x, P0=old.P)
+        self._index(self.ekf.n_state)
         self.ekf.t = old.t
         for name in ("n_out_of_model", "n_gated", "n_steps", "n_rejected", "n_resets"):
             setattr(self.ekf, name, getattr(old, name))
@@ -227,7 +238,6 @@ class Supervisor:
             self._pub_add = np.zeros((n, n))
             self._pub_flat = self._pub_add.reshape(n * n)
             self._pub_c1 = 0.0
-        self._i22 = _i22(n)
         #: the model's h for _model_cov: the paper's cylinder through measure(), any other
         #: model through its own
         self._model_measure = measure if cfg.object.model == "cylinder" else \
@@ -638,9 +648,10 @@ class Supervisor:
         ekf = tr.ekf
         o = ekf.step_into(t, y, tr.out)
         xt, pt = ekf.x_tuple, ekf.p_tuple
-        # x and P's diagonal: a NaN or inf anywhere in P reaches the diagonal within a step
+        # x and P's diagonal (where the model's state size puts it in the packed P): a NaN or
+        # inf anywhere in P reaches the diagonal within a step
         i22 = tr.i22
-        if not math.isfinite(sum(xt) + pt[0] + pt[5] + pt[i22] + pt[12] + pt[14]):
+        if not math.isfinite(sum(xt) + sum(tr.p_diag(pt))):
             self.diverged += 1
             self._lose(t, "filter diverged (non-finite state)", "ERROR")
             return
@@ -784,9 +795,10 @@ class Supervisor:
         self._no_update = 0
 
 
-def _i22(n_state: int) -> int:
-    """Where P[2,2] sits in an n-state filter's packed upper triangle (row by row)."""
-    return n_state + (n_state - 1)
+def _packed_diag(n_state: int) -> tuple[int, ...]:
+    """Where P[k,k] sits in an n-state filter's packed upper triangle (row by row), k < n:
+    row k starts after rows 0..k-1, of n, n-1, ... entries."""
+    return tuple(k * n_state - k * (k - 1) // 2 for k in range(n_state))
 
 
 def _finite(o: StepOut) -> bool:
