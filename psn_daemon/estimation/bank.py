@@ -45,11 +45,12 @@ UNKNOWN. Each model's score is also summed over a window of ``nis_window`` sampl
 with a chi-square bound (``unknown_scale * chi2(nis_p, dof)``, dof the sensors counted; the
 supervisor's ``nis_p``, and a scale below the supervisor's ``nis_scale``: a model that fits has a
 windowed NIS of about one per degree of freedom even against the mismatched truth, and the
-supervisor's looser band only decides when to drop a lock). When every model either has its
-window beyond its bound or runs no filter, no model fits: the class is UNKNOWN. The reported
-class is UNKNOWN too whenever the most probable model is not TRACKING; with UNKNOWN the bank's
-track state is never TRACKING (an unrecognised object is not a confident estimate), but
-ACQUIRING (something is seen), LOST or NO_OBJECT.
+supervisor's looser band only decides when to drop a lock; a model's window restarts at its
+lock, as the supervisor's does). When every model either has its window beyond its bound or
+runs no filter, no model fits: the class is UNKNOWN. The reported class is UNKNOWN too
+whenever the most probable model is not TRACKING; with UNKNOWN the bank's track state is never
+TRACKING (an unrecognised object is not a confident estimate), but ACQUIRING (something is
+seen), LOST or NO_OBJECT.
 
 What is published comes from the reported model (or, while nothing is recognised, from the
 most probable model with a filter running): the first five states ``[q1, q1_dot, q2, q2_dot,
@@ -324,7 +325,10 @@ class RecognitionBank:
         self._wsum = [0.0] * n
         self._wdof = [0] * n
         self._wi = 0
-        self._wn = 0
+        #: per model: samples in its window (it restarts at the model's lock) and whether
+        #: its supervisor was TRACKING at the last sample
+        self._wn = [0] * n
+        self._was = [False] * n
         sc = sup0.scfg
         #: samples a model's lock must have lasted before it is recognised
         self._confirm = w
@@ -525,22 +529,33 @@ class RecognitionBank:
         i = self._wi
         over = 0
         bound = self._bound
+        sups = self.sups
+        w = len(self._ring[0])
+        wn, was = self._wn, self._was
         for k, (sc, dof) in enumerate(zip(scores, dofs, strict=True)):
             ring, dring = self._ring[k], self._dring[k]
+            trk = sups[k].state is _TRACKING
+            if trk and not was[k]:
+                # a new lock: the window restarts with it, as the supervisor's own does (the
+                # samples of the search before it say nothing of the fit)
+                ring[:] = [0.0] * w
+                dring[:] = [0] * w
+                self._wsum[k] = 0.0
+                self._wdof[k] = 0
+                wn[k] = 0
+            was[k] = trk
             self._wsum[k] += sc - ring[i]
             self._wdof[k] += dof - dring[i]
             ring[i] = sc
             dring[i] = dof
-        w = len(self._ring[0])
-        self._wi = i + 1 if i + 1 < w else 0
-        self._wn += 1
-        if self._wn >= w:
-            sups = self.sups
-            for k in range(len(scores)):
+            wn[k] += 1
+            if sups[k].track is None:
+                over += 1           # a model with no running filter does not fit either
+            elif wn[k] >= w:
                 d = min(self._wdof[k], len(bound) - 1)
-                # a model with no running filter does not fit either
-                if sups[k].track is None or (d > 0 and self._wsum[k] > bound[d]):
+                if d > 0 and self._wsum[k] > bound[d]:
                     over += 1
+        self._wi = i + 1 if i + 1 < w else 0
         self.unknown = over == len(scores)
         if self.unknown:
             self.no_fit += 1
