@@ -2,7 +2,7 @@
 """What publishing on Zenoh costs the 1 kHz loop, and whether a subscriber gets every estimate.
 
 **Loop cost** (in one process, paired). The daemon's own
-:class:`~psn_daemon.daemon.pipeline.Pipeline` is built four times from the same config, and
+:class:`~psn_daemon.daemon.pipeline.Pipeline` is built once per variant from the same config, and
 every millisecond (paced by the wall clock, as the board would) the same SAMPLES frame is fed
 to each, in rotating order, each ``feed`` timed (decode, EKF, sink hooks):
 
@@ -12,13 +12,22 @@ to each, in rotating order, each ``feed`` timed (decode, EKF, sink hooks):
   steps and the sink packs and puts it;
 - ``udp``: the controller stream's sink, to a UDP port the child process drains;
 - ``udp+zenoh``: both, as the daemon runs by default (the Zenoh sink forwards the stream
-  sink's datagram instead of packing its own).
+  sink's datagram instead of packing its own);
+- ``zenoh unbatched``: the Zenoh sink on a session with Zenoh's batching off (an option tried
+  against the daemon's session config).
 
 Reported per variant: the median (over rounds) of the per-frame median, mean and p99, and the
 paired per-frame differences: ``zenoh - off`` (what publishing adds, the target: at most 20 µs
-median), ``udp - off`` and ``udp+zenoh - udp``. Then the sends alone, alternating per
-millisecond on the same 312-byte buffer: the stream sink's ``sendto`` on an unconnected
-socket, ``send`` on a connected one (the cheap fix), and the Zenoh estimate publisher's ``put``.
+median), ``udp - off``, ``udp+zenoh - udp`` and ``zenoh unbatched - zenoh``.
+
+**The sends alone**, on the same 312-byte buffer: ``sendto`` on an unconnected socket, ``send``
+on a connected one (what the stream sink does), the Zenoh estimate publisher's ``put`` on the
+daemon's session config, and the options tried against it, each on a session of its own: an
+express publisher (its messages not batched), Zenoh's batching off, the low-latency transport
+(``put, lowlatency``: no TX thread, the caller writes to the link), and the daemon's put right
+after a connected send, as the loop issues it behind the stream sink (only the put timed).
+Every other millisecond all of them run in rotating order; in the milliseconds between, one
+put runs alone, after a millisecond without one, as the loop's put does.
 
 **Completeness.** ``psn-daemon run --sim`` (the stationary scenario of paper 4.1, paced in real
 time, for ``--run-s`` seconds at 1 kHz) publishes on Zenoh to a subscriber in this process over
@@ -37,6 +46,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import re
@@ -59,14 +69,23 @@ from psn_daemon.progress import progress, set_quiet  # noqa: E402
 from psn_daemon.report_markdown import BENCHMARKS_PAGE  # noqa: E402
 
 log = logging.getLogger("bench_zenoh")
-VARIANTS = ("off", "zenoh", "udp", "udp+zenoh")
-SENDS = ("sendto", "connected send", "zenoh put")
+VARIANTS = ("off", "zenoh", "udp", "udp+zenoh", "zenoh unbatched")
+SENDS = ("sendto", "connected send", "zenoh put", "put, express", "put, batching off",
+         "put, lowlatency", "put after a send")
+PUTS = SENDS[2:]
+ALONE = "alone: "
+#: the Zenoh options tried against the daemon's session config (``zenoh put``), each on a
+#: session of its own: Zenoh's batching off, and its low-latency transport (which writes to the
+#: link from the caller's thread, no TX queue; both ends must have it, and it excludes QoS)
+NO_BATCHING = {"transport/link/tx/queue/batching/enabled": False}
+LOWLATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}
 COST_TARGET_US = 20.0
 LATENCY_TARGET_US = 300.0
 WARMUP = 500          # frames left out of each round: caches, the filter's convergence
 
 #: the observer: a Zenoh subscriber counting estimates (of every device) and a UDP port it
-#: drains, until stdin closes; prints "ready <udp port>" once subscribed, then the count
+#: drains, until stdin closes; prints "ready <udp port>" once subscribed, then the count. Its
+#: first argument: further Zenoh config keys (JSON), the rest the endpoints to connect
 _CHILD = r"""
 import json, os, socket, sys, threading, zenoh
 zenoh.init_log_from_env_or("error")
@@ -74,7 +93,9 @@ c = zenoh.Config()
 c.insert_json5("mode", '"peer"')
 c.insert_json5("scouting/multicast/enabled", "false")
 c.insert_json5("listen/endpoints", "[]")
-c.insert_json5("connect/endpoints", json.dumps(sys.argv[1:]))
+c.insert_json5("connect/endpoints", json.dumps(sys.argv[2:]))
+for k, v in json.loads(sys.argv[1]).items():
+    c.insert_json5(k, json.dumps(v))
 s = zenoh.open(c)
 n = [0]
 sub = s.declare_subscriber("psn/*/estimate", lambda smp: n.__setitem__(0, n[0] + 1))
@@ -101,8 +122,9 @@ def free_port() -> int:
 class Observer:
     """The child process: a Zenoh subscriber over TCP and a drained UDP port."""
 
-    def __init__(self, *endpoints: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-c", _CHILD, *endpoints],
+    def __init__(self, *endpoints: str, extra: dict[str, Any] | None = None) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", _CHILD, json.dumps(extra or {}),
+                                      *endpoints],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout is not None
         line = self.proc.stdout.readline().split()
@@ -149,14 +171,18 @@ def cost_round(seconds: float, r: int) -> dict[str, Any]:
     zc = ZenohConfig(device="bench", listen=(f"tcp/127.0.0.1:{free_port()}",))
     zc2 = ZenohConfig(device="bench2", listen=(f"tcp/127.0.0.1:{free_port()}",))
     zs, zs2 = ZenohSink(open_session(zc), zc, cfg), ZenohSink(open_session(zc2), zc2, cfg)
-    obs = Observer(zc.listen[0], zc2.listen[0])
+    # the option tried in the loop: the same sink on a session with Zenoh's batching off
+    port3 = free_port()
+    zc3 = ZenohConfig(device="bench3", listen=(f"tcp/127.0.0.1:{port3}",))
+    zs3 = ZenohSink(_session(port3, NO_BATCHING), zc3, cfg)
+    obs = Observer(zc.listen[0], zc2.listen[0], zc3.listen[0])
     dest = (Destination("127.0.0.1", obs.udp_port),)
     udp, udp2 = UdpStreamSink(dest), UdpStreamSink(dest)
     zs2.wire_source = udp2
     sinks: dict[str, tuple[Any, ...]] = {"off": (), "zenoh": (zs,), "udp": (udp,),
-                                         "udp+zenoh": (udp2, zs2)}
+                                         "udp+zenoh": (udp2, zs2), "zenoh unbatched": (zs3,)}
     try:
-        if not _wait(lambda: zs.matched() and zs2.matched()):
+        if not _wait(lambda: zs.matched() and zs2.matched() and zs3.matched()):
             raise RuntimeError("the observer did not subscribe within 10 s")
         pipes = {v: Pipeline(cfg, sinks=s) for v, s in sinks.items()}
         board = FakeBoard(cfg)
@@ -167,7 +193,8 @@ def cost_round(seconds: float, r: int) -> dict[str, Any]:
         frames = [f + b"\x00" for f in board.samples(n).split(b"\x00") if f]
         ts = {v: np.empty(len(frames)) for v in VARIANTS}
         with_detail = np.zeros(len(frames), dtype=bool)   # the zenoh sink put a detail
-        order = VARIANTS[r % 4:] + VARIANTS[:r % 4]
+        j = r % len(VARIANTS)
+        order = VARIANTS[j:] + VARIANTS[:j]
         t0 = time.perf_counter()
         for k, f in enumerate(frames):
             _paced(k, t0)
@@ -178,9 +205,9 @@ def cost_round(seconds: float, r: int) -> dict[str, Any]:
                 ts[v][k] = time.perf_counter_ns() - a
             with_detail[k] = zs.sent["detail"] != n_detail
             order = order[1:] + order[:1]
-        sent = zs.sent["estimate"] + zs2.sent["estimate"]
+        sent = zs.sent["estimate"] + zs2.sent["estimate"] + zs3.sent["estimate"]
     finally:
-        for s in (zs, zs2, udp, udp2):
+        for s in (zs, zs2, zs3, udp, udp2):
             s.close()
         received = obs.close()
     out: dict[str, Any] = {v: t[WARMUP:] / 1e3 for v, t in ts.items()}
@@ -189,18 +216,35 @@ def cost_round(seconds: float, r: int) -> dict[str, Any]:
     return out
 
 
+def _session(port: int, extra: dict[str, Any] | None = None) -> Any:
+    """The daemon's session config listening on ``port``, with ``extra`` Zenoh keys."""
+    import zenoh
+
+    from psn_daemon.config.zenoh import ZenohConfig
+    from psn_daemon.publish.session import init_logging, zenoh_config
+
+    cfg = zenoh_config(ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",)))
+    for k, v in (extra or {}).items():
+        cfg.insert_json5(k, json.dumps(v))
+    init_logging()
+    return zenoh.open(cfg)
+
+
 def sends_round(seconds: float) -> dict[str, np.ndarray]:
     """The sends alone, alternating every millisecond on the same 312-byte buffer (µs)."""
     import zenoh
 
-    from psn_daemon.config.zenoh import ZenohConfig
-    from psn_daemon.publish.session import open_session
-
-    port = free_port()
-    session = open_session(ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",)))
-    obs = Observer(f"tcp/127.0.0.1:{port}")
-    pub = session.declare_publisher("psn/bench/estimate", congestion_control=zenoh.CongestionControl.DROP,
-                                    express=False)
+    # Each put has a session of its own, so each pays its own TX thread's wake-up after a
+    # millisecond without a put, as the daemon's does.
+    extra = {"zenoh put": {}, "put, express": {}, "put, batching off": NO_BATCHING,
+             "put, lowlatency": LOWLATENCY, "put after a send": {}}
+    ports = {k: free_port() for k in extra}
+    sessions = {k: _session(ports[k], x) for k, x in extra.items()}
+    obs = Observer(*(f"tcp/127.0.0.1:{ports[k]}" for k in extra if k != "put, lowlatency"))
+    obs_ll = Observer(f"tcp/127.0.0.1:{ports['put, lowlatency']}", extra=LOWLATENCY)
+    pubs = {k: z.declare_publisher(f"psn/b{i}/estimate", express=k == "put, express",
+                                   congestion_control=zenoh.CongestionControl.DROP)
+            for i, (k, z) in enumerate(sessions.items())}
     addr = ("127.0.0.1", obs.udp_port)
     plain = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     plain.bind(("0.0.0.0", 0))
@@ -209,27 +253,52 @@ def sends_round(seconds: float) -> dict[str, np.ndarray]:
     conn.connect(addr)
     conn.setblocking(False)
     buf = bytearray(312)
-    calls = {"sendto": lambda: plain.sendto(buf, addr), "connected send": lambda: conn.send(buf),
-             "zenoh put": lambda: pub.put(buf)}
+    put = pubs.pop("put after a send").put
+
+    def timed(call: Any) -> Any:
+        def run() -> int:
+            a = time.perf_counter_ns()
+            call(buf)
+            return time.perf_counter_ns() - a
+        return run
+
+    def after_send() -> int:
+        conn.send(buf)
+        a = time.perf_counter_ns()
+        put(buf)
+        return time.perf_counter_ns() - a
+
+    calls = {"sendto": timed(lambda b: plain.sendto(b, addr)), "connected send": timed(conn.send),
+             **{k: timed(p.put) for k, p in pubs.items()}, "put after a send": after_send}
     n = int(seconds * 1000)
-    ts = {s: np.empty(n) for s in SENDS}
+    ts = {s: np.empty(n // 2) for s in SENDS}
+    alone: dict[str, list[float]] = {s: [] for s in PUTS}
     try:
-        _wait(lambda: pub.matching_status.matching)
+        for p in (*pubs.values(), put.__self__):
+            if not _wait(lambda p=p: p.matching_status.matching):
+                raise RuntimeError("an observer did not subscribe within 10 s")
         t0 = time.perf_counter()
-        for k in range(n):
+        for k in range(n // 2 * 2):
             _paced(k, t0)
-            for s in SENDS[k % 3:] + SENDS[:k % 3]:
-                call = calls[s]
-                a = time.perf_counter_ns()
-                call()
-                ts[s][k] = time.perf_counter_ns() - a
+            if k % 2:        # one put alone, after a millisecond without one, as in the loop
+                s = PUTS[k // 2 % len(PUTS)]
+                alone[s].append(calls[s]())
+                continue
+            j = k // 2 % len(SENDS)
+            for s in SENDS[j:] + SENDS[:j]:
+                ts[s][k // 2] = calls[s]()
     finally:
         plain.close()
         conn.close()
-        pub.undeclare()
-        session.close()
+        for p in (*pubs.values(), put.__self__):
+            p.undeclare()
+        for z in sessions.values():
+            z.close()
         obs.close()
-    return {s: t / 1e3 for s, t in ts.items()}
+        obs_ll.close()
+    out = {s: t / 1e3 for s, t in ts.items()}
+    out.update({ALONE + s: np.array(t) / 1e3 for s, t in alone.items()})
+    return out
 
 
 class Collector:
@@ -338,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
     stats = {v: (over_rounds(lambda x, v=v: np.median(x[v])),
                  over_rounds(lambda x, v=v: np.mean(x[v])),
                  over_rounds(lambda x, v=v: np.percentile(x[v], 99))) for v in VARIANTS}
-    pairs = (("zenoh", "off"), ("udp", "off"), ("udp+zenoh", "udp"))
+    pairs = (("zenoh", "off"), ("udp", "off"), ("udp+zenoh", "udp"), ("zenoh unbatched", "zenoh"))
     diffs = {p: (over_rounds(lambda x, p=p: np.median(x[p[0]] - x[p[1]])),
                  over_rounds(lambda x, p=p: np.mean(x[p[0]] - x[p[1]])),
                  over_rounds(lambda x, p=p: np.percentile(x[p[0]] - x[p[1]], 25)),
@@ -349,6 +418,15 @@ def main(argv: list[str] | None = None) -> int:
     det_share = over_rounds(lambda x: np.mean(x["_detail"]))
     send_med = {s: float(np.median([np.median(x[s]) for x in sends])) for s in SENDS}
     send_p99 = {s: float(np.median([np.percentile(x[s], 99) for x in sends])) for s in SENDS}
+    send_iqr = {s: tuple(float(np.median([np.percentile(x[s], q) for x in sends]))
+                         for q in (25, 75)) for s in SENDS}
+    # each option against the daemon's put of the same millisecond: median and IQR over the
+    # milliseconds, medians over the rounds
+    alone = {s: tuple(float(np.median([np.percentile(x[ALONE + s], q) for x in sends]))
+                      for q in (50, 25, 75)) for s in PUTS}
+    opt_diff = {s: tuple(float(np.median([np.percentile(x[s] - x["zenoh put"], q)
+                                          for x in sends])) for q in (50, 25, 75))
+                for s in SENDS[3:]}
     n_sent = sum(x["_sent"] for x in rounds)
     n_recv = sum(x["_received"] for x in rounds)
 
@@ -364,8 +442,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  zenoh - off on the {100 * det_share:.0f} % of frames with a detail: median "
           f"{det[True]:.1f} µs; without: {det[False]:.1f} µs")
     print(f"  the observer received {n_recv} of {n_sent} estimates published in these rounds")
-    print("sends alone, µs: " + ", ".join(f"{s} median {send_med[s]:.1f} (p99 {send_p99[s]:.1f})"
-                                          for s in SENDS))
+    print("sends alone, µs: " + ", ".join(
+        f"{s} median {send_med[s]:.1f} (IQR {send_iqr[s][0]:.1f} to {send_iqr[s][1]:.1f}, p99 "
+        f"{send_p99[s]:.1f})" for s in SENDS))
+    print("options - zenoh put of the same ms, µs: " + ", ".join(
+        f"{s} median {d[0]:+.1f} (IQR {d[1]:+.1f} to {d[2]:+.1f})" for s, d in opt_diff.items()))
+    print("each put alone in its millisecond, µs: " + ", ".join(
+        f"{s} median {d[0]:.1f} (IQR {d[1]:.1f} to {d[2]:.1f})" for s, d in alone.items()))
     cost = diffs[("zenoh", "off")][0]
     ok_cost = cost <= COST_TARGET_US
 
@@ -391,21 +474,38 @@ def main(argv: list[str] | None = None) -> int:
                 for v in VARIANTS]
         drows = [(f"`{p[0]}` − `{p[1]}`", f"{diffs[p][0]:.1f}", f"{diffs[p][2]:.1f} to "
                   f"{diffs[p][3]:.1f}", f"{diffs[p][1]:.1f}") for p in pairs]
-        srows = [(s, f"{send_med[s]:.1f}", f"{send_p99[s]:.1f}") for s in SENDS]
+        srows = [(s, f"{send_med[s]:.1f}", f"{send_iqr[s][0]:.1f} to {send_iqr[s][1]:.1f}",
+                  f"{send_p99[s]:.1f}",
+                  f"{opt_diff[s][0]:+.1f} ({opt_diff[s][1]:+.1f} to {opt_diff[s][2]:+.1f})"
+                  if s in opt_diff else "",
+                  f"{alone[s][0]:.1f} ({alone[s][1]:.1f} to {alone[s][2]:.1f})"
+                  if s in alone else "") for s in SENDS]
         body = (
             f"Per-frame loop time (`Pipeline.feed`: decode, EKF, sink hooks), µs: medians over "
-            f"{a.rounds} rounds of {a.seconds:g} s at 1 kHz, the four pipelines fed the same "
-            f"frame every millisecond in rotating order. The Zenoh sink publishes to one "
+            f"{a.rounds} rounds of {a.seconds:g} s at 1 kHz, the pipelines (one per variant) fed "
+            f"the same frame every millisecond in rotating order. The Zenoh sink publishes to one "
             f"subscriber in another process over loopback TCP (it received {n_recv} of "
-            f"{n_sent} estimates); the stream sink sends to a UDP port that process drains.\n\n"
+            f"{n_sent} estimates; `zenoh unbatched`: on a session with Zenoh's batching off); "
+            f"the stream sink sends on a connected UDP socket to a port that process drains.\n\n"
             + table(("variant", "median µs", "mean µs", "p99 µs"), rows, "lrrr")
             + "\n\nPaired per-frame differences, µs (medians over the rounds):\n\n"
             + table(("difference", "median", "IQR", "mean"), drows, "lrrr")
             + f"\n\n`zenoh` − `off` on the {100 * det_share:.0f} % of frames where the sink "
             f"also published a detail (the loop built the StepDetail, the sink packed and put "
             f"it): median {det[True]:.1f} µs; on the others: {det[False]:.1f} µs."
-            + "\n\nThe sends alone (312 bytes, alternating every millisecond), µs:\n\n"
-            + table(("call", "median", "p99"), srows, "lrr")
+            + f"\n\nThe sends alone (312 bytes, each once every millisecond in rotating order, "
+            f"{len(sends)} rounds of {min(a.seconds, 3.0):g} s), µs: `sendto` on an unconnected "
+            f"socket, `send` on a connected one (the stream sink's), the daemon's estimate "
+            f"publisher's `put`, and the options tried against it: an express publisher, "
+            f"Zenoh's batching off, its low-latency transport (both ends), and the daemon's "
+            f"put right after a connected send (as the loop issues it behind the stream sink; "
+            f"the put timed). Every other millisecond all of them run in rotating order (the "
+            f"median, IQR and p99 columns; − `zenoh put`: the option minus the daemon's put of "
+            f"the same millisecond, median (IQR)); in the milliseconds between, one put runs "
+            f"alone, after a millisecond without one, as the loop's put does (last column, "
+            f"median (IQR)).\n\n"
+            + table(("call", "median", "IQR", "p99", "− `zenoh put`", "put alone"), srows,
+                    "lrrrrr")
             + f"\n\nCompleteness: `psn-daemon run --sim` of the stationary scenario, "
             f"{a.run_s:g} s at 1 kHz in real time, publishing to a subscriber over loopback "
             f"TCP: {c['unique']} of {c['published']} estimates received by `index` "
