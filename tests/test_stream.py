@@ -293,7 +293,10 @@ def test_refused_sends_are_counted_and_a_late_controller_gets_every_estimate(
                 sink.on_estimate(make_est(seq))
                 time.sleep(0.002)
             assert [e.seq for e in late.iter(timeout_s=0.3)] == list(range(20, 30))
-        sink.close()
+        with caplog.at_level(logging.INFO, logger="psn_daemon.sinks.udp_stream"):
+            sink.close()
+        closing = [r.message for r in caplog.records if "controller stream closed" in r.message]
+        assert len(closing) == 1 and f"({refused.errors} refused: nothing listened)" in closing[0]
 
 
 def _ipv6_loopback() -> bool:

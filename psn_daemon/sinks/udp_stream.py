@@ -213,6 +213,10 @@ class UdpStreamSink(Sink):
         if (i, code) not in self._logged:
             self._logged.add((i, code))
             name = errno.errorcode.get(code, str(code))
+            if code == errno.ECONNREFUSED:
+                log.warning("stream to %s: nothing listens there (ECONNREFUSED for an earlier "
+                            "datagram); sending on, counting further refusals silently", st.dest)
+                return
             log.warning("stream to %s: send failed (%s: %s); counting further %s errors silently",
                         st.dest, name, exc.strerror or exc, name)
 
@@ -224,7 +228,10 @@ class UdpStreamSink(Sink):
             sock.close()
         if self.stats:
             log.info("controller stream closed: %s", "; ".join(
-                f"{s.dest}: {s.sent} sent, {s.errors} failed" for s in self.stats))
+                f"{s.dest}: {s.sent} sent, {s.errors} failed" + (
+                    f" ({n} refused: nothing listened)"
+                    if (n := s.errors_by_errno.get(errno.ECONNREFUSED)) else "")
+                for s in self.stats))
 
 
 def _sendto(sendto: Callable[[bytearray, tuple[Any, ...]], int], addr: tuple[Any, ...],
