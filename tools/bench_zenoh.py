@@ -27,7 +27,7 @@ express publisher (its messages not batched), Zenoh's batching off, the low-late
 (``put, lowlatency``: no TX thread, the caller writes to the link), and the daemon's put right
 after a connected send, as the loop issues it behind the stream sink (only the put timed).
 Every other millisecond all of them run in rotating order; in the milliseconds between, one
-put runs alone, after a millisecond without one, as the loop's put does.
+of them runs alone, after a millisecond without it, as the loop's send and put do.
 
 **Completeness.** ``psn-daemon run --sim`` (the stationary scenario of paper 4.1, paced in real
 time, for ``--run-s`` seconds at 1 kHz) publishes on Zenoh to a subscriber in this process over
@@ -72,7 +72,6 @@ log = logging.getLogger("bench_zenoh")
 VARIANTS = ("off", "zenoh", "udp", "udp+zenoh", "zenoh unbatched")
 SENDS = ("sendto", "connected send", "zenoh put", "put, express", "put, batching off",
          "put, lowlatency", "put after a send")
-PUTS = SENDS[2:]
 ALONE = "alone: "
 #: the Zenoh options tried against the daemon's session config (``zenoh put``), each on a
 #: session of its own: Zenoh's batching off, and its low-latency transport (which writes to the
@@ -272,7 +271,7 @@ def sends_round(seconds: float) -> dict[str, np.ndarray]:
              **{k: timed(p.put) for k, p in pubs.items()}, "put after a send": after_send}
     n = int(seconds * 1000)
     ts = {s: np.empty(n // 2) for s in SENDS}
-    alone: dict[str, list[float]] = {s: [] for s in PUTS}
+    alone: dict[str, list[float]] = {s: [] for s in SENDS}
     try:
         for p in (*pubs.values(), put.__self__):
             if not _wait(lambda p=p: p.matching_status.matching):
@@ -280,8 +279,8 @@ def sends_round(seconds: float) -> dict[str, np.ndarray]:
         t0 = time.perf_counter()
         for k in range(n // 2 * 2):
             _paced(k, t0)
-            if k % 2:        # one put alone, after a millisecond without one, as in the loop
-                s = PUTS[k // 2 % len(PUTS)]
+            if k % 2:        # one call alone, after a millisecond without it, as in the loop
+                s = SENDS[k // 2 % len(SENDS)]
                 alone[s].append(calls[s]())
                 continue
             j = k // 2 % len(SENDS)
@@ -423,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     # each option against the daemon's put of the same millisecond: median and IQR over the
     # milliseconds, medians over the rounds
     alone = {s: tuple(float(np.median([np.percentile(x[ALONE + s], q) for x in sends]))
-                      for q in (50, 25, 75)) for s in PUTS}
+                      for q in (50, 25, 75)) for s in SENDS}
     opt_diff = {s: tuple(float(np.median([np.percentile(x[s] - x["zenoh put"], q)
                                           for x in sends])) for q in (50, 25, 75))
                 for s in SENDS[3:]}
@@ -447,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{send_p99[s]:.1f})" for s in SENDS))
     print("options - zenoh put of the same ms, µs: " + ", ".join(
         f"{s} median {d[0]:+.1f} (IQR {d[1]:+.1f} to {d[2]:+.1f})" for s, d in opt_diff.items()))
-    print("each put alone in its millisecond, µs: " + ", ".join(
+    print("each call alone in its millisecond, µs: " + ", ".join(
         f"{s} median {d[0]:.1f} (IQR {d[1]:.1f} to {d[2]:.1f})" for s, d in alone.items()))
     cost = diffs[("zenoh", "off")][0]
     ok_cost = cost <= COST_TARGET_US
@@ -501,10 +500,10 @@ def main(argv: list[str] | None = None) -> int:
             f"put right after a connected send (as the loop issues it behind the stream sink; "
             f"the put timed). Every other millisecond all of them run in rotating order (the "
             f"median, IQR and p99 columns; − `zenoh put`: the option minus the daemon's put of "
-            f"the same millisecond, median (IQR)); in the milliseconds between, one put runs "
-            f"alone, after a millisecond without one, as the loop's put does (last column, "
-            f"median (IQR)).\n\n"
-            + table(("call", "median", "IQR", "p99", "− `zenoh put`", "put alone"), srows,
+            f"the same millisecond, median (IQR)); in the milliseconds between, one call runs "
+            f"alone, after a millisecond without it, as the loop's send and put do (last "
+            f"column, median (IQR)).\n\n"
+            + table(("call", "median", "IQR", "p99", "− `zenoh put`", "alone"), srows,
                     "lrrrrr")
             + f"\n\nCompleteness: `psn-daemon run --sim` of the stationary scenario, "
             f"{a.run_s:g} s at 1 kHz in real time, publishing to a subscriber over loopback "
