@@ -39,7 +39,7 @@ tables into ``docs/observability.md`` (its date, machine and command line, like 
 benchmarks).
 
 Usage: ``tools/observability.py [--config config/psn4.yaml] [--objects] [--layouts A.yaml B.yaml]
-[--plot docs/images] [--markdown]`` (layouts default to config/psn4.yaml and config/psn8.yaml).
+[--plot docs/img] [--markdown]`` (layouts default to config/psn4.yaml and config/psn8.yaml).
 """
 
 from __future__ import annotations
@@ -579,7 +579,7 @@ PAGE_INTRO = (
     "`tools/observability.py`: how well it determines a cylinder's radius and a flat surface's "
     "orientation (the posterior Cramér–Rao bound), and which objects it can tell apart and "
     "from how far. The sections below are written by the tool with `--markdown`; the pictures "
-    "by `--plot docs/images`.")
+    "by `--plot docs/img`.")
 
 
 def write_markdown(results: Sequence[LayoutResult], page: Path, window_s: float, e: float,
