@@ -7,6 +7,7 @@ are shortened where the bound does not need the full run, to keep the suite fast
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -138,6 +139,7 @@ def test_psn4_layout_is_observable_over_the_working_range() -> None:
     spec = importlib.util.spec_from_file_location("observability", ROOT / "tools" / "observability.py")
     assert spec is not None and spec.loader is not None
     ob = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("observability", ob)     # its dataclasses resolve their module by name
     spec.loader.exec_module(ob)
     res = ob.analyse(ROOT / "config" / "psn4.yaml", 12.0, 40.0, 150.0, 2.0)
     assert np.nanmin(res["n_valid"]) == 4
