@@ -309,3 +309,42 @@ def test_large_off_diagonal_entries_of_a_six_state_p_are_not_a_divergence() -> N
     _after_step(sup, edit)
     assert sup.step(float(t[0]), Y[0]) == TrackState.TRACKING, sup.events[-1]
     assert sup.diverged == 0
+
+
+@pytest.mark.parametrize(("q1", "lam", "seed"), [(-20.0, 0.2, None), (-20.0, 0.2, 5),
+                                                 (0.0, 1.0, 2)])
+def test_an_object_approaching_to_the_edge_of_the_field_is_locked_in_time(
+        q1: float, lam: float, seed: int | None) -> None:
+    """The experiment's entering path to q2 = 120 mm: a dark object at the side rises slowly
+    in one line of sight before the others (true signals 6.9, 1.6, 9.1, 7.0 mV at rest,
+    against a 6 mV threshold) and must not be absorbed into the baselines meanwhile; a white
+    one, seen from 200 mm on, must not be locked while the filter's lag hides in lambda."""
+    from psn_daemon.experiments.supervisor import (
+        ENTER_BOUND_S,
+        _scenario,
+        check_enter,
+        enter_world,
+        supervised_run,
+    )
+    from psn_daemon.experiments.supervisor import SCENARIO_DIR as SCEN
+
+    base = _scenario("supervisor_enter", SCEN)
+    cfg = load_config(base.config_path)
+    r = supervised_run(enter_world(base, cfg, q1, lam, 120.0), cfg, use_x0=False, seed=seed)
+    assert check_enter(r).value <= ENTER_BOUND_S, r.events
+
+
+def test_baselines_rise_no_faster_than_ambient_drift_and_fall_freely() -> None:
+    from psn_daemon.estimation.supervisor import BASELINE_RISE_MV_S
+
+    rng = np.random.default_rng(11)
+    n = 3000
+    Y = np.round(rng.normal(0.0, 1.0, (n, 4)) / 0.25) * 0.25
+    Y[:, 2] += np.linspace(0.0, 5.0, n)       # one sensor rising by 5 mV over 3 s, sub-threshold
+    sup = Supervisor(CFG)
+    st, _ = _run(sup, np.arange(n) / RATE, Y)
+    assert (st == TrackState.NO_OBJECT).all()
+    assert sup.baseline[2] <= BASELINE_RISE_MV_S * n / RATE + 0.05
+    Y2 = np.round(rng.normal(0.0, 1.0, (n, 4)) / 0.25) * 0.25 - 4.0    # darkness: 4 mV lower
+    _run(sup, (n + np.arange(n)) / RATE, Y2)
+    assert np.all(np.abs(np.array(sup.baseline) + 4.0) < 0.5)

@@ -19,7 +19,9 @@ The paper's EKF, eqs. (3)-(5), assumes an object in front of the sensors and a s
 ``TRACKING``
     One hypothesis dominates (its score leads every other's by ``dominance``, a likelihood
     ratio of ``exp(dominance / 2)``), its position sigma (from the trace of P, the paper's
-    proposed monitor) is below ``track_sigma_mm`` and its windowed NIS is consistent.
+    proposed monitor) is below ``track_sigma_mm``, its windowed NIS is consistent and, while it
+    moves in range, its reflectance has settled (within :data:`LAMBDA_SETTLED` of its recent
+    average).
 ``LOST``
     While tracking, the signals fell to the noise floor, no sensor was in the model's domain,
     the windowed NIS left its chi-square band or P's trace grew: the filter stops (it would
@@ -28,10 +30,11 @@ The paper's EKF, eqs. (3)-(5), assumes an object in front of the sensors and a s
     ``no_object_after_s`` of silence gives NO_OBJECT.
 
 Per sensor, "sees" means its signal, averaged over ``presence_window`` samples, exceeds its
-baseline by ``presence_sigma`` noise sigmas. A sensor whose reading does not change for
-``stuck_after`` samples in a row while another's does (impossible with real noise and a 12-bit
-ADC) is stuck: it is
-ignored for presence and handed to the filter as missing.
+baseline by ``presence_sigma`` noise sigmas. Baselines fall freely but rise by at most
+:data:`BASELINE_RISE_MV_S`, so that a slowly approaching object is not absorbed into them. A
+sensor whose reading does not change for ``stuck_after`` samples in a row while another's does
+(impossible with real noise and a 12-bit ADC) is stuck: it is ignored for presence and handed
+to the filter as missing.
 
 Every transition is a :class:`Transition` with its reason, collected in :attr:`Supervisor.events`
 for the caller to publish. Units: mm, s, mV; frame G.
@@ -63,6 +66,18 @@ _TRACKING = TrackState.TRACKING
 _ACQUIRING = TrackState.ACQUIRING
 _LOST = TrackState.LOST
 _NO_OBJECT = TrackState.NO_OBJECT
+#: fastest rise of a baseline learned in NO_OBJECT, mV/s: ambient light's residual drifts by
+#: far less (a steady change of the room's light, times the demodulator's rejection), an object
+#: that comes into a line of sight raises its signal by several mV within a second
+BASELINE_RISE_MV_S = 1.0
+#: EWMA weight of a hypothesis's averaged reflectance (about the last 50 samples)
+_LAM_ALPHA = 0.02
+#: a hypothesis moving in range (its lag, ``lag_s`` times its range speed, above
+#: ``track_sigma_mm``) locks only once its reflectance is within this share of that average: a
+#: constant-velocity filter that lags a braking object along the range hides the lag in
+#: lambda (q2 against lambda), where the innovations do not show it, and walks lambda back
+#: for as long as the lag lasts
+LAMBDA_SETTLED = 0.05
 #: ``v -> 0.0 + v`` (``v + 0.0``: IEEE addition commutes, signed zeros included) in C
 _PLUS_ZERO = (0.0).__add__
 
@@ -119,8 +134,8 @@ def _norm_ppf(p: float) -> float:
 class _Track:
     """One hypothesis: an EKF, its reusable step output and its running score."""
 
-    __slots__ = ("ekf", "i22", "model_at", "model_c", "nis_dof", "out", "p_diag", "p_views",
-                 "score", "steps")
+    __slots__ = ("ekf", "i22", "lam_avg", "model_at", "model_c", "nis_dof", "out", "p_diag",
+                 "p_views", "score", "steps")
 
     def __init__(self, cfg: PsnConfig, x0: FloatArray, P0: FloatArray) -> None:
         self.ekf = FastEkf(cfg)
@@ -134,6 +149,8 @@ class _Track:
         self.p_views = (self.out.P[:4], np.ones(n))
         self.score = 0.0
         self.steps = 0
+        #: EWMA of the reflectance x[4] over the steps (NaN before the first)
+        self.lam_avg = math.nan
         #: EWMA of NIS per degree of freedom (about the last 10 samples; 1 when consistent)
         self.nis_dof = math.nan
         #: the model-error covariance of the position (see Supervisor._model_cov) and when
@@ -171,7 +188,15 @@ class _Track:
         if o.n_used:
             r = o.nis / o.n_used
             self.nis_dof = r if self.nis_dof != self.nis_dof else self.nis_dof + 0.2 * (r - self.nis_dof)
+        lam = self.ekf.x_tuple[4]
+        a = self.lam_avg
+        self.lam_avg = lam if a != a else a + _LAM_ALPHA * (lam - a)
         return o
+
+    def settled(self) -> bool:
+        """Whether the reflectance has stopped moving (see :data:`LAMBDA_SETTLED`)."""
+        lam = self.ekf.x_tuple[4]
+        return abs(lam - self.lam_avg) <= LAMBDA_SETTLED * abs(lam)
 
     def position_sigma(self) -> float:
         """sqrt(P_q1 + P_q2) of the filter's own covariance, mm."""
@@ -261,6 +286,8 @@ class Supervisor:
         #: samples after a one-sample step within which a threshold crossing is that step's
         self._onset_window = scfg.presence_window + 1
         self._beta = 1.0 / max(scfg.baseline_tau_s * cfg.filter.rate_hz, 1.0)
+        #: BASELINE_RISE_MV_S per sample, mV
+        self._rise = BASELINE_RISE_MV_S / cfg.filter.rate_hz
         #: chi-square bound of the windowed NIS by its degrees of freedom (all that can occur)
         self._nis_bound = [scfg.nis_scale * chi2_upper(k, scfg.nis_p)
                            for k in range(scfg.nis_window * self.m + 1)]
@@ -471,13 +498,19 @@ class Supervisor:
             n = 0
         if n < self.scfg.min_sensors or self._abandons >= 2:
             # Too few sensors for an object (one channel's ambient step, a drift), or searches
-            # that found nothing in these signals twice in a row: the baselines follow.
+            # that found nothing in these signals twice in a row: the baselines follow. Down
+            # freely, up by at most BASELINE_RISE_MV_S (until two searches found nothing): an
+            # object that approaches slowly rises in one line of sight before the others, and
+            # a baseline that followed it would absorb it (ambient steps are taken at once
+            # above, drifts are slower)
             beta = self._beta
+            cap = self._rise if self._abandons < 2 else math.inf
             n = 0
             for i in range(self.m):
                 if not stuck[i]:
                     b = base[i]
-                    base[i] = b = b + beta * (avg[i] - b)
+                    d = beta * (avg[i] - b)
+                    base[i] = b = b + (d if d < cap else cap)
                     if avg[i] - b > thr[i]:
                         n += 1
         self._quiet = 0 if changed else quiet + 1
@@ -619,7 +652,8 @@ class Supervisor:
         lead = kept[1].score - best.score if len(kept) > 1 else math.inf
         if (lead >= sc.dominance and best.position_sigma() <= sc.track_sigma_mm
                 and best.out.n_used >= sc.min_used
-                and best.nis_dof <= sc.lock_nis_dof and best.out.x[2] <= sc.track_range_mm):
+                and best.nis_dof <= sc.lock_nis_dof and best.out.x[2] <= sc.track_range_mm
+                and (abs(best.out.x[3]) * sc.lag_s <= sc.track_sigma_mm or best.settled())):
             self._hyps = [best]
             self._reset_nis()
             self._lock = None
