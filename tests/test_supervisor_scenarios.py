@@ -11,23 +11,31 @@ import numpy as np
 import pytest
 
 from psn_daemon.cli.experiments import _write_supervisor_markdown
+from psn_daemon.config.loader import load_config
 from psn_daemon.experiments.paper import run_experiment
 from psn_daemon.experiments.supervisor import (
+    ENTER_BOUND_S,
+    LOCK_ERR_MM,
     Check,
+    SupervisedRun,
     SupervisorReport,
     acquisition_latency,
+    check_enter,
     leave_latency,
     noise_floor_index,
     outside_3sigma,
+    position_crlb,
     reacquisition_latency,
     run_checks,
     tracking_entries,
 )
 from psn_daemon.messages import TrackState
+from psn_daemon.model.measurement import SensorArray, measure
 
 NO, ACQ, TRK, LOST = (int(s) for s in (TrackState.NO_OBJECT, TrackState.ACQUIRING,
                                         TrackState.TRACKING, TrackState.LOST))
 T = np.arange(200) / 1000.0
+CONFIG = Path(__file__).resolve().parent.parent / "config" / "psn4.yaml"
 THR = np.array([6.0, 6.0])
 
 
@@ -187,3 +195,45 @@ def test_a_channel_back_from_an_outage_does_not_hide_a_common_mode_step() -> Non
     states = [sup.step(k / 1000.0, y[k]) for k in range(n)]
     assert all(s == TrackState.NO_OBJECT for s in states), sup.events
     assert sup.common_mode_steps >= 1 and not any(sup.stuck)
+
+
+def test_position_crlb_inverts_the_frames_summed_fisher_information() -> None:
+    cfg = load_config(CONFIG)
+    x = np.array([0.0, 0.0, 120.0, 0.0, 0.2])
+    one = position_crlb(cfg, x[None])
+    # the same bound from eq. (1)'s h differentiated numerically over (q1, q2, lambda)
+    arr = SensorArray.from_config(cfg)
+    H = np.empty((arr.m, 3))
+    for j, (k, d) in enumerate(((0, 1e-4), (2, 1e-4), (4, 1e-7))):
+        hi, lo = x.copy(), x.copy()
+        hi[k] += d
+        lo[k] -= d
+        H[:, j] = (measure(hi, arr).h - measure(lo, arr).h) / (2.0 * d)
+    C = np.linalg.inv(H.T @ (H / cfg.r_diag()[:, None]))
+    assert one == pytest.approx(math.sqrt(C[0, 0] + C[1, 1]), rel=1e-4)
+    # 300 frames of a still object: a 300th of the information's inverse
+    assert position_crlb(cfg, np.repeat(x[None], 300, axis=0)) == pytest.approx(
+        one / math.sqrt(300.0), rel=1e-9)
+    # a dark object ahead at the field's edge is beyond 1 mm in 0.3 s; at the side it is not
+    assert position_crlb(cfg, np.repeat(x[None], 300, axis=0)) > LOCK_ERR_MM
+    side = np.array([-20.0, 0.0, 120.0, 0.0, 0.2])
+    assert position_crlb(cfg, np.repeat(side[None], 300, axis=0)) < LOCK_ERR_MM
+
+
+def test_a_failing_enter_case_names_its_best_error_and_keeps_its_bound() -> None:
+    cfg = load_config(CONFIG)
+    n = 1000
+    t = np.arange(n) / 1000.0
+    truth = np.tile([0.0, 0.0, 120.0, 0.0, 0.2], (n, 1))
+    state = np.full(n, ACQ, dtype=np.int8)
+    x = truth + np.array([0.0, 0.0, 5.0, 0.0, 0.0])          # tracked 5 mm off: never < 1 mm
+    run = SupervisedRun(name="case", t=t, truth=truth, signal=np.zeros((n, 4)),
+                        y=np.zeros((n, 4)), state=state, x=x, var=np.ones((n, 5)),
+                        threshold=np.full(4, 6.0), events=(), stuck=(False,) * 4,
+                        nis=np.full(n, np.nan), n_used=np.zeros(n, dtype=int))
+    c = check_enter(run, cfg)
+    assert not c.passed and c.bound == ENTER_BOUND_S and c.value == math.inf
+    best = position_crlb(cfg, truth[t <= ENTER_BOUND_S + 1e-9])
+    assert c.scenario == f"case (CRLB-limited best error at 0.3 s: {best:.2f} mm)"
+    ok = SupervisedRun(**{**run.__dict__, "state": np.full(n, TRK, dtype=np.int8), "x": truth})
+    assert check_enter(ok, cfg).scenario == "case" and check_enter(ok, cfg).value == 0.0

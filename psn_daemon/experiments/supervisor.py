@@ -23,7 +23,9 @@ The checks and their bounds:
 - *enter*: with no ``filter.x0`` (``use_x0=False``), time from the object being both seen
   (the first state other than NO_OBJECT) and in the field (q2 <= 120 mm) to TRACKING with a
   position error below 1 mm: at most 0.3 s, on a grid of lateral offsets, reflectances and
-  stopping ranges (:data:`ENTER_GRID`) and the shipped entering scenarios.
+  stopping ranges (:data:`ENTER_GRID`) and the shipped entering scenarios. A failing case's
+  row also gives the best error any unbiased estimator could reach by the bound
+  (:func:`enter_crlb`): where it is above 1 mm, the frames seen do not hold the information.
 - *re-acquire*: after an occlusion (the scenario's ``faults.occlusions``), time from the
   signals returning to TRACKING with a position error below 1 mm: at most 0.2 s.
 - *no object*: TRACKING samples with no object in front of the sensors (noise, ambient steps,
@@ -50,6 +52,7 @@ from psn_daemon.config.types import PsnConfig
 from psn_daemon.estimation.supervisor import Supervisor, SupervisorConfig, Transition
 from psn_daemon.experiments.runner import RunResult
 from psn_daemon.messages import TrackState
+from psn_daemon.model.measurement import SensorArray, measure
 from psn_daemon.sim.scenario import Scenario, load_scenario
 from psn_daemon.sim.trajectories import ConstantReflectance, Piecewise
 from psn_daemon.sim.world import World
@@ -211,6 +214,42 @@ def acquisition_latency(t: FloatArray, state: StateArray, err: FloatArray, q2: F
     return math.inf if lock < 0 else float(t[lock] - t[start])
 
 
+def position_crlb(cfg: PsnConfig, truth: FloatArray) -> float:
+    """The Cramér-Rao bound on the position, ``sqrt(C_q1 + C_q2)`` (mm), of one unknown
+    (q1, q2, lambda) seen in every frame of ``truth`` ((n, 5) true states, one a frame) through
+    eq. (1) with the config's sensors and R: the inverse of the frames' summed Fisher
+    information ``H^T R^-1 H`` (inf where it is singular). For an object standing still, the
+    smallest error an unbiased estimator could have after those frames."""
+    arr = SensorArray.from_config(cfg)
+    inv_r = 1.0 / cfg.r_diag()
+    J = np.zeros((3, 3))
+    for x in truth:
+        m = measure(x, arr)
+        H = m.H[m.valid][:, (0, 2, 4)]
+        J += H.T @ (H * inv_r[m.valid][:, None])
+    try:
+        C = np.linalg.inv(J)
+    except np.linalg.LinAlgError:
+        return math.inf
+    v = float(C[0, 0] + C[1, 1])
+    return math.sqrt(v) if math.isfinite(v) and v >= 0.0 else math.inf
+
+
+def enter_crlb(run: SupervisedRun, cfg: PsnConfig, bound_s: float = ENTER_BOUND_S) -> float:
+    """The best position error (mm) at ``bound_s`` after the enter check's start (the object
+    both seen and in the field, :func:`acquisition_latency`): :func:`position_crlb` over the
+    frames from that start to the deadline (NaN when the object is never both seen and in
+    the field). The entering cases that fail stop as they enter the field, so those frames
+    see one still object."""
+    seen = first_index(run.state != int(TrackState.NO_OBJECT))
+    inside = first_index(run.truth[:, 2] <= FIELD_Q2_MM)
+    if seen < 0 or inside < 0:
+        return math.nan
+    start = max(seen, inside)
+    frames = (run.t >= run.t[start]) & (run.t <= run.t[start] + bound_s + 1e-9)
+    return position_crlb(cfg, run.truth[frames])
+
+
 def reacquisition_latency(t: FloatArray, state: StateArray, err: FloatArray, t_back: float,
                           err_mm: float = LOCK_ERR_MM) -> float:
     """Time (s) from ``t_back`` (the signals return) to TRACKING with error below ``err_mm``."""
@@ -279,10 +318,17 @@ def check_leave(run: SupervisedRun, t_from: float) -> Check:
                  LEAVE_BOUND_S, "s")
 
 
-def check_enter(run: SupervisedRun) -> Check:
-    return Check("enter (no x0): TRACKING, error < 1 mm, after seen in field", run.name,
-                 acquisition_latency(run.t, run.state, _err(run), run.truth[:, 2]),
-                 ENTER_BOUND_S, "s")
+def check_enter(run: SupervisedRun, cfg: PsnConfig | None = None) -> Check:
+    """The enter check; with ``cfg``, a failing case's scenario also names its best error by
+    the bound (:func:`enter_crlb`, the bound itself unchanged)."""
+    c = Check("enter (no x0): TRACKING, error < 1 mm, after seen in field", run.name,
+              acquisition_latency(run.t, run.state, _err(run), run.truth[:, 2]),
+              ENTER_BOUND_S, "s")
+    if cfg is None or c.passed:
+        return c
+    best = enter_crlb(run, cfg)
+    return dataclasses.replace(c, scenario=f"{run.name} (CRLB-limited best error at "
+                                           f"{ENTER_BOUND_S:g} s: {best:.2f} mm)")
 
 
 def check_reacquire(run: SupervisedRun, t_back: float) -> Check:
@@ -365,7 +411,7 @@ def run_checks(cfg: PsnConfig | None = None, *, grid: bool = True,
         w = world(name)
         r = supervised_run(w, psn(w), use_x0=False)
         with_object.append(r)
-        enter_cases.append(check_enter(r))
+        enter_cases.append(check_enter(r, psn(w)))
     if grid:
         base = _scenario("supervisor_enter", scenario_dir)
         base_cfg = cfg if cfg is not None else load_config(base.config_path)
@@ -376,7 +422,7 @@ def run_checks(cfg: PsnConfig | None = None, *, grid: bool = True,
                     say(w.scenario.name)
                     r = supervised_run(w, base_cfg, use_x0=False)
                     with_object.append(r)
-                    enter_cases.append(check_enter(r))
+                    enter_cases.append(check_enter(r, base_cfg))
     worst = max(enter_cases, key=lambda c: c.value)
     checks.append(Check(f"enter (no x0), worst of {len(enter_cases)} cases", worst.scenario,
                         worst.value, ENTER_BOUND_S, "s"))
