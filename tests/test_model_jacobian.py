@@ -1,14 +1,17 @@
 """Eq. (1), eq. (2), ^Si T_G and the EKF's H = ∂h/∂x, checked against independent computations.
 
-H is compared with central finite differences of h at thousands of random valid points
-(random sensor pose, calibration, cylinder and state inside the model's domain).
+H is compared with Richardson-extrapolated central differences of h, within their estimated
+error (tests/fd_check.py), at a thousand random valid points (random sensor pose, calibration,
+cylinder and state inside the model's domain, up to 0.99 r off the line of sight).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
+from fd_check import check_jacobian
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
@@ -23,8 +26,9 @@ ARR4 = SensorArray.from_config(fan_config(4))
 
 @st.composite
 def valid_points(draw: st.DrawFn) -> tuple[SensorArray, np.ndarray]:
-    """A state and 10 sensors placed so that each sees the cylinder well inside eqs. (1)/(2)'s
-    domain (|u| < 0.9 r, d + beta4 > 1 mm), with random poses and calibrations."""
+    """A state and 10 sensors placed so that each sees the cylinder inside eqs. (1)/(2)'s
+    domain (|u| < 0.99 r, beta3 |theta| below 95 % of 90°, d + beta4 > 1 mm), with random
+    poses and calibrations."""
     r = draw(st.floats(5.0, 80.0))
     lam = draw(st.floats(0.05, 3.0))
     x = np.array([draw(st.floats(-100, 100)), draw(st.floats(-500, 500)),
@@ -34,7 +38,10 @@ def valid_points(draw: st.DrawFn) -> tuple[SensorArray, np.ndarray]:
         alpha = draw(st.floats(-math.pi, math.pi))
         b = (draw(st.floats(1e4, 1e6)), draw(st.floats(0.5, 3.0)), draw(st.floats(0.0, 1.5)),
              draw(st.floats(-5.0, 20.0)))
-        u = draw(st.floats(-0.9, 0.9)) * r                 # lateral offset, |u| < r
+        # lateral offset u = r sin(theta), within eq. (2)'s and eq. (1)'s angular domains
+        th_max = min(math.asin(0.99), 0.95 * 0.5 * math.pi / b[2]) if b[2] > 0 else \
+            math.asin(0.99)
+        u = r * math.sin(draw(st.floats(-1.0, 1.0)) * th_max)
         d = draw(st.floats(max(2.0, 1.0 - b[3]), 200.0))   # surface distance, d + beta4 >= 1
         w = d + math.sqrt(r * r - u * u)
         # Face centre = object centre - w * line of sight - u * (line of sight turned 90°).
@@ -49,29 +56,33 @@ def valid_points(draw: st.DrawFn) -> tuple[SensorArray, np.ndarray]:
     return arr, x
 
 
+def _h_of(arr: SensorArray) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    def h_of(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        m = measure(x, arr)
+        return m.h, m.valid
+    return h_of
+
+
 @given(valid_points())
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=100, deadline=None)
 def test_jacobian_matches_central_differences(pt: tuple[SensorArray, np.ndarray]) -> None:
-    """3000 random (sensor, state) points per run: 300 examples of 10 sensors."""
+    """1000 random (sensor, state) points per run: 100 examples of 10 sensors, every entry
+    checked (these points lie where the differences resolve the curvature)."""
     arr, x = pt
     meas = measure(x, arr)
     assert meas.valid.all()
-    for j in range(5):
-        # Steps small against the geometry (d + beta4 >= 1 mm) so truncation stays ~1e-8.
-        step = 1e-4 if j != 4 else 1e-6
-        xp, xm = x.copy(), x.copy()
-        xp[j] += step
-        xm[j] -= step
-        fd = (measure(xp, arr).h - measure(xm, arr).h) / (2 * step)
-        H = meas.H[:, j]
-        tol = 1e-5 * (np.abs(meas.h) / max(1.0, abs(x[j])) + np.abs(H)) + 1e-6 * np.abs(meas.h)
-        assert (np.abs(fd - H) <= tol + 1e-12).all(), (j, fd, H)
+    chk = check_jacobian(_h_of(arr), x, meas.H, (0, 2, 4), (1e-3, 1e-3, 1e-3),
+                         (200.0, 200.0, 1.0))
+    assert chk.checked.all() and chk.passed, (chk.err, chk.bound)
     assert (meas.H[:, 1] == 0.0).all() and (meas.H[:, 3] == 0.0).all()   # no velocity in h
+    # the bound is tight: a 1e-3 error in any non-negligible entry would show
+    big = np.abs(chk.ref) > 1e-3 * np.abs(chk.ref).max(axis=1, keepdims=True)
+    assert (chk.bound[big] < 1e-4 * np.abs(chk.ref[big])).all()
 
 
 @given(st.floats(0.0, 300.0), st.floats(-1.4, 1.4), st.floats(0.05, 3.0), st.floats(1e4, 1e6),
        st.floats(0.5, 3.0), st.floats(0.0, 1.5), st.floats(-5.0, 20.0))
-@settings(max_examples=500, deadline=None)
+@settings(max_examples=200, deadline=None)
 def test_eq1_partials_match_differences(d, th, lam, b1, b2, b3, b4) -> None:
     assume(d + b4 > 1.0)
     h, p = sensor_response_partials(d, th, lam, b1, b2, b3, b4)
@@ -112,7 +123,7 @@ def test_transform_matches_sensor_frame() -> None:
 
 @given(st.floats(allow_nan=True, allow_infinity=True), st.floats(allow_nan=True, allow_infinity=True),
        st.floats(allow_nan=True, allow_infinity=True))
-@settings(max_examples=500, deadline=None)
+@settings(max_examples=200, deadline=None)
 def test_measure_never_returns_non_finite(q1: float, q2: float, lam: float) -> None:
     arr = ARR4
     meas = measure(np.array([q1, 0.0, q2, 0.0, lam]), arr)

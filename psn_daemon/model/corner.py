@@ -20,8 +20,9 @@ and with ``n_k' = (-sin g_k, cos g_k)``:
 Domain (else out of model): the beam meets a face (not the apex's other side) at least
 ``edge_margin`` (mm) from the edge, where the spot does not straddle it and h is smooth;
 incidence within ``theta_max`` (eq. (1)'s angle law, as for :mod:`psn_daemon.model.plane`);
-``d + beta4 > 0``. Two forms, tested against each other: :func:`corner_rows` (numpy) and
-:func:`corner_row` (Python floats, the scalar filter's, with the 6-state signature).
+``d + beta4 > 0`` and ``cos(beta3 theta) > 0`` (eq. (1)'s domain, :mod:`psn_daemon.model.sensor`).
+Two forms, tested against each other: :func:`corner_rows` (numpy) and :func:`corner_row` (Python
+floats, the scalar filter's, with the 6-state signature).
 """
 
 from __future__ import annotations
@@ -102,8 +103,9 @@ def corner_rows(q1: float, q2: float, lam: float, psi: float, half_angle: float,
     sn = ca * ny - sa * nx                    # sin theta, theta = alpha - g - pi
     theta = np.arctan2(sn, c)
     valid &= d + b4 > 0.0
-    h, p_d, p_th, p_lam = response_state_partials(np.where(valid, d, 1.0 - b4), theta, lam,
-                                                  b1, b2, b3, b4)
+    h, p_d, p_th, p_lam, cos_bt = response_state_partials(np.where(valid, d, 1.0 - b4),
+                                                          theta, lam, b1, b2, b3, b4)
+    valid &= cos_bt > 0.0                # eq. (1)'s angular domain (model.sensor)
     # n' = (-ny, nx); dd/dpsi = (n'·(c - s) - d n'·a) / (n·a); dtheta/dpsi = -1
     dd_dpsi = ((-ny * (cx - sx) + nx * (cy - sy)) - d * (-ny * ca + nx * sa)) / na_s
     dq1 = p_d * (nx / na_s)
@@ -158,6 +160,8 @@ def corner_row(X0: float, X2: float, X4: float, X5: float, sx: float, sy: float,
         return None
     bt = b3 * math.atan2(ca * ny - sa * nx, c)
     cb = math.cos(bt)
+    if not cb > 0.0:                   # eq. (1)'s angular domain (model.sensor)
+        return None
     hh = X4 * g_ * cb
     dh_dd = -b2 * hh / base
     dh_dth = -X4 * g_ * b3 * math.sin(bt)

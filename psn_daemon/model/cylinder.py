@@ -37,7 +37,9 @@ class CylinderRows(NamedTuple):
     """h and its partials for every sensor (m,), zero where ``valid`` is False (out of model:
     ``|u| >= r``, ``d + beta4 <= 0`` or anything non-finite). ``u, w`` (mm) are the centre in
     each sensor's frame (as computed, also where invalid); ``theta`` (rad) and ``d`` (mm) of
-    eq. (2) are 0 where invalid."""
+    eq. (2) are 0 where invalid. Also out of model: ``cos(beta3 theta) <= 0``, outside eq. (1)'s
+    domain (:mod:`psn_daemon.model.sensor`; for ``beta3 > 1`` it is reached before ``|u| = r``,
+    which keeps ``dtheta/du`` bounded)."""
 
     h: FloatArray        # mV
     dq1: FloatArray      # ∂h/∂q1, mV/mm
@@ -76,8 +78,9 @@ def cylinder_rows(q1: float, q2: float, lam: float, r: float, sx: FloatArray, sy
         uu = np.where(valid, u, 0.0)
         theta, d, dth_du, dd_du = theta_d_partials(uu, np.where(valid, w, r + 1.0), r)
     valid &= d + b4 > 0.0
-    h, p_d, p_th, p_lam = response_state_partials(
+    h, p_d, p_th, p_lam, cos_bt = response_state_partials(
         d if valid.all() else np.where(valid, d, 1.0 - b4), theta, lam, b1, b2, b3, b4)
+    valid &= cos_bt > 0.0                # eq. (1)'s angular domain (model.sensor)
     dh_du = p_th * dth_du + p_d * dd_du
     dq1 = dh_du * -sa + p_d * ca
     dq2 = dh_du * ca + p_d * sa
@@ -104,8 +107,8 @@ def cylinder_row(X0: float, X2: float, X4: float, sx: float, sy: float, ca: floa
     ``(q1, q2, lambda) = (X0, X2, X4)`` for a cylinder of radius ``r`` (``rr = r²``): eqs. (1)
     and (2) through ^Si T_G in Python floats, the scalar form of :func:`cylinder_rows`.
 
-    :returns: None where the sensor is out of the model's domain (|u| >= r, d + beta4 <= 0) or
-        any value is not finite.
+    :returns: None where the sensor is out of the model's domain (|u| >= r, d + beta4 <= 0,
+        cos(beta3 theta) <= 0) or any value is not finite.
     """
     dx = X0 - sx
     dy = X2 - sy
@@ -126,6 +129,8 @@ def cylinder_row(X0: float, X2: float, X4: float, sx: float, sy: float, ca: floa
         return None
     bt = b3 * math.asin(u / r)
     c = math.cos(bt)
+    if not c > 0.0:                    # eq. (1)'s angular domain (model.sensor)
+        return None
     hh = X4 * g * c
     dh_dd = -b2 * hh / base
     dh_du = (-X4 * g * b3 * math.sin(bt)) * (1.0 / root) + dh_dd * (u / root)
@@ -167,6 +172,8 @@ def cylinder_row_r(X0: float, X2: float, X4: float, X5: float, sx: float, sy: fl
         return None
     bt = b3 * math.asin(u / r)
     c = math.cos(bt)
+    if not c > 0.0:                    # eq. (1)'s angular domain (model.sensor)
+        return None
     hh = X4 * g * c
     dh_dd = -b2 * hh / base
     dh_dth = -X4 * g * b3 * math.sin(bt)

@@ -51,8 +51,8 @@ class SensorArray:
 @dataclass(frozen=True, eq=False)
 class Measurement:
     """h(x) and H at one state. Rows where ``valid`` is False are "out of model" (for the
-    cylinder |u| >= r or d + beta4 <= 0; each model of :mod:`psn_daemon.model.objects` states
-    its domain) and hold zeros, never NaN or inf."""
+    cylinder |u| >= r, d + beta4 <= 0 or cos(beta3 theta) <= 0; each model of
+    :mod:`psn_daemon.model.objects` states its domain) and hold zeros, never NaN or inf."""
 
     h: FloatArray        # (m,) mV
     H: FloatArray        # (m, n_state): 5, or 6 with the radius state
@@ -68,8 +68,9 @@ def measure(x: FloatArray, arr: SensorArray) -> Measurement:
 
     A sensor is *valid* ("in model") when eq. (2) is defined with a non-zero ``r cos(theta)``
     (``|u| < r`` strictly, so dtheta/du = 1 / (r cos theta) is finite), eq. (1) is defined
-    (``d + beta4 > 0``) and h and H came out finite. Invalid rows are zero, so no NaN or inf is
-    ever returned, whatever ``x`` is (including non-finite or astronomically large states).
+    (``d + beta4 > 0`` and ``cos(beta3 theta) > 0``) and h and H came out finite. Invalid rows are
+    zero, so no NaN or inf is ever returned, whatever ``x`` is (including non-finite or
+    astronomically large states).
     """
     q1, q2, lam = float(x[0]), float(x[2]), float(x[4])
     b = arr.beta

@@ -34,7 +34,9 @@ recognition bank, the simulator and the analysis tools alike:
   the plane) and ``outline(x)``, points of its boundary in G for drawing;
 - ``measure(x, arr)``: the vectorised h (m,), H (m, n_state), per-sensor ``valid``, ``theta``
   and ``d`` (a :class:`~psn_daemon.model.measurement.Measurement`; rows out of model are zero,
-  never NaN or inf, whatever ``x``);
+  never NaN or inf, whatever ``x``). Every model's domain lies inside eq. (1)'s,
+  ``d + beta4 > 0`` and ``cos(beta3 theta) > 0`` (:mod:`psn_daemon.model.sensor`): no model
+  ever predicts a negative signal;
 - ``scalar_row`` and ``scalar_consts``: the per-sensor form in Python floats for the scalar
   filter, tested against ``measure``. For a 5-state model it is called
   ``scalar_row(q1, q2, lambda, sx, sy, cos_a, sin_a, b1, b2, b3, b4, *scalar_consts)`` and
@@ -118,8 +120,8 @@ def _circle(cx: float, cy: float, r: float, n: int) -> FloatArray:
 @dataclass(frozen=True)
 class Cylinder:
     """A cylinder of known radius (mm) seen in the plane as a circle: the paper's model,
-    eqs. (1), (2) (:mod:`psn_daemon.model.cylinder`). Out of model: ``|u| >= r`` or
-    ``d + beta4 <= 0``."""
+    eqs. (1), (2) (:mod:`psn_daemon.model.cylinder`). Out of model: ``|u| >= r``,
+    ``d + beta4 <= 0`` or ``cos(beta3 theta) <= 0``."""
 
     radius: float
     kind: ClassVar[str] = "cylinder"
@@ -230,7 +232,8 @@ class CylinderRadius:
 class Plane:
     """A flat surface, a line in the gripper plane (:mod:`psn_daemon.model.plane`): ``(q1,
     q2)`` is its nearest point to G. Out of model: incidence beyond ``theta_max_deg``,
-    ``d + beta4 <= 0``, or the surface within ``RHO_MIN_MM`` of G."""
+    ``d + beta4 <= 0``, ``cos(beta3 theta) <= 0``, or the surface within ``RHO_MIN_MM`` of
+    G."""
 
     theta_max_deg: float = THETA_MAX_DEG
     kind: ClassVar[str] = "plane"
@@ -284,9 +287,9 @@ class Plane:
 class Corner:
     """Two flat faces meeting at an edge, ``corner_angle_deg`` apart (a box: 90°), seen from
     above (:mod:`psn_daemon.model.corner`): ``(q1, q2)`` is the edge, the sixth state
-    ``x[5] = psi`` (rad) the direction from the edge into the object. Out of model: a beam
-    within ``edge_margin`` (mm) of the edge, incidence beyond ``theta_max_deg``, or
-    ``d + beta4 <= 0``. ``psi0``, ``psi_sigma`` (rad) and ``psi_psd`` (rad²/s) are the
+    ``x[5] = psi`` (rad) the direction from the edge into the object. Out of model: a beam within
+    ``edge_margin`` (mm) of the edge, incidence beyond ``theta_max_deg``, ``d + beta4 <= 0`` or
+    ``cos(beta3 theta) <= 0``. ``psi0``, ``psi_sigma`` (rad) and ``psi_psd`` (rad²/s) are the
     orientation's start, prior σ and random walk."""
 
     corner_angle_deg: float = CORNER_ANGLE_DEG

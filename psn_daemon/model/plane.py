@@ -18,9 +18,10 @@ and ``∂rho/∂q = n``, ``∂phi/∂q = n' / rho``.
 
 Domain (a sensor outside it is out of model): ``n·a > cos(theta_max)``, the surface faces the
 sensor within the angle where eq. (1)'s angle law holds (``theta_max`` 65° by default: the
-paper's calibration shows significant errors beyond ±65°, Sec. 2.2); ``d + beta4 > 0`` (eq. (1)
-is defined); ``rho > RHO_MIN_MM`` (the orientation is undefined for a surface through G, which
-lies on the palm: no object is there).
+paper's calibration shows significant errors beyond ±65°, Sec. 2.2); ``d + beta4 > 0`` and
+``cos(beta3 theta) > 0`` (eq. (1) is defined, :mod:`psn_daemon.model.sensor`; the second matters
+where ``theta_max`` reaches ``90° / beta3``); ``rho > RHO_MIN_MM`` (the orientation is undefined
+for a surface through G, which lies on the palm: no object is there).
 
 As for the cylinder (:mod:`psn_daemon.model.cylinder`), two forms: :func:`plane_rows`
 (vectorised, the reference and the numpy path) and :func:`plane_row` (Python floats, the scalar
@@ -108,8 +109,9 @@ def plane_rows(q1: float, q2: float, lam: float, cos_max: float, sx: FloatArray,
     under ``np.errstate(all="ignore")`` where the inputs may overflow."""
     g = plane_geometry(q1, q2, sx, sy, ca, sa, cos_max)
     valid = g.valid & (g.d + b4 > 0.0)
-    h, p_d, p_th, p_lam = response_state_partials(np.where(valid, g.d, 1.0 - b4), g.theta,
-                                                  lam, b1, b2, b3, b4)
+    h, p_d, p_th, p_lam, cos_bt = response_state_partials(np.where(valid, g.d, 1.0 - b4),
+                                                          g.theta, lam, b1, b2, b3, b4)
+    valid &= cos_bt > 0.0                # eq. (1)'s angular domain (model.sensor)
     dq1 = p_th * g.dth_dq1 + p_d * g.dd_dq1
     dq2 = p_th * g.dth_dq2 + p_d * g.dd_dq2
     valid &= np.isfinite(h + dq1 + dq2 + p_lam)
@@ -145,6 +147,8 @@ def plane_row(X0: float, X2: float, X4: float, sx: float, sy: float, ca: float, 
         return None
     bt = b3 * math.atan2(sn, c)
     cb = math.cos(bt)
+    if not cb > 0.0:                   # eq. (1)'s angular domain (model.sensor)
+        return None
     hh = X4 * g * cb
     dh_dd = -b2 * hh / base
     dh_dth = -X4 * g * b3 * math.sin(bt)

@@ -4,7 +4,15 @@
 
 Units: ``d`` and ``beta4`` in mm, ``theta`` in rad, ``h`` and ``beta1 / mm**beta2`` in mV;
 ``lambda``, ``beta2`` and ``beta3`` are dimensionless. All functions broadcast over numpy arrays
-and assume the caller has checked the domain ``d + beta4 > 0`` (see :func:`in_domain`).
+and assume the caller has checked the domain (:func:`in_domain`).
+
+Eq. (1)'s domain is ``d + beta4 > 0`` (the power of a non-positive base is undefined) and
+``cos(beta3 * theta) > 0``: the signal is an intensity, and a calibrated ``beta3 > 1`` would make
+it negative for ``|theta| > 90° / beta3`` (at a cylinder's grazing edge, where also
+``dtheta/du`` grows without bound). Every object model (:mod:`psn_daemon.model.objects`) puts a
+sensor outside either condition out of model, in each of its forms (the vectorised rows through
+the ``cos(beta3 * theta)`` that :func:`response_state_partials` returns, the scalar rows by the
+same test on theirs), so the filters' paths all agree on it.
 """
 
 from __future__ import annotations
@@ -30,9 +38,13 @@ class Partials(NamedTuple):
     beta4: FloatArray
 
 
-def in_domain(d: ArrayLike, beta4: ArrayLike) -> NDArray[np.bool_]:
-    """True where eq. (1) is defined: ``d + beta4 > 0`` (the power of a non-positive base is not)."""
-    return np.asarray(d) + np.asarray(beta4) > 0.0
+def in_domain(d: ArrayLike, theta: ArrayLike, beta3: ArrayLike, beta4: ArrayLike
+              ) -> NDArray[np.bool_]:
+    """True where eq. (1) holds (module docstring): ``d + beta4 > 0`` and
+    ``cos(beta3 * theta) > 0``."""
+    with np.errstate(invalid="ignore"):
+        return (np.asarray(d) + np.asarray(beta4) > 0.0) & (
+            np.cos(np.asarray(beta3) * np.asarray(theta)) > 0.0)
 
 
 def sensor_response(
@@ -54,7 +66,7 @@ def sensor_response_partials(
     theta = np.asarray(theta, dtype=float)
     lam = np.asarray(lam, dtype=float)
     b1, b2, b3, b4 = (np.asarray(b, dtype=float) for b in (beta1, beta2, beta3, beta4))
-    h, dh_dd, dh_dth, dh_dlam = response_state_partials(d, theta, lam, b1, b2, b3, b4)
+    h, dh_dd, dh_dth, dh_dlam, _ = response_state_partials(d, theta, lam, b1, b2, b3, b4)
     base = d + b4
     g = b1 * base ** (-b2)
     c = np.cos(b3 * theta)
@@ -73,14 +85,15 @@ def sensor_response_partials(
 def response_state_partials(
     d: FloatArray, theta: FloatArray, lam: ArrayLike | float,
     b1: FloatArray, b2: FloatArray, b3: FloatArray, b4: FloatArray,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
     """Eq. (1) and its partials with respect to what the filter's state moves: ``h`` (mV),
-    ``∂h/∂d`` (mV/mm), ``∂h/∂theta`` (mV/rad), ``∂h/∂lambda`` (mV). Float arrays in, no
-    conversion (the measurement function's hot path); every object model's vectorised h and H
-    (:mod:`psn_daemon.model.objects`) goes through this one."""
+    ``∂h/∂d`` (mV/mm), ``∂h/∂theta`` (mV/rad), ``∂h/∂lambda`` (mV), and ``cos(beta3 * theta)``,
+    whose sign is the angular half of the domain (the caller masks ``<= 0``; module docstring).
+    Float arrays in, no conversion (the measurement function's hot path); every object model's
+    vectorised h and H (:mod:`psn_daemon.model.objects`) goes through this one."""
     base = d + b4
     g = b1 * base ** (-b2)            # distance term, mV
     bt = b3 * theta
     c = np.cos(bt)
     h = lam * g * c
-    return h, -b2 * h / base, -lam * g * b3 * np.sin(bt), g * c
+    return h, -b2 * h / base, -lam * g * b3 * np.sin(bt), g * c, c
