@@ -424,7 +424,9 @@ def test_eq1_angular_domain() -> None:
             "row": cylinder_row(q1, 90.0, 1.0, *args, r, r * r) is not None,
             "row_r": cylinder_row_r(q1, 90.0, 1.0, r, *args) is not None,
             "Cylinder": bool(Cylinder(r).measure(x, one).valid[0]),
-            "CylinderRadius": bool(CylinderRadius().measure(np.append(x, r), one).valid[0]),
+            # theta_max at 90°: only eq. (1)'s own domain binds
+            "CylinderRadius": bool(CylinderRadius(theta_max_deg=90.0).measure(
+                np.append(x, r), one).valid[0]),
             "measure": bool(measure(x, one).valid[0]),
         }
         assert all(f is inside for f in forms.values()), (deg, forms)
@@ -463,6 +465,36 @@ def test_eq1_angular_domain() -> None:
                                    *co.scalar_consts)
                 assert bool(mc.valid[0]) is inside is (gc is not None), ("corner", deg, q1)
         assert found, deg
+
+
+def test_cylinder_radius_theta_max() -> None:
+    """The estimated-radius cylinder is out of model beyond ``theta_max_deg`` of incidence
+    (``|u| >= r sin(theta_max)``) in every form, and in model just inside it; the paper's fixed
+    cylinder keeps the circle's own limit there."""
+    b3, r = 1.0, 40.0
+    one = _one_sensor(b3)
+    args = _sensor_args(one, 0)
+    for tmax in (65.0, 50.0):
+        cr = CylinderRadius(theta_max_deg=tmax)
+        assert cr.scalar_consts[0] == pytest.approx(math.sin(math.radians(tmax)))
+        for deg in (-tmax - 0.01, -tmax + 0.01, 0.0, tmax - 0.01, tmax + 0.01, 80.0):
+            inside = abs(deg) < tmax
+            q1 = -r * math.sin(math.radians(deg))          # u = -q1 for this sensor
+            x = np.array([q1, 0.0, 90.0, 0.0, 1.0, r])
+            with np.errstate(all="ignore"):
+                v = cylinder_rows(q1, 90.0, 1.0, r, one.sx, one.sy, one.cos_a, one.sin_a,
+                                  *one.beta.T, radius_partial=True, sin_max=cr.sin_max)
+            m = cr.measure(x, one)
+            forms = {
+                "rows": bool(v.valid[0]),
+                "row_r": cylinder_row_r(q1, 90.0, 1.0, r, *args, *cr.scalar_consts) is not None,
+                "measure": bool(m.valid[0]),
+            }
+            assert all(f is inside for f in forms.values()), (tmax, deg, forms)
+            if not inside:
+                assert m.h[0] == 0.0 and not m.H[0].any()
+            # the fixed cylinder: in model wherever the line of sight meets the circle
+            assert bool(Cylinder(r).measure(x[:5], one).valid[0]), deg
 
 
 def test_cylinder_radius_domain() -> None:
@@ -533,8 +565,8 @@ def test_config_object_models() -> None:
      "only with model: cylinder_radius"),
     ({"model": "plane", "radius_psd": 1.0}, "object.radius_psd",
      "only with model: cylinder_radius"),
-    ({"model": "cylinder_radius", "theta_max_deg": 60}, "object.theta_max_deg",
-     "only with model: plane"),
+    ({"model": "cylinder", "theta_max_deg": 60}, "object.theta_max_deg",
+     "only with model: cylinder_radius"),
     ({"model": "cylinder_radius", "radius_range": [80, 10]}, "object.radius_range",
      "smallest radius first"),
     ({"model": "cylinder_radius", "radius_range": [10]}, "object.radius_range",

@@ -96,7 +96,7 @@ def parse_config(raw: Any, *, source: str, text: str = "", base_dir: Path) -> Ps
 #: beyond ``model``, ``radius``, ``shape`` and ``surface``
 _OBJECT_MODELS: dict[str, tuple[str, ...]] = {
     "cylinder": (),
-    "cylinder_radius": ("radius_range", "radius_sigma", "radius_psd"),
+    "cylinder_radius": ("radius_range", "radius_sigma", "radius_psd", "theta_max_deg"),
     "plane": ("theta_max_deg",),
     "corner": ("theta_max_deg", "corner_angle_deg"),
 }
@@ -160,11 +160,10 @@ def _parse_object_model(f: Fields, model: str, allowed: set[str]) -> CylinderCon
             raise f.get("radius").error("missing required key (model: cylinder needs its "
                                         "radius; model: cylinder_radius estimates it)")
         return CylinderConfig(radius=_radius_mm(f.get("radius")), surface=surface)
+    theta_max = 65.0
+    if "theta_max_deg" in f:
+        theta_max = f.get("theta_max_deg").as_float(lo=0.0, lo_open=True, hi=85.0, unit="deg")
     if model in ("plane", "corner"):
-        theta_max = 65.0
-        if "theta_max_deg" in f:
-            theta_max = f.get("theta_max_deg").as_float(lo=0.0, lo_open=True, hi=85.0,
-                                                        unit="deg")
         angle = 90.0
         if "corner_angle_deg" in f:
             angle = f.get("corner_angle_deg").as_float(lo=30.0, hi=170.0, unit="deg")
@@ -195,7 +194,7 @@ def _parse_object_model(f: Fields, model: str, allowed: set[str]) -> CylinderCon
     if "radius_psd" in f:
         psd = f.get("radius_psd").as_float(lo=0.0, unit="mm²/s")
     return CylinderConfig(radius=radius, surface=surface, model=model, radius_range=(lo, hi),
-                          radius_sigma=sigma, radius_psd=psd)
+                          radius_sigma=sigma, radius_psd=psd, theta_max_deg=theta_max)
 
 
 _SENSOR_KEYS = ("name", "x", "y", "alpha_deg", "beta1", "beta2", "beta3", "beta4", "noise_var")

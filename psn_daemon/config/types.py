@@ -39,8 +39,8 @@ class CylinderConfig:
         its estimate in it).
     :param radius_sigma: ``cylinder_radius``: the radius's prior σ, mm.
     :param radius_psd: ``cylinder_radius``: the radius's random walk, mm²/s.
-    :param theta_max_deg: ``plane``, ``corner``: the largest incidence in the model's domain,
-        deg.
+    :param theta_max_deg: ``cylinder_radius``, ``plane``, ``corner``: the largest incidence
+        in the model's domain, deg (eq. (1)'s angle law holds to about 65°).
     :param corner_angle_deg: ``corner``: the angle between its two faces, deg (a box: 90).
     :param candidates: the models the object may be, for recognition
         (:mod:`psn_daemon.estimation.bank`): empty when the model is pinned (``model``);

@@ -7,9 +7,12 @@ on a grid over the sensors' field of view the best lambda is a weighted least-sq
     lambda*(q) = sum_i g_i y_i / r_i  /  sum_i g_i^2 / r_i,
 
 and the cost ``J(q) = sum_i (y_i - lambda* g_i)^2 / r_i`` is the cost minimised over lambda
-exactly (lambda profiled out). A sensor whose line of sight misses the cylinder at ``q``
-(out of the model's domain) predicts no signal there, so a sensor that sees nothing is
-evidence too. The few lowest, well-separated local minima of J are the hypotheses handed to
+exactly (lambda profiled out). A sensor out of the model's domain at ``q`` predicts no signal
+there, so a sensor that sees nothing is evidence too. The domain is the model's own: ``g`` is
+:func:`~psn_daemon.model.cylinder.cylinder_rows` at ``lambda = 1`` over every cell (its line of
+sight meets the circle, eq. (1)'s ``d + beta4 > 0`` and ``cos(beta3 theta) > 0``, and an
+incidence limit where the model has one), so the grid and the filters agree on which sensors
+can see the object. The few lowest, well-separated local minima of J are the hypotheses handed to
 the filters of :mod:`psn_daemon.estimation.supervisor`, which refine them with the iterated
 update and keep the one the data favour.
 
@@ -24,14 +27,14 @@ Units: mm, mV, mV^2; frame G. No I/O.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from psn_daemon.config.supervisor import FieldOfView
-from psn_daemon.model.geometry import sensor_frame
+from psn_daemon.model.cylinder import cylinder_rows
 from psn_daemon.model.measurement import SensorArray
-from psn_daemon.model.sensor import sensor_response
 
 FloatArray = NDArray[np.float64]
 
@@ -47,9 +50,13 @@ class Hypothesis:
 
 
 class GridSearch:
-    """The precomputed grid of :class:`FieldOfView` for one sensor array (see module doc)."""
+    """The precomputed grid of :class:`FieldOfView` for one sensor array and a cylinder of
+    ``arr.radius`` (mm), see the module doc. ``sin_max`` is ``sin(theta_max)`` of the model's
+    incidence limit (1: none beyond the circle's, the paper's cylinder; the estimated-radius
+    model's ``CylinderRadius.sin_max``)."""
 
-    def __init__(self, arr: SensorArray, fov: FieldOfView | None = None) -> None:
+    def __init__(self, arr: SensorArray, fov: FieldOfView | None = None,
+                 sin_max: float = 1.0) -> None:
         self.fov = fov = fov or FieldOfView()
         q1 = np.arange(fov.q1_range[0], fov.q1_range[1] + 1e-9, fov.step)
         q2 = np.arange(fov.q2_range[0], fov.q2_range[1] + 1e-9, fov.step)
@@ -57,20 +64,15 @@ class GridSearch:
         Q1, Q2 = np.meshgrid(q1, q2, indexing="ij")
         self.q1 = Q1.ravel()
         self.q2 = Q2.ravel()
-        r = arr.radius
-        u, w = sensor_frame(self.q1[:, None], self.q2[:, None], arr.sx, arr.sy, arr.cos_a,
-                            arr.sin_a)
         b = arr.beta
         with np.errstate(all="ignore"):
-            inside = np.abs(u) < r
-            uu = np.where(inside, u, 0.0)
-            theta = np.arcsin(uu / r)
-            d = w - r * np.cos(theta)
-            inside &= d + b[:, 3] > 0.0
-            g = sensor_response(np.where(inside, d, 1.0), theta, 1.0,
-                                b[:, 0], b[:, 1], b[:, 2], b[:, 3])
+            # every cell at once: the cells broadcast (cells, 1) against the sensors (m,)
+            cq1: Any = self.q1[:, None]
+            cq2: Any = self.q2[:, None]
+            c = cylinder_rows(cq1, cq2, 1.0, arr.radius, arr.sx, arr.sy, arr.cos_a, arr.sin_a,
+                              b[:, 0], b[:, 1], b[:, 2], b[:, 3], sin_max=sin_max)
         #: (cells, m): eq. (1) at lambda = 1 for each cell, 0 where out of the model's domain
-        self.g = np.where(inside & np.isfinite(g), g, 0.0)
+        self.g = np.where(c.valid, c.h, 0.0)
 
     def search(self, y: FloatArray, r: FloatArray, k: int = 3,
                min_separation: float = 12.0) -> list[Hypothesis]:

@@ -22,7 +22,8 @@ The class probability. For model ``k`` with prediction error score ``s_k`` at a 
 filter's NIS over the sensors it used, plus ``y^2 / r`` of every sensor whose line of sight
 misses its object: a sensor that sees something the model says it cannot see is evidence
 against it, as in the supervisor's acquisition; a surface that faces a sensor beyond the angle
-law's range is out of the plane's model but not missed, and is left out), the Gaussian
+law's range, or a cylinder it sees beyond that incidence, is out of the model but not missed,
+and is left out), the Gaussian
 innovation likelihood of eq. (5) is ``exp(-s_k / 2) / sqrt(det 2 pi S_k)``. The determinants
 are left out: once a filter has converged ``S = H P H^T + R`` is ``R`` to within a few per
 cent, the same for every model over the same sensors, so they cancel in the ratio. A model
@@ -121,9 +122,10 @@ class RadiusGrid:
     cells over all of them."""
 
     def __init__(self, arr: SensorArray, fov: FieldOfView | None = None,
-                 radii: tuple[float, ...] = GRID_RADII_MM) -> None:
+                 radii: tuple[float, ...] = GRID_RADII_MM, sin_max: float = 1.0) -> None:
         self.radii = radii
-        self.grids = [GridSearch(dataclasses.replace(arr, radius=r), fov) for r in radii]
+        self.grids = [GridSearch(dataclasses.replace(arr, radius=r), fov, sin_max=sin_max)
+                      for r in radii]
 
     def search(self, y: FloatArray, r: FloatArray, k: int = 3,
                min_separation: float = 12.0) -> list[Hypothesis]:
@@ -190,7 +192,9 @@ class ModelSupervisor(Supervisor):
         kind = cfg.object.model
         fov = self.scfg.field_of_view
         if kind == CylinderRadius.kind:
-            self._grid = RadiusGrid(self._arr, fov)  # type: ignore[assignment]
+            sin_max = CylinderRadius(theta_max_deg=cfg.object.theta_max_deg).sin_max
+            self._grid = RadiusGrid(self._arr, fov,  # type: ignore[assignment]
+                                    sin_max=sin_max)
         elif kind == "plane":
             self._grid = PlaneGrid(self._arr, fov, theta_max_deg=cfg.object.theta_max_deg)
 
@@ -291,11 +295,13 @@ class RecognitionBank:
         self._decay = math.exp(-1.0 / (cfg.filter.rate_hz * forget_s))
         self._log_floor = math.log(p_floor)
         self._inv_r = [1.0 / v for v in cfg.r_diag().tolist()]
-        #: the lines of sight (for the plane's misses) and the plane's supervisor, if any
-        self._ca = [math.cos(v.alpha) for v in cfg.sensors]
-        self._sa = [math.sin(v.alpha) for v in cfg.sensors]
+        #: the sensor faces and lines of sight (for the plane's and the estimated-radius
+        #: cylinder's misses) and those two models' supervisors, if any
+        self._sensor_lines(cfg)
         self._plane = next((s for k, s in zip(kinds, self.sups, strict=True) if k == "plane"),
                            None)
+        self._cylr = next((s for k, s in zip(kinds, self.sups, strict=True)
+                           if k == CylinderRadius.kind), None)
         self._reset_window()
         self.events: list[Transition] = []
         self.state = TrackState.NO_OBJECT
@@ -351,6 +357,7 @@ class RecognitionBank:
                               key="object.candidates")
         self.cfg = cfg
         self._inv_r = [1.0 / v for v in cfg.r_diag().tolist()]
+        self._sensor_lines(cfg)
         for k, s in zip(self.kinds, self.sups, strict=True):
             s.reconfigure(self._model_cfg(cfg, k))
         self._reset_window()
@@ -500,6 +507,14 @@ class RecognitionBank:
                     xt = tr.ekf.x_tuple
                     miss = [f and xt[0] * ca + xt[2] * sa <= 0.0
                             for f, ca, sa in zip(miss, self._ca, self._sa, strict=True)]
+                elif s is self._cylr:
+                    # likewise a cylinder seen at grazing incidence, beyond theta_max: a miss
+                    # only where the line of sight passes the circle, |u| >= r (eq. (2))
+                    xt = tr.ekf.x_tuple
+                    q1, q2, rad = xt[0], xt[2], xt[5]
+                    miss = [f and not abs(ca * (q2 - sy) - sa * (q1 - sx)) < rad
+                            for f, sx, sy, ca, sa in zip(miss, self._sx, self._sy, self._ca,
+                                                         self._sa, strict=True)]
                 sc += sum(v for v, f in zip(y2r, miss, strict=True) if f)
                 dof += sum(miss)
             scores.append(sc)
@@ -508,6 +523,13 @@ class RecognitionBank:
         self._window(scores, dofs)
         self._decide(t)
         return self.state
+
+    def _sensor_lines(self, cfg: PsnConfig) -> None:
+        """The sensor faces (mm, G) and lines of sight the misses are judged by."""
+        self._sx = [v.x for v in cfg.sensors]
+        self._sy = [v.y for v in cfg.sensors]
+        self._ca = [math.cos(v.alpha) for v in cfg.sensors]
+        self._sa = [math.sin(v.alpha) for v in cfg.sensors]
 
     def _likelihood(self, scores: list[float]) -> None:
         """MMAE's log-likelihoods with forgetting and the floor; the probabilities."""
@@ -581,7 +603,15 @@ class RecognitionBank:
             best, new = running[0], TrackState.ACQUIRING
         else:
             lost = [k for k in order if sups[k].state == TrackState.LOST]
-            best, new = (lost[0], TrackState.LOST) if lost else (-1, TrackState.NO_OBJECT)
+            if lost:
+                best, new = lost[0], TrackState.LOST
+            elif self.state == TrackState.ACQUIRING and any(
+                    s.n_present >= s.scfg.min_sensors for s in sups):
+                # an undecided acquisition starting over: the object is still seen (nothing
+                # to publish for this sample), not gone
+                best, new = -1, TrackState.ACQUIRING
+            else:
+                best, new = -1, TrackState.NO_OBJECT
         self.best = best
         for k, s in enumerate(sups):
             s.hold = rec >= 0 and k != rec

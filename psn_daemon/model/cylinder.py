@@ -13,6 +13,15 @@ One model in two forms that compute the same numbers:
 
 The radius enters both as an argument, so the estimated-radius model
 (:mod:`psn_daemon.model.objects`) uses them too, with ``∂h/∂r`` from the same partials.
+
+Domain (a sensor outside it is out of model): the line of sight meets the circle, ``|u| < r``;
+eq. (1) is defined there, ``d + beta4 > 0`` and ``cos(beta3 theta) > 0``
+(:mod:`psn_daemon.model.sensor`); and, where a largest incidence ``theta_max`` is given (as
+``sin_max = sin(theta_max)``), ``|theta| < theta_max``, i.e. ``|u| < r sin(theta_max)`` by
+eq. (2): beyond about ±65° eq. (1)'s angle law no longer holds (the paper's calibration,
+Sec. 2.2, Fig. 2), as for the flat surface (:mod:`psn_daemon.model.plane`). The estimated-radius
+model uses it (sensors at the side of the object see it at grazing incidence); the paper's
+fixed cylinder keeps ``sin_max = 1``, the circle's own limit.
 Units: mm, rad, mV; the state's position ``(q1, q2)`` is the centre in G.
 """
 
@@ -35,7 +44,7 @@ _INF = math.inf
 
 class CylinderRows(NamedTuple):
     """h and its partials for every sensor (m,), zero where ``valid`` is False (out of model:
-    ``|u| >= r``, ``d + beta4 <= 0`` or anything non-finite). ``u, w`` (mm) are the centre in
+    ``|u| >= r sin_max``, ``d + beta4 <= 0`` or anything non-finite). ``u, w`` (mm) are the centre in
     each sensor's frame (as computed, also where invalid); ``theta`` (rad) and ``d`` (mm) of
     eq. (2) are 0 where invalid. Also out of model: ``cos(beta3 theta) <= 0``, outside eq. (1)'s
     domain (:mod:`psn_daemon.model.sensor`; for ``beta3 > 1`` it is reached before ``|u| = r``,
@@ -55,20 +64,22 @@ class CylinderRows(NamedTuple):
 
 def cylinder_rows(q1: float, q2: float, lam: float, r: float, sx: FloatArray, sy: FloatArray,
                   ca: FloatArray, sa: FloatArray, b1: FloatArray, b2: FloatArray,
-                  b3: FloatArray, b4: FloatArray, radius_partial: bool = False
-                  ) -> CylinderRows:
+                  b3: FloatArray, b4: FloatArray, radius_partial: bool = False,
+                  sin_max: float = 1.0) -> CylinderRows:
     """Eqs. (1), (2) through ^Si T_G for all sensors at the centre ``(q1, q2)`` (mm),
     reflectance ``lam`` and radius ``r`` (mm), with the partials of h (``∂h/∂r`` too with
     ``radius_partial``).
 
     ``(sx, sy)`` are the sensor faces in G (mm), ``(ca, sa)`` their lines of sight, ``b1..b4``
-    eq. (1)'s calibration, all (m,). Out-of-model rows are masked before they are evaluated,
-    so no NaN is ever formed or returned, whatever the inputs (non-finite ones included).
-    Needs ``np.errstate(all="ignore")`` around it where the inputs may overflow (the callers
-    hold it).
+    eq. (1)'s calibration, all (m,); ``sin_max`` is ``sin(theta_max)`` of the domain (module
+    docstring; 1: no limit beyond the circle's). The position may also be arrays broadcasting
+    against the sensors' (cells, 1), as the acquisition grid evaluates it. Out-of-model rows
+    are masked before they are evaluated, so no NaN is ever formed or returned, whatever the
+    inputs (non-finite ones included). Needs ``np.errstate(all="ignore")`` around it where
+    the inputs may overflow (the callers hold it).
     """
     u, w = sensor_frame(q1, q2, sx, sy, ca, sa)
-    valid = (np.abs(u) < r) & (r * r - u * u > 0.0) & np.isfinite(w)
+    valid = (np.abs(u) < r * sin_max) & (r * r - u * u > 0.0) & np.isfinite(w)
     # Evaluate only the in-domain sensors, so no NaN is ever formed (the masks are skipped
     # where every sensor is in: the common case, and the numpy path's hot loop).
     if valid.all():
@@ -144,12 +155,13 @@ def cylinder_row(X0: float, X2: float, X4: float, sx: float, sy: float, ca: floa
 
 def cylinder_row_r(X0: float, X2: float, X4: float, X5: float, sx: float, sy: float,
                    ca: float, sa: float, b1: float, b2: float, b3: float, b4: float,
-                   _k0: float = 0.0, _k1: float = 0.0, _k2: float = 0.0
+                   sin_max: float = 1.0, _k1: float = 0.0, _k2: float = 0.0
                    ) -> tuple[float, float, float, float, float] | None:
     """:func:`cylinder_row` with the radius as a state ``r = X5`` (mm): h and ``∂h/∂q1, ∂h/∂q2,
     ∂h/∂lambda, ∂h/∂r``. Eq. (2) in r: ``∂theta/∂r = -u / (r sqrt(r² - u²))``,
-    ``∂d/∂r = -r / sqrt(r² - u²)``. None out of the domain (also ``r <= 0``). The three
-    trailing constants are unused (the 6-state signature the filters call)."""
+    ``∂d/∂r = -r / sqrt(r² - u²)``. None out of the domain (also ``r <= 0``, and
+    ``|u| >= r sin_max``: ``sin_max = sin(theta_max)``, module docstring). The two trailing
+    constants are unused (the 6-state signature the filters call)."""
     r = X5
     if not r > 0.0:
         return None
@@ -157,7 +169,8 @@ def cylinder_row_r(X0: float, X2: float, X4: float, X5: float, sx: float, sy: fl
     dy = X2 - sy
     u = -sa * dx + ca * dy
     w = ca * dx + sa * dy
-    if not (-r < u < r and -_INF < w < _INF):
+    umax = r * sin_max
+    if not (-umax < u < umax and -_INF < w < _INF):
         return None
     root2 = r * r - u * u
     if not root2 > 0.0:

@@ -159,20 +159,29 @@ class CylinderRadius:
     """A cylinder whose radius is the 6th state ``x[5] = r`` (mm), estimated.
 
     h is eq. (2) at ``r = x[5]``; H gains ``∂h/∂r`` from ``theta = asin(u / r)``,
-    ``d = w - r cos(theta)``. Out of model: as :class:`Cylinder`, and every sensor when
-    ``r <= 0``. ``radius_range`` (mm) is where the model is meant to hold (the filters keep
-    the estimate in it), ``radius0`` the start and ``radius_sigma`` its prior σ (mm),
-    ``radius_psd`` the radius's random walk (mm²/s).
+    ``d = w - r cos(theta)``. Out of model: as :class:`Cylinder`, incidence beyond
+    ``theta_max_deg`` as for :class:`Plane` (``|u| >= r sin(theta_max)``: sensors at the
+    object's side see it at grazing incidence, where eq. (1)'s angle law fails;
+    :mod:`psn_daemon.model.cylinder`), and every sensor when ``r <= 0``. ``radius_range``
+    (mm) is where the model is meant to hold (the filters keep the estimate in it),
+    ``radius0`` the start and ``radius_sigma`` its prior σ (mm), ``radius_psd`` the radius's
+    random walk (mm²/s).
     """
 
     radius_range: tuple[float, float] = RADIUS_RANGE_MM
     radius0: float = 0.5 * (RADIUS_RANGE_MM[0] + RADIUS_RANGE_MM[1])
     radius_sigma: float = 0.25 * (RADIUS_RANGE_MM[1] - RADIUS_RANGE_MM[0])
     radius_psd: float = RADIUS_PSD
+    theta_max_deg: float = THETA_MAX_DEG
     kind: ClassVar[str] = "cylinder_radius"
     n_state: ClassVar[int] = 6
     state_names: ClassVar[tuple[str, ...]] = STATE6
     h_cols: ClassVar[tuple[int, ...]] = (0, 2, 4, 5)
+
+    @property
+    def sin_max(self) -> float:
+        """``sin(theta_max)``, the domain's bound on ``|u| / r``."""
+        return math.sin(math.radians(self.theta_max_deg))
 
     @property
     def scalar_row(self) -> Callable[..., tuple[float, ...] | None]:
@@ -180,7 +189,7 @@ class CylinderRadius:
 
     @property
     def scalar_consts(self) -> tuple[float, ...]:
-        return (0.0, 0.0, 0.0)
+        return (self.sin_max, 0.0, 0.0)
 
     # the sixth state, as every 6-state model names it for the filters
     @property
@@ -222,7 +231,7 @@ class CylinderRadius:
         with np.errstate(all="ignore"):
             c = cylinder_rows(float(x[0]), float(x[2]), float(x[4]), r, arr.sx, arr.sy,
                               arr.cos_a, arr.sin_a, b[:, 0], b[:, 1], b[:, 2], b[:, 3],
-                              radius_partial=True)
+                              radius_partial=True, sin_max=self.sin_max)
         assert c.dr is not None
         return _measurement(arr, 6, {0: c.dq1, 2: c.dq2, 4: c.dlam, 5: c.dr}, c.h, c.valid,
                             c.u, c.w, c.theta, c.d)
@@ -375,7 +384,8 @@ def object_model(obj: CylinderConfig | PsnConfig) -> Cylinder | CylinderRadius |
         return Cylinder(radius=o.radius)
     if kind == CylinderRadius.kind:
         return CylinderRadius(radius_range=o.radius_range, radius0=o.radius,
-                              radius_sigma=o.radius_sigma, radius_psd=o.radius_psd)
+                              radius_sigma=o.radius_sigma, radius_psd=o.radius_psd,
+                              theta_max_deg=o.theta_max_deg)
     if kind == Plane.kind:
         return Plane(theta_max_deg=o.theta_max_deg)
     if kind == Corner.kind:
