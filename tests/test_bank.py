@@ -122,23 +122,22 @@ def test_the_grids_start_near_the_truth() -> None:
 
 def test_the_grids_domain_is_the_models() -> None:
     """Each cell of a cylinder grid is in model for a sensor exactly where the model's own
-    measure says so (eq. (1)'s angular domain and the estimated-radius model's theta_max and
-    d_min included), with the same h at lambda = 1; each of those limits removes cells."""
+    measure says so (eq. (1)'s angular domain and the estimated-radius model's theta_max
+    included), with the same h at lambda = 1; a model-level incidence limit removes cells."""
     arr = SensorArray.from_config(fan_config(8, width_mm=80.0, tilt_deg=20.0))
-    for tmax, dmin in ((90.0, -math.inf), (65.0, 15.0)):
-        cyl = CylinderRadius(theta_max_deg=tmax, d_min=dmin)
+    for tmax in (90.0, 65.0):
+        cyl = CylinderRadius(theta_max_deg=tmax)
         for rad in (15.0, 45.0, 70.0):
-            grid = RadiusGrid(arr, radii=(rad,), sin_max=cyl.sin_max, d_min=dmin).grids[0]
+            grid = RadiusGrid(arr, radii=(rad,), sin_max=cyl.sin_max).grids[0]
             sel = np.arange(0, grid.q1.size, 37)
             for i in sel.tolist():
                 m = cyl.measure(np.array([grid.q1[i], 0.0, grid.q2[i], 0.0, 1.0, rad]), arr)
                 assert ((grid.g[i] != 0.0) == m.valid).all(), (tmax, rad, i)
                 np.testing.assert_allclose(grid.g[i], m.h, rtol=1e-12, atol=0.0)
     wide = RadiusGrid(arr, radii=(70.0,)).grids[0]
-    for narrow in (RadiusGrid(arr, radii=(70.0,), sin_max=CylinderRadius().sin_max).grids[0],
-                   RadiusGrid(arr, radii=(70.0,), d_min=15.0).grids[0]):
-        assert np.count_nonzero(narrow.g) < np.count_nonzero(wide.g)
-        assert ((narrow.g != 0.0) <= (wide.g != 0.0)).all()
+    narrow = RadiusGrid(arr, radii=(70.0,), sin_max=CylinderRadius().sin_max).grids[0]
+    assert np.count_nonzero(narrow.g) < np.count_nonzero(wide.g)
+    assert ((narrow.g != 0.0) <= (wide.g != 0.0)).all()
 
 
 def test_a_pinned_model_is_its_own_supervisor_and_reports_its_class() -> None:

@@ -469,8 +469,8 @@ def test_eq1_angular_domain() -> None:
 
 def test_cylinder_radius_theta_max() -> None:
     """The estimated-radius cylinder is out of model beyond ``theta_max_deg`` of incidence
-    (``|u| >= r sin(theta_max)``) and nearer than ``d_min`` in every form, and in model just
-    inside; the paper's fixed cylinder keeps the circle's own limit there."""
+    (``|u| >= r sin(theta_max)``) in every form, and in model just inside it; the paper's fixed
+    cylinder keeps the circle's own limit there."""
     b3, r = 1.0, 40.0
     one = _one_sensor(b3)
     args = _sensor_args(one, 0)
@@ -495,14 +495,6 @@ def test_cylinder_radius_theta_max() -> None:
                 assert m.h[0] == 0.0 and not m.H[0].any()
             # the fixed cylinder: in model wherever the line of sight meets the circle
             assert bool(Cylinder(r).measure(x[:5], one).valid[0]), deg
-    # the shortest distance: the surface head-on at d just beyond / within d_min
-    cr = CylinderRadius(d_min=15.0)
-    for d in (15.01, 14.99):
-        x = np.array([0.0, 0.0, r + d, 0.0, 1.0, r])
-        m = cr.measure(x, one)
-        row = cylinder_row_r(0.0, r + d, 1.0, r, *args, *cr.scalar_consts)
-        assert bool(m.valid[0]) is (d > 15.0) is (row is not None), d
-        assert math.isclose(float(CylinderRadius(d_min=-math.inf).measure(x, one).d[0]), d)
 
 
 def test_cylinder_radius_domain() -> None:
@@ -561,9 +553,9 @@ def test_config_object_models() -> None:
     assert m == CylinderRadius(radius_range=(15.0, 60.0), radius0=20.0, radius_sigma=5.0,
                                radius_psd=0.5)
     cr2 = object_model(loads_config(_with_object(
-        {"model": "cylinder_radius", "theta_max_deg": 60, "d_min": 8})))
-    assert isinstance(cr2, CylinderRadius) and (cr2.theta_max_deg, cr2.d_min) == (60.0, 8.0)
-    assert m.theta_max_deg == 65.0 and m.d_min == 12.5
+        {"model": "cylinder_radius", "theta_max_deg": 60})))
+    assert isinstance(cr2, CylinderRadius) and cr2.theta_max_deg == 60.0
+    assert m.theta_max_deg == 65.0
     pl = loads_config(_with_object({"model": "plane", "theta_max_deg": 55}))
     assert object_model(pl) == Plane(theta_max_deg=55.0) and pl.object.n_state == 5
     co = loads_config(_with_object({"model": "corner", "corner_angle_deg": 100}))
@@ -579,8 +571,6 @@ def test_config_object_models() -> None:
      "only with model: cylinder_radius"),
     ({"model": "cylinder", "theta_max_deg": 60}, "object.theta_max_deg",
      "only with model: cylinder_radius"),
-    ({"model": "cylinder", "d_min": 8}, "object.d_min", "only with model: cylinder_radius"),
-    ({"model": "cylinder_radius", "d_min": -1}, "object.d_min", ">= 0"),
     ({"model": "cylinder_radius", "radius_range": [80, 10]}, "object.radius_range",
      "smallest radius first"),
     ({"model": "cylinder_radius", "radius_range": [10]}, "object.radius_range",

@@ -96,12 +96,12 @@ def parse_config(raw: Any, *, source: str, text: str = "", base_dir: Path) -> Ps
 #: beyond ``model``, ``radius``, ``shape`` and ``surface``
 _OBJECT_MODELS: dict[str, tuple[str, ...]] = {
     "cylinder": (),
-    "cylinder_radius": ("radius_range", "radius_sigma", "radius_psd", "theta_max_deg", "d_min"),
+    "cylinder_radius": ("radius_range", "radius_sigma", "radius_psd", "theta_max_deg"),
     "plane": ("theta_max_deg",),
     "corner": ("theta_max_deg", "corner_angle_deg"),
 }
 _OBJECT_KEYS = ("model", "radius", "shape", "surface", "radius_range", "radius_sigma",
-                "radius_psd", "theta_max_deg", "corner_angle_deg", "d_min", "candidates")
+                "radius_psd", "theta_max_deg", "corner_angle_deg", "candidates")
 #: the candidates of an object section that names no model, radius or shape (recognition
 #: between a cylinder of unknown radius and a flat surface; psn_daemon.estimation.bank)
 DEFAULT_CANDIDATES = ("cylinder_radius", "plane")
@@ -193,12 +193,8 @@ def _parse_object_model(f: Fields, model: str, allowed: set[str]) -> CylinderCon
     psd = 1.0
     if "radius_psd" in f:
         psd = f.get("radius_psd").as_float(lo=0.0, unit="mm²/s")
-    d_min = 12.5
-    if "d_min" in f:
-        d_min = f.get("d_min").as_float(lo=0.0, hi=100.0, unit="mm")
     return CylinderConfig(radius=radius, surface=surface, model=model, radius_range=(lo, hi),
-                          radius_sigma=sigma, radius_psd=psd, theta_max_deg=theta_max,
-                          d_min=d_min)
+                          radius_sigma=sigma, radius_psd=psd, theta_max_deg=theta_max)
 
 
 _SENSOR_KEYS = ("name", "x", "y", "alpha_deg", "beta1", "beta2", "beta3", "beta4", "noise_var")

@@ -42,8 +42,6 @@ class CylinderConfig:
     :param theta_max_deg: ``cylinder_radius``, ``plane``, ``corner``: the largest incidence
         in the model's domain, deg (eq. (1)'s angle law holds to about 65°).
     :param corner_angle_deg: ``corner``: the angle between its two faces, deg (a box: 90).
-    :param d_min: ``cylinder_radius``: the shortest surface distance in the model's domain, mm
-        (eq. (1)'s distance law fails at short range).
     :param candidates: the models the object may be, for recognition
         (:mod:`psn_daemon.estimation.bank`): empty when the model is pinned (``model``);
         otherwise ``model`` is the first of them.
@@ -58,7 +56,6 @@ class CylinderConfig:
     theta_max_deg: float = 65.0
     candidates: tuple[str, ...] = ()
     corner_angle_deg: float = 90.0
-    d_min: float = 12.5
 
     @property
     def n_state(self) -> int:

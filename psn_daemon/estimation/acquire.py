@@ -26,7 +26,6 @@ Units: mm, mV, mV^2; frame G. No I/O.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,11 +53,10 @@ class GridSearch:
     """The precomputed grid of :class:`FieldOfView` for one sensor array and a cylinder of
     ``arr.radius`` (mm), see the module doc. ``sin_max`` is ``sin(theta_max)`` of the model's
     incidence limit (1: none beyond the circle's, the paper's cylinder; the estimated-radius
-    model's ``CylinderRadius.sin_max``), ``d_min`` (mm) the model's shortest distance
-    (``-inf``: none)."""
+    model's ``CylinderRadius.sin_max``)."""
 
     def __init__(self, arr: SensorArray, fov: FieldOfView | None = None,
-                 sin_max: float = 1.0, d_min: float = -math.inf) -> None:
+                 sin_max: float = 1.0) -> None:
         self.fov = fov = fov or FieldOfView()
         q1 = np.arange(fov.q1_range[0], fov.q1_range[1] + 1e-9, fov.step)
         q2 = np.arange(fov.q2_range[0], fov.q2_range[1] + 1e-9, fov.step)
@@ -72,8 +70,7 @@ class GridSearch:
             cq1: Any = self.q1[:, None]
             cq2: Any = self.q2[:, None]
             c = cylinder_rows(cq1, cq2, 1.0, arr.radius, arr.sx, arr.sy, arr.cos_a, arr.sin_a,
-                              b[:, 0], b[:, 1], b[:, 2], b[:, 3], sin_max=sin_max,
-                              d_min=d_min)
+                              b[:, 0], b[:, 1], b[:, 2], b[:, 3], sin_max=sin_max)
         #: (cells, m): eq. (1) at lambda = 1 for each cell, 0 where out of the model's domain
         self.g = np.where(c.valid, c.h, 0.0)
 

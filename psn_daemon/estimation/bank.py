@@ -122,11 +122,10 @@ class RadiusGrid:
     cells over all of them."""
 
     def __init__(self, arr: SensorArray, fov: FieldOfView | None = None,
-                 radii: tuple[float, ...] = GRID_RADII_MM, sin_max: float = 1.0,
-                 d_min: float = -math.inf) -> None:
+                 radii: tuple[float, ...] = GRID_RADII_MM, sin_max: float = 1.0) -> None:
         self.radii = radii
-        self.grids = [GridSearch(dataclasses.replace(arr, radius=r), fov, sin_max=sin_max,
-                                 d_min=d_min) for r in radii]
+        self.grids = [GridSearch(dataclasses.replace(arr, radius=r), fov, sin_max=sin_max)
+                      for r in radii]
 
     def search(self, y: FloatArray, r: FloatArray, k: int = 3,
                min_separation: float = 12.0) -> list[Hypothesis]:
@@ -193,10 +192,9 @@ class ModelSupervisor(Supervisor):
         kind = cfg.object.model
         fov = self.scfg.field_of_view
         if kind == CylinderRadius.kind:
-            cr = object_model(cfg)
-            assert isinstance(cr, CylinderRadius)
+            sin_max = CylinderRadius(theta_max_deg=cfg.object.theta_max_deg).sin_max
             self._grid = RadiusGrid(self._arr, fov,  # type: ignore[assignment]
-                                    sin_max=cr.sin_max, d_min=cr.d_min)
+                                    sin_max=sin_max)
         elif kind == "plane":
             self._grid = PlaneGrid(self._arr, fov, theta_max_deg=cfg.object.theta_max_deg)
 

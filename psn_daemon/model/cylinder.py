@@ -21,10 +21,7 @@ eq. (1) is defined there, ``d + beta4 > 0`` and ``cos(beta3 theta) > 0``
 eq. (2): beyond about ±65° eq. (1)'s angle law no longer holds (the paper's calibration,
 Sec. 2.2, Fig. 2), as for the flat surface (:mod:`psn_daemon.model.plane`). The estimated-radius
 model uses it (sensors at the side of the object see it at grazing incidence); the paper's
-fixed cylinder keeps ``sin_max = 1``, the circle's own limit. Likewise a shortest distance
-``d_min`` (mm) may bound the domain from below: eq. (1)'s distance law fails at short range
-(Fig. 2: below about 10 mm, where the lit spot leaves the receiver's view), and a sensor there
-is out of model (``-inf``: no such bound, the paper's cylinder).
+fixed cylinder keeps ``sin_max = 1``, the circle's own limit.
 Units: mm, rad, mV; the state's position ``(q1, q2)`` is the centre in G.
 """
 
@@ -47,11 +44,11 @@ _INF = math.inf
 
 class CylinderRows(NamedTuple):
     """h and its partials for every sensor (m,), zero where ``valid`` is False (out of model:
-    ``|u| >= r sin_max``, ``d + beta4 <= 0``, ``d <= d_min`` or anything non-finite). ``u, w``
-    (mm) are the centre in each sensor's frame (as computed, also where invalid); ``theta``
-    (rad) and ``d`` (mm) of eq. (2) are 0 where invalid. Also out of model:
-    ``cos(beta3 theta) <= 0``, outside eq. (1)'s domain (:mod:`psn_daemon.model.sensor`; for
-    ``beta3 > 1`` it is reached before ``|u| = r``, which keeps ``dtheta/du`` bounded)."""
+    ``|u| >= r sin_max``, ``d + beta4 <= 0`` or anything non-finite). ``u, w`` (mm) are the centre in
+    each sensor's frame (as computed, also where invalid); ``theta`` (rad) and ``d`` (mm) of
+    eq. (2) are 0 where invalid. Also out of model: ``cos(beta3 theta) <= 0``, outside eq. (1)'s
+    domain (:mod:`psn_daemon.model.sensor`; for ``beta3 > 1`` it is reached before ``|u| = r``,
+    which keeps ``dtheta/du`` bounded)."""
 
     h: FloatArray        # mV
     dq1: FloatArray      # ∂h/∂q1, mV/mm
@@ -68,15 +65,14 @@ class CylinderRows(NamedTuple):
 def cylinder_rows(q1: float, q2: float, lam: float, r: float, sx: FloatArray, sy: FloatArray,
                   ca: FloatArray, sa: FloatArray, b1: FloatArray, b2: FloatArray,
                   b3: FloatArray, b4: FloatArray, radius_partial: bool = False,
-                  sin_max: float = 1.0, d_min: float = -_INF) -> CylinderRows:
+                  sin_max: float = 1.0) -> CylinderRows:
     """Eqs. (1), (2) through ^Si T_G for all sensors at the centre ``(q1, q2)`` (mm),
     reflectance ``lam`` and radius ``r`` (mm), with the partials of h (``∂h/∂r`` too with
     ``radius_partial``).
 
     ``(sx, sy)`` are the sensor faces in G (mm), ``(ca, sa)`` their lines of sight, ``b1..b4``
     eq. (1)'s calibration, all (m,); ``sin_max`` is ``sin(theta_max)`` of the domain (module
-    docstring; 1: no limit beyond the circle's), ``d_min`` (mm) the shortest distance in it
-    (``-inf``: none). The position may also be arrays broadcasting
+    docstring; 1: no limit beyond the circle's). The position may also be arrays broadcasting
     against the sensors' (cells, 1), as the acquisition grid evaluates it. Out-of-model rows
     are masked before they are evaluated, so no NaN is ever formed or returned, whatever the
     inputs (non-finite ones included). Needs ``np.errstate(all="ignore")`` around it where
@@ -92,7 +88,7 @@ def cylinder_rows(q1: float, q2: float, lam: float, r: float, sx: FloatArray, sy
     else:
         uu = np.where(valid, u, 0.0)
         theta, d, dth_du, dd_du = theta_d_partials(uu, np.where(valid, w, r + 1.0), r)
-    valid &= (d + b4 > 0.0) & (d > d_min)
+    valid &= d + b4 > 0.0
     h, p_d, p_th, p_lam, cos_bt = response_state_partials(
         d if valid.all() else np.where(valid, d, 1.0 - b4), theta, lam, b1, b2, b3, b4)
     valid &= cos_bt > 0.0                # eq. (1)'s angular domain (model.sensor)
@@ -159,13 +155,13 @@ def cylinder_row(X0: float, X2: float, X4: float, sx: float, sy: float, ca: floa
 
 def cylinder_row_r(X0: float, X2: float, X4: float, X5: float, sx: float, sy: float,
                    ca: float, sa: float, b1: float, b2: float, b3: float, b4: float,
-                   sin_max: float = 1.0, d_min: float = -_INF, _k2: float = 0.0
+                   sin_max: float = 1.0, _k1: float = 0.0, _k2: float = 0.0
                    ) -> tuple[float, float, float, float, float] | None:
     """:func:`cylinder_row` with the radius as a state ``r = X5`` (mm): h and ``∂h/∂q1, ∂h/∂q2,
     ∂h/∂lambda, ∂h/∂r``. Eq. (2) in r: ``∂theta/∂r = -u / (r sqrt(r² - u²))``,
     ``∂d/∂r = -r / sqrt(r² - u²)``. None out of the domain (also ``r <= 0``, and
-    ``|u| >= r sin_max``: ``sin_max = sin(theta_max)``, and ``d <= d_min``, mm; module
-    docstring). The trailing constant is unused (the 6-state signature the filters call)."""
+    ``|u| >= r sin_max``: ``sin_max = sin(theta_max)``, module docstring). The two trailing
+    constants are unused (the 6-state signature the filters call)."""
     r = X5
     if not r > 0.0:
         return None
@@ -181,7 +177,7 @@ def cylinder_row_r(X0: float, X2: float, X4: float, X5: float, sx: float, sy: fl
         return None
     root = math.sqrt(root2)
     base = w - root + b4
-    if not (base > 0.0 and w - root > d_min):
+    if not base > 0.0:
         return None
     try:
         g = b1 * base ** (-b2)

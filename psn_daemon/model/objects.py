@@ -78,10 +78,6 @@ STATE6: tuple[str, ...] = (*STATE5, "r")
 RADIUS_RANGE_MM: tuple[float, float] = (10.0, 80.0)
 #: default random-walk spectral density of the radius state, mm²/s
 RADIUS_PSD = 1.0
-#: default shortest surface distance of the estimated-radius model's domain, mm: eq. (1)'s
-#: distance law fails below about 10 mm (the paper's Fig. 2, the near-field roll-off), by far
-#: more than the noise on a signal of volts; the margin keeps a sensor that close out
-D_MIN_MM = 12.5
 
 
 class ObjectModel(Protocol):
@@ -166,8 +162,7 @@ class CylinderRadius:
     ``d = w - r cos(theta)``. Out of model: as :class:`Cylinder`, incidence beyond
     ``theta_max_deg`` as for :class:`Plane` (``|u| >= r sin(theta_max)``: sensors at the
     object's side see it at grazing incidence, where eq. (1)'s angle law fails;
-    :mod:`psn_daemon.model.cylinder`), a surface nearer than ``d_min`` (mm; eq. (1)'s
-    distance law fails at short range), and every sensor when ``r <= 0``. ``radius_range``
+    :mod:`psn_daemon.model.cylinder`), and every sensor when ``r <= 0``. ``radius_range``
     (mm) is where the model is meant to hold (the filters keep the estimate in it),
     ``radius0`` the start and ``radius_sigma`` its prior σ (mm), ``radius_psd`` the radius's
     random walk (mm²/s).
@@ -178,7 +173,6 @@ class CylinderRadius:
     radius_sigma: float = 0.25 * (RADIUS_RANGE_MM[1] - RADIUS_RANGE_MM[0])
     radius_psd: float = RADIUS_PSD
     theta_max_deg: float = THETA_MAX_DEG
-    d_min: float = D_MIN_MM
     kind: ClassVar[str] = "cylinder_radius"
     n_state: ClassVar[int] = 6
     state_names: ClassVar[tuple[str, ...]] = STATE6
@@ -195,7 +189,7 @@ class CylinderRadius:
 
     @property
     def scalar_consts(self) -> tuple[float, ...]:
-        return (self.sin_max, self.d_min, 0.0)
+        return (self.sin_max, 0.0, 0.0)
 
     # the sixth state, as every 6-state model names it for the filters
     @property
@@ -237,7 +231,7 @@ class CylinderRadius:
         with np.errstate(all="ignore"):
             c = cylinder_rows(float(x[0]), float(x[2]), float(x[4]), r, arr.sx, arr.sy,
                               arr.cos_a, arr.sin_a, b[:, 0], b[:, 1], b[:, 2], b[:, 3],
-                              radius_partial=True, sin_max=self.sin_max, d_min=self.d_min)
+                              radius_partial=True, sin_max=self.sin_max)
         assert c.dr is not None
         return _measurement(arr, 6, {0: c.dq1, 2: c.dq2, 4: c.dlam, 5: c.dr}, c.h, c.valid,
                             c.u, c.w, c.theta, c.d)
@@ -391,7 +385,7 @@ def object_model(obj: CylinderConfig | PsnConfig) -> Cylinder | CylinderRadius |
     if kind == CylinderRadius.kind:
         return CylinderRadius(radius_range=o.radius_range, radius0=o.radius,
                               radius_sigma=o.radius_sigma, radius_psd=o.radius_psd,
-                              theta_max_deg=o.theta_max_deg, d_min=o.d_min)
+                              theta_max_deg=o.theta_max_deg)
     if kind == Plane.kind:
         return Plane(theta_max_deg=o.theta_max_deg)
     if kind == Corner.kind:
