@@ -20,8 +20,8 @@ Reported per variant: the median (over rounds) of the per-frame median, mean and
 paired per-frame differences: ``zenoh - off`` (what publishing adds, the target: at most 20 µs
 median), ``udp - off``, ``udp+zenoh - udp`` and ``zenoh unbatched - zenoh``.
 
-**The sends alone**, on the same 312-byte buffer: ``sendto`` on an unconnected socket, ``send``
-on a connected one (what the stream sink does), the Zenoh estimate publisher's ``put`` on the
+**The sends alone**, on a buffer of the controller datagram's size: ``sendto`` on an unconnected
+socket, ``send`` on a connected one (what the stream sink does), the Zenoh estimate publisher's ``put`` on the
 daemon's session config, and the options tried against it, each on a session of its own: an
 express publisher (its messages not batched), Zenoh's batching off, the low-latency transport
 (``put, lowlatency``: no TX thread, the caller writes to the link), and the daemon's put right
@@ -65,6 +65,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
+from psn_daemon.client import DATAGRAM  # noqa: E402
 from psn_daemon.progress import progress, set_quiet  # noqa: E402
 from psn_daemon.report_markdown import BENCHMARKS_PAGE  # noqa: E402
 
@@ -230,7 +231,8 @@ def _session(port: int, extra: dict[str, Any] | None = None) -> Any:
 
 
 def sends_round(seconds: float) -> dict[str, np.ndarray]:
-    """The sends alone, alternating every millisecond on the same 312-byte buffer (µs)."""
+    """The sends alone, alternating every millisecond on one buffer of the controller datagram's
+    size (µs)."""
     import zenoh
 
     # Each put has a session of its own, so each pays its own TX thread's wake-up after a
@@ -251,7 +253,7 @@ def sends_round(seconds: float) -> dict[str, np.ndarray]:
     conn = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     conn.connect(addr)
     conn.setblocking(False)
-    buf = bytearray(312)
+    buf = bytearray(DATAGRAM.size)
     put = pubs.pop("put after a send").put
 
     def timed(call: Any) -> Any:
@@ -492,7 +494,8 @@ def main(argv: list[str] | None = None) -> int:
             + f"\n\n`zenoh` − `off` on the {100 * det_share:.0f} % of frames where the sink "
             f"also published a detail (the loop built the StepDetail, the sink packed and put "
             f"it): median {det[True]:.1f} µs; on the others: {det[False]:.1f} µs."
-            + f"\n\nThe sends alone (312 bytes, each once every millisecond in rotating order, "
+            + f"\n\nThe sends alone ({DATAGRAM.size} bytes, each once every millisecond in "
+            f"rotating order, "
             f"{len(sends)} rounds of {min(a.seconds, 3.0):g} s), µs: `sendto` on an unconnected "
             f"socket, `send` on a connected one (the stream sink's), the daemon's estimate "
             f"publisher's `put`, and the options tried against it: an express publisher, "
